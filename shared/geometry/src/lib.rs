@@ -8,9 +8,12 @@
 
 mod camera;
 mod image;
+pub mod lie;
+pub mod reprojection;
 
 pub use camera::{StereoCamera, StereoObservation};
 pub use image::GreyImage;
+pub use reprojection::{CHI2_MONO_95, CHI2_STEREO_95, StereoResidual, stereo_residual};
 
 /// Rigid transform (SE3), `nalgebra::Isometry3<f64>`.
 pub type Se3 = nalgebra::Isometry3<f64>;
