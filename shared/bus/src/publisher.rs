@@ -1,0 +1,283 @@
+//! Publishers: typed (build in shared memory) and raw (republish recorded bytes verbatim).
+
+use crate::bus::{Bus, Fb, Ipc, PubSubService, TopicOptions};
+use crate::error::{BusError, ipc};
+use flatbuffers::{FlatBufferBuilder, WIPOffset};
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher as IoxPublisher;
+use iceoryx2::port::{BackpressureAction, BackpressureInfo};
+use iceoryx2::prelude::*;
+use iceoryx2::sample_mut_uninit::FlatbufferMemory;
+use iceoryx2::service::port_factory::event;
+use nfslam_msgs::{Header, HeaderArgs, InputRef, Topic, TopicInfo};
+use std::time::{Duration, Instant};
+
+/// The FlatBuffers builder a publisher hands out: it writes straight into shared memory.
+pub type ShmBuilder = FlatBufferBuilder<'static, FlatbufferMemory<Ipc>>;
+
+/// Header fields the caller provides; the publisher adds its sequence number and name.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct MessageMeta<'a> {
+    /// Logical clock (the frame this message belongs to).
+    pub frame_id: u64,
+    /// Capture stamp in nanoseconds.
+    pub stamp_ns: u64,
+    /// Inputs consumed since this producer's previous output on this topic.
+    pub inputs: &'a [InputRef],
+}
+
+/// Marker for raw publishing/subscribing: any topic, bytes only.
+#[derive(Debug)]
+pub struct RawMarker;
+
+/// Shared machinery of typed and raw publishers.
+struct Port<M: std::fmt::Debug + 'static> {
+    info: &'static TopicInfo,
+    service_name: String,
+    service: PubSubService<M>,
+    publisher: IoxPublisher<Ipc, Fb<M>, ()>,
+    _event: event::PortFactory<Ipc>,
+    notifier: Notifier<Ipc>,
+    _wake_event: event::PortFactory<Ipc>,
+    wake: Notifier<Ipc>,
+    timeout: Duration,
+}
+
+impl<M: std::fmt::Debug + 'static> Port<M> {
+    fn new(bus: &Bus, info: &'static TopicInfo, opts: &TopicOptions) -> Result<Self, BusError> {
+        let service_name = bus.service_name(info.name);
+        let service = bus.pubsub::<M>(info, opts)?;
+        let timeout = opts.delivery_timeout;
+        let publisher = service
+            .publisher_builder()
+            .initial_reserved_memory(opts.initial_message_bytes)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .set_backpressure_handler(move |b: &BackpressureInfo| {
+                if b.elapsed_time >= timeout {
+                    BackpressureAction::DiscardDataAndFail
+                } else {
+                    // A full reader buffer: back off instead of spinning.
+                    std::thread::sleep(Duration::from_micros(100));
+                    BackpressureAction::Retry
+                }
+            })
+            .create()
+            .map_err(|e| ipc("create publisher", &service_name, e))?;
+        let event = bus.event(info)?;
+        let notifier = event
+            .notifier_builder()
+            .create()
+            .map_err(|e| ipc("create notifier", &service_name, e))?;
+        let wake_event = bus.wake_event()?;
+        let wake = wake_event
+            .notifier_builder()
+            .create()
+            .map_err(|e| ipc("create notifier", &service_name, e))?;
+        Ok(Self {
+            info,
+            service_name,
+            service,
+            publisher,
+            _event: event,
+            notifier,
+            _wake_event: wake_event,
+            wake,
+            timeout,
+        })
+    }
+
+    fn send(
+        &self,
+        sample: iceoryx2::sample_mut::SampleMut<Ipc, Fb<M>, ()>,
+        seq: u64,
+    ) -> Result<(), BusError> {
+        match sample.send() {
+            Ok(_) => {}
+            Err(e) => {
+                let detail = format!("{e:?}");
+                if detail.contains("Deliver") || detail.contains("Backpressure") {
+                    return Err(BusError::Undelivered {
+                        topic: self.info.name.into(),
+                        seq,
+                        timeout_ms: self.timeout.as_millis() as u64,
+                    });
+                }
+                return Err(ipc("send", &self.service_name, e));
+            }
+        }
+        self.notifier
+            .notify()
+            .map_err(|e| ipc("notify", &self.service_name, e))?;
+        self.wake
+            .notify()
+            .map_err(|e| ipc("notify", &self.service_name, e))?;
+        Ok(())
+    }
+
+    fn subscribers(&self) -> usize {
+        self.service.dynamic_config().number_of_subscribers()
+    }
+
+    fn wait_for_subscribers(&self, n: usize, timeout: Duration) -> bool {
+        let start = Instant::now();
+        while self.subscribers() < n {
+            if start.elapsed() >= timeout {
+                return false;
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        true
+    }
+}
+
+/// Publishes messages of topic `T`, built directly in shared memory.
+pub struct Publisher<T: Topic> {
+    port: Port<T>,
+    producer: String,
+    seq: u64,
+}
+
+impl<T: Topic> std::fmt::Debug for Publisher<T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Publisher")
+            .field("topic", &T::INFO.name)
+            .field("seq", &self.seq)
+            .finish()
+    }
+}
+
+impl<T: Topic> Publisher<T> {
+    /// Creates a publisher named `producer` (written into every header) for topic `T`.
+    pub fn new(bus: &Bus, producer: &str, opts: &TopicOptions) -> Result<Self, BusError> {
+        Ok(Self {
+            port: Port::new(bus, T::INFO, opts)?,
+            producer: producer.to_string(),
+            seq: 0,
+        })
+    }
+
+    /// Creates a publisher with the topic's default options.
+    pub fn with_defaults(bus: &Bus, producer: &str) -> Result<Self, BusError> {
+        Self::new(bus, producer, &TopicOptions::for_topic(T::INFO))
+    }
+
+    /// Sequence number the next message will carry.
+    pub fn next_seq(&self) -> u64 {
+        self.seq
+    }
+
+    /// Number of connected subscribers.
+    pub fn subscribers(&self) -> usize {
+        self.port.subscribers()
+    }
+
+    /// Waits (sleeping) until at least `n` subscribers are connected; false on timeout.
+    pub fn wait_for_subscribers(&self, n: usize, timeout: Duration) -> bool {
+        self.port.wait_for_subscribers(n, timeout)
+    }
+
+    /// Builds one message in shared memory and sends it. `build` receives the builder and the
+    /// finished header and returns the root table. Returns the message's sequence number.
+    pub fn publish<F>(&mut self, meta: &MessageMeta<'_>, build: F) -> Result<u64, BusError>
+    where
+        F: FnOnce(&mut ShmBuilder, WIPOffset<Header<'static>>) -> WIPOffset<T::Root<'static>>,
+    {
+        let seq = self.seq;
+        let mut sample = self
+            .port
+            .publisher
+            .loan_flatbuffer()
+            .map_err(|e| ipc("loan", &self.port.service_name, e))?;
+        let fbb = sample.flatbuffer_builder();
+        let header = build_header(fbb, &self.producer, seq, meta);
+        let root = build(fbb, header);
+        let sample = sample.assume_init(WIPOffset::new(root.value()));
+        self.seq += 1;
+        self.port.send(sample, seq).map(|_| seq)
+    }
+}
+
+/// Builds a [`Header`] table (also used by code that builds messages outside the bus).
+pub fn build_header<'a, A: flatbuffers::Allocator + 'a>(
+    fbb: &mut FlatBufferBuilder<'a, A>,
+    producer: &str,
+    seq: u64,
+    meta: &MessageMeta<'_>,
+) -> WIPOffset<Header<'a>> {
+    let producer = fbb.create_string(producer);
+    let inputs = fbb.create_vector(meta.inputs);
+    Header::create(
+        fbb,
+        &HeaderArgs {
+            frame_id: meta.frame_id,
+            stamp_ns: meta.stamp_ns,
+            seq,
+            producer: Some(producer),
+            inputs: Some(inputs),
+        },
+    )
+}
+
+/// Republishes finished FlatBuffers of any topic byte for byte (MCAP playback and replay).
+pub struct RawPublisher {
+    port: Port<RawMarker>,
+}
+
+impl std::fmt::Debug for RawPublisher {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RawPublisher")
+            .field("topic", &self.port.info.name)
+            .finish()
+    }
+}
+
+impl RawPublisher {
+    /// Creates a raw publisher for a topic.
+    pub fn new(bus: &Bus, info: &'static TopicInfo, opts: &TopicOptions) -> Result<Self, BusError> {
+        Ok(Self {
+            port: Port::new(bus, info, opts)?,
+        })
+    }
+
+    /// Number of connected subscribers.
+    pub fn subscribers(&self) -> usize {
+        self.port.subscribers()
+    }
+
+    /// Waits (sleeping) until at least `n` subscribers are connected; false on timeout.
+    pub fn wait_for_subscribers(&self, n: usize, timeout: Duration) -> bool {
+        self.port.wait_for_subscribers(n, timeout)
+    }
+
+    /// Verifies `bytes` as a message of this topic and sends exactly these bytes.
+    pub fn publish(&mut self, bytes: &[u8]) -> Result<(), BusError> {
+        let info = self.port.info;
+        let bad = |reason: String| BusError::BadRawMessage {
+            topic: info.name.into(),
+            len: bytes.len(),
+            reason,
+        };
+        let header = (info.header_of)(bytes)
+            .map_err(|e| bad(format!("not a valid {}: {e}", info.schema_name)))?;
+        if bytes.len() < 8 || !bytes.len().is_multiple_of(4) {
+            return Err(bad("length is not a multiple of 4".into()));
+        }
+        let root_offset = u32::from_le_bytes(bytes[0..4].try_into().expect("4 bytes")) as usize;
+        let mut sample = self
+            .port
+            .publisher
+            .loan_flatbuffer()
+            .map_err(|e| ipc("loan", &self.port.service_name, e))?;
+        let fbb = sample.flatbuffer_builder();
+        // The builder grows downwards: pushing the body back to front lays it out in order.
+        for &b in bytes[4..].iter().rev() {
+            fbb.push(b);
+        }
+        let root = WIPOffset::<RawMarker>::new((bytes.len() - root_offset) as u32);
+        let sample = sample.assume_init(root);
+        if sample.payload_bytes() != bytes {
+            return Err(bad("the shared-memory copy differs from the input".into()));
+        }
+        self.port.send(sample, header.seq)
+    }
+}

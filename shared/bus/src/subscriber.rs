@@ -1,0 +1,229 @@
+//! Subscribers: typed (verified root read in place) and raw (bytes of any topic).
+
+use crate::bus::{Bus, Fb, Ipc, PubSubService, TopicOptions};
+use crate::error::{BusError, ipc};
+use crate::publisher::RawMarker;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::subscriber::Subscriber as IoxSubscriber;
+use iceoryx2::sample::Sample;
+use iceoryx2::service::port_factory::event;
+use nfslam_msgs::{HeaderView, Topic, TopicInfo};
+use std::marker::PhantomData;
+use std::time::{Duration, Instant};
+
+/// A received message, still in shared memory.
+pub struct Received<M: std::fmt::Debug + 'static> {
+    sample: Sample<Ipc, Fb<M>, ()>,
+}
+
+impl<M: std::fmt::Debug + 'static> std::fmt::Debug for Received<M> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Received")
+            .field("len", &self.bytes().len())
+            .finish()
+    }
+}
+
+impl<M: std::fmt::Debug + 'static> Received<M> {
+    /// The message bytes in shared memory.
+    pub fn bytes(&self) -> &[u8] {
+        self.sample.payload_bytes()
+    }
+}
+
+impl<T: Topic> Received<T> {
+    /// The root table, read in place (verified when it was received).
+    pub fn root(&self) -> T::Root<'_> {
+        T::root(self.bytes()).expect("verified on receive")
+    }
+}
+
+struct Port<M: std::fmt::Debug + 'static> {
+    info: &'static TopicInfo,
+    service_name: String,
+    _service: PubSubService<M>,
+    subscriber: IoxSubscriber<Ipc, Fb<M>, ()>,
+    _event: event::PortFactory<Ipc>,
+    listener: Listener<Ipc>,
+}
+
+impl<M: std::fmt::Debug + 'static> Port<M> {
+    fn new(bus: &Bus, info: &'static TopicInfo, opts: &TopicOptions) -> Result<Self, BusError> {
+        let service_name = bus.service_name(info.name);
+        let service = bus.pubsub::<M>(info, opts)?;
+        let subscriber = service
+            .subscriber_builder()
+            .buffer_size(opts.subscriber_buffer)
+            .create()
+            .map_err(|e| ipc("create subscriber", &service_name, e))?;
+        let event = bus.event(info)?;
+        let listener = event
+            .listener_builder()
+            .create()
+            .map_err(|e| ipc("create listener", &service_name, e))?;
+        Ok(Self {
+            info,
+            service_name,
+            _service: service,
+            subscriber,
+            _event: event,
+            listener,
+        })
+    }
+
+    /// Takes one sample if there is one, verifying it as the topic's schema.
+    fn try_take(&self) -> Result<Option<(Received<M>, HeaderView)>, BusError> {
+        let Some(sample) = self
+            .subscriber
+            .receive()
+            .map_err(|e| ipc("receive", &self.service_name, e))?
+        else {
+            return Ok(None);
+        };
+        let received = Received { sample };
+        let header =
+            (self.info.header_of)(received.bytes()).map_err(|e| BusError::InvalidPayload {
+                topic: self.info.name.into(),
+                schema: self.info.schema_name.into(),
+                detail: e.to_string(),
+            })?;
+        Ok(Some((received, header)))
+    }
+
+    fn recv_timeout(
+        &self,
+        timeout: Duration,
+    ) -> Result<Option<(Received<M>, HeaderView)>, BusError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(r) = self.try_take()? {
+                return Ok(Some(r));
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Ok(None);
+            }
+            self.listener
+                .timed_wait(|_| {}, deadline - now)
+                .map_err(|e| ipc("wait", &self.service_name, e))?;
+        }
+    }
+}
+
+/// Receives messages of topic `T`.
+pub struct Subscriber<T: Topic> {
+    port: Port<T>,
+    _t: PhantomData<T>,
+}
+
+impl<T: Topic> std::fmt::Debug for Subscriber<T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Subscriber")
+            .field("topic", &T::INFO.name)
+            .finish()
+    }
+}
+
+impl<T: Topic> Subscriber<T> {
+    /// Subscribes to topic `T` of the bus's run.
+    pub fn new(bus: &Bus, opts: &TopicOptions) -> Result<Self, BusError> {
+        Ok(Self {
+            port: Port::new(bus, T::INFO, opts)?,
+            _t: PhantomData,
+        })
+    }
+
+    /// Subscribes with the topic's default options.
+    pub fn with_defaults(bus: &Bus) -> Result<Self, BusError> {
+        Self::new(bus, &TopicOptions::for_topic(T::INFO))
+    }
+
+    /// The next message if one is waiting.
+    pub fn try_recv(&self) -> Result<Option<(Received<T>, HeaderView)>, BusError> {
+        self.port.try_take()
+    }
+
+    /// The next message, sleeping on the topic's event up to `timeout`.
+    pub fn recv_timeout(
+        &self,
+        timeout: Duration,
+    ) -> Result<Option<(Received<T>, HeaderView)>, BusError> {
+        self.port.recv_timeout(timeout)
+    }
+}
+
+/// Receives verified messages of any topic as bytes (the recorder, replay).
+pub struct RawSubscriber {
+    port: Port<RawMarker>,
+}
+
+impl std::fmt::Debug for RawSubscriber {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RawSubscriber")
+            .field("topic", &self.port.info.name)
+            .finish()
+    }
+}
+
+impl RawSubscriber {
+    /// Subscribes to a topic given by its registry entry.
+    pub fn new(bus: &Bus, info: &'static TopicInfo, opts: &TopicOptions) -> Result<Self, BusError> {
+        Ok(Self {
+            port: Port::new(bus, info, opts)?,
+        })
+    }
+
+    /// The topic.
+    pub fn info(&self) -> &'static TopicInfo {
+        self.port.info
+    }
+
+    /// The next message if one is waiting.
+    pub fn try_recv(&self) -> Result<Option<(Received<RawMarker>, HeaderView)>, BusError> {
+        self.port.try_take()
+    }
+
+    /// The next message, sleeping on the topic's event up to `timeout`.
+    pub fn recv_timeout(
+        &self,
+        timeout: Duration,
+    ) -> Result<Option<(Received<RawMarker>, HeaderView)>, BusError> {
+        self.port.recv_timeout(timeout)
+    }
+}
+
+/// Sleeps until anything is published in the run, or `timeout` passes (multi-topic readers).
+pub struct RunWaiter {
+    _event: event::PortFactory<Ipc>,
+    listener: Listener<Ipc>,
+}
+
+impl std::fmt::Debug for RunWaiter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RunWaiter").finish()
+    }
+}
+
+impl RunWaiter {
+    /// Listens to the run-wide wake-up event of the bus's run.
+    pub fn new(bus: &Bus) -> Result<Self, BusError> {
+        let event = bus.wake_event()?;
+        let listener = event
+            .listener_builder()
+            .create()
+            .map_err(|e| ipc("create listener", bus.prefix(), e))?;
+        Ok(Self {
+            _event: event,
+            listener,
+        })
+    }
+
+    /// Sleeps until a publish happens in the run or `timeout` passes; true when woken.
+    pub fn wait(&self, timeout: Duration) -> Result<bool, BusError> {
+        let n = self
+            .listener
+            .timed_wait(|_| {}, timeout)
+            .map_err(|e| ipc("wait", "run wake event", e))?;
+        Ok(n > 0)
+    }
+}

@@ -1,0 +1,141 @@
+//! In-process checks of the bus: zero-copy round trip, byte-exact raw republishing,
+//! run isolation by prefix and schema-version errors.
+
+use nfslam_bus::{
+    Bus, BusError, MessageMeta, Publisher, RawPublisher, RawSubscriber, Subscriber, TopicOptions,
+};
+use nfslam_geometry::{GreyImage, StereoCamera};
+use nfslam_msgs::markers::{HealthTopic, StereoFrameTopic};
+use nfslam_msgs::{InputRef, Topic, TopicId, TopicInfo, build};
+use std::time::Duration;
+
+fn prefix(tag: &str) -> String {
+    format!("nfslam-test-{tag}-{}", std::process::id())
+}
+
+fn image(w: u32, h: u32, seed: u8) -> GreyImage {
+    let data = (0..w * h)
+        .map(|i| (i as u8).wrapping_mul(31).wrapping_add(seed))
+        .collect();
+    GreyImage::from_vec(w, h, data).unwrap()
+}
+
+#[test]
+fn stereo_frames_arrive_intact_and_in_order() {
+    let p = prefix("order");
+    let bus = Bus::new(&p, "test").unwrap();
+    let sub = Subscriber::<StereoFrameTopic>::with_defaults(&bus).unwrap();
+    let mut publ = Publisher::<StereoFrameTopic>::with_defaults(&bus, "player").unwrap();
+    let cam = StereoCamera::kitti_00();
+    let inputs = [InputRef::new(TopicId::Health, 7)];
+    for k in 0..5u64 {
+        let (l, r) = (image(1241, 376, k as u8), image(1241, 376, 100 + k as u8));
+        let meta = MessageMeta {
+            frame_id: k,
+            stamp_ns: k * 100_000_000,
+            inputs: &inputs,
+        };
+        let seq = publ
+            .publish(&meta, |fbb, h| build::stereo_frame(fbb, h, &cam, &l, &r))
+            .unwrap();
+        assert_eq!(seq, k);
+        let (msg, header) = sub
+            .recv_timeout(Duration::from_secs(5))
+            .unwrap()
+            .expect("frame arrives");
+        assert_eq!(
+            (header.frame_id, header.seq, header.stamp_ns),
+            (k, k, k * 100_000_000)
+        );
+        assert_eq!(header.producer, "player");
+        assert_eq!(header.inputs, vec![(TopicId::Health, 7)]);
+        let root = msg.root();
+        let left = build::grey_image(&root.left()).unwrap();
+        let right = build::grey_image(&root.right()).unwrap();
+        assert_eq!(left, l);
+        assert_eq!(right, r);
+        assert_eq!(
+            nfslam_msgs::camera_from_calibration(root.calibration().unwrap()),
+            cam
+        );
+    }
+    assert!(sub.try_recv().unwrap().is_none());
+}
+
+#[test]
+fn raw_republishing_is_byte_exact() {
+    let p = prefix("raw");
+    let bus = Bus::new(&p, "test").unwrap();
+    let info = StereoFrameTopic::INFO;
+    let opts = TopicOptions::for_topic(info);
+    let sub = RawSubscriber::new(&bus, info, &opts).unwrap();
+    let mut publ = Publisher::<StereoFrameTopic>::with_defaults(&bus, "player").unwrap();
+    let cam = StereoCamera::kitti_00();
+    let (l, r) = (image(640, 200, 1), image(640, 200, 2));
+    publ.publish(
+        &MessageMeta {
+            frame_id: 3,
+            ..Default::default()
+        },
+        |fbb, h| build::stereo_frame(fbb, h, &cam, &l, &r),
+    )
+    .unwrap();
+    let (first, _) = sub.recv_timeout(Duration::from_secs(5)).unwrap().unwrap();
+    let original = first.bytes().to_vec();
+    drop(first);
+    let mut raw = RawPublisher::new(&bus, info, &opts).unwrap();
+    raw.publish(&original).unwrap();
+    let (again, header) = sub.recv_timeout(Duration::from_secs(5)).unwrap().unwrap();
+    assert_eq!(header.frame_id, 3);
+    assert!(
+        again.bytes() == original.as_slice(),
+        "republished bytes differ"
+    );
+    // Garbage is refused with an error naming the topic.
+    let err = raw.publish(&[1, 2, 3, 4, 5, 6, 7, 8]).unwrap_err();
+    assert!(err.to_string().contains("stereo_frame"), "{err}");
+}
+
+#[test]
+fn runs_with_different_prefixes_are_isolated() {
+    let a = Bus::new(&prefix("iso-a"), "a").unwrap();
+    let b = Bus::new(&prefix("iso-b"), "b").unwrap();
+    let sub_b = Subscriber::<HealthTopic>::with_defaults(&b).unwrap();
+    let mut pub_a = Publisher::<HealthTopic>::with_defaults(&a, "a").unwrap();
+    pub_a
+        .publish(&MessageMeta::default(), |fbb, h| {
+            nfslam_msgs::Health::create(
+                fbb,
+                &nfslam_msgs::HealthArgs {
+                    header: Some(h),
+                    ..Default::default()
+                },
+            )
+        })
+        .unwrap();
+    assert!(
+        sub_b
+            .recv_timeout(Duration::from_millis(50))
+            .unwrap()
+            .is_none()
+    );
+}
+
+#[test]
+fn a_different_schema_version_is_a_clear_error() {
+    let p = prefix("version");
+    let bus = Bus::new(&p, "test").unwrap();
+    let _sub = Subscriber::<HealthTopic>::with_defaults(&bus).unwrap();
+    let info = HealthTopic::INFO;
+    let newer: &'static TopicInfo = Box::leak(Box::new(TopicInfo {
+        version: info.version + 1,
+        ..*info
+    }));
+    let err = RawSubscriber::new(&bus, newer, &TopicOptions::for_topic(newer)).unwrap_err();
+    assert!(matches!(err, BusError::SchemaVersion { .. }), "{err}");
+    let text = err.to_string();
+    assert!(
+        text.contains("health") && text.contains(&format!("v{}", info.version + 1)),
+        "{text}"
+    );
+}

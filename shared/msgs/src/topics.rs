@@ -1,0 +1,187 @@
+//! The registry of topics: names, schema versions and binary schemas.
+//!
+//! A topic's `VERSION` changes whenever its schema does; `FINGERPRINT` (FNV-1a 64 of the
+//! binary schema) lets a test catch a schema edit that forgot to bump the version.
+
+use crate::generated::nfslam::msgs as g;
+use flatbuffers::{Follow, InvalidFlatbuffer, Verifiable};
+
+/// A topic of the system, tied to the root table of its schema.
+pub trait Topic: 'static + Send + Sync + std::fmt::Debug {
+    /// The generated root table type.
+    type Root<'a>: Follow<'a, Inner = Self::Root<'a>> + Verifiable;
+    /// Static description of the topic.
+    const INFO: &'static TopicInfo;
+    /// The header of a message.
+    fn header<'a>(root: &Self::Root<'a>) -> g::Header<'a>;
+    /// Verifies `bytes` and returns the root table read in place.
+    fn root(bytes: &[u8]) -> Result<Self::Root<'_>, InvalidFlatbuffer> {
+        flatbuffers::root::<Self::Root<'_>>(bytes)
+    }
+}
+
+/// Static description of one topic.
+#[derive(Debug)]
+pub struct TopicInfo {
+    /// Topic id used in input references.
+    pub id: g::TopicId,
+    /// Short name, used in service names and MCAP channel topics (`/<name>`).
+    pub name: &'static str,
+    /// Fully qualified root table name, the MCAP schema name.
+    pub schema_name: &'static str,
+    /// Schema version, checked on connect and on replay.
+    pub version: u32,
+    /// FNV-1a 64 of `bfbs`, recorded when `version` was last bumped.
+    pub fingerprint: u64,
+    /// Binary schema (`flatc -b --schema`).
+    pub bfbs: &'static [u8],
+    /// Verifies a buffer of this topic and returns its header fields.
+    pub header_of: fn(&[u8]) -> Result<HeaderView, InvalidFlatbuffer>,
+}
+
+/// Owned copy of a message header.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct HeaderView {
+    /// Logical clock.
+    pub frame_id: u64,
+    /// Capture stamp in nanoseconds.
+    pub stamp_ns: u64,
+    /// Producer sequence number.
+    pub seq: u64,
+    /// Producer name.
+    pub producer: String,
+    /// Inputs consumed since the previous output: (topic, producer sequence number).
+    pub inputs: Vec<(g::TopicId, u64)>,
+}
+
+impl HeaderView {
+    /// Copies a generated header.
+    pub fn from_header(h: &g::Header<'_>) -> Self {
+        Self {
+            frame_id: h.frame_id(),
+            stamp_ns: h.stamp_ns(),
+            seq: h.seq(),
+            producer: h.producer().unwrap_or_default().to_string(),
+            inputs: h
+                .inputs()
+                .map(|v| v.iter().map(|r| (r.topic(), r.seq())).collect())
+                .unwrap_or_default(),
+        }
+    }
+}
+
+/// FNV-1a 64-bit hash.
+pub fn fingerprint(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for &b in bytes {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}
+
+macro_rules! topics {
+    ($( $marker:ident => $root:ident, $id:ident, $name:literal, $file:literal, v $version:literal, $fp:literal; )*) => {
+        $(
+            #[doc = concat!("Marker for the `", $name, "` topic (root table `", stringify!($root), "`).")]
+            #[derive(Debug, Clone, Copy, Default)]
+            pub struct $marker;
+
+            impl Topic for $marker {
+                type Root<'a> = g::$root<'a>;
+                const INFO: &'static TopicInfo = &TopicInfo {
+                    id: g::TopicId::$id,
+                    name: $name,
+                    schema_name: concat!("nfslam.msgs.", stringify!($root)),
+                    version: $version,
+                    fingerprint: $fp,
+                    bfbs: include_bytes!(concat!("../bfbs/", $file, ".bfbs")),
+                    header_of: |bytes| {
+                        let root = flatbuffers::root::<g::$root<'_>>(bytes)?;
+                        Ok(HeaderView::from_header(&root.header()))
+                    },
+                };
+                fn header<'a>(root: &Self::Root<'a>) -> g::Header<'a> {
+                    root.header()
+                }
+            }
+        )*
+
+        /// Every topic, in `TopicId` order.
+        pub static TOPICS: &[&TopicInfo] = &[$( <$marker as Topic>::INFO ),*];
+    };
+}
+
+/// Topic markers, one per root table.
+pub mod markers {
+    use super::*;
+    topics! {
+        StereoFrameTopic => StereoFrame, StereoFrame, "stereo_frame", "stereo_frame", v 1, 0x6e1712ed979ef2dd;
+        DetectionsTopic => Detections, Detections, "detections", "detections", v 1, 0x30e08399259bc11b;
+        FrameFeaturesTopic => FrameFeatures, FrameFeatures, "frame_features", "frame_features", v 1, 0xdbcf335182a1b1d5;
+        CameraPoseTopic => CameraPose, CameraPose, "camera_pose", "camera_pose", v 1, 0xb6d0e8ea8df83678;
+        KeyframeUpdateTopic => KeyframeUpdate, KeyframeUpdate, "keyframe_update", "keyframe_update", v 1, 0x3806c8b47bfa42dd;
+        MapUpdateTopic => MapUpdate, MapUpdate, "map_update", "map_update", v 1, 0x3402795a3fe401c0;
+        ShapeJobTopic => ShapeJob, ShapeJob, "shape_job", "shape_job", v 1, 0x48f3bedc8be84fca;
+        ShapeResultTopic => ShapeResult, ShapeResult, "shape_result", "shape_result", v 1, 0x1d852f012f6d2ada;
+        ObjectUpdateTopic => ObjectUpdate, ObjectUpdate, "object_update", "object_update", v 1, 0x1b929491d60b9f3d;
+        HealthTopic => Health, Health, "health", "health", v 1, 0x633e31af9b2b48ad;
+    }
+}
+
+pub use markers::TOPICS;
+
+/// The topic with this id.
+pub fn topic_by_id(id: g::TopicId) -> Option<&'static TopicInfo> {
+    TOPICS.iter().copied().find(|t| t.id == id)
+}
+
+/// The topic with this short name (`stereo_frame`, ...).
+pub fn topic_by_name(name: &str) -> Option<&'static TopicInfo> {
+    TOPICS.iter().copied().find(|t| t.name == name)
+}
+
+/// Verifies a buffer of topic `id` and returns its header.
+pub fn header_of(id: g::TopicId, bytes: &[u8]) -> Result<HeaderView, InvalidFlatbuffer> {
+    match topic_by_id(id) {
+        Some(t) => (t.header_of)(bytes),
+        None => Err(InvalidFlatbuffer::Unaligned {
+            position: 0,
+            unaligned_type: "unknown topic id".into(),
+            error_trace: Default::default(),
+        }),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn topic_ids_match_registry_order() {
+        for (i, t) in TOPICS.iter().enumerate() {
+            assert_eq!(t.id.0 as usize, i, "{} is out of TopicId order", t.name);
+            assert_eq!(topic_by_name(t.name).unwrap().id, t.id);
+        }
+        assert_eq!(TOPICS.len(), g::TopicId::ENUM_VALUES.len());
+    }
+
+    #[test]
+    fn schema_fingerprints_match_versions() {
+        let mut stale = Vec::new();
+        for t in TOPICS {
+            let fp = fingerprint(t.bfbs);
+            if fp != t.fingerprint {
+                stale.push(format!(
+                    "{} (v{}): fingerprint is {fp:#x}",
+                    t.name, t.version
+                ));
+            }
+        }
+        assert!(
+            stale.is_empty(),
+            "schemas changed without a version bump; bump each version and record the new \
+             fingerprint in shared/msgs/src/topics.rs: {stale:#?}"
+        );
+    }
+}
