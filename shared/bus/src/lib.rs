@@ -12,12 +12,16 @@
 //!   configurable timeout, then drops that subscriber's copy and reports it
 //!   ([`BusError::Undelivered`]) instead of blocking forever on a dead reader.
 
+mod ack;
 mod bus;
 mod error;
 mod publisher;
 mod subscriber;
 
+pub use ack::{AckPublisher, AckSubscriber};
 pub use bus::{Bus, TopicOptions, cleanup_dead_nodes};
 pub use error::BusError;
-pub use publisher::{MessageMeta, Publisher, RawMarker, RawPublisher, ShmBuilder, build_header};
+pub use publisher::{
+    MessageMeta, Prepared, Publisher, RawMarker, RawPublisher, ShmBuilder, build_header,
+};
 pub use subscriber::{RawSubscriber, Received, RunWaiter, Subscriber};

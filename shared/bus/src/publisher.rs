@@ -182,6 +182,19 @@ impl<T: Topic> Publisher<T> {
     where
         F: FnOnce(&mut ShmBuilder, WIPOffset<Header<'static>>) -> WIPOffset<T::Root<'static>>,
     {
+        self.prepare(meta, build)?.send()
+    }
+
+    /// Builds one message in shared memory without sending it yet (benchmarks stamp the
+    /// moment of sending). The sequence number is consumed even if the message is dropped.
+    pub fn prepare<F>(
+        &mut self,
+        meta: &MessageMeta<'_>,
+        build: F,
+    ) -> Result<Prepared<'_, T>, BusError>
+    where
+        F: FnOnce(&mut ShmBuilder, WIPOffset<Header<'static>>) -> WIPOffset<T::Root<'static>>,
+    {
         let seq = self.seq;
         let mut sample = self
             .port
@@ -193,7 +206,36 @@ impl<T: Topic> Publisher<T> {
         let root = build(fbb, header);
         let sample = sample.assume_init(WIPOffset::new(root.value()));
         self.seq += 1;
-        self.port.send(sample, seq).map(|_| seq)
+        Ok(Prepared {
+            port: &self.port,
+            sample,
+            seq,
+        })
+    }
+}
+
+/// A message built in shared memory, not yet sent.
+pub struct Prepared<'p, T: Topic> {
+    port: &'p Port<T>,
+    sample: iceoryx2::sample_mut::SampleMut<Ipc, Fb<T>, ()>,
+    seq: u64,
+}
+
+impl<T: Topic> std::fmt::Debug for Prepared<'_, T> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Prepared").field("seq", &self.seq).finish()
+    }
+}
+
+impl<T: Topic> Prepared<'_, T> {
+    /// The finished message bytes (in shared memory).
+    pub fn bytes(&self) -> &[u8] {
+        self.sample.payload_bytes()
+    }
+
+    /// Sends the message and wakes its readers; returns its sequence number.
+    pub fn send(self) -> Result<u64, BusError> {
+        self.port.send(self.sample, self.seq).map(|_| self.seq)
     }
 }
 
