@@ -1,0 +1,40 @@
+//! Writes the front-end output on a stereo pair as JSON (for `scripts/check_frontend.py`).
+//!
+//! `cargo run --release -p nfslam-vision --example dump_features -- PAIR_DIR [--no-densify]`
+use nfslam_geometry::StereoCamera;
+use nfslam_vision::{Frontend, FrontendConfig, io, read_box_json};
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().collect();
+    let dir = std::path::PathBuf::from(
+        args.get(1)
+            .map(String::as_str)
+            .unwrap_or("../shared/realdata/kitti-stereo-pair"),
+    );
+    let densify = !args.iter().any(|a| a == "--no-densify");
+    let left = io::read_grey_png(&dir.join("left.png"))?;
+    let right = io::read_grey_png(&dir.join("right.png"))?;
+    let dets = read_box_json(&dir.join("cars.json"))?;
+    let config = FrontendConfig {
+        densify,
+        ..FrontendConfig::default()
+    };
+    let mut fe = Frontend::new(config, StereoCamera::kitti_00())?;
+    let out = fe.process(0, &left, &right, &dets)?;
+    let feats: Vec<serde_json::Value> = out
+        .features
+        .iter()
+        .map(|f| {
+            serde_json::json!({
+                "x": f.x, "y": f.y, "octave": f.octave, "angle": f.angle, "response": f.response,
+                "size": f.size, "u_right": f.u_right, "depth": f.depth, "instance_id": f.instance_id,
+                "descriptor": f.descriptor.iter().map(|b| format!("{b:02x}")).collect::<String>(),
+            })
+        })
+        .collect();
+    println!(
+        "{}",
+        serde_json::json!({"stats": out.stats, "features": feats})
+    );
+    Ok(())
+}

@@ -1,0 +1,236 @@
+//! Measurements on a real stereo pair: timing (`nfslam bench frontend`) and the densification
+//! gain of the paper's front-end (keypoints, stereo matches and close points on the cars, with
+//! and without ROI densification). Timing uses the wall clock, measurement only.
+
+use std::path::Path;
+use std::time::Instant;
+
+use nfslam_geometry::{GreyImage, StereoCamera};
+
+use crate::detection::Detection;
+use crate::frontend::{Frontend, FrontendConfig, StereoFeatures};
+use crate::orb::OrbExtractor;
+use crate::stereo::compute_stereo_matches;
+
+/// Median of a sample (milliseconds); 0 for an empty one.
+pub fn median(v: &mut [f64]) -> f64 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    v.sort_by(|a, b| a.total_cmp(b));
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+/// Counts on the detection boxes of one frame.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct BoxCounts {
+    /// Left keypoints inside any box.
+    pub keypoints_in_boxes: usize,
+    /// Of those, with a stereo match.
+    pub stereo_in_boxes: usize,
+    /// Of those, closer than 40 baselines (what ORB-SLAM2 triangulates directly as map points).
+    pub close_in_boxes: usize,
+    /// All left keypoints.
+    pub keypoints: usize,
+    /// All stereo matches.
+    pub stereo: usize,
+}
+
+/// Counts of `features` on the boxes of `detections`.
+pub fn box_counts(
+    features: &StereoFeatures,
+    detections: &[Detection],
+    camera: &StereoCamera,
+) -> BoxCounts {
+    let close = (40.0 * camera.baseline) as f32;
+    let mut c = BoxCounts {
+        keypoints: features.features.len(),
+        stereo: features.stats.n_stereo,
+        ..Default::default()
+    };
+    for f in &features.features {
+        let inside = detections
+            .iter()
+            .any(|d| f.x >= d.bbox[0] && f.x <= d.bbox[2] && f.y >= d.bbox[1] && f.y <= d.bbox[3]);
+        if inside {
+            c.keypoints_in_boxes += 1;
+            if f.depth > 0.0 {
+                c.stereo_in_boxes += 1;
+                if f.depth < close {
+                    c.close_in_boxes += 1;
+                }
+            }
+        }
+    }
+    c
+}
+
+/// The densification gain on one stereo frame.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct DensificationGain {
+    /// Plain ORB-SLAM2 extraction.
+    pub without: BoxCounts,
+    /// With ROI densification.
+    pub with: BoxCounts,
+}
+
+/// Runs the front-end with and without densification on one frame.
+pub fn densification_gain(
+    config: &FrontendConfig,
+    camera: StereoCamera,
+    left: &GreyImage,
+    right: &GreyImage,
+    detections: &[Detection],
+) -> Result<DensificationGain, crate::VisionError> {
+    let mut on = config.clone();
+    on.densify = true;
+    let mut off = config.clone();
+    off.densify = false;
+    let a = Frontend::new(off, camera)?.process(0, left, right, detections)?;
+    let b = Frontend::new(on, camera)?.process(0, left, right, detections)?;
+    Ok(DensificationGain {
+        without: box_counts(&a, detections, &camera),
+        with: box_counts(&b, detections, &camera),
+    })
+}
+
+/// Timing of our front-end on one stereo pair (medians in milliseconds).
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct FrontendTiming {
+    /// Iterations per measurement.
+    pub iterations: usize,
+    /// ORB extraction of the left image, one thread (pyramid, FAST, quadtree, orientation,
+    /// blur, descriptors).
+    pub extract_ms: f64,
+    /// Keypoints of that extraction.
+    pub extract_keypoints: usize,
+    /// Stereo matching alone (features precomputed).
+    pub stereo_ms: f64,
+    /// Whole front-end per stereo frame, 2 threads, with densification on the given boxes.
+    pub frontend_ms: f64,
+    /// Whole front-end per stereo frame, 1 thread, with densification.
+    pub frontend_1thread_ms: f64,
+    /// Whole front-end per stereo frame, 2 threads, without densification.
+    pub frontend_plain_ms: f64,
+    /// Stereo matches of the full front-end.
+    pub stereo_matches: usize,
+}
+
+/// Times extraction, stereo matching and the whole front-end; `progress` is called once per
+/// finished iteration.
+pub fn time_frontend(
+    config: &FrontendConfig,
+    camera: StereoCamera,
+    left: &GreyImage,
+    right: &GreyImage,
+    detections: &[Detection],
+    iterations: usize,
+    mut progress: impl FnMut(),
+) -> Result<FrontendTiming, crate::VisionError> {
+    let iterations = iterations.max(1);
+    let ex = OrbExtractor::new(config.orb.clone())?;
+    let mut t_ext = Vec::new();
+    let mut n_ext = 0;
+    for _ in 0..iterations {
+        let t = Instant::now();
+        let f = ex.extract(left);
+        t_ext.push(t.elapsed().as_secs_f64() * 1e3);
+        n_ext = f.keypoints.len();
+        progress();
+    }
+    let pl = ex.pyramid(left);
+    let pr = ex.pyramid(right);
+    let fl = ex.describe(&pl, ex.detect(&pl));
+    let fr = ex.describe(&pr, ex.detect(&pr));
+    let mut t_st = Vec::new();
+    for _ in 0..iterations {
+        let t = Instant::now();
+        let m = compute_stereo_matches(
+            &fl,
+            &pl,
+            &fr,
+            &pr,
+            ex.scales(),
+            camera.bf() as f32,
+            camera.baseline as f32,
+        );
+        t_st.push(t.elapsed().as_secs_f64() * 1e3);
+        std::hint::black_box(m);
+        progress();
+    }
+    let mut run = |threads: usize, densify: bool| -> Result<(f64, usize), crate::VisionError> {
+        let mut c = config.clone();
+        c.threads = threads;
+        c.densify = densify;
+        let mut fe = Frontend::new(c, camera)?;
+        let mut ts = Vec::new();
+        let mut n = 0;
+        for i in 0..iterations {
+            let t = Instant::now();
+            let out = fe.process(i as u64, left, right, detections)?;
+            ts.push(t.elapsed().as_secs_f64() * 1e3);
+            n = out.stats.n_stereo;
+            progress();
+        }
+        Ok((median(&mut ts), n))
+    };
+    let (frontend_ms, stereo_matches) = run(2, true)?;
+    let (frontend_1thread_ms, _) = run(1, true)?;
+    let (frontend_plain_ms, _) = run(2, false)?;
+    Ok(FrontendTiming {
+        iterations,
+        extract_ms: median(&mut t_ext),
+        extract_keypoints: n_ext,
+        stereo_ms: median(&mut t_st),
+        frontend_ms,
+        frontend_1thread_ms,
+        frontend_plain_ms,
+        stereo_matches,
+    })
+}
+
+/// OpenCV's ORB timed by `scripts/bench_orb_opencv.py` (one thread).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct OpencvTiming {
+    /// Median `detectAndCompute` time, milliseconds.
+    pub median_ms: f64,
+    /// Keypoints returned.
+    pub n_keypoints: usize,
+    /// OpenCV version.
+    pub opencv_version: String,
+}
+
+/// Runs the OpenCV benchmark script as a subprocess.
+pub fn time_opencv(
+    python: &str,
+    script: &Path,
+    image: &Path,
+    n_features: usize,
+    iterations: usize,
+) -> anyhow::Result<OpencvTiming> {
+    let out = std::process::Command::new(python)
+        .arg(script)
+        .arg("--image")
+        .arg(image)
+        .arg("--features")
+        .arg(n_features.to_string())
+        .arg("--iterations")
+        .arg(iterations.to_string())
+        .output()
+        .map_err(|e| anyhow::anyhow!("running {python} {}: {e}", script.display()))?;
+    if !out.status.success() {
+        anyhow::bail!(
+            "{} failed: {}",
+            script.display(),
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    serde_json::from_str(text.trim())
+        .map_err(|e| anyhow::anyhow!("{}: bad JSON output {text:?}: {e}", script.display()))
+}

@@ -1,0 +1,104 @@
+//! `nfslam bench frontend`: timing of the front-end on the real KITTI pair against OpenCV's ORB,
+//! and the densification gain on the cars of `cars.json`.
+
+use std::path::PathBuf;
+
+use clap::Args as ClapArgs;
+use nfslam_geometry::StereoCamera;
+
+use crate::bench::{densification_gain, time_frontend, time_opencv};
+use crate::frontend::FrontendConfig;
+
+/// Arguments of `nfslam bench frontend`.
+#[derive(Debug, Clone, ClapArgs)]
+pub struct Args {
+    /// Directory with left.png, right.png and cars.json (KITTI 00-02 calibration).
+    #[arg(long, default_value = "../shared/realdata/kitti-stereo-pair")]
+    pub pair: PathBuf,
+    /// Iterations per measurement (medians are reported).
+    #[arg(long, default_value_t = 30)]
+    pub iterations: usize,
+    /// The OpenCV comparison script; skipped with --no-opencv.
+    #[arg(long, default_value = "scripts/bench_orb_opencv.py")]
+    pub opencv_script: PathBuf,
+    /// Python interpreter with opencv-python-headless.
+    #[arg(long, default_value = "python3")]
+    pub python: String,
+    /// Skip the OpenCV comparison.
+    #[arg(long)]
+    pub no_opencv: bool,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Runs the benchmark.
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let left_path = args.pair.join("left.png");
+    let left = crate::io::read_grey_png(&left_path)?;
+    let right = crate::io::read_grey_png(&args.pair.join("right.png"))?;
+    let dets = crate::detection::read_box_json(&args.pair.join("cars.json"))?;
+    let camera = StereoCamera::kitti_00();
+    let config = FrontendConfig::default();
+    let n = args.iterations.max(1);
+    let bar = indicatif::ProgressBar::new((n * 5) as u64);
+    if args.json {
+        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    let timing = time_frontend(&config, camera, &left, &right, &dets, n, || bar.inc(1))?;
+    bar.finish_and_clear();
+    let opencv = if args.no_opencv {
+        None
+    } else {
+        Some(time_opencv(
+            &args.python,
+            &args.opencv_script,
+            &left_path,
+            config.orb.n_features,
+            n,
+        )?)
+    };
+    let ratio = opencv.as_ref().map(|o| timing.extract_ms / o.median_ms);
+    let gain = densification_gain(&config, camera, &left, &right, &dets)?;
+    if args.json {
+        let v = serde_json::json!({
+            "timing": timing,
+            "opencv": opencv,
+            "extract_ratio_vs_opencv": ratio,
+            "densification": gain,
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        println!(
+            "ORB extraction (1 thread): {:.2} ms median, {} keypoints",
+            timing.extract_ms, timing.extract_keypoints
+        );
+        if let (Some(o), Some(r)) = (&opencv, ratio) {
+            println!(
+                "OpenCV {} ORB (1 thread):  {:.2} ms median, {} keypoints; ratio ours/OpenCV {:.2}",
+                o.opencv_version, o.median_ms, o.n_keypoints, r
+            );
+        }
+        println!(
+            "stereo matching:           {:.2} ms median",
+            timing.stereo_ms
+        );
+        println!(
+            "front-end per stereo frame: {:.2} ms (2 threads), {:.2} ms (1 thread), {:.2} ms without densification; {} stereo matches",
+            timing.frontend_ms,
+            timing.frontend_1thread_ms,
+            timing.frontend_plain_ms,
+            timing.stereo_matches
+        );
+        println!(
+            "cars: keypoints {} -> {}, stereo matches {} -> {}, close points {} -> {}",
+            gain.without.keypoints_in_boxes,
+            gain.with.keypoints_in_boxes,
+            gain.without.stereo_in_boxes,
+            gain.with.stereo_in_boxes,
+            gain.without.close_in_boxes,
+            gain.with.close_in_boxes
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,657 @@
+//! ORB extraction faithful to ORB-SLAM2's `ORBextractor` (Mur-Artal and Tardós 2017), and the
+//! semantic ROI re-extraction of NF-SLAM (paper, section III-C).
+//!
+//! Per level of an 8-level, 1.2-scale pyramid: FAST-9 in 30-pixel cells (6-pixel overlap) of the
+//! region 16 pixels inside the border, with the initial threshold and, for a cell where it finds
+//! nothing, the fallback minimum threshold; a quadtree spreads the corners to the level's budget
+//! (`nFeaturesPerLevel`: a geometric split of the total); orientation by the intensity centroid of
+//! the radius-15 circular patch; steered rBRIEF on the Gaussian-blurred level. Keypoint
+//! coordinates are returned at level 0 (multiplied by the level scale), `angle` in degrees in
+//! `[0, 360)` as OpenCV's `fastAtan2`, `size = (int)(31 * scale)`, `response` the FAST score.
+
+use nfslam_geometry::GreyImage;
+
+use crate::fast::{Corner, ScoreMap, detect_in_cell, score_map};
+use crate::octree::distribute_octree;
+use crate::pattern::BIT_PATTERN_31;
+use crate::pyramid::{Pyramid, cv_round, scale_factors};
+
+/// ORB-SLAM2's `EDGE_THRESHOLD`.
+pub const EDGE_THRESHOLD: i32 = 19;
+/// Patch size of orientation and descriptor.
+pub const PATCH_SIZE: i32 = 31;
+/// Half the patch size (the orientation radius).
+pub const HALF_PATCH_SIZE: i32 = 15;
+/// ORB-SLAM2's FAST cell size in pixels.
+const CELL: f32 = 30.0;
+
+/// A 256-bit ORB descriptor.
+pub type Descriptor = [u8; 32];
+
+/// Hamming distance of two descriptors.
+#[inline]
+pub fn hamming(a: &Descriptor, b: &Descriptor) -> u32 {
+    let mut d = 0;
+    for i in 0..4 {
+        let x = u64::from_le_bytes(a[i * 8..i * 8 + 8].try_into().expect("8 bytes"));
+        let y = u64::from_le_bytes(b[i * 8..i * 8 + 8].try_into().expect("8 bytes"));
+        d += (x ^ y).count_ones();
+    }
+    d
+}
+
+/// Extractor settings (ORB-SLAM2's `ORBextractor.*` settings plus the ROI densification).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct OrbConfig {
+    /// Total feature budget of the normal extraction (ORB-SLAM2 `nFeatures`).
+    pub n_features: usize,
+    /// Scale between pyramid levels (`scaleFactor`).
+    pub scale_factor: f32,
+    /// Number of pyramid levels (`nLevels`).
+    pub n_levels: usize,
+    /// Initial FAST threshold (`iniThFAST`).
+    pub ini_th_fast: u8,
+    /// Fallback FAST threshold for cells where the initial one finds nothing (`minThFAST`).
+    pub min_th_fast: u8,
+    /// ROI densification: initial FAST threshold inside vehicle ROIs.
+    pub roi_ini_th_fast: u8,
+    /// ROI densification: fallback FAST threshold inside vehicle ROIs.
+    pub roi_min_th_fast: u8,
+    /// ROI densification: FAST cell size in level pixels inside ROIs.
+    pub roi_cell: u32,
+    /// ROI densification: keypoints per 1000 square pixels of ROI (level 0), before clamping.
+    pub roi_density_per_kpx: f32,
+    /// ROI densification: minimum budget of one ROI.
+    pub roi_min_features: usize,
+    /// ROI densification: maximum budget of one ROI.
+    pub roi_max_features: usize,
+    /// ROI densification: a new ROI corner closer than this (level pixels, Chebyshev) to a
+    /// keypoint of the same level already extracted is a duplicate and dropped.
+    pub roi_duplicate_radius: u32,
+}
+
+impl OrbConfig {
+    /// ORB-SLAM2's KITTI settings (`KITTI00-02.yaml`): 2000 features, 1.2, 8 levels, FAST 20/7;
+    /// ROI densification at FAST 7/3.
+    pub fn kitti() -> Self {
+        Self {
+            n_features: 2000,
+            scale_factor: 1.2,
+            n_levels: 8,
+            ini_th_fast: 20,
+            min_th_fast: 7,
+            roi_ini_th_fast: 7,
+            roi_min_th_fast: 3,
+            roi_cell: 20,
+            roi_density_per_kpx: 12.0,
+            roi_min_features: 30,
+            roi_max_features: 600,
+            roi_duplicate_radius: 1,
+        }
+    }
+
+    /// Checks the settings; the error names the field.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.n_levels == 0 || self.n_levels > 32 {
+            return Err(format!("n_levels must be in 1..=32, got {}", self.n_levels));
+        }
+        if !(self.scale_factor > 1.0 && self.scale_factor.is_finite()) {
+            return Err(format!(
+                "scale_factor must be > 1, got {}",
+                self.scale_factor
+            ));
+        }
+        for (name, v) in [
+            ("ini_th_fast", self.ini_th_fast),
+            ("min_th_fast", self.min_th_fast),
+            ("roi_ini_th_fast", self.roi_ini_th_fast),
+            ("roi_min_th_fast", self.roi_min_th_fast),
+        ] {
+            if v == 0 {
+                return Err(format!("{name} must be >= 1"));
+            }
+        }
+        if self.roi_cell < 8 {
+            return Err(format!("roi_cell must be >= 8, got {}", self.roi_cell));
+        }
+        if !(self.roi_density_per_kpx >= 0.0 && self.roi_density_per_kpx.is_finite()) {
+            return Err("roi_density_per_kpx must be finite and >= 0".into());
+        }
+        Ok(())
+    }
+}
+
+impl Default for OrbConfig {
+    fn default() -> Self {
+        Self::kitti()
+    }
+}
+
+/// An ORB keypoint (OpenCV `KeyPoint` fields as ORB-SLAM2 fills them).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct KeyPoint {
+    /// Column at level 0 (level column times the level scale).
+    pub x: f32,
+    /// Row at level 0.
+    pub y: f32,
+    /// Pyramid level.
+    pub octave: u8,
+    /// Orientation in degrees, `[0, 360)`.
+    pub angle: f32,
+    /// FAST score.
+    pub response: f32,
+    /// Patch diameter at level 0, `(int)(31 * scale)`.
+    pub size: f32,
+    /// Column in the level image.
+    pub level_x: u16,
+    /// Row in the level image.
+    pub level_y: u16,
+    /// Whether the ROI densification produced it.
+    pub from_roi: bool,
+}
+
+/// Keypoints with descriptors (parallel vectors).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct OrbFeatures {
+    /// Keypoints.
+    pub keypoints: Vec<KeyPoint>,
+    /// Descriptors, one per keypoint.
+    pub descriptors: Vec<Descriptor>,
+}
+
+/// A rectangular region of interest in level-0 pixels, `[x_min, x_max] x [y_min, y_max]`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Roi {
+    /// Left column.
+    pub x_min: f32,
+    /// Top row.
+    pub y_min: f32,
+    /// Right column.
+    pub x_max: f32,
+    /// Bottom row.
+    pub y_max: f32,
+}
+
+impl Roi {
+    /// Area in square pixels (0 for empty or inverted boxes).
+    pub fn area(&self) -> f32 {
+        (self.x_max - self.x_min).max(0.0) * (self.y_max - self.y_min).max(0.0)
+    }
+
+    /// Whether a point is inside (inclusive).
+    pub fn contains(&self, x: f32, y: f32) -> bool {
+        x >= self.x_min && x <= self.x_max && y >= self.y_min && y <= self.y_max
+    }
+}
+
+/// The ORB extractor with its precomputed tables.
+#[derive(Clone, Debug)]
+pub struct OrbExtractor {
+    config: OrbConfig,
+    scales: Vec<f32>,
+    features_per_level: Vec<usize>,
+    umax: [i32; (HALF_PATCH_SIZE + 1) as usize],
+}
+
+/// ORB-SLAM2's `mnFeaturesPerLevel`: `n * (1 - 1/f) / (1 - (1/f)^levels)` at level 0, times
+/// `1/f` per level, rounded, the last level taking the remainder.
+pub fn features_per_level(n: usize, scale_factor: f32, n_levels: usize) -> Vec<usize> {
+    let factor = 1.0f32 / scale_factor;
+    let mut desired =
+        n as f32 * (1.0 - factor) / (1.0 - (factor as f64).powf(n_levels as f64) as f32);
+    let mut out = vec![0usize; n_levels];
+    let mut sum = 0usize;
+    for level in 0..n_levels.saturating_sub(1) {
+        out[level] = cv_round(desired).max(0) as usize;
+        sum += out[level];
+        desired *= factor;
+    }
+    out[n_levels - 1] = n.saturating_sub(sum);
+    out
+}
+
+/// OpenCV's `fastAtan2`: degrees in `[0, 360)`, polynomial approximation (error about 0.3 deg).
+pub fn fast_atan2(y: f32, x: f32) -> f32 {
+    const R2D: f32 = (180.0 / std::f64::consts::PI) as f32;
+    let p1 = 0.999_787_9_f32 * R2D;
+    let p3 = -0.325_808_4_f32 * R2D;
+    let p5 = 0.155_578_65_f32 * R2D;
+    let p7 = -0.044_326_556_f32 * R2D;
+    let ax = x.abs();
+    let ay = y.abs();
+    let eps = f64::EPSILON as f32;
+    let mut a = if ax >= ay {
+        let c = ay / (ax + eps);
+        let c2 = c * c;
+        (((p7 * c2 + p5) * c2 + p3) * c2 + p1) * c
+    } else {
+        let c = ax / (ay + eps);
+        let c2 = c * c;
+        90.0 - (((p7 * c2 + p5) * c2 + p3) * c2 + p1) * c
+    };
+    if x < 0.0 {
+        a = 180.0 - a;
+    }
+    if y < 0.0 {
+        a = 360.0 - a;
+    }
+    a
+}
+
+/// The rows of the level grid ORB-SLAM2 scans and the usable region of a level.
+struct LevelGeometry {
+    min_x: i32,
+    min_y: i32,
+    max_x: i32,
+    max_y: i32,
+}
+
+fn level_geometry(img: &GreyImage) -> Option<LevelGeometry> {
+    let min_x = EDGE_THRESHOLD - 3;
+    let min_y = min_x;
+    let max_x = img.width as i32 - EDGE_THRESHOLD + 3;
+    let max_y = img.height as i32 - EDGE_THRESHOLD + 3;
+    (max_x > min_x && max_y > min_y).then_some(LevelGeometry {
+        min_x,
+        min_y,
+        max_x,
+        max_y,
+    })
+}
+
+/// FAST over the cells of a region as ORB-SLAM2's `ComputeKeyPointsOctTree` lays them out:
+/// `nCols = width / W` cells of `ceil(width / nCols)` pixels (plus 6 of overlap), the initial
+/// threshold first and the fallback where a cell is empty.
+#[allow(clippy::too_many_arguments)]
+fn detect_cells(
+    map: &ScoreMap,
+    min_x: i32,
+    min_y: i32,
+    max_x: i32,
+    max_y: i32,
+    cell: f32,
+    ini_th: u8,
+    min_th: u8,
+) -> Vec<Corner> {
+    let width = (max_x - min_x) as f32;
+    let height = (max_y - min_y) as f32;
+    let n_cols = ((width / cell) as i32).max(1);
+    let n_rows = ((height / cell) as i32).max(1);
+    let w_cell = (width / n_cols as f32).ceil() as i32;
+    let h_cell = (height / n_rows as f32).ceil() as i32;
+    let mut out = Vec::new();
+    let mut cell_buf = Vec::new();
+    for i in 0..n_rows {
+        let ini_y = (min_y + i * h_cell) as f32;
+        let mut max_yc = ini_y + h_cell as f32 + 6.0;
+        if ini_y >= (max_y - 3) as f32 {
+            continue;
+        }
+        if max_yc > max_y as f32 {
+            max_yc = max_y as f32;
+        }
+        for j in 0..n_cols {
+            let ini_x = (min_x + j * w_cell) as f32;
+            let mut max_xc = ini_x + w_cell as f32 + 6.0;
+            if ini_x >= (max_x - 6) as f32 {
+                continue;
+            }
+            if max_xc > max_x as f32 {
+                max_xc = max_x as f32;
+            }
+            let (x0, y0, x1, y1) = (
+                ini_x as usize,
+                ini_y as usize,
+                max_xc as usize,
+                max_yc as usize,
+            );
+            cell_buf.clear();
+            detect_in_cell(map, x0, y0, x1, y1, ini_th, &mut cell_buf);
+            if cell_buf.is_empty() {
+                detect_in_cell(map, x0, y0, x1, y1, min_th, &mut cell_buf);
+            }
+            out.extend_from_slice(&cell_buf);
+        }
+    }
+    out
+}
+
+impl OrbExtractor {
+    /// A new extractor; panics never, invalid settings are an error naming the field.
+    pub fn new(config: OrbConfig) -> Result<Self, crate::VisionError> {
+        config.validate().map_err(crate::VisionError::Config)?;
+        let scales = scale_factors(config.scale_factor, config.n_levels);
+        let features_per_level =
+            features_per_level(config.n_features, config.scale_factor, config.n_levels);
+        // Circular patch row ends (ORB-SLAM2's `umax`).
+        let mut umax = [0i32; (HALF_PATCH_SIZE + 1) as usize];
+        let hp = HALF_PATCH_SIZE as f64;
+        let vmax = (hp * 2f64.sqrt() / 2.0 + 1.0).floor() as i32;
+        let vmin = (hp * 2f64.sqrt() / 2.0).ceil() as i32;
+        for v in 0..=vmax {
+            umax[v as usize] = ((hp * hp - (v * v) as f64).sqrt()).round_ties_even() as i32;
+        }
+        let mut v0 = 0usize;
+        let mut v = HALF_PATCH_SIZE;
+        while v >= vmin {
+            while umax[v0] == umax[v0 + 1] {
+                v0 += 1;
+            }
+            umax[v as usize] = v0 as i32;
+            v0 += 1;
+            v -= 1;
+        }
+        Ok(Self {
+            config,
+            scales,
+            features_per_level,
+            umax,
+        })
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &OrbConfig {
+        &self.config
+    }
+
+    /// Per-level scale factors.
+    pub fn scales(&self) -> &[f32] {
+        &self.scales
+    }
+
+    /// Per-level feature budget of the normal extraction.
+    pub fn features_per_level(&self) -> &[usize] {
+        &self.features_per_level
+    }
+
+    /// Builds the image pyramid (and its blurred copy) for this extractor's levels.
+    pub fn pyramid(&self, img: &GreyImage) -> Pyramid {
+        Pyramid::build(img, &self.scales)
+    }
+
+    /// ORB-SLAM2's `operator()`: keypoints and descriptors of an image, ordered by level.
+    pub fn extract(&self, img: &GreyImage) -> OrbFeatures {
+        let pyr = self.pyramid(img);
+        let kps = self.detect(&pyr);
+        self.describe(&pyr, kps)
+    }
+
+    /// Normal keypoint detection (`ComputeKeyPointsOctTree`), with orientation, ordered by level.
+    pub fn detect(&self, pyr: &Pyramid) -> Vec<KeyPoint> {
+        let mut all = Vec::new();
+        for (level, img) in pyr.levels.iter().enumerate() {
+            let Some(g) = level_geometry(img) else {
+                break;
+            };
+            let map = score_map(
+                img,
+                g.min_x as usize,
+                g.min_y as usize,
+                g.max_x as usize,
+                g.max_y as usize,
+                self.config.ini_th_fast.min(self.config.min_th_fast),
+            );
+            let corners = detect_cells(
+                &map,
+                g.min_x,
+                g.min_y,
+                g.max_x,
+                g.max_y,
+                CELL,
+                self.config.ini_th_fast,
+                self.config.min_th_fast,
+            );
+            let kept = distribute_octree(
+                &corners,
+                g.min_x,
+                g.max_x,
+                g.min_y,
+                g.max_y,
+                self.features_per_level[level],
+            );
+            for c in kept {
+                all.push(self.make_keypoint(img, level, c, false));
+            }
+        }
+        all
+    }
+
+    fn make_keypoint(&self, img: &GreyImage, level: usize, c: Corner, from_roi: bool) -> KeyPoint {
+        let scale = self.scales[level];
+        KeyPoint {
+            x: c.x as f32 * scale,
+            y: c.y as f32 * scale,
+            octave: level as u8,
+            angle: self.ic_angle(img, c.x as i32, c.y as i32),
+            response: c.score as f32,
+            size: ((PATCH_SIZE as f32 * scale) as i32) as f32,
+            level_x: c.x as u16,
+            level_y: c.y as u16,
+            from_roi,
+        }
+    }
+
+    /// Semantic ROI densification: re-extracts inside each ROI with the ROI thresholds and a
+    /// per-ROI budget spread by a quadtree over the ROI, dropping corners that duplicate
+    /// `existing` keypoints or earlier ROIs' keypoints. Returns only the new keypoints.
+    pub fn detect_rois(&self, pyr: &Pyramid, rois: &[Roi], existing: &[KeyPoint]) -> Vec<KeyPoint> {
+        let n_levels = pyr.levels.len();
+        // Occupancy per level for duplicate suppression.
+        let mut taken: Vec<Vec<bool>> = pyr
+            .levels
+            .iter()
+            .map(|l| vec![false; l.width as usize * l.height as usize])
+            .collect();
+        let r = self.config.roi_duplicate_radius as i32;
+        let mark = |taken: &mut Vec<Vec<bool>>, level: usize, x: i32, y: i32| {
+            let img = &pyr.levels[level];
+            let (w, h) = (img.width as i32, img.height as i32);
+            for yy in (y - r).max(0)..=(y + r).min(h - 1) {
+                for xx in (x - r).max(0)..=(x + r).min(w - 1) {
+                    taken[level][(yy * w + xx) as usize] = true;
+                }
+            }
+        };
+        for kp in existing {
+            if (kp.octave as usize) < n_levels {
+                mark(
+                    &mut taken,
+                    kp.octave as usize,
+                    kp.level_x as i32,
+                    kp.level_y as i32,
+                );
+            }
+        }
+        let mut out = Vec::new();
+        for roi in rois {
+            let area = roi.area();
+            if area <= 0.0 || !area.is_finite() {
+                continue;
+            }
+            let budget = ((area / 1000.0 * self.config.roi_density_per_kpx).round() as usize)
+                .clamp(self.config.roi_min_features, self.config.roi_max_features);
+            // Usable levels: the ROI (clipped to the level's region) spans at least one cell.
+            let mut rects = Vec::new();
+            for (level, img) in pyr.levels.iter().enumerate() {
+                let Some(g) = level_geometry(img) else {
+                    break;
+                };
+                let s = self.scales[level];
+                let x0 = ((roi.x_min / s).floor() as i32).max(g.min_x);
+                let y0 = ((roi.y_min / s).floor() as i32).max(g.min_y);
+                let x1 = ((roi.x_max / s).ceil() as i32 + 1).min(g.max_x);
+                let y1 = ((roi.y_max / s).ceil() as i32 + 1).min(g.max_y);
+                if x1 - x0 >= 16 && y1 - y0 >= 16 {
+                    rects.push((level, x0, y0, x1, y1));
+                }
+            }
+            if rects.is_empty() {
+                continue;
+            }
+            let per_level =
+                features_per_level(budget, self.config.scale_factor, rects.len().max(1));
+            for (k, &(level, x0, y0, x1, y1)) in rects.iter().enumerate() {
+                let img = &pyr.levels[level];
+                let th_min = self.config.roi_ini_th_fast.min(self.config.roi_min_th_fast);
+                let map = score_map(
+                    img,
+                    x0 as usize,
+                    y0 as usize,
+                    x1 as usize,
+                    y1 as usize,
+                    th_min,
+                );
+                let corners = detect_cells(
+                    &map,
+                    x0,
+                    y0,
+                    x1,
+                    y1,
+                    self.config.roi_cell as f32,
+                    self.config.roi_ini_th_fast,
+                    self.config.roi_min_th_fast,
+                );
+                let w = img.width as usize;
+                let fresh: Vec<Corner> = corners
+                    .into_iter()
+                    .filter(|c| !taken[level][c.y as usize * w + c.x as usize])
+                    .collect();
+                let kept = distribute_octree(&fresh, x0, x1, y0, y1, per_level[k]);
+                for c in kept {
+                    mark(&mut taken, level, c.x as i32, c.y as i32);
+                    out.push(self.make_keypoint(img, level, c, true));
+                }
+            }
+        }
+        out
+    }
+
+    /// Intensity-centroid orientation (`IC_Angle`) at a level pixel, degrees.
+    fn ic_angle(&self, img: &GreyImage, x: i32, y: i32) -> f32 {
+        let stride = img.stride as isize;
+        let c = y as isize * stride + x as isize;
+        let d = &img.data;
+        let mut m01 = 0i32;
+        let mut m10 = 0i32;
+        for u in -HALF_PATCH_SIZE..=HALF_PATCH_SIZE {
+            m10 += u * d[(c + u as isize) as usize] as i32;
+        }
+        for v in 1..=HALF_PATCH_SIZE {
+            let mut v_sum = 0i32;
+            let dd = self.umax[v as usize];
+            let up = c + v as isize * stride;
+            let dn = c - v as isize * stride;
+            for u in -dd..=dd {
+                let plus = d[(up + u as isize) as usize] as i32;
+                let minus = d[(dn + u as isize) as usize] as i32;
+                v_sum += plus - minus;
+                m10 += u * (plus + minus);
+            }
+            m01 += v * v_sum;
+        }
+        fast_atan2(m01 as f32, m10 as f32)
+    }
+
+    /// Steered rBRIEF descriptors on the blurred levels; returns keypoints and descriptors in
+    /// the given order.
+    pub fn describe(&self, pyr: &Pyramid, keypoints: Vec<KeyPoint>) -> OrbFeatures {
+        let descriptors = keypoints
+            .iter()
+            .map(|kp| compute_descriptor(&pyr.blurred[kp.octave as usize], kp))
+            .collect();
+        OrbFeatures {
+            keypoints,
+            descriptors,
+        }
+    }
+}
+
+/// `computeOrbDescriptor`: the 256 tests of the learned pattern rotated by the keypoint angle,
+/// sampled at `cvRound` of the rotated offsets around the keypoint's level pixel.
+pub fn compute_descriptor(img: &GreyImage, kp: &KeyPoint) -> Descriptor {
+    let factor_pi = (std::f64::consts::PI / 180.0) as f32;
+    let angle = kp.angle * factor_pi;
+    let (a, b) = (angle.cos(), angle.sin());
+    let stride = img.stride as isize;
+    let centre = kp.level_y as isize * stride + kp.level_x as isize;
+    let w = img.width as isize;
+    let h = img.height as isize;
+    let data = &img.data;
+    let sample = |px: i8, py: i8| -> u8 {
+        let (px, py) = (px as f32, py as f32);
+        let dy = cv_round(px * b + py * a) as isize;
+        let dx = cv_round(px * a - py * b) as isize;
+        // ORB-SLAM2 keypoints stay 19 px inside the level, so this clamp never acts on them;
+        // it keeps arbitrary callers in bounds.
+        let yy = (kp.level_y as isize + dy).clamp(0, h - 1);
+        let xx = (kp.level_x as isize + dx).clamp(0, w - 1);
+        let _ = centre;
+        data[(yy * stride + xx) as usize]
+    };
+    let mut desc = [0u8; 32];
+    for (i, byte) in desc.iter_mut().enumerate() {
+        let mut val = 0u8;
+        for bit in 0..8 {
+            let p = BIT_PATTERN_31[i * 8 + bit];
+            let t0 = sample(p[0], p[1]);
+            let t1 = sample(p[2], p[3]);
+            val |= ((t0 < t1) as u8) << bit;
+        }
+        *byte = val;
+    }
+    desc
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn per_level_budget_matches_orbslam2() {
+        let f = features_per_level(2000, 1.2, 8);
+        assert_eq!(f.iter().sum::<usize>(), 2000);
+        // Independent f64 evaluation of n * (1 - 1/f) / (1 - f^-L) * f^-i.
+        let l0 = 2000.0 * (1.0 - 1.0 / 1.2f64) / (1.0 - 1.2f64.powi(-8));
+        for (i, &n) in f.iter().enumerate().take(7) {
+            let expect = l0 * 1.2f64.powi(-(i as i32));
+            assert!(
+                (n as f64 - expect).abs() <= 0.5 + 1e-3,
+                "level {i}: {n} vs {expect}"
+            );
+        }
+        assert!(f.windows(2).all(|w| w[0] >= w[1]));
+    }
+
+    #[test]
+    fn umax_is_symmetric_circle() {
+        let e = OrbExtractor::new(OrbConfig::kitti()).unwrap();
+        assert_eq!(
+            e.umax,
+            [15, 15, 15, 15, 14, 14, 14, 13, 13, 12, 11, 10, 9, 8, 6, 3]
+        );
+    }
+
+    #[test]
+    fn fast_atan2_matches_atan2() {
+        for i in 0..360 {
+            let t = (i as f32 + 0.37).to_radians();
+            let (y, x) = (t.sin() * 100.0, t.cos() * 100.0);
+            let mut exact = y.atan2(x).to_degrees();
+            if exact < 0.0 {
+                exact += 360.0;
+            }
+            let got = fast_atan2(y, x);
+            let diff = (got - exact).abs().min(360.0 - (got - exact).abs());
+            assert!(diff < 0.05, "{i}: {got} vs {exact}");
+        }
+    }
+
+    #[test]
+    fn hamming_counts_bits() {
+        let a = [0u8; 32];
+        let mut b = [0u8; 32];
+        b[0] = 0b1011;
+        b[31] = 0x80;
+        assert_eq!(hamming(&a, &b), 4);
+    }
+}

@@ -1,0 +1,255 @@
+//! Image pyramid (bilinear down-sampling, each level from the previous one, as ORB-SLAM2's
+//! `ComputePyramid`) and the 7x7, sigma 2 Gaussian blur applied before descriptors.
+
+use nfslam_geometry::GreyImage;
+
+/// OpenCV's `cvRound` for floats: round half to even.
+#[inline]
+pub(crate) fn cv_round(v: f32) -> i32 {
+    // Adding and subtracting 1.5 * 2^23 rounds to nearest, ties to even, in the default FP mode
+    // (exact for |v| < 2^22); far cheaper than the libm call `round_ties_even` becomes without
+    // SSE4.1.
+    const MAGIC: f32 = 12_582_912.0;
+    if v.abs() < 4_194_304.0 {
+        ((v + MAGIC) - MAGIC) as i32
+    } else {
+        v.round_ties_even() as i32
+    }
+}
+
+/// Bilinear resize of an 8-bit image with OpenCV's `INTER_LINEAR` conventions: pixel centres
+/// aligned (`sx = (dx + 0.5) * scale - 0.5`), 11-bit fixed-point weights, edge clamping, and the
+/// rounding of OpenCV's vectorised vertical pass.
+pub fn resize_linear(src: &GreyImage, dw: u32, dh: u32) -> GreyImage {
+    const BITS: i32 = 11;
+    const ONE: i32 = 1 << BITS;
+    let sw = src.width as usize;
+    let sh = src.height as usize;
+    let dwu = dw as usize;
+    let dhu = dh as usize;
+    let scale_x = 1.0 / (dw as f64 / sw as f64);
+    let scale_y = 1.0 / (dh as f64 / sh as f64);
+    let coeffs = |d: usize, scale: f64, n: usize| -> (usize, i32, i32) {
+        let f = ((d as f64 + 0.5) * scale - 0.5) as f32;
+        let mut s = f.floor() as i64;
+        let mut frac = f - s as f32;
+        if s < 0 {
+            s = 0;
+            frac = 0.0;
+        }
+        if s as usize >= n - 1 {
+            s = n as i64 - 1;
+            frac = 0.0;
+        }
+        let c0 = cv_round((1.0 - frac) * ONE as f32).clamp(-32768, 32767);
+        (s as usize, c0, ONE - c0)
+    };
+    let xs: Vec<(usize, i32, i32)> = (0..dwu).map(|d| coeffs(d, scale_x, sw)).collect();
+    let stride = src.stride as usize;
+    let hrow = |y: usize, out: &mut [i32]| {
+        let row = &src.data[y * stride..y * stride + sw];
+        for (o, &(sx, a0, a1)) in out.iter_mut().zip(&xs) {
+            let p1 = if sx + 1 < sw { row[sx + 1] } else { row[sx] } as i32;
+            *o = row[sx] as i32 * a0 + p1 * a1;
+        }
+    };
+    let mut dst = GreyImage::new(dw, dh);
+    let mut r0 = vec![0i32; dwu];
+    let mut r1 = vec![0i32; dwu];
+    for dy in 0..dhu {
+        let (sy, b0, b1) = coeffs(dy, scale_y, sh);
+        let sy1 = (sy + 1).min(sh - 1);
+        hrow(sy, &mut r0);
+        hrow(sy1, &mut r1);
+        let out = &mut dst.data[dy * dwu..(dy + 1) * dwu];
+        for i in 0..dwu {
+            // OpenCV's VResizeLinearVec_32s8u: (((r0 >> 4) * b0) >> 16) + (((r1 >> 4) * b1) >> 16),
+            // then (x + 2) >> 2.
+            let v = (((r0[i] >> 4) * b0) >> 16) + (((r1[i] >> 4) * b1) >> 16);
+            out[i] = ((v + 2) >> 2).clamp(0, 255) as u8;
+        }
+    }
+    dst
+}
+
+/// Fixed-point 7-tap Gaussian, sigma 2, weights summing to 256 (rounded from the normalised
+/// continuous kernel, the remainder put on the centre tap).
+const GAUSS7: [u32; 7] = [18, 34, 49, 54, 49, 34, 18];
+
+/// Reflect-101 index (`gfedcb|abcdefgh|gfedcba`), OpenCV's `BORDER_REFLECT_101`.
+#[inline]
+fn reflect101(i: isize, n: isize) -> usize {
+    if n == 1 {
+        return 0;
+    }
+    let mut i = i;
+    loop {
+        if i < 0 {
+            i = -i;
+        } else if i >= n {
+            i = 2 * n - 2 - i;
+        } else {
+            return i as usize;
+        }
+    }
+}
+
+/// 7x7 Gaussian blur, sigma 2, border reflect-101 (`GaussianBlur(img, img, Size(7, 7), 2, 2,
+/// BORDER_REFLECT_101)`), separable, 8+8 bit fixed point, rounded to nearest.
+pub fn gaussian_blur_7x7(src: &GreyImage) -> GreyImage {
+    let w = src.width as usize;
+    let h = src.height as usize;
+    let stride = src.stride as usize;
+    let mut tmp = vec![0u16; w * h];
+    // Horizontal pass with a padded row.
+    let mut padded = vec![0u8; w + 6];
+    for y in 0..h {
+        let row = &src.data[y * stride..y * stride + w];
+        for (i, p) in padded.iter_mut().enumerate() {
+            *p = row[reflect101(i as isize - 3, w as isize)];
+        }
+        let out = &mut tmp[y * w..(y + 1) * w];
+        for x in 0..w {
+            let mut acc = 0u32;
+            for k in 0..7 {
+                acc += GAUSS7[k] * padded[x + k] as u32;
+            }
+            out[x] = acc as u16;
+        }
+    }
+    // Vertical pass.
+    let mut dst = GreyImage::new(src.width, src.height);
+    let mut acc = vec![0u32; w];
+    for y in 0..h {
+        acc.iter_mut().for_each(|a| *a = 1 << 15);
+        for k in 0..7 {
+            let sy = reflect101(y as isize + k as isize - 3, h as isize);
+            let row = &tmp[sy * w..(sy + 1) * w];
+            let wk = GAUSS7[k];
+            for (a, &v) in acc.iter_mut().zip(row) {
+                *a += wk * v as u32;
+            }
+        }
+        let out = &mut dst.data[y * w..(y + 1) * w];
+        for (o, &a) in out.iter_mut().zip(&acc) {
+            *o = (a >> 16) as u8;
+        }
+    }
+    dst
+}
+
+/// One image at every pyramid level (level 0 is the input, copied with `stride == width`).
+#[derive(Clone, Debug)]
+pub struct Pyramid {
+    /// Level images.
+    pub levels: Vec<GreyImage>,
+    /// The same levels blurred (7x7, sigma 2) for descriptors.
+    pub blurred: Vec<GreyImage>,
+}
+
+/// Per-level scale factors as ORB-SLAM2 computes them in `f32`: `s[0] = 1`, `s[i] = s[i-1] * f`.
+pub fn scale_factors(scale_factor: f32, n_levels: usize) -> Vec<f32> {
+    let mut s = vec![1.0f32; n_levels];
+    for i in 1..n_levels {
+        s[i] = s[i - 1] * scale_factor;
+    }
+    s
+}
+
+impl Pyramid {
+    /// Builds the pyramid: level `i` has size `cvRound(w / s_i) x cvRound(h / s_i)` and is resized
+    /// from level `i - 1`.
+    pub fn build(img: &GreyImage, scales: &[f32]) -> Self {
+        let mut levels: Vec<GreyImage> = Vec::with_capacity(scales.len());
+        let base = if img.stride == img.width {
+            img.clone()
+        } else {
+            let mut c = GreyImage::new(img.width, img.height);
+            for y in 0..img.height {
+                let w = img.width as usize;
+                c.data[y as usize * w..(y as usize + 1) * w].copy_from_slice(img.row(y));
+            }
+            c
+        };
+        levels.push(base);
+        for &s in &scales[1..] {
+            let inv = 1.0f32 / s;
+            let w = cv_round(img.width as f32 * inv).max(1) as u32;
+            let h = cv_round(img.height as f32 * inv).max(1) as u32;
+            let prev = levels.last().expect("level 0 exists");
+            levels.push(resize_linear(prev, w, h));
+        }
+        let blurred = levels.iter().map(gaussian_blur_7x7).collect();
+        Self { levels, blurred }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cv_round_is_ties_to_even() {
+        for (v, r) in [
+            (0.5, 0),
+            (1.5, 2),
+            (2.5, 2),
+            (-0.5, 0),
+            (-1.5, -2),
+            (1.49, 1),
+            (-2.51, -3),
+        ] {
+            assert_eq!(cv_round(v), r, "{v}");
+        }
+        for i in -2000..2000 {
+            let v = i as f32 * 0.137;
+            assert_eq!(cv_round(v), v.round_ties_even() as i32);
+        }
+    }
+
+    #[test]
+    fn blur_keeps_constant_images_and_mass() {
+        let img = GreyImage::from_vec(9, 5, vec![77; 45]).unwrap();
+        assert_eq!(gaussian_blur_7x7(&img).data, vec![77; 45]);
+        // An impulse spreads as the outer product of the kernel.
+        let mut imp = GreyImage::new(21, 21);
+        imp.set(10, 10, 255);
+        let b = gaussian_blur_7x7(&imp);
+        let sum: u32 = b.data.iter().map(|&v| v as u32).sum();
+        assert!((sum as i32 - 255).abs() <= 25, "mass {sum}");
+        assert!(b.get(10, 10) > b.get(11, 10) && b.get(11, 10) > b.get(12, 10));
+        assert_eq!(b.get(9, 10), b.get(11, 10));
+        assert_eq!(b.get(10, 14), 0);
+    }
+
+    #[test]
+    fn resize_of_a_ramp_is_a_ramp() {
+        // A horizontal ramp p = 2x; bilinear with centre alignment gives 2 * ((dx + 0.5) * s - 0.5).
+        let w = 120u32;
+        let mut img = GreyImage::new(w, 10);
+        for y in 0..10 {
+            for x in 0..w {
+                img.set(x, y, (2 * x) as u8);
+            }
+        }
+        let dw = 100;
+        let r = resize_linear(&img, dw, 8);
+        let s = w as f64 / dw as f64;
+        for dx in 1..dw - 1 {
+            let expect = 2.0 * ((dx as f64 + 0.5) * s - 0.5);
+            let got = r.get(dx, 4) as f64;
+            assert!((got - expect).abs() <= 1.0, "dx {dx}: {got} vs {expect}");
+        }
+    }
+
+    #[test]
+    fn pyramid_sizes_follow_orbslam2() {
+        let img = GreyImage::new(1241, 376);
+        let s = scale_factors(1.2, 8);
+        let p = Pyramid::build(&img, &s);
+        let sizes: Vec<(u32, u32)> = p.levels.iter().map(|l| (l.width, l.height)).collect();
+        assert_eq!(sizes[0], (1241, 376));
+        assert_eq!(sizes[1], (1034, 313));
+        assert_eq!(sizes[7], (346, 105));
+    }
+}

@@ -1,0 +1,253 @@
+//! Stereo matching of a rectified pair as ORB-SLAM2's `Frame::ComputeStereoMatches`.
+//!
+//! 1. Right keypoints are indexed by image row: a right keypoint of octave `o` at row `y` is
+//!    listed in rows `floor(y - 2 s_o) ..= ceil(y + 2 s_o)`.
+//! 2. For each left keypoint, the candidates in its row (truncated `y`) with octave within one of
+//!    its own and `u_R` in `[u_L - bf / b, u_L]` (minimum depth = baseline) give the best Hamming
+//!    distance (below `TH_HIGH = 100`, first strict minimum in right-keypoint order); it is kept
+//!    when below `(TH_HIGH + TH_LOW) / 2 = 75`.
+//! 3. Sub-pixel refinement at the left keypoint's level: SAD of 11x11 patches (each patch minus
+//!    its centre pixel) over shifts `-5..=5`, rejecting a minimum at either end, a parabola
+//!    through the three SADs around the minimum (`|delta| <= 1`), back to level 0.
+//! 4. Disparity in `[0, bf / b)` (0 becomes 0.01), depth `bf / d`.
+//! 5. Outliers: matches whose SAD is at least `1.5 * 1.4 * median` SAD are removed.
+//!
+//! Unmatched keypoints have `u_right = depth = -1`.
+
+use crate::orb::{OrbFeatures, hamming};
+use crate::pyramid::Pyramid;
+
+/// ORB-SLAM2's `ORBmatcher::TH_HIGH`.
+pub const TH_HIGH: u32 = 100;
+/// ORB-SLAM2's `ORBmatcher::TH_LOW`.
+pub const TH_LOW: u32 = 50;
+
+/// How many left keypoints each stage of the matcher kept or rejected.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct StereoStats {
+    /// Left keypoints with a Hamming match below the threshold.
+    pub descriptor_matches: usize,
+    /// Rejected: SAD window outside the image.
+    pub rejected_border: usize,
+    /// Rejected: SAD minimum at the end of the search range.
+    pub rejected_sad_edge: usize,
+    /// Rejected: parabola offset beyond one pixel (or degenerate).
+    pub rejected_parabola: usize,
+    /// Rejected: disparity outside `[0, bf / b)`.
+    pub rejected_disparity: usize,
+    /// Removed by the median SAD outlier test.
+    pub rejected_outlier: usize,
+}
+
+/// Per left keypoint: right-image column and depth (metres), `-1` when unmatched.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct StereoMatches {
+    /// Stage counts.
+    pub stats: StereoStats,
+    /// Right-image column at level 0, or -1.
+    pub u_right: Vec<f32>,
+    /// Depth `bf / disparity` in metres, or -1.
+    pub depth: Vec<f32>,
+}
+
+impl StereoMatches {
+    /// Number of matched keypoints.
+    pub fn n_matched(&self) -> usize {
+        self.depth.iter().filter(|&&d| d > 0.0).count()
+    }
+}
+
+/// Matches left keypoints to right keypoints. `bf` is focal length times baseline (pixels
+/// times metres), `baseline` in metres, `scales` the per-level scale factors.
+pub fn compute_stereo_matches(
+    left: &OrbFeatures,
+    left_pyr: &Pyramid,
+    right: &OrbFeatures,
+    right_pyr: &Pyramid,
+    scales: &[f32],
+    bf: f32,
+    baseline: f32,
+) -> StereoMatches {
+    let n = left.keypoints.len();
+    let mut u_right = vec![-1.0f32; n];
+    let mut depth = vec![-1.0f32; n];
+    let th_orb_dist = (TH_HIGH + TH_LOW) / 2;
+    let n_rows = left_pyr.levels[0].height as usize;
+
+    // Row table: flat lists per row (counting sort keeps right-keypoint order within a row).
+    let mut counts = vec![0u32; n_rows + 1];
+    let row_span = |y: f32, octave: u8| -> (i64, i64) {
+        let r = 2.0 * scales[octave as usize];
+        (
+            ((y - r).floor() as i64).max(0),
+            ((y + r).ceil() as i64).min(n_rows as i64 - 1),
+        )
+    };
+    for kp in &right.keypoints {
+        let (a, b) = row_span(kp.y, kp.octave);
+        for yi in a..=b {
+            counts[yi as usize + 1] += 1;
+        }
+    }
+    for i in 0..n_rows {
+        counts[i + 1] += counts[i];
+    }
+    let mut fill = counts.clone();
+    let mut rows = vec![0u32; counts[n_rows] as usize];
+    for (ir, kp) in right.keypoints.iter().enumerate() {
+        let (a, b) = row_span(kp.y, kp.octave);
+        for yi in a..=b {
+            rows[fill[yi as usize] as usize] = ir as u32;
+            fill[yi as usize] += 1;
+        }
+    }
+
+    let min_z = baseline;
+    let min_d = 0.0f32;
+    let max_d = bf / min_z;
+    let mut dist_idx: Vec<(i32, usize)> = Vec::with_capacity(n);
+    let mut stats = StereoStats::default();
+    const W: i32 = 5;
+    const L: i32 = 5;
+
+    for (il, kp_l) in left.keypoints.iter().enumerate() {
+        let level = kp_l.octave as i32;
+        let v_l = kp_l.y;
+        let u_l = kp_l.x;
+        let row = v_l as usize;
+        if row >= n_rows {
+            continue;
+        }
+        let cands = &rows[counts[row] as usize..counts[row + 1] as usize];
+        if cands.is_empty() {
+            continue;
+        }
+        let min_u = u_l - max_d;
+        let max_u = u_l - min_d;
+        if max_u < 0.0 {
+            continue;
+        }
+        let mut best_dist = TH_HIGH;
+        let mut best_idx = 0usize;
+        let d_l = &left.descriptors[il];
+        for &ir in cands {
+            let kp_r = &right.keypoints[ir as usize];
+            let o = kp_r.octave as i32;
+            if o < level - 1 || o > level + 1 {
+                continue;
+            }
+            let u_r = kp_r.x;
+            if u_r >= min_u && u_r <= max_u {
+                let dist = hamming(d_l, &right.descriptors[ir as usize]);
+                if dist < best_dist {
+                    best_dist = dist;
+                    best_idx = ir as usize;
+                }
+            }
+        }
+        if best_dist >= th_orb_dist {
+            continue;
+        }
+        stats.descriptor_matches += 1;
+        // Sub-pixel match by correlation at the left keypoint's level.
+        let u_r0 = right.keypoints[best_idx].x;
+        let inv = 1.0f32 / scales[kp_l.octave as usize];
+        let su_l = (kp_l.x * inv).round() as i32;
+        let sv_l = (kp_l.y * inv).round() as i32;
+        let su_r0 = (u_r0 * inv).round() as i32;
+        let img_l = &left_pyr.levels[kp_l.octave as usize];
+        let img_r = &right_pyr.levels[kp_l.octave as usize];
+        let (wl, hl) = (img_l.width as i32, img_l.height as i32);
+        let wr = img_r.width as i32;
+        // ORB-SLAM2's bound test (its `iniu = scaleduR0 + L - w`), plus the true window bounds:
+        // ORB-SLAM2 reads its padded border there; we skip instead (never happens for keypoints
+        // 19 px inside the level).
+        let iniu = su_r0 + L - W;
+        let endu = su_r0 + L + W + 1;
+        if iniu < 0 || endu >= wr {
+            stats.rejected_border += 1;
+            continue;
+        }
+        if su_r0 - L - W < 0
+            || su_r0 + L + W >= wr
+            || su_l - W < 0
+            || su_l + W >= wl
+            || sv_l - W < 0
+            || sv_l + W >= hl
+            || sv_l + W >= img_r.height as i32
+        {
+            stats.rejected_border += 1;
+            continue;
+        }
+        let sl = img_l.stride as i32;
+        let sr = img_r.stride as i32;
+        let cl = img_l.data[(sv_l * sl + su_l) as usize] as i32;
+        let mut dists = [0i32; (2 * L + 1) as usize];
+        let mut best_sad = i32::MAX;
+        let mut best_inc = 0i32;
+        for inc in -L..=L {
+            let ucr = su_r0 + inc;
+            let cr = img_r.data[(sv_l * sr + ucr) as usize] as i32;
+            let mut sad = 0i32;
+            for dy in -W..=W {
+                let rl = ((sv_l + dy) * sl + su_l - W) as usize;
+                let rr = ((sv_l + dy) * sr + ucr - W) as usize;
+                let pl = &img_l.data[rl..rl + (2 * W + 1) as usize];
+                let pr = &img_r.data[rr..rr + (2 * W + 1) as usize];
+                for (a, b) in pl.iter().zip(pr) {
+                    sad += ((*a as i32 - cl) - (*b as i32 - cr)).abs();
+                }
+            }
+            if sad < best_sad {
+                best_sad = sad;
+                best_inc = inc;
+            }
+            dists[(L + inc) as usize] = sad;
+        }
+        if best_inc == -L || best_inc == L {
+            stats.rejected_sad_edge += 1;
+            continue;
+        }
+        let d1 = dists[(L + best_inc - 1) as usize] as f32;
+        let d2 = dists[(L + best_inc) as usize] as f32;
+        let d3 = dists[(L + best_inc + 1) as usize] as f32;
+        let delta_r = (d1 - d3) / (2.0 * (d1 + d3 - 2.0 * d2));
+        if !delta_r.is_finite() || !(-1.0..=1.0).contains(&delta_r) {
+            stats.rejected_parabola += 1;
+            continue;
+        }
+        let mut best_u_r =
+            scales[kp_l.octave as usize] * (su_r0 as f32 + best_inc as f32 + delta_r);
+        let mut disparity = u_l - best_u_r;
+        if disparity >= min_d && disparity < max_d {
+            if disparity <= 0.0 {
+                disparity = 0.01;
+                best_u_r = u_l - 0.01;
+            }
+            depth[il] = bf / disparity;
+            u_right[il] = best_u_r;
+            dist_idx.push((best_sad, il));
+        } else {
+            stats.rejected_disparity += 1;
+        }
+    }
+
+    if !dist_idx.is_empty() {
+        dist_idx.sort_unstable();
+        let median = dist_idx[dist_idx.len() / 2].0 as f32;
+        let th = 1.5f32 * 1.4f32 * median;
+        for &(d, il) in dist_idx.iter().rev() {
+            if (d as f32) < th {
+                break;
+            }
+            u_right[il] = -1.0;
+            depth[il] = -1.0;
+            stats.rejected_outlier += 1;
+        }
+    }
+    StereoMatches {
+        stats,
+        u_right,
+        depth,
+    }
+}
