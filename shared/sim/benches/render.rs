@@ -1,0 +1,3 @@
+//! Rendering benchmark (filled in with the renderer).
+
+fn main() {}
