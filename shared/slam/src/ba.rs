@@ -1,0 +1,233 @@
+//! Bundle adjustment on top of the factor graph: ORB-SLAM2's local BA schedule
+//! (5 robust iterations, outlier removal by the chi-square gate, 10 more without outliers).
+
+use nfslam_geometry::{CHI2_MONO_95, CHI2_STEREO_95};
+
+use crate::graph::solver::{Graph, LmOptions, LmReport, SolveError};
+
+/// What [`bundle_adjust`] did.
+#[derive(Clone, Debug, Default)]
+pub struct BaReport {
+    /// First (robust) phase.
+    pub first: LmReport,
+    /// Second phase after outlier removal.
+    pub second: LmReport,
+    /// Factors deactivated as outliers.
+    pub outliers: Vec<usize>,
+}
+
+/// ORB-SLAM2's local BA schedule on a prepared graph: `iters.0` LM iterations, then every
+/// active factor whose chi2 exceeds its gate (7.815 for 3-d residuals, 5.991 for 2-d) or whose
+/// point is behind the camera is deactivated, then `iters.1` more iterations.
+pub fn bundle_adjust(g: &mut Graph, iters: (usize, usize)) -> Result<BaReport, SolveError> {
+    let first = g.optimize(&LmOptions {
+        max_iterations: iters.0,
+        ..Default::default()
+    })?;
+    let mut outliers = Vec::new();
+    for i in 0..g.factors.len() {
+        if !g.active[i] {
+            continue;
+        }
+        let gate = if g.factors[i].dim() >= 3 {
+            CHI2_STEREO_95
+        } else {
+            CHI2_MONO_95
+        };
+        match g.chi2(i) {
+            Some(c) if c <= gate => {}
+            _ => {
+                g.active[i] = false;
+                outliers.push(i);
+            }
+        }
+    }
+    let second = g.optimize(&LmOptions {
+        max_iterations: iters.1,
+        ..Default::default()
+    })?;
+    Ok(BaReport {
+        first,
+        second,
+        outliers,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::graph::stereo::StereoFactor;
+    use crate::graph::{Factor, Robust, Values};
+    use nalgebra::{Point3, Vector3, Vector6};
+    use nfslam_geometry::lie::{se3_exp, se3_log};
+    use nfslam_geometry::{Se3, StereoCamera};
+    use rand::{RngExt, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// Keyframes 1 m apart along +z, points in a street-like box; returns (truth, graph with
+    /// perturbed values, observation count).
+    fn synthetic(n_kf: usize, n_pts: usize, seed: u64) -> (Values, Graph) {
+        let cam = StereoCamera::kitti_00();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let poses: Vec<Se3> = (0..n_kf)
+            .map(|i| {
+                let t_wc = se3_exp(&Vector6::new(0.0, 0.02 * i as f64, 0.0, 0.0, 0.0, i as f64));
+                t_wc.inverse()
+            })
+            .collect();
+        let points: Vec<Vector3<f64>> = (0..n_pts)
+            .map(|_| {
+                Vector3::new(
+                    rng.random_range(-12.0..12.0),
+                    rng.random_range(-4.0..1.5),
+                    rng.random_range(6.0..45.0),
+                )
+            })
+            .collect();
+        let truth = Values {
+            poses: poses.clone(),
+            points: points.clone(),
+        };
+        let mut noisy = truth.clone();
+        for (i, p) in noisy.poses.iter_mut().enumerate() {
+            if i >= 2 {
+                let d = Vector6::from_fn(|k, _| {
+                    rng.random_range(-1.0..1.0) * if k < 3 { 0.005 } else { 0.1 }
+                });
+                *p = se3_exp(&d) * *p;
+            }
+        }
+        for p in noisy.points.iter_mut() {
+            *p += Vector3::from_fn(|_, _| rng.random_range(-0.3..0.3));
+        }
+        let mut g = Graph::new(noisy);
+        g.fixed_poses[0] = true;
+        g.fixed_poses[1] = true;
+        for (i, t) in poses.iter().enumerate() {
+            for (j, x) in points.iter().enumerate() {
+                let pc = (t * Point3::from(*x)).coords;
+                let Some(mut z) = cam.project(&pc) else {
+                    continue;
+                };
+                if !cam.contains(z.u_left, z.v) || z.u_right < 0.0 {
+                    continue;
+                }
+                z.u_left += rng.random_range(-0.3..0.3);
+                z.v += rng.random_range(-0.3..0.3);
+                z.u_right += rng.random_range(-0.3..0.3);
+                let f: Box<dyn Factor> = Box::new(StereoFactor::new(
+                    i,
+                    j,
+                    cam,
+                    z,
+                    1.0,
+                    Robust::Huber(CHI2_STEREO_95.sqrt()),
+                ));
+                g.add_factor(f);
+            }
+        }
+        (truth, g)
+    }
+
+    #[test]
+    fn perturbed_poses_and_points_converge_back() {
+        let (truth, mut g) = synthetic(8, 400, 11);
+        let before = g.cost();
+        let r = bundle_adjust(&mut g, (5, 10)).unwrap();
+        assert!(r.second.final_cost < 1e-2 * before, "{before} -> {r:?}");
+        for (a, b) in g.values.poses.iter().zip(&truth.poses) {
+            let e = se3_log(&(a * b.inverse()));
+            assert!(
+                e.fixed_rows::<3>(0).norm() < 1e-3 && e.fixed_rows::<3>(3).norm() < 0.02,
+                "{e}"
+            );
+        }
+        // Point errors in units of the single-view stereo depth std (sigma_z = z^2 sigma / bf,
+        // disparity sigma = 0.3 sqrt(2/3) px for uniform +-0.3 px noise): several views must do better than one.
+        let cam = StereoCamera::kitti_00();
+        let mut norm = 0.0;
+        for (a, b) in g.values.points.iter().zip(&truth.points) {
+            let sigma_z = b.z * b.z * (0.3 * (2.0f64 / 3.0).sqrt()) / cam.bf();
+            norm += (a - b).norm() / sigma_z;
+        }
+        norm /= truth.points.len() as f64;
+        assert!(norm < 1.0, "mean normalised point error {norm}");
+        // Fixed poses did not move.
+        assert_eq!(g.values.poses[0], truth.poses[0]);
+        // Noise of +-0.3 px stays inside the gate: (almost) nothing is an outlier.
+        assert!(
+            r.outliers.len() < g.factors.len() / 100,
+            "{}",
+            r.outliers.len()
+        );
+        // Deterministic: the same problem gives the same bytes.
+        let (_, mut g2) = synthetic(8, 400, 11);
+        bundle_adjust(&mut g2, (5, 10)).unwrap();
+        assert_eq!(g.values.poses, g2.values.poses);
+        assert_eq!(g.values.points, g2.values.points);
+    }
+
+    #[test]
+    fn schur_step_equals_dense_gauss_newton_step() {
+        // One undamped step through the Schur path must equal the full dense GN step.
+        let (_, g) = synthetic(4, 60, 5);
+        let st_values = g.values.clone();
+        // Dense: assemble J over all free variables by finite composition of factor Jacobians.
+        let free_poses: Vec<usize> = (0..4).filter(|i| !g.fixed_poses[*i]).collect();
+        let np = free_poses.len() * 6;
+        let n = np + 3 * st_values.points.len();
+        let mut h = nalgebra::DMatrix::<f64>::zeros(n, n);
+        let mut b = nalgebra::DVector::<f64>::zeros(n);
+        for f in &g.factors {
+            let l = f.linearize(&st_values).unwrap();
+            let (_, w) = f.robust().apply(l.chi2());
+            let mut j = nalgebra::DMatrix::<f64>::zeros(l.dim, n);
+            for (k, v) in f.variables().iter().enumerate() {
+                let (off, d) = match *v {
+                    crate::graph::VarId::Pose(i) => match free_poses.iter().position(|&p| p == i) {
+                        Some(q) => (q * 6, 6),
+                        None => continue,
+                    },
+                    crate::graph::VarId::Point(p) => (np + 3 * p, 3),
+                };
+                for r in 0..l.dim {
+                    for c in 0..d {
+                        j[(r, off + c)] = l.jacobians[k][r][c];
+                    }
+                }
+            }
+            let res = nalgebra::DVector::from_row_slice(&l.residual[..l.dim]);
+            h += w * j.transpose() * &j;
+            b -= w * j.transpose() * res;
+        }
+        // Unobserved points make H singular: damp both paths identically.
+        let lambda = 1e-9;
+        for i in 0..n {
+            h[(i, i)] += lambda;
+        }
+        let dense = h.cholesky().unwrap().solve(&b);
+        let st = g.structure().unwrap();
+        let ne = g.assemble(&st);
+        let (dxc, dxp) = g.solve(&st, &ne, lambda).unwrap();
+        for (c, &pose) in st.pose_of.iter().enumerate() {
+            let q = free_poses.iter().position(|&x| x == pose).unwrap();
+            for k in 0..6 {
+                let (d, e) = (dxc[6 * c + k], dense[6 * q + k]);
+                assert!(
+                    (d - e).abs() < 1e-6 * (1.0 + e.abs()),
+                    "pose {pose}: {d} vs {e}"
+                );
+            }
+        }
+        for (rp, d) in dxp.iter().enumerate() {
+            let p = st.point_of[rp];
+            for k in 0..3 {
+                let e = dense[np + 3 * p + k];
+                assert!(
+                    (d[k] - e).abs() < 1e-6 * (1.0 + e.abs()),
+                    "point {p}: {d} vs {e}"
+                );
+            }
+        }
+    }
+}

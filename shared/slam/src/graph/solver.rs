@@ -1,0 +1,517 @@
+//! Levenberg-Marquardt over a [`Graph`] with the Schur complement on points.
+//!
+//! Normal equations `H dx = b` (`b = -J^T W r`, robust weights by IRLS) are assembled per
+//! block: pose-pose blocks straight into the dense reduced camera matrix, pose-point blocks
+//! `W` (6x3) and point blocks `V` (3x3). Points are eliminated,
+//! `S = U - W V^-1 W^T`, `S dx_c = b_c - W V^-1 b_p`, the reduced camera system is solved by
+//! faer's dense Cholesky, and points are recovered by back substitution. Damping is
+//! `H + lambda I` (g2o's LM), lambda started at `1e-5 max diag(H)` and adapted by the gain
+//! ratio (Nielsen). All loops run in a fixed order: results are deterministic.
+
+use faer::Mat;
+use faer::linalg::solvers::Solve;
+use nalgebra::{Matrix3, Matrix6x3, Vector3, Vector6};
+use nfslam_geometry::lie::se3_exp;
+
+use super::{Factor, Linearization, Values, VarId};
+
+/// Errors of graph construction and solving.
+#[derive(Debug, thiserror::Error)]
+pub enum SolveError {
+    /// A factor names a variable that does not exist.
+    #[error("factor {factor} refers to {var:?}, which does not exist")]
+    MissingVariable {
+        /// Factor index.
+        factor: usize,
+        /// The variable.
+        var: VarId,
+    },
+    /// A factor couples two points, which the Schur solver does not support.
+    #[error("factor {0} couples more than one point")]
+    TwoPoints(usize),
+    /// The initial cost is not finite.
+    #[error("initial cost is not finite (NaN or infinite value in the graph)")]
+    NonFinite,
+}
+
+/// Options of the Levenberg-Marquardt solver.
+#[derive(Clone, Copy, Debug)]
+pub struct LmOptions {
+    /// Maximum number of linearisations.
+    pub max_iterations: usize,
+    /// Initial damping relative to the largest diagonal entry of H.
+    pub tau: f64,
+    /// Stop when an accepted step lowers the cost by less than this fraction.
+    pub min_relative_decrease: f64,
+}
+
+impl Default for LmOptions {
+    fn default() -> Self {
+        Self {
+            max_iterations: 10,
+            tau: 1e-5,
+            min_relative_decrease: 1e-6,
+        }
+    }
+}
+
+/// What an optimisation did.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct LmReport {
+    /// Linearisations performed.
+    pub iterations: usize,
+    /// Accepted steps.
+    pub accepted: usize,
+    /// Robust cost before.
+    pub initial_cost: f64,
+    /// Robust cost after.
+    pub final_cost: f64,
+}
+
+/// A factor graph: values, which of them are held fixed, and factors (each active or not).
+#[derive(Default)]
+pub struct Graph {
+    /// Current estimates.
+    pub values: Values,
+    /// Per pose: held constant.
+    pub fixed_poses: Vec<bool>,
+    /// Per point: held constant.
+    pub fixed_points: Vec<bool>,
+    /// The factors.
+    pub factors: Vec<Box<dyn Factor>>,
+    /// Per factor: included in the optimisation (ORB-SLAM2's edge level 0).
+    pub active: Vec<bool>,
+}
+
+#[derive(Clone, Copy)]
+enum Slot {
+    Fixed,
+    Pose(usize),
+    /// Point block and, per pose variable of the same factor, handled via `w_slot`.
+    Point(usize),
+}
+
+pub(crate) struct Structure {
+    n_pose: usize,
+    n_point: usize,
+    /// Per factor, per variable.
+    slots: Vec<[Slot; super::MAX_VARS]>,
+    /// Per factor, per variable: index into the flat W array when the variable is a free pose
+    /// and the factor has a free point.
+    w_slot: Vec<[usize; super::MAX_VARS]>,
+    /// Per point block: range into `w_pose` / W.
+    w_range: Vec<(usize, usize)>,
+    /// Reduced pose index of each W block.
+    w_pose: Vec<usize>,
+    /// Original pose index of each reduced pose.
+    pub(crate) pose_of: Vec<usize>,
+    /// Original point index of each reduced point.
+    pub(crate) point_of: Vec<usize>,
+}
+
+pub(crate) struct Normal {
+    s: Vec<f64>,
+    bc: Vec<f64>,
+    v: Vec<Matrix3<f64>>,
+    bp: Vec<Vector3<f64>>,
+    w: Vec<Matrix6x3<f64>>,
+}
+
+const NO_W: usize = usize::MAX;
+
+impl Graph {
+    /// An empty graph over `values` with nothing fixed.
+    pub fn new(values: Values) -> Self {
+        let (np, nl) = (values.poses.len(), values.points.len());
+        Self {
+            values,
+            fixed_poses: vec![false; np],
+            fixed_points: vec![false; nl],
+            factors: Vec::new(),
+            active: Vec::new(),
+        }
+    }
+
+    /// Adds a factor (active) and returns its index.
+    pub fn add_factor(&mut self, f: Box<dyn Factor>) -> usize {
+        self.factors.push(f);
+        self.active.push(true);
+        self.factors.len() - 1
+    }
+
+    /// Squared whitened error of factor `i` at the current values (`None` if undefined).
+    pub fn chi2(&self, i: usize) -> Option<f64> {
+        self.factors[i].error(&self.values).map(|l| l.chi2())
+    }
+
+    /// Total robust cost of the active factors; undefined factors count as infinite.
+    pub fn cost(&self) -> f64 {
+        cost_of(&self.factors, &self.active, &self.values)
+    }
+
+    pub(crate) fn structure(&self) -> Result<Structure, SolveError> {
+        let mut pose_idx = vec![usize::MAX; self.values.poses.len()];
+        let mut n_pose = 0;
+        let mut point_idx = vec![usize::MAX; self.values.points.len()];
+        let mut n_point = 0;
+        let mut pose_of = Vec::new();
+        let mut point_of = Vec::new();
+        for (fi, f) in self.factors.iter().enumerate() {
+            if !self.active[fi] {
+                continue;
+            }
+            let mut points = 0;
+            for v in f.variables() {
+                match *v {
+                    VarId::Pose(i) => {
+                        if i >= self.values.poses.len() {
+                            return Err(SolveError::MissingVariable {
+                                factor: fi,
+                                var: *v,
+                            });
+                        }
+                        if !self.fixed_poses[i] && pose_idx[i] == usize::MAX {
+                            pose_idx[i] = n_pose;
+                            pose_of.push(i);
+                            n_pose += 1;
+                        }
+                    }
+                    VarId::Point(j) => {
+                        if j >= self.values.points.len() {
+                            return Err(SolveError::MissingVariable {
+                                factor: fi,
+                                var: *v,
+                            });
+                        }
+                        points += 1;
+                        if !self.fixed_points[j] && point_idx[j] == usize::MAX {
+                            point_idx[j] = n_point;
+                            point_of.push(j);
+                            n_point += 1;
+                        }
+                    }
+                }
+            }
+            if points > 1 {
+                return Err(SolveError::TwoPoints(fi));
+            }
+        }
+        // W blocks: for each point block, the sorted set of free poses coupled to it.
+        let mut pairs: Vec<(usize, usize)> = Vec::new();
+        let mut slots = Vec::with_capacity(self.factors.len());
+        for (fi, f) in self.factors.iter().enumerate() {
+            let mut s = [Slot::Fixed; super::MAX_VARS];
+            if self.active[fi] {
+                for (k, v) in f.variables().iter().enumerate() {
+                    s[k] = match *v {
+                        VarId::Pose(i) if pose_idx[i] != usize::MAX => Slot::Pose(pose_idx[i]),
+                        VarId::Point(j) if point_idx[j] != usize::MAX => Slot::Point(point_idx[j]),
+                        _ => Slot::Fixed,
+                    };
+                }
+                let pt = s.iter().find_map(|x| match x {
+                    Slot::Point(p) => Some(*p),
+                    _ => None,
+                });
+                if let Some(p) = pt {
+                    for x in &s {
+                        if let Slot::Pose(c) = x {
+                            pairs.push((p, *c));
+                        }
+                    }
+                }
+            }
+            slots.push(s);
+        }
+        pairs.sort_unstable();
+        pairs.dedup();
+        let mut w_range = vec![(0, 0); n_point];
+        let w_pose: Vec<usize> = pairs.iter().map(|&(_, c)| c).collect();
+        let mut k = 0;
+        while k < pairs.len() {
+            let p = pairs[k].0;
+            let start = k;
+            while k < pairs.len() && pairs[k].0 == p {
+                k += 1;
+            }
+            w_range[p] = (start, k);
+        }
+        let w_slot = slots
+            .iter()
+            .map(|s| {
+                let mut out = [NO_W; super::MAX_VARS];
+                let pt = s.iter().find_map(|x| match x {
+                    Slot::Point(p) => Some(*p),
+                    _ => None,
+                });
+                if let Some(p) = pt {
+                    let (a, b) = w_range[p];
+                    for (k, x) in s.iter().enumerate() {
+                        if let Slot::Pose(c) = x {
+                            out[k] = a + w_pose[a..b].binary_search(c).unwrap();
+                        }
+                    }
+                }
+                out
+            })
+            .collect();
+        Ok(Structure {
+            n_pose,
+            n_point,
+            slots,
+            w_slot,
+            w_range,
+            w_pose,
+            pose_of,
+            point_of,
+        })
+    }
+
+    pub(crate) fn assemble(&self, st: &Structure) -> Normal {
+        let n = 6 * st.n_pose;
+        let mut ne = Normal {
+            s: vec![0.0; n * n],
+            bc: vec![0.0; n],
+            v: vec![Matrix3::zeros(); st.n_point],
+            bp: vec![Vector3::zeros(); st.n_point],
+            w: vec![Matrix6x3::zeros(); st.w_pose.len()],
+        };
+        for (fi, f) in self.factors.iter().enumerate() {
+            if !self.active[fi] {
+                continue;
+            }
+            let Some(l) = f.linearize(&self.values) else {
+                continue;
+            };
+            let (_, weight) = f.robust().apply(l.chi2());
+            let vars = f.variables();
+            let slots = &st.slots[fi];
+            for a in 0..vars.len() {
+                let da = vars[a].dim();
+                match slots[a] {
+                    Slot::Fixed => {}
+                    Slot::Pose(ca) => {
+                        for i in 0..da {
+                            ne.bc[6 * ca + i] -= weight * jt_r(&l, a, i);
+                        }
+                        for b in 0..vars.len() {
+                            match slots[b] {
+                                Slot::Pose(cb) => {
+                                    for i in 0..6 {
+                                        for j in 0..6 {
+                                            ne.s[(6 * ca + i) * n + 6 * cb + j] +=
+                                                weight * jt_j(&l, a, i, b, j);
+                                        }
+                                    }
+                                }
+                                Slot::Point(_) => {
+                                    let wk = st.w_slot[fi][a];
+                                    for i in 0..6 {
+                                        for j in 0..3 {
+                                            ne.w[wk][(i, j)] += weight * jt_j(&l, a, i, b, j);
+                                        }
+                                    }
+                                }
+                                Slot::Fixed => {}
+                            }
+                        }
+                    }
+                    Slot::Point(p) => {
+                        for i in 0..3 {
+                            ne.bp[p][i] -= weight * jt_r(&l, a, i);
+                            for j in 0..3 {
+                                ne.v[p][(i, j)] += weight * jt_j(&l, a, i, a, j);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        ne
+    }
+
+    /// Solves the damped system; returns `(dx_poses, dx_points)` or `None` if not positive definite.
+    pub(crate) fn solve(
+        &self,
+        st: &Structure,
+        ne: &Normal,
+        lambda: f64,
+    ) -> Option<(Vec<f64>, Vec<Vector3<f64>>)> {
+        let n = 6 * st.n_pose;
+        let mut s = ne.s.clone();
+        let mut bc = ne.bc.clone();
+        let mut vinv = Vec::with_capacity(st.n_point);
+        for p in 0..st.n_point {
+            let vd = ne.v[p] + Matrix3::identity() * lambda;
+            let vi = vd.try_inverse()?;
+            let (a, b) = st.w_range[p];
+            for k in a..b {
+                let y = ne.w[k] * vi;
+                let ck = st.w_pose[k];
+                let yb = y * ne.bp[p];
+                for i in 0..6 {
+                    bc[6 * ck + i] -= yb[i];
+                }
+                for m in a..b {
+                    let cm = st.w_pose[m];
+                    let blk = y * ne.w[m].transpose();
+                    for i in 0..6 {
+                        for j in 0..6 {
+                            s[(6 * ck + i) * n + 6 * cm + j] -= blk[(i, j)];
+                        }
+                    }
+                }
+            }
+            vinv.push(vi);
+        }
+        let dxc: Vec<f64> = if n > 0 {
+            let a = Mat::<f64>::from_fn(n, n, |i, j| {
+                let v = 0.5 * (s[i * n + j] + s[j * n + i]);
+                if i == j { v + lambda } else { v }
+            });
+            let rhs = Mat::<f64>::from_fn(n, 1, |i, _| bc[i]);
+            let llt = a.llt(faer::Side::Lower).ok()?;
+            let x = llt.solve(&rhs);
+            (0..n).map(|i| x[(i, 0)]).collect()
+        } else {
+            Vec::new()
+        };
+        let mut dxp = Vec::with_capacity(st.n_point);
+        for p in 0..st.n_point {
+            let mut r = ne.bp[p];
+            let (a, b) = st.w_range[p];
+            for k in a..b {
+                let c = st.w_pose[k];
+                let d = Vector6::from_row_slice(&dxc[6 * c..6 * c + 6]);
+                r -= ne.w[k].transpose() * d;
+            }
+            dxp.push(vinv[p] * r);
+        }
+        if dxc.iter().any(|x| !x.is_finite())
+            || dxp.iter().any(|x| !x.iter().all(|v| v.is_finite()))
+        {
+            return None;
+        }
+        Some((dxc, dxp))
+    }
+
+    fn apply(&self, st: &Structure, dxc: &[f64], dxp: &[Vector3<f64>]) -> Values {
+        let mut v = self.values.clone();
+        for (c, &i) in st.pose_of.iter().enumerate() {
+            let d = Vector6::from_row_slice(&dxc[6 * c..6 * c + 6]);
+            v.poses[i] = se3_exp(&d) * v.poses[i];
+        }
+        for (p, &j) in st.point_of.iter().enumerate() {
+            v.points[j] += dxp[p];
+        }
+        v
+    }
+
+    /// Runs Levenberg-Marquardt on the active factors.
+    pub fn optimize(&mut self, opts: &LmOptions) -> Result<LmReport, SolveError> {
+        let st = self.structure()?;
+        let mut cost = self.cost();
+        if !cost.is_finite() {
+            return Err(SolveError::NonFinite);
+        }
+        let mut report = LmReport {
+            initial_cost: cost,
+            final_cost: cost,
+            ..Default::default()
+        };
+        if st.n_pose == 0 && st.n_point == 0 {
+            return Ok(report);
+        }
+        let mut lambda = -1.0;
+        let mut nu = 2.0;
+        for _ in 0..opts.max_iterations {
+            report.iterations += 1;
+            let ne = self.assemble(&st);
+            if lambda < 0.0 {
+                let n = 6 * st.n_pose;
+                let mut maxd: f64 = 0.0;
+                for i in 0..n {
+                    maxd = maxd.max(ne.s[i * n + i]);
+                }
+                for v in &ne.v {
+                    maxd = maxd.max(v[(0, 0)]).max(v[(1, 1)]).max(v[(2, 2)]);
+                }
+                lambda = opts.tau * maxd.max(1e-12);
+            }
+            let mut accepted = false;
+            for _ in 0..10 {
+                let Some((dxc, dxp)) = self.solve(&st, &ne, lambda) else {
+                    lambda *= nu;
+                    nu *= 2.0;
+                    continue;
+                };
+                let new_values = self.apply(&st, &dxc, &dxp);
+                let new_cost = cost_of(&self.factors, &self.active, &new_values);
+                // Predicted decrease dx . (lambda dx + b).
+                let mut pred = 0.0;
+                for (i, d) in dxc.iter().enumerate() {
+                    pred += d * (lambda * d + ne.bc_orig(i));
+                }
+                for (p, d) in dxp.iter().enumerate() {
+                    pred += d.dot(&(lambda * d + ne.bp[p]));
+                }
+                let rho = (cost - new_cost) / pred.max(1e-300);
+                if new_cost.is_finite() && new_cost < cost && rho > 0.0 {
+                    self.values = new_values;
+                    let rel = (cost - new_cost) / cost.max(1e-300);
+                    cost = new_cost;
+                    lambda *= (1.0 - (2.0 * rho - 1.0).powi(3)).max(1.0 / 3.0);
+                    nu = 2.0;
+                    accepted = true;
+                    report.accepted += 1;
+                    if rel < opts.min_relative_decrease {
+                        report.final_cost = cost;
+                        return Ok(report);
+                    }
+                    break;
+                }
+                lambda *= nu;
+                nu *= 2.0;
+            }
+            if !accepted {
+                break;
+            }
+        }
+        report.final_cost = cost;
+        Ok(report)
+    }
+}
+
+impl Normal {
+    fn bc_orig(&self, i: usize) -> f64 {
+        self.bc[i]
+    }
+}
+
+fn cost_of(factors: &[Box<dyn Factor>], active: &[bool], values: &Values) -> f64 {
+    let mut c = 0.0;
+    for (f, &a) in factors.iter().zip(active) {
+        if !a {
+            continue;
+        }
+        match f.error(values) {
+            Some(l) => c += f.robust().apply(l.chi2()).0,
+            None => return f64::INFINITY,
+        }
+    }
+    c
+}
+
+#[inline]
+fn jt_r(l: &Linearization, a: usize, i: usize) -> f64 {
+    (0..l.dim)
+        .map(|r| l.jacobians[a][r][i] * l.residual[r])
+        .sum()
+}
+
+#[inline]
+fn jt_j(l: &Linearization, a: usize, i: usize, b: usize, j: usize) -> f64 {
+    (0..l.dim)
+        .map(|r| l.jacobians[a][r][i] * l.jacobians[b][r][j])
+        .sum()
+}

@@ -1,0 +1,15 @@
+//! Stereo SLAM mapper library (ORB-SLAM2's role): factor graph and bundle adjustment,
+//! pose-only optimisation, map, ORB matching, tracking and local mapping.
+//!
+//! Pure and deterministic: no IPC, no wall clock, no hash-order dependence; containers are
+//! `Vec` and `BTreeMap`.
+//!
+//! Pose convention inside the optimiser: `T_cw` (world to camera), left-perturbed. The map
+//! stores `T_cw` too (named `t_cw`) and exposes `T_world_camera` as `pose_wc()`.
+
+// Index loops over small fixed-size blocks read like the maths they implement.
+#![allow(clippy::needless_range_loop)]
+
+pub mod ba;
+pub mod graph;
+pub mod pose_opt;
