@@ -1,0 +1,459 @@
+//! The decoder F_theta(x, z): a DeepSDF-style MLP.
+//!
+//! 8 fully connected layers; input `[x (3), z (16)]`; hidden width `W`; the input is
+//! concatenated again to the input of layer 4 (`[a3, x, z]`); ReLU after layers 0-6; layer 7
+//! maps to one output through `tanh`. `x` is a point in the normalized object frame (unit
+//! sphere), the output the (clamped-trained) signed distance in that frame, negative inside.
+//!
+//! One batched pass gives the SDF of N points with one code, and from the stored activations
+//! a second pass gives the analytic ds/dx (3) and ds/dz (16) of every point, or the gradients of
+//! a training loss with respect to all weights.
+
+use crate::gemm::{Backend, gemm, gemm_tn_acc};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// Dimension of the latent shape code z (and of w).
+pub const CODE_DIM: usize = 16;
+/// Decoder input dimension: point (3) and code.
+pub const INPUT_DIM: usize = 3 + CODE_DIM;
+/// Number of fully connected layers.
+pub const N_LAYERS: usize = 8;
+/// The layer whose input re-injects `[x, z]`.
+pub const SKIP_LAYER: usize = 4;
+
+/// One fully connected layer, `out = W in + b`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Linear {
+    /// Input size.
+    pub n_in: usize,
+    /// Output size.
+    pub n_out: usize,
+    /// Weights, `n_out x n_in`, row-major.
+    pub w: Vec<f64>,
+    /// Biases, `n_out`.
+    pub b: Vec<f64>,
+    /// Transposed weights (`n_in x n_out`), kept in sync by [`Decoder::refresh`].
+    wt: Vec<f64>,
+}
+
+impl Linear {
+    fn new(n_in: usize, n_out: usize) -> Linear {
+        Linear {
+            n_in,
+            n_out,
+            w: vec![0.0; n_in * n_out],
+            b: vec![0.0; n_out],
+            wt: vec![0.0; n_in * n_out],
+        }
+    }
+    fn refresh(&mut self) {
+        for j in 0..self.n_out {
+            for i in 0..self.n_in {
+                self.wt[i * self.n_out + j] = self.w[j * self.n_in + i];
+            }
+        }
+    }
+}
+
+/// The decoder network F_theta.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Decoder {
+    /// Hidden width.
+    pub width: usize,
+    /// The 8 layers.
+    pub layers: Vec<Linear>,
+    /// Matrix-product backend.
+    pub backend: Backend,
+}
+
+/// Per-layer `(n_in, n_out)` for a width.
+pub fn layer_shapes(width: usize) -> Vec<(usize, usize)> {
+    (0..N_LAYERS)
+        .map(|l| match l {
+            0 => (INPUT_DIM, width),
+            SKIP_LAYER => (width + INPUT_DIM, width),
+            7 => (width, 1),
+            _ => (width, width),
+        })
+        .collect()
+}
+
+/// Gradients of a loss with respect to every decoder parameter (same layout as the layers).
+#[derive(Debug, Clone, PartialEq)]
+pub struct DecoderGrads {
+    /// Per layer `(dW, db)`.
+    pub layers: Vec<(Vec<f64>, Vec<f64>)>,
+}
+
+impl DecoderGrads {
+    /// Zero gradients for a decoder of this width.
+    pub fn zeros(width: usize) -> DecoderGrads {
+        DecoderGrads {
+            layers: layer_shapes(width)
+                .into_iter()
+                .map(|(i, o)| (vec![0.0; i * o], vec![0.0; o]))
+                .collect(),
+        }
+    }
+    /// Sets all entries to zero.
+    pub fn clear(&mut self) {
+        for (w, b) in &mut self.layers {
+            w.fill(0.0);
+            b.fill(0.0);
+        }
+    }
+}
+
+/// Preallocated buffers for batched passes of up to `capacity` points; reusing one avoids any
+/// allocation per call.
+#[derive(Debug, Clone)]
+pub struct Workspace {
+    capacity: usize,
+    width: usize,
+    n: usize,
+    /// Points of the last forward pass (`n x 3`).
+    x: Vec<f64>,
+    /// Post-activations of layers 0-6, each `capacity x width`.
+    acts: Vec<Vec<f64>>,
+    /// Output s (after tanh).
+    out: Vec<f64>,
+    g_a: Vec<f64>,
+    g_b: Vec<f64>,
+    g_skip: Vec<f64>,
+    c0: Vec<f64>,
+    c4: Vec<f64>,
+    z: [f64; CODE_DIM],
+}
+
+impl Workspace {
+    /// Buffers for up to `capacity` points at `width`.
+    pub fn new(width: usize, capacity: usize) -> Workspace {
+        Workspace {
+            capacity,
+            width,
+            n: 0,
+            x: vec![0.0; capacity * 3],
+            acts: (0..N_LAYERS - 1).map(|_| vec![0.0; capacity * width]).collect(),
+            out: vec![0.0; capacity],
+            g_a: vec![0.0; capacity * width],
+            g_b: vec![0.0; capacity * width],
+            g_skip: vec![0.0; capacity * (width + INPUT_DIM)],
+            c0: vec![0.0; width],
+            c4: vec![0.0; width],
+            z: [0.0; CODE_DIM],
+        }
+    }
+    /// Maximum batch size.
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+    /// Outputs s of the last forward pass.
+    pub fn sdf(&self) -> &[f64] {
+        &self.out[..self.n]
+    }
+}
+
+impl Decoder {
+    /// A randomly initialised decoder (He-uniform hidden layers, small output layer, biases
+    /// zero), deterministic for a seed.
+    pub fn new(width: usize, seed: u64) -> Decoder {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut layers: Vec<Linear> = layer_shapes(width)
+            .into_iter()
+            .map(|(i, o)| Linear::new(i, o))
+            .collect();
+        for (l, layer) in layers.iter_mut().enumerate() {
+            let bound = if l == N_LAYERS - 1 {
+                (1.0 / layer.n_in as f64).sqrt()
+            } else {
+                (6.0 / layer.n_in as f64).sqrt()
+            };
+            for w in &mut layer.w {
+                *w = (rng.random::<f64>() * 2.0 - 1.0) * bound;
+            }
+        }
+        let mut d = Decoder {
+            width,
+            layers,
+            backend: Backend::Native,
+        };
+        d.refresh();
+        d
+    }
+
+    /// Builds a decoder from explicit layers (shapes checked).
+    pub fn from_layers(width: usize, params: Vec<(Vec<f64>, Vec<f64>)>) -> Result<Decoder, String> {
+        let shapes = layer_shapes(width);
+        if params.len() != shapes.len() {
+            return Err(format!("{} layers, expected {}", params.len(), shapes.len()));
+        }
+        let mut layers = Vec::new();
+        for (l, ((w, b), (i, o))) in params.into_iter().zip(shapes).enumerate() {
+            if w.len() != i * o || b.len() != o {
+                return Err(format!(
+                    "layer {l}: weight {} bias {}, expected {}x{} and {}",
+                    w.len(),
+                    b.len(),
+                    o,
+                    i,
+                    o
+                ));
+            }
+            if w.iter().chain(&b).any(|v| !v.is_finite()) {
+                return Err(format!("layer {l}: non-finite parameter"));
+            }
+            let mut lin = Linear::new(i, o);
+            lin.w = w;
+            lin.b = b;
+            layers.push(lin);
+        }
+        let mut d = Decoder {
+            width,
+            layers,
+            backend: Backend::Native,
+        };
+        d.refresh();
+        Ok(d)
+    }
+
+    /// Re-derives internal caches after the public weights were changed.
+    pub fn refresh(&mut self) {
+        for l in &mut self.layers {
+            l.refresh();
+        }
+    }
+
+    /// Number of parameters.
+    pub fn n_params(&self) -> usize {
+        self.layers.iter().map(|l| l.w.len() + l.b.len()).sum()
+    }
+
+    /// A workspace sized for this decoder.
+    pub fn workspace(&self, capacity: usize) -> Workspace {
+        Workspace::new(self.width, capacity)
+    }
+
+    /// Forward pass: SDF of `points` (normalized frame) for code `z`, into `ws.sdf()`.
+    ///
+    /// Panics if `points.len() > ws.capacity()` or the workspace width differs (programming
+    /// errors, not data errors).
+    pub fn forward(&self, points: &[[f64; 3]], z: &[f64; CODE_DIM], ws: &mut Workspace) {
+        let n = points.len();
+        assert!(n <= ws.capacity && ws.width == self.width, "workspace too small");
+        let w = self.width;
+        ws.n = n;
+        ws.z = *z;
+        for (i, p) in points.iter().enumerate() {
+            ws.x[3 * i..3 * i + 3].copy_from_slice(p);
+        }
+        // Code contributions of layers 0 and 4 are the same for every point.
+        let l0 = &self.layers[0];
+        let l4 = &self.layers[SKIP_LAYER];
+        for j in 0..w {
+            let mut c = l0.b[j];
+            let mut c4 = l4.b[j];
+            for k in 0..CODE_DIM {
+                c += l0.w[j * l0.n_in + 3 + k] * z[k];
+                c4 += l4.w[j * l4.n_in + w + 3 + k] * z[k];
+            }
+            ws.c0[j] = c;
+            ws.c4[j] = c4;
+        }
+        // Layer 0: a0 = relu(c0 + x W0x^T).
+        {
+            let a0 = &mut ws.acts[0];
+            for r in 0..n {
+                a0[r * w..r * w + w].copy_from_slice(&ws.c0);
+            }
+            gemm(self.backend, n, 3, w, &ws.x, 3, &l0.wt, w, a0, w, true);
+            relu(&mut a0[..n * w]);
+        }
+        for l in 1..N_LAYERS - 1 {
+            let (prev, rest) = ws.acts.split_at_mut(l);
+            let a_in = &prev[l - 1];
+            let a_out = &mut rest[0];
+            let lay = &self.layers[l];
+            let bias = if l == SKIP_LAYER { &ws.c4 } else { &lay.b };
+            for r in 0..n {
+                a_out[r * w..r * w + w].copy_from_slice(bias);
+            }
+            gemm(self.backend, n, w, w, a_in, w, &lay.wt, w, a_out, w, true);
+            if l == SKIP_LAYER {
+                // x part of the re-injected input: rows w..w+3 of W4^T.
+                gemm(self.backend, n, 3, w, &ws.x, 3, &lay.wt[w * w..], w, a_out, w, true);
+            }
+            relu(&mut a_out[..n * w]);
+        }
+        let l7 = &self.layers[N_LAYERS - 1];
+        let a6 = &ws.acts[N_LAYERS - 2];
+        for r in 0..n {
+            let mut o = l7.b[0];
+            for (a, b) in a6[r * w..r * w + w].iter().zip(&l7.w) {
+                o += a * b;
+            }
+            ws.out[r] = o.tanh();
+        }
+    }
+
+    /// Backward pass after [`Decoder::forward`] on the same workspace.
+    ///
+    /// `seed[i]` is dL/ds for point i (use 1 for plain Jacobians). Writes per point
+    /// `seed[i] * ds_i/dx_i` into `jac_x` (`n x 3`) and `seed[i] * ds_i/dz` into `jac_z`
+    /// (`n x 16`) when given, and accumulates dL/dtheta into `grads` when given.
+    pub fn backward(
+        &self,
+        ws: &mut Workspace,
+        seed: &[f64],
+        mut jac_x: Option<&mut [[f64; 3]]>,
+        mut jac_z: Option<&mut [[f64; CODE_DIM]]>,
+        mut grads: Option<&mut DecoderGrads>,
+    ) {
+        let n = ws.n;
+        let w = self.width;
+        let be = self.backend;
+        // g_a holds dL/d(pre-activation) of the current layer.
+        let l7 = &self.layers[N_LAYERS - 1];
+        {
+            let a6 = &ws.acts[N_LAYERS - 2];
+            for r in 0..n {
+                let s = ws.out[r];
+                let g7 = seed[r] * (1.0 - s * s);
+                if let Some(g) = grads.as_deref_mut() {
+                    let (dw, db) = &mut g.layers[N_LAYERS - 1];
+                    db[0] += g7;
+                    for (d, a) in dw.iter_mut().zip(&a6[r * w..r * w + w]) {
+                        *d += g7 * a;
+                    }
+                }
+                for j in 0..w {
+                    let a = a6[r * w + j];
+                    ws.g_a[r * w + j] = if a > 0.0 { g7 * l7.w[j] } else { 0.0 };
+                }
+            }
+        }
+        if let Some(jx) = jac_x.as_deref_mut() {
+            for v in jx[..n].iter_mut() {
+                *v = [0.0; 3];
+            }
+        }
+        if let Some(jz) = jac_z.as_deref_mut() {
+            for v in jz[..n].iter_mut() {
+                *v = [0.0; CODE_DIM];
+            }
+        }
+        // Layers 6 down to 1: g_a is dL/dpre_l; propagate to dL/dpre_{l-1}.
+        for l in (1..N_LAYERS - 1).rev() {
+            let lay = &self.layers[l];
+            let a_in = &ws.acts[l - 1];
+            if let Some(g) = grads.as_deref_mut() {
+                let (dw, db) = &mut g.layers[l];
+                for r in 0..n {
+                    for (d, gv) in db.iter_mut().zip(&ws.g_a[r * w..r * w + w]) {
+                        *d += gv;
+                    }
+                }
+                gemm_tn_acc(n, w, w, &ws.g_a, w, a_in, w, dw, lay.n_in);
+                if l == SKIP_LAYER {
+                    // x columns (w..w+3) and the code columns (w+3..), z shared by all rows.
+                    gemm_tn_acc(n, w, 3, &ws.g_a, w, &ws.x, 3, &mut dw[w..], lay.n_in);
+                    for r in 0..n {
+                        for j in 0..w {
+                            let gv = ws.g_a[r * w + j];
+                            if gv != 0.0 {
+                                let row = &mut dw[j * lay.n_in + w + 3..(j + 1) * lay.n_in];
+                                for (d, zk) in row.iter_mut().zip(&ws.z) {
+                                    *d += gv * zk;
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+            if l == SKIP_LAYER {
+                let ld = w + INPUT_DIM;
+                gemm(be, n, w, ld, &ws.g_a, w, &lay.w, ld, &mut ws.g_skip, ld, false);
+                for r in 0..n {
+                    let row = &ws.g_skip[r * ld..(r + 1) * ld];
+                    if let Some(jx) = jac_x.as_deref_mut() {
+                        for k in 0..3 {
+                            jx[r][k] += row[w + k];
+                        }
+                    }
+                    if let Some(jz) = jac_z.as_deref_mut() {
+                        for k in 0..CODE_DIM {
+                            jz[r][k] += row[w + 3 + k];
+                        }
+                    }
+                    for j in 0..w {
+                        ws.g_b[r * w + j] = if a_in[r * w + j] > 0.0 { row[j] } else { 0.0 };
+                    }
+                }
+            } else {
+                gemm(be, n, w, w, &ws.g_a, w, &lay.w, w, &mut ws.g_b, w, false);
+                for (g, a) in ws.g_b[..n * w].iter_mut().zip(&a_in[..n * w]) {
+                    if *a <= 0.0 {
+                        *g = 0.0;
+                    }
+                }
+            }
+            std::mem::swap(&mut ws.g_a, &mut ws.g_b);
+        }
+        // Layer 0.
+        let l0 = &self.layers[0];
+        if let Some(g) = grads.as_deref_mut() {
+            let (dw, db) = &mut g.layers[0];
+            for r in 0..n {
+                for j in 0..w {
+                    let gv = ws.g_a[r * w + j];
+                    if gv == 0.0 {
+                        continue;
+                    }
+                    db[j] += gv;
+                    let row = &mut dw[j * INPUT_DIM..(j + 1) * INPUT_DIM];
+                    for k in 0..3 {
+                        row[k] += gv * ws.x[3 * r + k];
+                    }
+                    for k in 0..CODE_DIM {
+                        row[3 + k] += gv * ws.z[k];
+                    }
+                }
+            }
+        }
+        if jac_x.is_some() || jac_z.is_some() {
+            gemm(be, n, w, INPUT_DIM, &ws.g_a, w, &l0.w, INPUT_DIM, &mut ws.g_skip, INPUT_DIM, false);
+            for r in 0..n {
+                let row = &ws.g_skip[r * INPUT_DIM..(r + 1) * INPUT_DIM];
+                if let Some(jx) = jac_x.as_deref_mut() {
+                    for k in 0..3 {
+                        jx[r][k] += row[k];
+                    }
+                }
+                if let Some(jz) = jac_z.as_deref_mut() {
+                    for k in 0..CODE_DIM {
+                        jz[r][k] += row[3 + k];
+                    }
+                }
+            }
+        }
+    }
+
+    /// Convenience: SDF values of `points` for code `z` (allocates; not for hot loops).
+    pub fn sdf(&self, points: &[[f64; 3]], z: &[f64; CODE_DIM]) -> Vec<f64> {
+        let mut out = Vec::with_capacity(points.len());
+        let mut ws = self.workspace(points.len().clamp(1, 4096));
+        for chunk in points.chunks(4096) {
+            self.forward(chunk, z, &mut ws);
+            out.extend_from_slice(ws.sdf());
+        }
+        out
+    }
+}
+
+fn relu(v: &mut [f64]) {
+    for x in v {
+        if *x < 0.0 {
+            *x = 0.0;
+        }
+    }
+}

@@ -1,0 +1,475 @@
+//! Fitting a code (and optionally a 7-DoF similarity pose) to 3D points.
+//!
+//! Objective (the paper's L_surf plus the prior):
+//! `E = 1/N sum_k rho(F_theta(T p_k, z(l))) + lambda * ||l||^2_P`, where the latent `l` is
+//! w with `z = G_phi(w)` and `||w||^2_P = ||w||^2` for NF models, or z itself with
+//! `||z||^2_P = ||z||^2 / sigma^2` for the DeepSDF baseline; rho is Huber (or plain squares);
+//! `T p = s R p + t` maps the input points into the normalized object frame.
+//!
+//! [`Fitter::fit_gn`] is Levenberg-Marquardt damped Gauss-Newton on the analytic Jacobians
+//! (IRLS weights for Huber); [`Fitter::fit_adam`] runs Adam on the same objective. Pose
+//! increments are `delta = (dt, dw, ds)` applied on the left:
+//! `T <- (e^ds Exp(dw), dt) * T`. A [`Fitter`] preallocates every buffer for a maximum number
+//! of points: the iteration loops allocate nothing.
+
+use crate::decoder::{CODE_DIM, Workspace};
+use crate::model::ShapeModel;
+
+/// Latent plus pose parameters.
+pub const N_PARAMS: usize = CODE_DIM + 7;
+
+/// A similarity transform `x = s R p + t`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Similarity {
+    /// Scale s > 0.
+    pub scale: f64,
+    /// Rotation R (row-major).
+    pub rotation: [[f64; 3]; 3],
+    /// Translation t.
+    pub translation: [f64; 3],
+}
+
+impl Default for Similarity {
+    fn default() -> Self {
+        Similarity::identity()
+    }
+}
+
+fn so3_exp(w: [f64; 3]) -> [[f64; 3]; 3] {
+    let th2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2];
+    let th = th2.sqrt();
+    let (a, b) = if th < 1e-8 {
+        (1.0 - th2 / 6.0, 0.5 - th2 / 24.0)
+    } else {
+        (th.sin() / th, (1.0 - th.cos()) / th2)
+    };
+    let k = [[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]];
+    let mut r = [[0.0; 3]; 3];
+    for i in 0..3 {
+        for j in 0..3 {
+            let kk: f64 = (0..3).map(|m| k[i][m] * k[m][j]).sum();
+            r[i][j] = if i == j { 1.0 } else { 0.0 } + a * k[i][j] + b * kk;
+        }
+    }
+    r
+}
+
+impl Similarity {
+    /// The identity.
+    pub fn identity() -> Similarity {
+        Similarity {
+            scale: 1.0,
+            rotation: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+            translation: [0.0; 3],
+        }
+    }
+    /// `s R p + t`.
+    pub fn apply(&self, p: [f64; 3]) -> [f64; 3] {
+        let r = &self.rotation;
+        let mut x = [0.0; 3];
+        for i in 0..3 {
+            x[i] = self.scale * (r[i][0] * p[0] + r[i][1] * p[1] + r[i][2] * p[2]) + self.translation[i];
+        }
+        x
+    }
+    /// Left increment by `delta = (dt, dw, ds)`.
+    pub fn retract(&self, delta: &[f64]) -> Similarity {
+        let e = so3_exp([delta[3], delta[4], delta[5]]);
+        let es = delta[6].exp();
+        let mut out = *self;
+        out.scale = es * self.scale;
+        for i in 0..3 {
+            for j in 0..3 {
+                out.rotation[i][j] = (0..3).map(|m| e[i][m] * self.rotation[m][j]).sum();
+            }
+            out.translation[i] =
+                es * (0..3).map(|m| e[i][m] * self.translation[m]).sum::<f64>() + delta[i];
+        }
+        out
+    }
+}
+
+/// Fitting options.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FitOptions {
+    /// Also optimise the 7-DoF pose.
+    pub optimise_pose: bool,
+    /// Maximum Gauss-Newton iterations (evaluations of the Jacobian).
+    pub max_iterations: usize,
+    /// lambda, weight of the latent prior.
+    pub prior_weight: f64,
+    /// Huber threshold in normalized SDF units (None: plain least squares).
+    pub huber: Option<f64>,
+    /// Initial Levenberg-Marquardt damping (relative to the Hessian diagonal).
+    pub initial_damping: f64,
+    /// Stop when the relative cost decrease of an accepted step is below this.
+    pub tolerance: f64,
+    /// Adam learning rate (initial).
+    pub adam_lr: f64,
+    /// Adam iterations.
+    pub adam_iterations: usize,
+}
+
+impl Default for FitOptions {
+    fn default() -> Self {
+        FitOptions {
+            optimise_pose: false,
+            max_iterations: 20,
+            prior_weight: 1e-4,
+            huber: Some(0.02),
+            initial_damping: 1e-3,
+            tolerance: 1e-4,
+            adam_lr: 0.02,
+            adam_iterations: 200,
+        }
+    }
+}
+
+/// Result of a fit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FitResult {
+    /// The latent (w for NF models, z for the baseline).
+    pub latent: [f64; CODE_DIM],
+    /// The code z.
+    pub code: [f64; CODE_DIM],
+    /// The pose (unchanged unless optimised).
+    pub pose: Similarity,
+    /// Iterations (Jacobian evaluations for GN, steps for Adam).
+    pub iterations: usize,
+    /// Final objective value.
+    pub cost: f64,
+    /// Objective value at the start.
+    pub initial_cost: f64,
+}
+
+/// Preallocated fitting state for one model and up to `capacity` points.
+#[derive(Debug, Clone)]
+pub struct Fitter {
+    ws: Workspace,
+    xs: Vec<[f64; 3]>,
+    ones: Vec<f64>,
+    jx: Vec<[f64; 3]>,
+    jz: Vec<[f64; CODE_DIM]>,
+}
+
+/// Objective, gradient and Gauss-Newton Hessian at one parameter point.
+#[derive(Debug, Clone, Copy)]
+pub struct Linearisation {
+    /// E.
+    pub cost: f64,
+    /// dE/dparams / 2 (latent, then pose).
+    pub grad: [f64; N_PARAMS],
+    /// Gauss-Newton approximation of d^2E/dparams^2 / 2.
+    pub hess: [[f64; N_PARAMS]; N_PARAMS],
+    /// The code z.
+    pub code: [f64; CODE_DIM],
+}
+
+fn huber_weight(r: f64, h: Option<f64>) -> (f64, f64) {
+    // Returns (rho(r) with rho = r^2 near 0, IRLS weight).
+    match h {
+        Some(d) if r.abs() > d => (2.0 * d * r.abs() - d * d, d / r.abs()),
+        _ => (r * r, 1.0),
+    }
+}
+
+impl Fitter {
+    /// Buffers for `model` and up to `capacity` points.
+    pub fn new(model: &ShapeModel, capacity: usize) -> Fitter {
+        Fitter {
+            ws: model.decoder.workspace(capacity),
+            xs: vec![[0.0; 3]; capacity],
+            ones: vec![1.0; capacity],
+            jx: vec![[0.0; 3]; capacity],
+            jz: vec![[0.0; CODE_DIM]; capacity],
+        }
+    }
+
+    /// Maximum number of points.
+    pub fn capacity(&self) -> usize {
+        self.ws.capacity()
+    }
+
+    /// E, its gradient and Gauss-Newton Hessian (both halved) at `(latent, pose)`.
+    pub fn linearise(
+        &mut self,
+        model: &ShapeModel,
+        points: &[[f64; 3]],
+        latent: &[f64; CODE_DIM],
+        pose: &Similarity,
+        opts: &FitOptions,
+        with_hessian: bool,
+    ) -> Linearisation {
+        let n = points.len();
+        assert!(n <= self.capacity(), "more points than the fitter capacity");
+        let (code, jzl) = match &model.flow {
+            Some(f) => f.forward_with_jacobian(latent),
+            None => {
+                let mut id = [[0.0; CODE_DIM]; CODE_DIM];
+                for (i, row) in id.iter_mut().enumerate() {
+                    row[i] = 1.0;
+                }
+                (*latent, id)
+            }
+        };
+        for (x, p) in self.xs.iter_mut().zip(points) {
+            *x = pose.apply(*p);
+        }
+        model.decoder.forward(&self.xs[..n], &code, &mut self.ws);
+        model.decoder.backward(
+            &mut self.ws,
+            &self.ones[..n],
+            Some(&mut self.jx[..n]),
+            Some(&mut self.jz[..n]),
+            None,
+        );
+        // Accumulate in (z, pose) coordinates, then map the z block through dz/dlatent.
+        let mut gz = [0.0; N_PARAMS];
+        let mut hz = [[0.0; N_PARAMS]; N_PARAMS];
+        let mut data_cost = 0.0;
+        let inv_n = 1.0 / n.max(1) as f64;
+        let np = if opts.optimise_pose { N_PARAMS } else { CODE_DIM };
+        let sdf = self.ws.sdf();
+        for k in 0..n {
+            let r = sdf[k];
+            let (rho, wgt) = huber_weight(r, opts.huber);
+            data_cost += rho;
+            let mut j = [0.0; N_PARAMS];
+            j[..CODE_DIM].copy_from_slice(&self.jz[k]);
+            if opts.optimise_pose {
+                let jx = self.jx[k];
+                let x = self.xs[k];
+                j[CODE_DIM..CODE_DIM + 3].copy_from_slice(&jx);
+                j[CODE_DIM + 3] = x[1] * jx[2] - x[2] * jx[1];
+                j[CODE_DIM + 4] = x[2] * jx[0] - x[0] * jx[2];
+                j[CODE_DIM + 5] = x[0] * jx[1] - x[1] * jx[0];
+                j[CODE_DIM + 6] = x[0] * jx[0] + x[1] * jx[1] + x[2] * jx[2];
+            }
+            let wr = wgt * r * inv_n;
+            for a in 0..np {
+                gz[a] += wr * j[a];
+            }
+            if with_hessian {
+                let wn = wgt * inv_n;
+                for a in 0..np {
+                    let wja = wn * j[a];
+                    for b in a..np {
+                        hz[a][b] += wja * j[b];
+                    }
+                }
+            }
+        }
+        let prior_scale = match model.flow {
+            Some(_) => 1.0,
+            None => 1.0 / (model.config.code_sigma * model.config.code_sigma),
+        };
+        let lam = opts.prior_weight * prior_scale;
+        let prior: f64 = latent.iter().map(|v| v * v).sum::<f64>() * lam;
+        // Map: g_l = J^T g_z, H_ll = J^T H_zz J, H_lp = J^T H_zp, with J = dz/dlatent.
+        let mut out = Linearisation {
+            cost: data_cost * inv_n + prior,
+            grad: [0.0; N_PARAMS],
+            hess: [[0.0; N_PARAMS]; N_PARAMS],
+            code,
+        };
+        for a in 0..CODE_DIM {
+            out.grad[a] = (0..CODE_DIM).map(|i| jzl[i][a] * gz[i]).sum::<f64>() + lam * latent[a];
+        }
+        out.grad[CODE_DIM..np].copy_from_slice(&gz[CODE_DIM..np]);
+        if with_hessian {
+            for a in 0..np {
+                for b in 0..a {
+                    hz[a][b] = hz[b][a];
+                }
+            }
+            // T = H_zz J  (16 x 16), then J^T T.
+            let mut t = [[0.0; CODE_DIM]; CODE_DIM];
+            for i in 0..CODE_DIM {
+                for b in 0..CODE_DIM {
+                    t[i][b] = (0..CODE_DIM).map(|m| hz[i][m] * jzl[m][b]).sum();
+                }
+            }
+            for a in 0..CODE_DIM {
+                for b in 0..CODE_DIM {
+                    out.hess[a][b] = (0..CODE_DIM).map(|i| jzl[i][a] * t[i][b]).sum();
+                }
+                out.hess[a][a] += lam;
+                for p in CODE_DIM..np {
+                    let v: f64 = (0..CODE_DIM).map(|i| jzl[i][a] * hz[i][p]).sum();
+                    out.hess[a][p] = v;
+                    out.hess[p][a] = v;
+                }
+            }
+            for p in CODE_DIM..np {
+                for q in CODE_DIM..np {
+                    out.hess[p][q] = hz[p][q];
+                }
+            }
+        }
+        out
+    }
+
+    /// Levenberg-Marquardt damped Gauss-Newton from a warm start.
+    pub fn fit_gn(
+        &mut self,
+        model: &ShapeModel,
+        points: &[[f64; 3]],
+        init_latent: &[f64; CODE_DIM],
+        init_pose: &Similarity,
+        opts: &FitOptions,
+    ) -> FitResult {
+        let np = if opts.optimise_pose { N_PARAMS } else { CODE_DIM };
+        let mut latent = *init_latent;
+        let mut pose = *init_pose;
+        let mut lin = self.linearise(model, points, &latent, &pose, opts, true);
+        let initial_cost = lin.cost;
+        let mut mu = opts.initial_damping;
+        let mut iterations = 1;
+        while iterations < opts.max_iterations {
+            let mut a = lin.hess;
+            let mut rhs = [0.0; N_PARAMS];
+            for i in 0..np {
+                a[i][i] += mu * (lin.hess[i][i] + 1e-9);
+                rhs[i] = -lin.grad[i];
+            }
+            let Some(delta) = cholesky_solve(&mut a, &mut rhs, np) else {
+                mu *= 10.0;
+                continue;
+            };
+            let mut cand = latent;
+            for i in 0..CODE_DIM {
+                cand[i] += delta[i];
+            }
+            let cand_pose = if opts.optimise_pose { pose.retract(&delta[CODE_DIM..]) } else { pose };
+            let new = self.linearise(model, points, &cand, &cand_pose, opts, true);
+            iterations += 1;
+            if new.cost < lin.cost {
+                let rel = (lin.cost - new.cost) / lin.cost.max(1e-300);
+                latent = cand;
+                pose = cand_pose;
+                lin = new;
+                mu = (mu * 0.3).max(1e-9);
+                if rel < opts.tolerance {
+                    break;
+                }
+            } else {
+                mu *= 10.0;
+                if mu > 1e6 {
+                    break;
+                }
+            }
+        }
+        FitResult {
+            latent,
+            code: lin.code,
+            pose,
+            iterations,
+            cost: lin.cost,
+            initial_cost,
+        }
+    }
+
+    /// Adam on the same objective (learning rate halved at 50 % and 75 % of the iterations).
+    pub fn fit_adam(
+        &mut self,
+        model: &ShapeModel,
+        points: &[[f64; 3]],
+        init_latent: &[f64; CODE_DIM],
+        init_pose: &Similarity,
+        opts: &FitOptions,
+    ) -> FitResult {
+        let np = if opts.optimise_pose { N_PARAMS } else { CODE_DIM };
+        let mut latent = *init_latent;
+        let mut pose = *init_pose;
+        let (b1, b2, eps) = (0.9, 0.999, 1e-8);
+        let mut m = [0.0; N_PARAMS];
+        let mut v = [0.0; N_PARAMS];
+        let mut initial_cost = f64::NAN;
+        let mut last = None;
+        for it in 0..opts.adam_iterations {
+            let lin = self.linearise(model, points, &latent, &pose, opts, false);
+            if it == 0 {
+                initial_cost = lin.cost;
+            }
+            let frac = it as f64 / opts.adam_iterations.max(1) as f64;
+            let lr = opts.adam_lr
+                * if frac < 0.5 {
+                    1.0
+                } else if frac < 0.75 {
+                    0.5
+                } else {
+                    0.25
+                };
+            let t = (it + 1) as i32;
+            let mut step = [0.0; N_PARAMS];
+            for i in 0..np {
+                let g = 2.0 * lin.grad[i];
+                m[i] = b1 * m[i] + (1.0 - b1) * g;
+                v[i] = b2 * v[i] + (1.0 - b2) * g * g;
+                let mh = m[i] / (1.0 - b1.powi(t));
+                let vh = v[i] / (1.0 - b2.powi(t));
+                step[i] = -lr * mh / (vh.sqrt() + eps);
+            }
+            for i in 0..CODE_DIM {
+                latent[i] += step[i];
+            }
+            if opts.optimise_pose {
+                pose = pose.retract(&step[CODE_DIM..]);
+            }
+            last = Some(lin);
+        }
+        let fin = self.linearise(model, points, &latent, &pose, opts, false);
+        let _ = last;
+        FitResult {
+            latent,
+            code: fin.code,
+            pose,
+            iterations: opts.adam_iterations,
+            cost: fin.cost,
+            initial_cost,
+        }
+    }
+}
+
+/// Solves `A x = b` for SPD `A` (top-left `n x n`) in place; None if not positive definite.
+fn cholesky_solve(
+    a: &mut [[f64; N_PARAMS]; N_PARAMS],
+    b: &mut [f64; N_PARAMS],
+    n: usize,
+) -> Option<[f64; N_PARAMS]> {
+    for j in 0..n {
+        let mut d = a[j][j];
+        for k in 0..j {
+            d -= a[j][k] * a[j][k];
+        }
+        if !(d > 0.0 && d.is_finite()) {
+            return None;
+        }
+        let d = d.sqrt();
+        a[j][j] = d;
+        for i in j + 1..n {
+            let mut s = a[i][j];
+            for k in 0..j {
+                s -= a[i][k] * a[j][k];
+            }
+            a[i][j] = s / d;
+        }
+    }
+    for i in 0..n {
+        let mut s = b[i];
+        for k in 0..i {
+            s -= a[i][k] * b[k];
+        }
+        b[i] = s / a[i][i];
+    }
+    for i in (0..n).rev() {
+        let mut s = b[i];
+        for k in i + 1..n {
+            s -= a[k][i] * b[k];
+        }
+        b[i] = s / a[i][i];
+    }
+    let mut x = [0.0; N_PARAMS];
+    x[..n].copy_from_slice(&b[..n]);
+    Some(x)
+}

@@ -1,0 +1,161 @@
+//! Small dense row-major matrix products used by the decoder.
+//!
+//! Two backends compute the same products: [`Backend::Native`] (plain loops written so that the
+//! inner loop is a contiguous axpy the compiler vectorises; portable, bit-reproducible on every
+//! platform) and [`Backend::Faer`] (faer's matmul, sequential). The decoder uses `Native` by
+//! default: at the compact widths chosen here it is faster (see `benches/shape.rs`).
+
+/// Which matrix-product implementation the decoder uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Backend {
+    /// Hand-written loops (default).
+    #[default]
+    Native,
+    /// faer `matmul` with `Par::Seq`.
+    Faer,
+}
+
+/// `C[n x m] (+)= A[n x k] * B[k x m]`, all row-major with the given row strides.
+/// With `accumulate == false`, `C` is overwritten.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm(
+    backend: Backend,
+    n: usize,
+    k: usize,
+    m: usize,
+    a: &[f64],
+    lda: usize,
+    b: &[f64],
+    ldb: usize,
+    c: &mut [f64],
+    ldc: usize,
+    accumulate: bool,
+) {
+    if n == 0 || m == 0 {
+        return;
+    }
+    match backend {
+        Backend::Native => {
+            for r in 0..n {
+                let crow = &mut c[r * ldc..r * ldc + m];
+                if !accumulate {
+                    crow.fill(0.0);
+                }
+                let arow = &a[r * lda..r * lda + k];
+                for (i, &av) in arow.iter().enumerate() {
+                    if av == 0.0 {
+                        continue; // ReLU zeros are common
+                    }
+                    let brow = &b[i * ldb..i * ldb + m];
+                    for (cv, &bv) in crow.iter_mut().zip(brow) {
+                        *cv += av * bv;
+                    }
+                }
+            }
+        }
+        Backend::Faer => {
+            use faer::{Accum, MatMut, MatRef, Par};
+            if k == 0 {
+                if !accumulate {
+                    for r in 0..n {
+                        c[r * ldc..r * ldc + m].fill(0.0);
+                    }
+                }
+                return;
+            }
+            let a = MatRef::from_row_major_slice_with_stride(&a[..(n - 1) * lda + k], n, k, lda);
+            let b = MatRef::from_row_major_slice_with_stride(&b[..(k - 1) * ldb + m], k, m, ldb);
+            // faer 0.24.4's `from_row_major_slice_with_stride_mut` builds a column-major view
+            // (row stride 1), so build the row-major view as a transposed column-major one.
+            let cm = MatMut::from_column_major_slice_with_stride_mut(
+                &mut c[..(n - 1) * ldc + m],
+                m,
+                n,
+                ldc,
+            )
+            .transpose_mut();
+            let acc = if accumulate { Accum::Add } else { Accum::Replace };
+            faer::linalg::matmul::matmul(cm, acc, a, b, 1.0, Par::Seq);
+        }
+    }
+}
+
+/// `C[m x k] += A[n x m]^T * B[n x k]` (weight gradients), row-major with strides.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_tn_acc(
+    n: usize,
+    m: usize,
+    k: usize,
+    a: &[f64],
+    lda: usize,
+    b: &[f64],
+    ldb: usize,
+    c: &mut [f64],
+    ldc: usize,
+) {
+    for r in 0..n {
+        let arow = &a[r * lda..r * lda + m];
+        let brow = &b[r * ldb..r * ldb + k];
+        for (j, &av) in arow.iter().enumerate() {
+            if av == 0.0 {
+                continue;
+            }
+            let crow = &mut c[j * ldc..j * ldc + k];
+            for (cv, &bv) in crow.iter_mut().zip(brow) {
+                *cv += av * bv;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn backends_agree_with_naive_product() {
+        let (n, k, m) = (7, 5, 4);
+        let a: Vec<f64> = (0..n * 6).map(|i| ((i * 37 % 11) as f64) - 5.0).collect();
+        let b: Vec<f64> = (0..k * 9).map(|i| ((i * 13 % 7) as f64) * 0.5 - 1.0).collect();
+        let mut naive = vec![0.0; n * m];
+        for r in 0..n {
+            for j in 0..m {
+                naive[r * m + j] = (0..k).map(|i| a[r * 6 + i] * b[i * 9 + j]).sum();
+            }
+        }
+        for be in [Backend::Native, Backend::Faer] {
+            let mut c = vec![1.0; n * m];
+            gemm(be, n, k, m, &a, 6, &b, 9, &mut c, m, false);
+            for (x, y) in c.iter().zip(&naive) {
+                assert!((x - y).abs() < 1e-12, "{be:?}: {x} vs {y}");
+            }
+            gemm(be, n, k, m, &a, 6, &b, 9, &mut c, m, true);
+            for (x, y) in c.iter().zip(&naive) {
+                assert!((x - 2.0 * y).abs() < 1e-12);
+            }
+        }
+        // Contiguous operands: both backends.
+        let ac: Vec<f64> = (0..n * k).map(|i| ((i * 37 % 11) as f64) - 5.0).collect();
+        let bc: Vec<f64> = (0..k * m).map(|i| ((i * 13 % 7) as f64) * 0.5 - 1.0).collect();
+        for be in [Backend::Native, Backend::Faer] {
+            let mut c = vec![1.0; n * m];
+            gemm(be, n, k, m, &ac, k, &bc, m, &mut c, m, false);
+            for r in 0..n {
+                for j in 0..m {
+                    let want: f64 = (0..k).map(|i| ac[r * k + i] * bc[i * m + j]).sum();
+                    assert!((c[r * m + j] - want).abs() < 1e-12, "{be:?}");
+                }
+            }
+        }
+        // Transposed accumulation: C[6 x 3] += A[n x 6]^T B[n x 3].
+        let b2: Vec<f64> = (0..n * 3).map(|i| (i as f64) * 0.25 - 2.0).collect();
+        let mut c = vec![0.5; 6 * 3];
+        gemm_tn_acc(n, 6, 3, &a, 6, &b2, 3, &mut c, 3);
+        for j in 0..6 {
+            for i in 0..3 {
+                let want: f64 = 0.5 + (0..n).map(|r| a[r * 6 + j] * b2[r * 3 + i]).sum::<f64>();
+                assert!((c[j * 3 + i] - want).abs() < 1e-12);
+            }
+        }
+    }
+}
