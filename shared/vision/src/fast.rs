@@ -59,41 +59,36 @@ impl ScoreMap {
     }
 }
 
-/// Whether a 16-bit circular mask holds 9 contiguous set bits.
+/// OpenCV's `cornerScore<16>`: the largest threshold at which the pixel is a corner, i.e.
+/// `max(max over 9-arcs of min d, max over 9-arcs of min -d) - 1` with `d = centre - circle`
+/// (OpenCV's pruned loop computes the same maximum). Written as sliding minima/maxima over the
+/// doubled sequence so that it vectorises.
 #[inline]
-fn has_arc9(mask: u32) -> bool {
-    let m = mask | (mask << 16);
-    let mut r = m & (m >> 1);
-    r &= r >> 2;
-    r &= r >> 4;
-    r &= m >> 8;
-    (r & 0xFFFF) != 0
-}
-
-/// OpenCV's `cornerScore<16>`: the largest threshold at which the pixel is a corner.
-#[inline]
-fn corner_score(d: &[i16; 16]) -> u8 {
-    // Sliding minima of widths 2, 4, 8, 9 over the circular sequence, for both signs.
-    let mut best = 0i16;
-    let mut neg = [0i16; 16];
+fn corner_score(d: &[i16; 16]) -> i16 {
+    let mut dd = [0i16; 32];
+    dd[..16].copy_from_slice(d);
+    dd[16..].copy_from_slice(d);
+    let mut mn2 = [0i16; 31];
+    let mut mx2 = [0i16; 31];
+    for k in 0..31 {
+        mn2[k] = dd[k].min(dd[k + 1]);
+        mx2[k] = dd[k].max(dd[k + 1]);
+    }
+    let mut mn4 = [0i16; 29];
+    let mut mx4 = [0i16; 29];
+    for k in 0..29 {
+        mn4[k] = mn2[k].min(mn2[k + 2]);
+        mx4[k] = mx2[k].max(mx2[k + 2]);
+    }
+    let mut best_dark = i16::MIN;
+    let mut best_bright = i16::MAX;
     for k in 0..16 {
-        neg[k] = -d[k];
+        let mn9 = mn4[k].min(mn4[k + 4]).min(dd[k + 8]);
+        let mx9 = mx4[k].max(mx4[k + 4]).max(dd[k + 8]);
+        best_dark = best_dark.max(mn9);
+        best_bright = best_bright.min(mx9);
     }
-    for seq in [d, &neg] {
-        let mut m2 = [0i16; 16];
-        for k in 0..16 {
-            m2[k] = seq[k].min(seq[(k + 1) & 15]);
-        }
-        let mut m4 = [0i16; 16];
-        for k in 0..16 {
-            m4[k] = m2[k].min(m2[(k + 2) & 15]);
-        }
-        for k in 0..16 {
-            let m9 = m4[k].min(m4[(k + 4) & 15]).min(seq[(k + 8) & 15]);
-            best = best.max(m9);
-        }
-    }
-    (best - 1).clamp(0, 255) as u8
+    best_dark.max(-best_bright) - 1
 }
 
 /// Computes the FAST scores of the pixels of `[x0, x1) x [y0, y1)` (clipped to the image) for
@@ -131,45 +126,74 @@ pub fn score_map(
         };
     }
     let n = cx1 - cx0;
-    let mut bright = vec![0u32; n];
-    let mut dark = vec![0u32; n];
-    let mut hi = vec![0u8; n];
-    let mut lo = vec![0u8; n];
+    // Offsets of the circle pixels relative to the centre, in bytes.
+    let offs: [isize; 16] =
+        std::array::from_fn(|k| CIRCLE[k].1 as isize * stride as isize + CIRCLE[k].0 as isize);
+    let mut cand = vec![0u8; n];
     for y in cy0..cy1 {
-        let centre = &data[y * stride + cx0..y * stride + cx1];
+        let row0 = y * stride + cx0;
+        let centre = &data[row0..row0 + n];
+        // Pre-test (vectorised): a 9-pixel arc of the 16 always holds 4 consecutive of the 8
+        // even-indexed circle pixels, all brighter or all darker than the centre by `t`.
+        let ring = |j: usize| {
+            let start = (row0 as isize + offs[2 * j]) as usize;
+            &data[start..start + n]
+        };
+        let (r0, r1, r2, r3) = (ring(0), ring(1), ring(2), ring(3));
+        let (r4, r5, r6, r7) = (ring(4), ring(5), ring(6), ring(7));
         for i in 0..n {
-            hi[i] = centre[i].saturating_add(t);
-            lo[i] = centre[i].saturating_sub(t);
-        }
-        bright.iter_mut().for_each(|b| *b = 0);
-        dark.iter_mut().for_each(|b| *b = 0);
-        for (k, &(dx, dy)) in CIRCLE.iter().enumerate() {
-            let start =
-                ((y as i64 + dy as i64) as usize) * stride + (cx0 as i64 + dx as i64) as usize;
-            let ring = &data[start..start + n];
-            for i in 0..n {
-                let p = ring[i];
-                bright[i] |= ((p > hi[i]) as u32) << k;
-                dark[i] |= ((p < lo[i]) as u32) << k;
-            }
+            let c = centre[i];
+            let hi = c.saturating_add(t);
+            let lo = c.saturating_sub(t);
+            let b = |p: u8| (p > hi) as u16;
+            let d = |p: u8| (p < lo) as u16;
+            let mb = b(r0[i])
+                | (b(r1[i]) << 1)
+                | (b(r2[i]) << 2)
+                | (b(r3[i]) << 3)
+                | (b(r4[i]) << 4)
+                | (b(r5[i]) << 5)
+                | (b(r6[i]) << 6)
+                | (b(r7[i]) << 7);
+            let md = d(r0[i])
+                | (d(r1[i]) << 1)
+                | (d(r2[i]) << 2)
+                | (d(r3[i]) << 3)
+                | (d(r4[i]) << 4)
+                | (d(r5[i]) << 5)
+                | (d(r6[i]) << 6)
+                | (d(r7[i]) << 7);
+            let mb = mb | (mb << 8);
+            let md = md | (md << 8);
+            let mut rb = mb & (mb >> 1);
+            rb &= rb >> 2;
+            let mut rd = md & (md >> 1);
+            rd &= rd >> 2;
+            cand[i] = (((rb | rd) & 0xFF) != 0) as u8;
         }
         let row_out = &mut scores[(y - y0) * w..(y - y0 + 1) * w];
-        for i in 0..n {
-            if (bright[i] | dark[i]) == 0 {
+        for (chunk_i, chunk) in cand.chunks(8).enumerate() {
+            if chunk.iter().all(|&c| c == 0) {
                 continue;
             }
-            if !(has_arc9(bright[i]) || has_arc9(dark[i])) {
-                continue;
+            for (ci, &cv) in chunk.iter().enumerate() {
+                if cv == 0 {
+                    continue;
+                }
+                let i = chunk_i * 8 + ci;
+                let pos = row0 + i;
+                let c = data[pos] as i16;
+                let mut d = [0i16; 16];
+                for k in 0..16 {
+                    d[k] = c - data[(pos as isize + offs[k]) as usize] as i16;
+                }
+                // The score is the largest corner threshold: a corner at `t` iff score >= t.
+                let score = corner_score(&d);
+                if score < t as i16 {
+                    continue;
+                }
+                row_out[cx0 + i - x0] = score.clamp(0, 255) as u8;
             }
-            let x = cx0 + i;
-            let c = data[y * stride + x] as i16;
-            let mut d = [0i16; 16];
-            for (k, &(dx, dy)) in CIRCLE.iter().enumerate() {
-                let p = data
-                    [((y as i64 + dy as i64) as usize) * stride + (x as i64 + dx as i64) as usize];
-                d[k] = c - p as i16;
-            }
-            row_out[x - x0] = corner_score(&d);
         }
     }
     ScoreMap {
@@ -223,19 +247,20 @@ pub fn detect_in_cell(
         let v = map.get(x, y);
         if v >= t { v } else { 0 }
     };
-    for y in ay0..ay1 {
-        if y < map.y0 || y >= map.y0 + map.h {
-            continue;
-        }
-        let row = &map.scores[(y - map.y0) * map.w..(y - map.y0 + 1) * map.w];
-        for x in ax0..ax1 {
-            if x < map.x0 || x >= map.x0 + map.w {
-                continue;
-            }
-            let v = row[x - map.x0];
+    // Pixels the map does not cover have score 0: scan only the covered part.
+    let (sx0, sy0) = (ax0.max(map.x0), ay0.max(map.y0));
+    let (sx1, sy1) = (ax1.min(map.x0 + map.w), ay1.min(map.y0 + map.h));
+    if sx1 <= sx0 || sy1 <= sy0 {
+        return;
+    }
+    for y in sy0..sy1 {
+        let base = (y - map.y0) * map.w;
+        let seg = &map.scores[base + sx0 - map.x0..base + sx1 - map.x0];
+        for (i, &v) in seg.iter().enumerate() {
             if v < t {
                 continue;
             }
+            let x = sx0 + i;
             if v > s(x - 1, y - 1)
                 && v > s(x, y - 1)
                 && v > s(x + 1, y - 1)

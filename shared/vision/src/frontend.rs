@@ -27,6 +27,11 @@ pub struct FrontendConfig {
     /// (the object's disparity is unknown; for a vehicle wider than 1.1 baselines it is below
     /// half its box width), see the crate docs.
     pub right_roi_extension: f32,
+    /// The right image is extracted with `n_features * right_features_factor` features (and
+    /// ROI budgets scaled alike). The right keypoints only serve as match candidates, and the
+    /// quadtree of each image picks its own corners, so a larger right budget lets more left
+    /// keypoints find their counterpart; 1.0 is ORB-SLAM2.
+    pub right_features_factor: f32,
     /// 1: everything on the calling thread; 2: left and right extraction in parallel.
     pub threads: usize,
 }
@@ -40,6 +45,7 @@ impl Default for FrontendConfig {
             min_score: 0.5,
             roi_margin: 2.0,
             right_roi_extension: 0.5,
+            right_features_factor: 2.0,
             threads: 2,
         }
     }
@@ -173,6 +179,7 @@ pub struct Frontend {
     config: FrontendConfig,
     camera: StereoCamera,
     extractor: OrbExtractor,
+    right_extractor: OrbExtractor,
     counters: FrontendCounters,
 }
 
@@ -180,6 +187,18 @@ impl Frontend {
     /// A front-end for a rectified stereo camera; invalid settings are an error.
     pub fn new(config: FrontendConfig, camera: StereoCamera) -> Result<Self, VisionError> {
         let extractor = OrbExtractor::new(config.orb.clone())?;
+        let f = config.right_features_factor;
+        if !(f.is_finite() && (0.1..=10.0).contains(&f)) {
+            return Err(VisionError::Config(format!(
+                "right_features_factor must be in [0.1, 10], got {f}"
+            )));
+        }
+        let mut right_orb = config.orb.clone();
+        right_orb.n_features = (config.orb.n_features as f32 * f).round() as usize;
+        right_orb.roi_density_per_kpx *= f;
+        right_orb.roi_min_features = (config.orb.roi_min_features as f32 * f).round() as usize;
+        right_orb.roi_max_features = (config.orb.roi_max_features as f32 * f).round() as usize;
+        let right_extractor = OrbExtractor::new(right_orb)?;
         if !(camera.baseline > 0.0 && camera.fx > 0.0) {
             return Err(VisionError::Config(format!(
                 "camera needs positive fx and baseline, got fx {} baseline {}",
@@ -193,6 +212,7 @@ impl Frontend {
             config,
             camera,
             extractor,
+            right_extractor,
             counters: FrontendCounters::default(),
         })
     }
@@ -291,16 +311,17 @@ impl Frontend {
         self.counters.frames += 1;
         let (rois_l, rois_r) = self.rois(detections);
         let ex = &self.extractor;
+        let exr = &self.right_extractor;
         let (l, r) = if self.config.threads >= 2 {
             std::thread::scope(|s| {
-                let h = s.spawn(|| extract_side(ex, right, &rois_r));
+                let h = s.spawn(|| extract_side(exr, right, &rois_r));
                 let l = extract_side(ex, left, &rois_l);
                 (l, h.join().expect("right extraction thread panicked"))
             })
         } else {
             (
                 extract_side(ex, left, &rois_l),
-                extract_side(ex, right, &rois_r),
+                extract_side(exr, right, &rois_r),
             )
         };
         let matches = compute_stereo_matches(

@@ -56,6 +56,9 @@
 //!   [`stereo`] (window bounds instead of reading the padded border), [`pyramid`] (fixed-point
 //!   resize and blur close to, but not guaranteed bit-identical with, OpenCV's).
 
+// Image kernels index several arrays with one loop variable; iterators would obscure them.
+#![allow(clippy::needless_range_loop)]
+
 pub mod bench;
 pub mod cli;
 pub mod detection;

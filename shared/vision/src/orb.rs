@@ -14,7 +14,7 @@ use nfslam_geometry::GreyImage;
 use crate::fast::{Corner, ScoreMap, detect_in_cell, score_map};
 use crate::octree::distribute_octree;
 use crate::pattern::BIT_PATTERN_31;
-use crate::pyramid::{Pyramid, cv_round, scale_factors};
+use crate::pyramid::{Pyramid, cv_round, cv_round_small, scale_factors};
 
 /// ORB-SLAM2's `EDGE_THRESHOLD`.
 pub const EDGE_THRESHOLD: i32 = 19;
@@ -83,7 +83,7 @@ impl OrbConfig {
             roi_ini_th_fast: 7,
             roi_min_th_fast: 3,
             roi_cell: 20,
-            roi_density_per_kpx: 12.0,
+            roi_density_per_kpx: 20.0,
             roi_min_features: 30,
             roi_max_features: 600,
             roi_duplicate_radius: 1,
@@ -261,9 +261,12 @@ fn level_geometry(img: &GreyImage) -> Option<LevelGeometry> {
 
 /// FAST over the cells of a region as ORB-SLAM2's `ComputeKeyPointsOctTree` lays them out:
 /// `nCols = width / W` cells of `ceil(width / nCols)` pixels (plus 6 of overlap), the initial
-/// threshold first and the fallback where a cell is empty.
+/// threshold first and the fallback where a cell is empty. `map` holds the scores at `ini_th`
+/// over the region; the fallback scores are computed per empty cell (scores do not depend on the
+/// threshold, so this equals one map at `min_th`, and textured images rarely need it).
 #[allow(clippy::too_many_arguments)]
 fn detect_cells(
+    img: &GreyImage,
     map: &ScoreMap,
     min_x: i32,
     min_y: i32,
@@ -307,8 +310,9 @@ fn detect_cells(
             );
             cell_buf.clear();
             detect_in_cell(map, x0, y0, x1, y1, ini_th, &mut cell_buf);
-            if cell_buf.is_empty() {
-                detect_in_cell(map, x0, y0, x1, y1, min_th, &mut cell_buf);
+            if cell_buf.is_empty() && min_th < ini_th {
+                let fallback = score_map(img, x0, y0, x1, y1, min_th);
+                detect_in_cell(&fallback, x0, y0, x1, y1, min_th, &mut cell_buf);
             }
             out.extend_from_slice(&cell_buf);
         }
@@ -389,9 +393,10 @@ impl OrbExtractor {
                 g.min_y as usize,
                 g.max_x as usize,
                 g.max_y as usize,
-                self.config.ini_th_fast.min(self.config.min_th_fast),
+                self.config.ini_th_fast,
             );
             let corners = detect_cells(
+                img,
                 &map,
                 g.min_x,
                 g.min_y,
@@ -492,16 +497,16 @@ impl OrbExtractor {
                 features_per_level(budget, self.config.scale_factor, rects.len().max(1));
             for (k, &(level, x0, y0, x1, y1)) in rects.iter().enumerate() {
                 let img = &pyr.levels[level];
-                let th_min = self.config.roi_ini_th_fast.min(self.config.roi_min_th_fast);
                 let map = score_map(
                     img,
                     x0 as usize,
                     y0 as usize,
                     x1 as usize,
                     y1 as usize,
-                    th_min,
+                    self.config.roi_ini_th_fast,
                 );
                 let corners = detect_cells(
+                    img,
                     &map,
                     x0,
                     y0,
@@ -573,29 +578,39 @@ pub fn compute_descriptor(img: &GreyImage, kp: &KeyPoint) -> Descriptor {
     let angle = kp.angle * factor_pi;
     let (a, b) = (angle.cos(), angle.sin());
     let stride = img.stride as isize;
-    let centre = kp.level_y as isize * stride + kp.level_x as isize;
-    let w = img.width as isize;
-    let h = img.height as isize;
+    let (x, y) = (kp.level_x as isize, kp.level_y as isize);
+    let (w, h) = (img.width as isize, img.height as isize);
     let data = &img.data;
-    let sample = |px: i8, py: i8| -> u8 {
-        let (px, py) = (px as f32, py as f32);
-        let dy = cv_round(px * b + py * a) as isize;
-        let dx = cv_round(px * a - py * b) as isize;
-        // ORB-SLAM2 keypoints stay 19 px inside the level, so this clamp never acts on them;
-        // it keeps arbitrary callers in bounds.
-        let yy = (kp.level_y as isize + dy).clamp(0, h - 1);
-        let xx = (kp.level_x as isize + dx).clamp(0, w - 1);
-        let _ = centre;
-        data[(yy * stride + xx) as usize]
-    };
+    // Rotated offsets of the 512 sample points: |offset| <= 13 * sqrt(2) < 18.5, so keypoints
+    // 19 px inside the level (all of ORB-SLAM2's) need no bounds handling; others are clamped.
+    let mut dx = [0isize; 512];
+    let mut dy = [0isize; 512];
+    for (i, p) in BIT_PATTERN_31.iter().enumerate() {
+        for j in 0..2 {
+            let (px, py) = (p[2 * j] as f32, p[2 * j + 1] as f32);
+            dy[2 * i + j] = cv_round_small(px * b + py * a) as isize;
+            dx[2 * i + j] = cv_round_small(px * a - py * b) as isize;
+        }
+    }
+    let mut idx = [0usize; 512];
+    if x >= 19 && y >= 19 && x + 19 < w && y + 19 < h {
+        let c = y * stride + x;
+        for k in 0..512 {
+            idx[k] = (c + dy[k] * stride + dx[k]) as usize;
+        }
+    } else {
+        for k in 0..512 {
+            let yy = (y + dy[k]).clamp(0, h - 1);
+            let xx = (x + dx[k]).clamp(0, w - 1);
+            idx[k] = (yy * stride + xx) as usize;
+        }
+    }
     let mut desc = [0u8; 32];
     for (i, byte) in desc.iter_mut().enumerate() {
         let mut val = 0u8;
         for bit in 0..8 {
-            let p = BIT_PATTERN_31[i * 8 + bit];
-            let t0 = sample(p[0], p[1]);
-            let t1 = sample(p[2], p[3]);
-            val |= ((t0 < t1) as u8) << bit;
+            let k = 2 * (i * 8 + bit);
+            val |= ((data[idx[k]] < data[idx[k + 1]]) as u8) << bit;
         }
         *byte = val;
     }

@@ -17,6 +17,13 @@ pub(crate) fn cv_round(v: f32) -> i32 {
     }
 }
 
+/// `cv_round` for `|v| < 2^22` (branch-free, vectorisable).
+#[inline]
+pub(crate) fn cv_round_small(v: f32) -> i32 {
+    const MAGIC: f32 = 12_582_912.0;
+    ((v + MAGIC) - MAGIC) as i32
+}
+
 /// Bilinear resize of an 8-bit image with OpenCV's `INTER_LINEAR` conventions: pixel centres
 /// aligned (`sx = (dx + 0.5) * scale - 0.5`), 11-bit fixed-point weights, edge clamping, and the
 /// rounding of OpenCV's vectorised vertical pass.
@@ -101,20 +108,20 @@ pub fn gaussian_blur_7x7(src: &GreyImage) -> GreyImage {
     let h = src.height as usize;
     let stride = src.stride as usize;
     let mut tmp = vec![0u16; w * h];
-    // Horizontal pass with a padded row.
-    let mut padded = vec![0u8; w + 6];
+    // Horizontal pass with a padded row (tap-major loops vectorise).
+    let mut padded = vec![0u16; w + 6];
     for y in 0..h {
         let row = &src.data[y * stride..y * stride + w];
         for (i, p) in padded.iter_mut().enumerate() {
-            *p = row[reflect101(i as isize - 3, w as isize)];
+            *p = row[reflect101(i as isize - 3, w as isize)] as u16;
         }
         let out = &mut tmp[y * w..(y + 1) * w];
-        for x in 0..w {
-            let mut acc = 0u32;
-            for k in 0..7 {
-                acc += GAUSS7[k] * padded[x + k] as u32;
+        out.iter_mut().for_each(|o| *o = 0);
+        for (k, &wk) in GAUSS7.iter().enumerate() {
+            let wk = wk as u16;
+            for (o, &p) in out.iter_mut().zip(&padded[k..k + w]) {
+                *o += wk * p;
             }
-            out[x] = acc as u16;
         }
     }
     // Vertical pass.
