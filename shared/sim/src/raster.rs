@@ -380,10 +380,10 @@ mod tests {
         // A slanted quad z = 5 + 0.5 x covering the view.
         let mut o = MeshObject::new(0);
         let f = |x: f64, y: f64| [x, y, 5.0 + 0.5 * x];
-        let a = o.vertex(f(-3.0, -3.0), [0.0; 3], [0.0; 3]);
-        let b = o.vertex(f(3.0, -3.0), [0.0; 3], [0.0; 3]);
-        let c = o.vertex(f(3.0, 3.0), [0.0; 3], [0.0; 3]);
-        let d = o.vertex(f(-3.0, 3.0), [0.0; 3], [0.0; 3]);
+        let a = o.vertex(f(-4.0, -3.5), [0.0; 3], [0.0; 3]);
+        let b = o.vertex(f(4.0, -3.5), [0.0; 3], [0.0; 3]);
+        let c = o.vertex(f(4.0, 3.5), [0.0; 3], [0.0; 3]);
+        let d = o.vertex(f(-4.0, 3.5), [0.0; 3], [0.0; 3]);
         o.quad(a, b, c, d);
         o.finish();
         let v = view();
@@ -391,7 +391,7 @@ mod tests {
         for y in (0..80).step_by(7) {
             for x in (0..100).step_by(9) {
                 let i = y * 100 + x;
-                assert_eq!(g.object[i], 0);
+                assert_eq!(g.object[i], 0, "pixel {x} {y}");
                 // Ray through the pixel hits z = 5 + 0.5 x with x = (u - cx) z / fx.
                 let k = (x as f64 - 50.0) / 100.0;
                 let z = 5.0 / (1.0 - 0.5 * k);
@@ -429,7 +429,7 @@ mod tests {
         o.finish();
         let v = view();
         let g = rasterise(&[o], &v);
-        // Bottom row centre: ray y/z = 39.5/100 hits y = 1 at z = 100/39.5... (row 79).
+        // Bottom row centre: ray y/z = 39/100 hits y = 1 at z = 100/39 (row 79).
         let i = 79 * 100 + 50;
         let z = 100.0 / 39.0;
         assert!((g.depth[i] as f64 - z).abs() < 1e-3, "{}", g.depth[i]);
