@@ -1,0 +1,121 @@
+//! `nfslam inspect RUN.mcap [--json]`: summarise a recording.
+
+use crate::{InspectSummary, Recording};
+use std::fmt::Write as _;
+use std::path::PathBuf;
+
+/// Arguments of `nfslam inspect`.
+#[derive(Debug, clap::Args)]
+pub struct InspectArgs {
+    /// The recording (MCAP file written by the recorder).
+    pub recording: PathBuf,
+    /// Print the summary as JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Runs `nfslam inspect`: prints the summary; fails when the file is unreadable (truncated,
+/// corrupt, unknown schema version). Gaps are part of the summary (and warned about on
+/// stderr); they do not make the command fail.
+pub fn inspect(args: InspectArgs) -> anyhow::Result<()> {
+    let rec = Recording::open(&args.recording)?;
+    let summary = rec.summary()?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        print!("{}", render(&summary));
+    }
+    if !summary.gaps.is_empty() {
+        eprintln!(
+            "warning: {}: {} sequence gap(s) in the recording",
+            args.recording.display(),
+            summary.gaps.len()
+        );
+    }
+    Ok(())
+}
+
+fn stamp(ns: Option<u64>) -> String {
+    ns.map_or("-".into(), |ns| format!("{:.3}", ns as f64 * 1e-9))
+}
+
+fn span(a: Option<u64>, b: Option<u64>) -> String {
+    match (a, b) {
+        (Some(a), Some(b)) => format!("{a}..={b}"),
+        _ => "-".into(),
+    }
+}
+
+/// The human-readable table of a summary.
+pub fn render(s: &InspectSummary) -> String {
+    let mut o = String::new();
+    let mb = |b: u64| b as f64 / (1 << 20) as f64;
+    let _ = writeln!(o, "file      {} ({:.1} MiB)", s.file, mb(s.file_bytes));
+    if let Some(run) = &s.run {
+        let _ = writeln!(o, "source    {}", run.source);
+        let first_line = run.config.lines().next().unwrap_or("");
+        let _ = writeln!(o, "config    {first_line}");
+    }
+    let _ = writeln!(
+        o,
+        "messages  {} ({} nfslam), {} chunks [{}], {:.1} MiB -> {:.1} MiB",
+        s.messages,
+        s.nfslam_messages,
+        s.chunks,
+        s.compression.join(","),
+        mb(s.chunk_bytes_uncompressed),
+        mb(s.chunk_bytes_compressed)
+    );
+    let _ = writeln!(
+        o,
+        "time      {} s .. {} s ({:.3} s), frames {}",
+        stamp(s.first_stamp_ns),
+        stamp(s.last_stamp_ns),
+        s.duration_s,
+        span(s.first_frame_id, s.last_frame_id)
+    );
+    let _ = writeln!(
+        o,
+        "\n{:<16} {:<28} {:>3} {:>8} {:>10} {:>14} producers",
+        "topic", "schema", "v", "count", "MiB", "frames"
+    );
+    for t in &s.topics {
+        let _ = writeln!(
+            o,
+            "{:<16} {:<28} {:>3} {:>8} {:>10.2} {:>14} {}",
+            t.topic,
+            t.schema,
+            t.version,
+            t.messages,
+            mb(t.bytes),
+            span(t.first_frame_id, t.last_frame_id),
+            t.producers.join(",")
+        );
+    }
+    if !s.foxglove.is_empty() {
+        let _ = writeln!(
+            o,
+            "\n{:<28} {:<28} {:>8} {:>10}",
+            "foxglove channel", "schema", "count", "MiB"
+        );
+        for c in &s.foxglove {
+            let _ = writeln!(
+                o,
+                "{:<28} {:<28} {:>8} {:>10.2}",
+                c.channel,
+                c.schema,
+                c.messages,
+                mb(c.bytes)
+            );
+        }
+    }
+    if s.gaps.is_empty() {
+        let _ = writeln!(o, "\ngaps      none");
+    } else {
+        let _ = writeln!(o, "\ngaps      {}", s.gaps.len());
+        for g in &s.gaps {
+            let _ = writeln!(o, "  {g}");
+        }
+    }
+    o
+}

@@ -1,0 +1,129 @@
+//! Sequence-gap detection per (topic, producer).
+
+use std::collections::BTreeMap;
+
+/// A break in a producer's sequence numbers on one topic.
+///
+/// `got_seq > expected_seq`: messages `expected_seq..got_seq` are missing.
+/// `got_seq < expected_seq`: the producer went back (restarted or repeated a message).
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Gap {
+    /// Topic name (`stereo_frame`, ...).
+    pub topic: String,
+    /// Producer name from the message header.
+    pub producer: String,
+    /// The sequence number that should have come next (0 for a producer's first message).
+    pub expected_seq: u64,
+    /// The sequence number that came.
+    pub got_seq: u64,
+}
+
+impl Gap {
+    /// Number of messages missing (0 when the producer went back).
+    pub fn missing(&self) -> u64 {
+        self.got_seq.saturating_sub(self.expected_seq)
+    }
+}
+
+impl std::fmt::Display for Gap {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        if self.got_seq > self.expected_seq {
+            let last = self.got_seq - 1;
+            if last == self.expected_seq {
+                write!(
+                    f,
+                    "topic {} producer {}: seq {} missing",
+                    self.topic, self.producer, self.expected_seq
+                )
+            } else {
+                write!(
+                    f,
+                    "topic {} producer {}: seqs {}..={} missing ({} messages)",
+                    self.topic,
+                    self.producer,
+                    self.expected_seq,
+                    last,
+                    self.missing()
+                )
+            }
+        } else {
+            write!(
+                f,
+                "topic {} producer {}: seq went back to {} where {} was expected (restart or repeat)",
+                self.topic, self.producer, self.got_seq, self.expected_seq
+            )
+        }
+    }
+}
+
+/// Tracks the next expected sequence number of every (topic, producer) and records gaps.
+/// Every producer is expected to start at 0.
+#[derive(Clone, Debug, Default)]
+pub struct GapTracker {
+    next: BTreeMap<(String, String), u64>,
+    gaps: Vec<Gap>,
+}
+
+impl GapTracker {
+    /// An empty tracker.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Records one message; returns true when it broke the sequence.
+    pub fn observe(&mut self, topic: &str, producer: &str, seq: u64) -> bool {
+        let key = (topic.to_string(), producer.to_string());
+        let expected = self.next.get(&key).copied().unwrap_or(0);
+        self.next.insert(key, seq.wrapping_add(1));
+        if seq != expected {
+            self.gaps.push(Gap {
+                topic: topic.to_string(),
+                producer: producer.to_string(),
+                expected_seq: expected,
+                got_seq: seq,
+            });
+            true
+        } else {
+            false
+        }
+    }
+
+    /// The gaps seen so far, in the order they were seen.
+    pub fn gaps(&self) -> &[Gap] {
+        &self.gaps
+    }
+
+    /// The (topic, producer) pairs seen, with the number of the next expected message.
+    pub fn producers(&self) -> impl Iterator<Item = (&str, &str, u64)> {
+        self.next
+            .iter()
+            .map(|((t, p), n)| (t.as_str(), p.as_str(), *n))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn detects_missing_and_repeated_sequence_numbers() {
+        let mut t = GapTracker::new();
+        for s in [0, 1, 2] {
+            assert!(!t.observe("a", "p", s));
+        }
+        assert!(!t.observe("a", "q", 0), "producers are tracked apart");
+        assert!(t.observe("a", "p", 5));
+        assert!(!t.observe("a", "p", 6));
+        assert!(t.observe("a", "p", 6), "a repeat is reported");
+        assert!(t.observe("b", "p", 3), "a late start is a gap from 0");
+        let g = t.gaps();
+        assert_eq!(g.len(), 3);
+        assert_eq!((g[0].expected_seq, g[0].got_seq, g[0].missing()), (3, 5, 2));
+        assert_eq!(
+            g[0].to_string(),
+            "topic a producer p: seqs 3..=4 missing (2 messages)"
+        );
+        assert_eq!((g[1].expected_seq, g[1].got_seq, g[1].missing()), (7, 6, 0));
+        assert_eq!((g[2].topic.as_str(), g[2].expected_seq), ("b", 0));
+    }
+}

@@ -1,0 +1,61 @@
+//! The NF-SLAM recording format: one MCAP file per run holding every exchange of the run.
+//!
+//! Layout of a recording (the contract that `nfslam replay`, `nfslam inspect` and
+//! `scripts/check_mcap.py` rely on):
+//! - Header record: profile `nfslam`, library `nfslam-record`.
+//! - Metadata record `nfslam.run` ([`RunInfo`]: source, config, format version). No wall
+//!   clock, no host, no run prefix: identical runs give identical files.
+//! - One channel per topic of [`nfslam_msgs::TOPICS`], registered up front in registry order
+//!   on topic `/<name>`: schema encoding `flatbuffer`, schema name `nfslam.msgs.<Root>`,
+//!   schema data the binary schema (`.bfbs`), message encoding `flatbuffer`, channel metadata
+//!   `nfslam.schema_version`, `nfslam.topic_id`, `nfslam.fingerprint` (hex FNV-1a 64 of the
+//!   bfbs). Payloads are the published bytes verbatim.
+//! - MCAP `sequence` is the header's producer sequence number modulo 2^32 (the full u64 stays
+//!   in the payload); `log_time` and `publish_time` are the header's capture stamp in ns.
+//! - Derived Foxglove channels (protobuf well-known schemas) so that a recording opens in
+//!   Foxglove as it is: see [`foxglove_channels`].
+//! - Zstd chunks of ~4 MB (single-threaded compression at a fixed level, so the bytes do not
+//!   depend on the machine), message indexes, chunk indexes, statistics, summary offsets.
+//!
+//! Messages are kept in recording order; the writer detects sequence gaps per
+//! (topic, producer) and so does the reader, from the recorded sequence numbers.
+
+pub mod bench;
+pub mod cli;
+mod error;
+pub mod foxglove_channels;
+mod gaps;
+mod reader;
+mod writer;
+
+pub use error::RecordError;
+pub use gaps::{Gap, GapTracker};
+pub use reader::{ChannelSummary, InspectSummary, RecordedMessage, Recording, TopicSummary};
+pub use writer::{RecordingStats, RecordingWriter, WriterOptions};
+
+/// Name of the MCAP metadata record holding [`RunInfo`].
+pub const RUN_METADATA: &str = "nfslam.run";
+/// Version of this recording layout, written into the run metadata.
+pub const FORMAT_VERSION: &str = "1";
+/// Schema encoding and message encoding of NF-SLAM channels.
+pub const FLATBUFFER: &str = "flatbuffer";
+/// Channel metadata key: schema version of the topic.
+pub const META_SCHEMA_VERSION: &str = "nfslam.schema_version";
+/// Channel metadata key: numeric topic id.
+pub const META_TOPIC_ID: &str = "nfslam.topic_id";
+/// Channel metadata key: FNV-1a 64 of the binary schema, 16 hex digits.
+pub const META_FINGERPRINT: &str = "nfslam.fingerprint";
+
+/// What a run recorded, written as the MCAP metadata record `nfslam.run`.
+#[derive(Clone, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct RunInfo {
+    /// Where the inputs came from (e.g. a KITTI directory or an MCAP file).
+    pub source: String,
+    /// The launch configuration (TOML text or a name).
+    pub config: String,
+}
+
+/// MCAP channel topic of an NF-SLAM topic.
+pub fn channel_topic(info: &nfslam_msgs::TopicInfo) -> String {
+    format!("/{}", info.name)
+}

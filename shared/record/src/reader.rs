@@ -1,0 +1,475 @@
+//! Reading a recording back: checked open, messages in recording order, inspect summary.
+
+use crate::error::RecordError;
+use crate::gaps::{Gap, GapTracker};
+use crate::{FLATBUFFER, META_SCHEMA_VERSION, META_TOPIC_ID, RUN_METADATA, RunInfo};
+use nfslam_msgs::{HeaderView, TopicInfo, topic_by_name};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// One NF-SLAM message of a recording.
+#[derive(Clone, Debug)]
+pub struct RecordedMessage {
+    /// Its topic (from this build's registry; versions were checked on open).
+    pub topic: &'static TopicInfo,
+    /// Its verified header.
+    pub header: HeaderView,
+    /// The payload exactly as it was published.
+    pub bytes: Vec<u8>,
+}
+
+/// An opened, checked recording (held in memory).
+pub struct Recording {
+    path: PathBuf,
+    data: Vec<u8>,
+    summary: mcap::Summary,
+    run: Option<RunInfo>,
+    /// NF-SLAM channels by MCAP channel id.
+    nfslam: BTreeMap<u16, &'static TopicInfo>,
+}
+
+impl std::fmt::Debug for Recording {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Recording")
+            .field("path", &self.path)
+            .field("bytes", &self.data.len())
+            .finish()
+    }
+}
+
+/// One NF-SLAM topic of a recording.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct TopicSummary {
+    /// Topic name.
+    pub topic: String,
+    /// MCAP channel topic.
+    pub channel: String,
+    /// Schema name.
+    pub schema: String,
+    /// Schema version recorded.
+    pub version: u32,
+    /// Messages.
+    pub messages: u64,
+    /// Payload bytes.
+    pub bytes: u64,
+    /// Producers seen (sorted).
+    pub producers: Vec<String>,
+    /// Earliest capture stamp (ns).
+    pub first_stamp_ns: Option<u64>,
+    /// Latest capture stamp (ns).
+    pub last_stamp_ns: Option<u64>,
+    /// Smallest frame id.
+    pub first_frame_id: Option<u64>,
+    /// Largest frame id.
+    pub last_frame_id: Option<u64>,
+}
+
+/// One non-NF-SLAM (Foxglove) channel of a recording.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct ChannelSummary {
+    /// MCAP channel topic.
+    pub channel: String,
+    /// Schema name.
+    pub schema: String,
+    /// Message encoding.
+    pub encoding: String,
+    /// Messages.
+    pub messages: u64,
+    /// Bytes.
+    pub bytes: u64,
+}
+
+/// What `nfslam inspect` prints.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct InspectSummary {
+    /// The file.
+    pub file: String,
+    /// File size in bytes.
+    pub file_bytes: u64,
+    /// Run metadata, if recorded.
+    pub run: Option<RunInfo>,
+    /// All messages (NF-SLAM and Foxglove), as counted in the data section (and checked
+    /// against the statistics record).
+    pub messages: u64,
+    /// NF-SLAM messages.
+    pub nfslam_messages: u64,
+    /// Chunks.
+    pub chunks: u32,
+    /// Chunk compressions used (sorted, `""` = none).
+    pub compression: Vec<String>,
+    /// Compressed bytes of all chunks.
+    pub chunk_bytes_compressed: u64,
+    /// Uncompressed bytes of all chunks.
+    pub chunk_bytes_uncompressed: u64,
+    /// Earliest NF-SLAM capture stamp (ns).
+    pub first_stamp_ns: Option<u64>,
+    /// Latest NF-SLAM capture stamp (ns).
+    pub last_stamp_ns: Option<u64>,
+    /// `last - first` in seconds.
+    pub duration_s: f64,
+    /// Smallest frame id of any NF-SLAM message.
+    pub first_frame_id: Option<u64>,
+    /// Largest frame id of any NF-SLAM message.
+    pub last_frame_id: Option<u64>,
+    /// NF-SLAM topics in registry order (every channel, also empty ones).
+    pub topics: Vec<TopicSummary>,
+    /// Foxglove channels.
+    pub foxglove: Vec<ChannelSummary>,
+    /// Sequence gaps per (topic, producer), recomputed from the recorded headers.
+    pub gaps: Vec<Gap>,
+}
+
+fn min_opt(a: Option<u64>, b: u64) -> Option<u64> {
+    Some(a.map_or(b, |a| a.min(b)))
+}
+fn max_opt(a: Option<u64>, b: u64) -> Option<u64> {
+    Some(a.map_or(b, |a| a.max(b)))
+}
+
+impl Recording {
+    /// Reads and checks a recording: MCAP magic at both ends, footer, summary, run metadata,
+    /// and every NF-SLAM channel against this build's registry (schema name and version).
+    pub fn open(path: &Path) -> Result<Recording, RecordError> {
+        let data = std::fs::read(path).map_err(|source| RecordError::Io {
+            path: path.to_path_buf(),
+            op: "read recording",
+            source,
+        })?;
+        let p = || path.to_path_buf();
+        let len = data.len();
+        if !data.starts_with(mcap::MAGIC) {
+            if len < mcap::MAGIC.len() && mcap::MAGIC.starts_with(&data) && len > 0 {
+                return Err(RecordError::Truncated {
+                    path: p(),
+                    len,
+                    detail: "the file ends inside the leading magic".into(),
+                });
+            }
+            return Err(RecordError::NotMcap { path: p(), len });
+        }
+        if !data.ends_with(mcap::MAGIC) || len < 2 * mcap::MAGIC.len() + 29 {
+            return Err(RecordError::Truncated {
+                path: p(),
+                len,
+                detail: "no footer and end magic".into(),
+            });
+        }
+        let summary = match mcap::Summary::read(&data) {
+            Ok(Some(s)) => s,
+            Ok(None) => {
+                return Err(RecordError::Corrupt {
+                    path: p(),
+                    detail: "no summary section (not written by nfslam-record?)".into(),
+                });
+            }
+            Err(e) => {
+                return Err(RecordError::Corrupt {
+                    path: p(),
+                    detail: format!("cannot read the summary section: {e}"),
+                });
+            }
+        };
+        let mut run = None;
+        for idx in &summary.metadata_indexes {
+            if idx.name != RUN_METADATA {
+                continue;
+            }
+            let m = mcap::read::metadata(&data, idx).map_err(|e| RecordError::Corrupt {
+                path: p(),
+                detail: format!("metadata record {RUN_METADATA}: {e}"),
+            })?;
+            let get = |k: &str| m.metadata.get(k).cloned().unwrap_or_default();
+            run = Some(RunInfo {
+                source: get("source"),
+                config: get("config"),
+            });
+        }
+        let mut nfslam = BTreeMap::new();
+        let mut channels: Vec<_> = summary.channels.values().collect();
+        channels.sort_by_key(|c| c.id);
+        for c in channels {
+            let is_nfslam = c.message_encoding == FLATBUFFER
+                || c.metadata.contains_key(META_TOPIC_ID)
+                || c.metadata.contains_key(META_SCHEMA_VERSION);
+            if !is_nfslam {
+                continue;
+            }
+            let bad = |detail: String| RecordError::BadChannel {
+                path: p(),
+                channel: c.topic.clone(),
+                detail,
+            };
+            let name = c.topic.strip_prefix('/').unwrap_or(&c.topic);
+            let info = topic_by_name(name)
+                .ok_or_else(|| bad("not an NF-SLAM topic of this build".into()))?;
+            let schema = c
+                .schema
+                .as_ref()
+                .ok_or_else(|| bad("flatbuffer channel without a schema".into()))?;
+            if schema.name != info.schema_name || schema.encoding != FLATBUFFER {
+                return Err(bad(format!(
+                    "schema is {} ({}), expected {} ({FLATBUFFER})",
+                    schema.name, schema.encoding, info.schema_name
+                )));
+            }
+            let recorded = c
+                .metadata
+                .get(META_SCHEMA_VERSION)
+                .ok_or_else(|| bad(format!("channel metadata lacks {META_SCHEMA_VERSION}")))?;
+            if recorded.parse::<u32>().ok() != Some(info.version) {
+                return Err(RecordError::SchemaVersion {
+                    path: p(),
+                    topic: info.name.into(),
+                    schema: info.schema_name.into(),
+                    recorded: recorded.clone(),
+                    ours: info.version,
+                });
+            }
+            nfslam.insert(c.id, info);
+        }
+        Ok(Recording {
+            path: path.to_path_buf(),
+            data,
+            summary,
+            run,
+            nfslam,
+        })
+    }
+
+    /// The file.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The run metadata, if the file has it.
+    pub fn run_info(&self) -> Option<RunInfo> {
+        self.run.clone()
+    }
+
+    /// The mcap crate's summary (statistics, channels, chunk indexes).
+    pub fn mcap_summary(&self) -> &mcap::Summary {
+        &self.summary
+    }
+
+    /// Visits every message of the file in file order: `f(index, nfslam topic or None,
+    /// channel id, payload)`. Reads with chunk CRCs checked before any record of a chunk is
+    /// parsed, data/summary CRCs checked, and record lengths bounded by the file, so a corrupt
+    /// file is an error, never a huge allocation.
+    fn for_each(
+        &self,
+        mut f: impl FnMut(u64, Option<&'static TopicInfo>, u16, &[u8]) -> Result<(), RecordError>,
+    ) -> Result<u64, RecordError> {
+        use mcap::records::Record;
+        use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
+        let max_chunk = self
+            .summary
+            .chunk_indexes
+            .iter()
+            .map(|c| c.uncompressed_size as usize)
+            .max()
+            .unwrap_or(0);
+        let limit = self.data.len().max(max_chunk) + 1;
+        let opts = LinearReaderOptions::default()
+            .with_prevalidate_chunk_crcs(true)
+            .with_validate_data_section_crc(true)
+            .with_validate_summary_section_crc(true)
+            .with_record_length_limit(limit);
+        let mut reader = LinearReader::new_with_options(opts);
+        let mut pos = 0usize;
+        let mut n = 0u64;
+        let corrupt = |n: u64, e: &dyn std::fmt::Display| RecordError::Corrupt {
+            path: self.path.clone(),
+            detail: format!("after {n} messages: {e}"),
+        };
+        while let Some(event) = reader.next_event() {
+            match event.map_err(|e| corrupt(n, &e))? {
+                LinearReadEvent::ReadRequest(want) => {
+                    let k = want.min(self.data.len() - pos);
+                    reader.insert(k).copy_from_slice(&self.data[pos..pos + k]);
+                    reader.notify_read(k);
+                    pos += k;
+                }
+                LinearReadEvent::Record { data, opcode } => {
+                    if opcode != mcap::records::op::MESSAGE {
+                        continue;
+                    }
+                    match mcap::parse_record(opcode, data).map_err(|e| corrupt(n, &e))? {
+                        Record::Message { header, data } => {
+                            let id = header.channel_id;
+                            f(n, self.nfslam.get(&id).copied(), id, &data)?;
+                            n += 1;
+                        }
+                        _ => unreachable!("opcode checked"),
+                    }
+                }
+            }
+        }
+        Ok(n)
+    }
+
+    fn header(
+        &self,
+        index: u64,
+        info: &TopicInfo,
+        bytes: &[u8],
+    ) -> Result<HeaderView, RecordError> {
+        (info.header_of)(bytes).map_err(|e| RecordError::InvalidMessage {
+            path: self.path.clone(),
+            topic: info.name.into(),
+            schema: info.schema_name.into(),
+            what: format!("message {index} of the file"),
+            detail: e.to_string(),
+        })
+    }
+
+    /// Every NF-SLAM message, verified, in file (= recording) order.
+    pub fn messages(&self) -> Result<Vec<RecordedMessage>, RecordError> {
+        let mut out = Vec::new();
+        self.for_each(|i, info, _, data| {
+            if let Some(info) = info {
+                let header = self.header(i, info, data)?;
+                out.push(RecordedMessage {
+                    topic: info,
+                    header,
+                    bytes: data.to_vec(),
+                });
+            }
+            Ok(())
+        })?;
+        Ok(out)
+    }
+
+    /// Topics, schemas and versions, counts, bytes, gaps, stamp and frame-id spans, Foxglove
+    /// channels; checks the statistics record against the data section.
+    pub fn summary(&self) -> Result<InspectSummary, RecordError> {
+        let mut topics: BTreeMap<u16, TopicSummary> = BTreeMap::new();
+        let mut others: BTreeMap<u16, ChannelSummary> = BTreeMap::new();
+        let mut channels: Vec<_> = self.summary.channels.values().collect();
+        channels.sort_by_key(|c| c.id);
+        for c in channels {
+            if let Some(info) = self.nfslam.get(&c.id) {
+                topics.insert(
+                    c.id,
+                    TopicSummary {
+                        topic: info.name.into(),
+                        channel: c.topic.clone(),
+                        schema: info.schema_name.into(),
+                        version: info.version,
+                        messages: 0,
+                        bytes: 0,
+                        producers: Vec::new(),
+                        first_stamp_ns: None,
+                        last_stamp_ns: None,
+                        first_frame_id: None,
+                        last_frame_id: None,
+                    },
+                );
+            } else {
+                others.insert(
+                    c.id,
+                    ChannelSummary {
+                        channel: c.topic.clone(),
+                        schema: c
+                            .schema
+                            .as_ref()
+                            .map(|s| s.name.clone())
+                            .unwrap_or_default(),
+                        encoding: c.message_encoding.clone(),
+                        messages: 0,
+                        bytes: 0,
+                    },
+                );
+            }
+        }
+        let mut gaps = GapTracker::new();
+        let mut counts: BTreeMap<u16, u64> = BTreeMap::new();
+        let total = self.for_each(|i, info, id, data| {
+            *counts.entry(id).or_insert(0) += 1;
+            if let Some(info) = info {
+                let h = self.header(i, info, data)?;
+                gaps.observe(info.name, &h.producer, h.seq);
+                let t = topics.get_mut(&id).expect("nfslam channel listed");
+                t.messages += 1;
+                t.bytes += data.len() as u64;
+                if !t.producers.contains(&h.producer) {
+                    t.producers.push(h.producer.clone());
+                }
+                t.first_stamp_ns = min_opt(t.first_stamp_ns, h.stamp_ns);
+                t.last_stamp_ns = max_opt(t.last_stamp_ns, h.stamp_ns);
+                t.first_frame_id = min_opt(t.first_frame_id, h.frame_id);
+                t.last_frame_id = max_opt(t.last_frame_id, h.frame_id);
+            } else if let Some(c) = others.get_mut(&id) {
+                c.messages += 1;
+                c.bytes += data.len() as u64;
+            }
+            Ok(())
+        })?;
+        if let Some(stats) = &self.summary.stats
+            && (stats.message_count != total || stats.channel_message_counts != counts)
+        {
+            return Err(RecordError::Corrupt {
+                path: self.path.clone(),
+                detail: format!(
+                    "the statistics record counts {} messages ({:?} per channel), the data \
+                         section holds {total} ({counts:?})",
+                    stats.message_count, stats.channel_message_counts
+                ),
+            });
+        }
+        let topics: Vec<TopicSummary> = topics
+            .into_values()
+            .map(|mut t| {
+                t.producers.sort();
+                t
+            })
+            .collect();
+        let fold = |f: fn(&TopicSummary) -> Option<u64>, min: bool| {
+            topics
+                .iter()
+                .filter_map(f)
+                .reduce(|a, b| if min { a.min(b) } else { a.max(b) })
+        };
+        let first_stamp_ns = fold(|t| t.first_stamp_ns, true);
+        let last_stamp_ns = fold(|t| t.last_stamp_ns, false);
+        let mut compression: Vec<String> = self
+            .summary
+            .chunk_indexes
+            .iter()
+            .map(|c| c.compression.clone())
+            .collect();
+        compression.sort();
+        compression.dedup();
+        Ok(InspectSummary {
+            file: self.path.display().to_string(),
+            file_bytes: self.data.len() as u64,
+            run: self.run.clone(),
+            messages: total,
+            nfslam_messages: topics.iter().map(|t| t.messages).sum(),
+            chunks: self.summary.chunk_indexes.len() as u32,
+            compression,
+            chunk_bytes_compressed: self
+                .summary
+                .chunk_indexes
+                .iter()
+                .map(|c| c.compressed_size)
+                .sum(),
+            chunk_bytes_uncompressed: self
+                .summary
+                .chunk_indexes
+                .iter()
+                .map(|c| c.uncompressed_size)
+                .sum(),
+            first_stamp_ns,
+            last_stamp_ns,
+            duration_s: match (first_stamp_ns, last_stamp_ns) {
+                (Some(a), Some(b)) => (b - a) as f64 * 1e-9,
+                _ => 0.0,
+            },
+            first_frame_id: fold(|t| t.first_frame_id, true),
+            last_frame_id: fold(|t| t.last_frame_id, false),
+            topics,
+            foxglove: others.into_values().collect(),
+            gaps: gaps.gaps().to_vec(),
+        })
+    }
+}

@@ -1,0 +1,284 @@
+//! Writing a recording: NF-SLAM payloads verbatim plus derived Foxglove channels.
+
+use crate::error::RecordError;
+use crate::foxglove_channels::{DerivedMessage, FoxgloveDeriver};
+use crate::gaps::{Gap, GapTracker};
+use crate::{
+    FLATBUFFER, FORMAT_VERSION, META_FINGERPRINT, META_SCHEMA_VERSION, META_TOPIC_ID, RUN_METADATA,
+    RunInfo, channel_topic,
+};
+use mcap::records::{MessageHeader, Metadata};
+use nfslam_msgs::{TOPICS, TopicInfo};
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+/// How a recording is written. The defaults are what the recorder uses.
+#[derive(Clone, Debug)]
+pub struct WriterOptions {
+    /// Zstd-compress chunks (false: uncompressed chunks, still indexed).
+    pub compress: bool,
+    /// Zstd level (fixed, single-threaded: the bytes do not depend on the machine).
+    pub zstd_level: u32,
+    /// Target uncompressed chunk size in bytes.
+    pub chunk_size: u64,
+    /// Write the derived Foxglove channels.
+    pub foxglove: bool,
+}
+
+impl Default for WriterOptions {
+    fn default() -> Self {
+        Self {
+            compress: true,
+            zstd_level: 3,
+            chunk_size: 4 << 20,
+            foxglove: true,
+        }
+    }
+}
+
+/// What a finished recording holds.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct RecordingStats {
+    /// The file.
+    pub path: PathBuf,
+    /// NF-SLAM messages written.
+    pub messages: u64,
+    /// Payload bytes of the NF-SLAM messages.
+    pub payload_bytes: u64,
+    /// Derived Foxglove messages written.
+    pub foxglove_messages: u64,
+    /// Chunks in the file.
+    pub chunks: u32,
+    /// Size of the finished file in bytes.
+    pub file_bytes: u64,
+    /// Sequence gaps seen while writing.
+    pub gaps: Vec<Gap>,
+}
+
+/// Key of an NF-SLAM channel: a topic at one schema version.
+type ChannelKey = (&'static str, u32, u64);
+
+/// One MCAP file being written.
+pub struct RecordingWriter {
+    path: PathBuf,
+    writer: mcap::Writer<BufWriter<File>>,
+    channels: BTreeMap<ChannelKey, u16>,
+    foxglove: Option<FoxgloveDeriver>,
+    foxglove_channels: BTreeMap<&'static str, u16>,
+    scratch: Vec<DerivedMessage>,
+    gaps: GapTracker,
+    messages: u64,
+    payload_bytes: u64,
+    foxglove_messages: u64,
+}
+
+impl std::fmt::Debug for RecordingWriter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RecordingWriter")
+            .field("path", &self.path)
+            .field("messages", &self.messages)
+            .finish()
+    }
+}
+
+impl RecordingWriter {
+    /// Creates `path` (truncating it) with the default options and writes the run metadata and
+    /// one channel per registry topic.
+    pub fn create(path: &Path, run: &RunInfo) -> Result<RecordingWriter, RecordError> {
+        Self::create_with(path, run, &WriterOptions::default())
+    }
+
+    /// Like [`RecordingWriter::create`] with explicit options.
+    pub fn create_with(
+        path: &Path,
+        run: &RunInfo,
+        opts: &WriterOptions,
+    ) -> Result<RecordingWriter, RecordError> {
+        let file = File::create(path).map_err(|source| RecordError::Io {
+            path: path.to_path_buf(),
+            op: "create recording",
+            source,
+        })?;
+        let options = mcap::WriteOptions::new()
+            .profile("nfslam")
+            .library("nfslam-record")
+            .compression(opts.compress.then_some(mcap::Compression::Zstd))
+            .compression_level(opts.zstd_level)
+            .compression_threads(0)
+            .chunk_size(Some(opts.chunk_size));
+        let writer = options
+            .create(BufWriter::with_capacity(1 << 20, file))
+            .map_err(|e| RecordError::mcap(path, "start MCAP file", e))?;
+        let mut w = RecordingWriter {
+            path: path.to_path_buf(),
+            writer,
+            channels: BTreeMap::new(),
+            foxglove: opts.foxglove.then(FoxgloveDeriver::new),
+            foxglove_channels: BTreeMap::new(),
+            scratch: Vec::new(),
+            gaps: GapTracker::new(),
+            messages: 0,
+            payload_bytes: 0,
+            foxglove_messages: 0,
+        };
+        let metadata = BTreeMap::from([
+            ("source".to_string(), run.source.clone()),
+            ("config".to_string(), run.config.clone()),
+            ("format_version".to_string(), FORMAT_VERSION.to_string()),
+        ]);
+        w.writer
+            .write_metadata(&Metadata {
+                name: RUN_METADATA.into(),
+                metadata,
+            })
+            .map_err(|e| RecordError::mcap(path, "write run metadata", e))?;
+        for info in TOPICS {
+            w.channel_for(info)?;
+        }
+        Ok(w)
+    }
+
+    /// The file being written.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    fn channel_for(&mut self, info: &'static TopicInfo) -> Result<u16, RecordError> {
+        let key = (info.name, info.version, info.fingerprint);
+        if let Some(&id) = self.channels.get(&key) {
+            return Ok(id);
+        }
+        let topic = channel_topic(info);
+        let schema = self
+            .writer
+            .add_schema(info.schema_name, FLATBUFFER, info.bfbs)
+            .map_err(|e| RecordError::mcap(&self.path, format!("add schema of {topic}"), e))?;
+        let metadata = BTreeMap::from([
+            (META_SCHEMA_VERSION.to_string(), info.version.to_string()),
+            (META_TOPIC_ID.to_string(), info.id.0.to_string()),
+            (
+                META_FINGERPRINT.to_string(),
+                format!("{:016x}", nfslam_msgs::fingerprint(info.bfbs)),
+            ),
+        ]);
+        let id = self
+            .writer
+            .add_channel(schema, &topic, FLATBUFFER, &metadata)
+            .map_err(|e| RecordError::mcap(&self.path, format!("add channel {topic}"), e))?;
+        self.channels.insert(key, id);
+        Ok(id)
+    }
+
+    fn foxglove_channel(&mut self, d: &DerivedMessage) -> Result<u16, RecordError> {
+        if let Some(&id) = self.foxglove_channels.get(d.topic) {
+            return Ok(id);
+        }
+        let schema = self
+            .writer
+            .add_schema(&d.schema.name, &d.schema.encoding, &d.schema.data)
+            .map_err(|e| RecordError::mcap(&self.path, format!("add schema of {}", d.topic), e))?;
+        let id = self
+            .writer
+            .add_channel(schema, d.topic, &d.message_encoding, &BTreeMap::new())
+            .map_err(|e| RecordError::mcap(&self.path, format!("add channel {}", d.topic), e))?;
+        self.foxglove_channels.insert(d.topic, id);
+        Ok(id)
+    }
+
+    /// Verifies `bytes` as a message of `info` and writes them verbatim on `/<topic>`
+    /// (MCAP sequence = header seq mod 2^32, log/publish time = header stamp), tracks the
+    /// producer's sequence, then writes the derived Foxglove messages.
+    pub fn write(&mut self, info: &'static TopicInfo, bytes: &[u8]) -> Result<(), RecordError> {
+        let header = (info.header_of)(bytes).map_err(|e| RecordError::InvalidMessage {
+            path: self.path.clone(),
+            topic: info.name.into(),
+            schema: info.schema_name.into(),
+            what: format!("message {} handed to the writer", self.messages),
+            detail: e.to_string(),
+        })?;
+        let channel_id = self.channel_for(info)?;
+        let mh = MessageHeader {
+            channel_id,
+            sequence: header.seq as u32,
+            log_time: header.stamp_ns,
+            publish_time: header.stamp_ns,
+        };
+        self.writer
+            .write_to_known_channel(&mh, bytes)
+            .map_err(|e| RecordError::mcap(&self.path, format!("write /{}", info.name), e))?;
+        self.messages += 1;
+        self.payload_bytes += bytes.len() as u64;
+        self.gaps.observe(info.name, &header.producer, header.seq);
+
+        if let Some(deriver) = self.foxglove.as_mut() {
+            let mut scratch = std::mem::take(&mut self.scratch);
+            deriver
+                .derive(info.id, bytes, &header, &mut scratch)
+                .map_err(|detail| RecordError::Encode {
+                    path: self.path.clone(),
+                    channel: format!("derived from /{}", info.name),
+                    detail,
+                })?;
+            for d in scratch.drain(..) {
+                let channel_id = self.foxglove_channel(&d)?;
+                let mh = MessageHeader {
+                    channel_id,
+                    sequence: header.seq as u32,
+                    log_time: header.stamp_ns,
+                    publish_time: header.stamp_ns,
+                };
+                self.writer
+                    .write_to_known_channel(&mh, &d.data)
+                    .map_err(|e| RecordError::mcap(&self.path, format!("write {}", d.topic), e))?;
+                self.foxglove_messages += 1;
+            }
+            self.scratch = scratch;
+        }
+        Ok(())
+    }
+
+    /// Sequence gaps seen so far, in the order they were seen.
+    pub fn gaps(&self) -> &[Gap] {
+        self.gaps.gaps()
+    }
+
+    /// NF-SLAM messages written so far.
+    pub fn messages(&self) -> u64 {
+        self.messages
+    }
+
+    /// Closes the last chunk, writes the summary (schemas, channels, statistics, chunk and
+    /// metadata indexes, summary offsets) and the footer, and syncs the file to disk.
+    pub fn finish(mut self) -> Result<RecordingStats, RecordError> {
+        let summary = self
+            .writer
+            .finish()
+            .map_err(|e| RecordError::mcap(&self.path, "finish MCAP file", e))?;
+        let chunks = summary.chunk_indexes.len() as u32;
+        let path = self.path.clone();
+        let io = |op: &'static str| {
+            let path = path.clone();
+            move |source| RecordError::Io { path, op, source }
+        };
+        let mut buf = self.writer.into_inner();
+        buf.flush().map_err(io("flush recording"))?;
+        let file = buf.into_inner().map_err(|e| RecordError::Io {
+            path: path.clone(),
+            op: "flush recording",
+            source: e.into_error(),
+        })?;
+        file.sync_all().map_err(io("sync recording"))?;
+        let file_bytes = file.metadata().map_err(io("stat recording"))?.len();
+        Ok(RecordingStats {
+            path,
+            messages: self.messages,
+            payload_bytes: self.payload_bytes,
+            foxglove_messages: self.foxglove_messages,
+            chunks,
+            file_bytes,
+            gaps: self.gaps.gaps().to_vec(),
+        })
+    }
+}
