@@ -54,6 +54,21 @@ pub fn se3_exp(xi: &Vector6<f64>) -> Se3 {
     Se3::from_parts(Translation3::from(so3_left_jacobian(&w) * u), so3_exp(&w))
 }
 
+/// Re-projects the rotation of a pose onto the unit quaternions. Products of poses accumulate
+/// rounding in the quaternion norm, and because `inverse()` conjugates, a velocity
+/// `T_k T_{k-1}^-1` compounds it frame after frame: renormalise after every update.
+pub fn renormalize(t: &Se3) -> Se3 {
+    Se3::from_parts(
+        t.translation,
+        UnitQuaternion::new_normalize(*t.rotation.quaternion()),
+    )
+}
+
+/// `exp(delta) * t`, renormalised: the left-perturbation update of every optimiser.
+pub fn se3_left_update(delta: &Vector6<f64>, t: &Se3) -> Se3 {
+    renormalize(&(se3_exp(delta) * t))
+}
+
 /// SE(3) logarithm, the inverse of [`se3_exp`] (rotation angle below pi).
 pub fn se3_log(t: &Se3) -> Vector6<f64> {
     let w = so3_log(&t.rotation);

@@ -18,13 +18,21 @@ pub struct BaReport {
 
 /// ORB-SLAM2's local BA schedule on a prepared graph: `iters.0` LM iterations, then every
 /// active factor whose chi2 exceeds its gate (7.815 for 3-d residuals, 5.991 for 2-d) or whose
-/// point is behind the camera is deactivated, then `iters.1` more iterations.
+/// point is behind the camera is deactivated, then `iters.1` more iterations. Factors already
+/// undefined at the start are deactivated first.
 pub fn bundle_adjust(g: &mut Graph, iters: (usize, usize)) -> Result<BaReport, SolveError> {
+    // Observations that are undefined at the start (point behind the camera) are outliers.
+    let mut outliers = Vec::new();
+    for i in 0..g.factors.len() {
+        if g.active[i] && g.chi2(i).is_none() {
+            g.active[i] = false;
+            outliers.push(i);
+        }
+    }
     let first = g.optimize(&LmOptions {
         max_iterations: iters.0,
         ..Default::default()
     })?;
-    let mut outliers = Vec::new();
     for i in 0..g.factors.len() {
         if !g.active[i] {
             continue;

@@ -11,5 +11,13 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod ba;
+pub mod frame;
 pub mod graph;
+pub mod map;
+pub mod matcher;
 pub mod pose_opt;
+pub mod synthetic;
+pub mod tracker;
+
+pub use frame::{Descriptor, FrameObservation, Keypoint};
+pub use tracker::{FrameResult, Tracker, TrackerParams, TrackingState};

@@ -5,7 +5,7 @@
 //! two rounds.
 
 use nalgebra::{Matrix6, Vector3, Vector6};
-use nfslam_geometry::lie::se3_exp;
+use nfslam_geometry::lie::se3_left_update;
 use nfslam_geometry::{
     CHI2_MONO_95, CHI2_STEREO_95, Se3, StereoCamera, StereoObservation, stereo_residual,
 };
@@ -123,7 +123,7 @@ pub fn optimize_pose(
             if !dx.iter().all(|v| v.is_finite()) {
                 break;
             }
-            pose = se3_exp(&dx) * pose;
+            pose = se3_left_update(&dx, &pose);
             if dx.norm() < 1e-10 {
                 break;
             }
@@ -150,6 +150,7 @@ pub fn optimize_pose(
 mod tests {
     use super::*;
     use nalgebra::Point3;
+    use nfslam_geometry::lie::se3_exp;
     use rand::{RngExt, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 

@@ -11,7 +11,7 @@
 use faer::Mat;
 use faer::linalg::solvers::Solve;
 use nalgebra::{Matrix3, Matrix6x3, Vector3, Vector6};
-use nfslam_geometry::lie::se3_exp;
+use nfslam_geometry::lie::se3_left_update;
 
 use super::{Factor, Linearization, Values, VarId};
 
@@ -399,7 +399,7 @@ impl Graph {
         let mut v = self.values.clone();
         for (c, &i) in st.pose_of.iter().enumerate() {
             let d = Vector6::from_row_slice(&dxc[6 * c..6 * c + 6]);
-            v.poses[i] = se3_exp(&d) * v.poses[i];
+            v.poses[i] = se3_left_update(&d, &v.poses[i]);
         }
         for (p, &j) in st.point_of.iter().enumerate() {
             v.points[j] += dxp[p];

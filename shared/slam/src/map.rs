@@ -1,0 +1,333 @@
+//! The map: keyframes, map points, covisibility graph and spanning tree, in ordered containers.
+
+use std::collections::{BTreeMap, BTreeSet};
+
+use nalgebra::Vector3;
+use nfslam_geometry::Se3;
+
+use crate::frame::{Descriptor, Grid, Keypoint, ScalePyramid, hamming};
+
+/// Keyframe id (increasing in creation order).
+pub type KfId = u64;
+/// Map point id (increasing in creation order).
+pub type PointId = u64;
+
+/// A 3D map point.
+#[derive(Clone, Debug)]
+pub struct MapPoint {
+    /// Position in world coordinates.
+    pub pos: Vector3<f64>,
+    /// Representative descriptor (the one with least median distance to the others).
+    pub descriptor: Descriptor,
+    /// Observations: keyframe and keypoint index.
+    pub observations: BTreeMap<KfId, usize>,
+    /// Mean viewing direction (unit, world frame).
+    pub normal: Vector3<f64>,
+    /// Smallest distance at which the point is expected to be detected.
+    pub min_dist: f64,
+    /// Largest distance at which the point is expected to be detected.
+    pub max_dist: f64,
+    /// Frames in which the point was predicted visible.
+    pub visible: u32,
+    /// Frames in which the point was matched.
+    pub found: u32,
+    /// Keyframe that created the point.
+    pub first_kf: KfId,
+}
+
+impl MapPoint {
+    /// `found / visible` (ORB-SLAM2's `GetFoundRatio`).
+    pub fn found_ratio(&self) -> f64 {
+        self.found as f64 / self.visible.max(1) as f64
+    }
+
+    /// Predicted pyramid level at distance `dist` (ORB-SLAM2's `PredictScale`).
+    pub fn predict_scale(&self, dist: f64, pyr: &ScalePyramid) -> u8 {
+        let ratio = self.max_dist / dist;
+        let l = (ratio.ln() / pyr.log_factor()).ceil();
+        l.clamp(0.0, (ScalePyramid::LEVELS - 1) as f64) as u8
+    }
+}
+
+/// A keyframe.
+#[derive(Clone, Debug)]
+pub struct KeyFrame {
+    /// Id.
+    pub id: KfId,
+    /// Frame it was made from.
+    pub frame_id: u64,
+    /// Capture stamp, nanoseconds.
+    pub stamp_ns: u64,
+    /// Pose `T_cw` (world to camera).
+    pub t_cw: Se3,
+    /// Keypoints.
+    pub keypoints: Vec<Keypoint>,
+    /// Map point associated with each keypoint.
+    pub points: Vec<Option<PointId>>,
+    /// Covisibility: other keyframe and number of shared points (edges with weight >= 15, or
+    /// the single best one).
+    pub covisibility: BTreeMap<KfId, u32>,
+    /// Spanning-tree parent (`None` for the first keyframe).
+    pub parent: Option<KfId>,
+    /// Spanning-tree children.
+    pub children: BTreeSet<KfId>,
+    /// Feature grid.
+    pub grid: Grid,
+}
+
+impl KeyFrame {
+    /// `T_world_camera`.
+    pub fn pose_wc(&self) -> Se3 {
+        self.t_cw.inverse()
+    }
+
+    /// Camera centre in world coordinates.
+    pub fn center(&self) -> Vector3<f64> {
+        self.t_cw.inverse().translation.vector
+    }
+
+    /// Covisible keyframes ordered by decreasing weight (ties by id).
+    pub fn best_covisibles(&self, n: usize) -> Vec<KfId> {
+        let mut v: Vec<(u32, KfId)> = self.covisibility.iter().map(|(&k, &w)| (w, k)).collect();
+        v.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
+        v.into_iter().take(n).map(|x| x.1).collect()
+    }
+
+    /// Number of associated points with at least `min_obs` observations, a stereo
+    /// observation counting twice (ORB-SLAM2's `TrackedMapPoints`).
+    pub fn tracked_points(&self, map: &Map, min_obs: usize) -> usize {
+        self.points
+            .iter()
+            .flatten()
+            .filter(|p| {
+                map.points
+                    .get(p)
+                    .is_some_and(|mp| map.weighted_observations(mp) >= min_obs)
+            })
+            .count()
+    }
+}
+
+/// Keyframes and map points.
+#[derive(Clone, Debug, Default)]
+pub struct Map {
+    /// Keyframes by id.
+    pub keyframes: BTreeMap<KfId, KeyFrame>,
+    /// Map points by id.
+    pub points: BTreeMap<PointId, MapPoint>,
+    next_kf: KfId,
+    next_point: PointId,
+}
+
+impl Map {
+    /// Observation count of a point with stereo observations counted twice (ORB-SLAM2).
+    pub fn weighted_observations(&self, mp: &MapPoint) -> usize {
+        mp.observations
+            .iter()
+            .map(|(kf, &i)| 1 + self.keyframes[kf].keypoints[i].has_depth() as usize)
+            .sum()
+    }
+
+    /// Inserts a keyframe (its `id` is assigned) and returns the id.
+    pub fn add_keyframe(&mut self, mut kf: KeyFrame) -> KfId {
+        kf.id = self.next_kf;
+        self.next_kf += 1;
+        let id = kf.id;
+        self.keyframes.insert(id, kf);
+        id
+    }
+
+    /// Creates a point observed by keypoint `idx` of keyframe `kf`.
+    pub fn add_point(
+        &mut self,
+        pos: Vector3<f64>,
+        kf: KfId,
+        idx: usize,
+        pyr: &ScalePyramid,
+    ) -> PointId {
+        let id = self.next_point;
+        self.next_point += 1;
+        let k = &self.keyframes[&kf];
+        let mut obs = BTreeMap::new();
+        obs.insert(kf, idx);
+        self.points.insert(
+            id,
+            MapPoint {
+                pos,
+                descriptor: k.keypoints[idx].descriptor,
+                observations: obs,
+                normal: Vector3::z(),
+                min_dist: 0.0,
+                max_dist: f64::INFINITY,
+                visible: 1,
+                found: 1,
+                first_kf: kf,
+            },
+        );
+        self.keyframes.get_mut(&kf).unwrap().points[idx] = Some(id);
+        self.update_point(id, pyr);
+        id
+    }
+
+    /// Adds an observation of point `p` by keypoint `idx` of keyframe `kf`.
+    pub fn add_observation(&mut self, p: PointId, kf: KfId, idx: usize) {
+        if let Some(mp) = self.points.get_mut(&p) {
+            mp.observations.insert(kf, idx);
+            self.keyframes.get_mut(&kf).unwrap().points[idx] = Some(p);
+        }
+    }
+
+    /// Removes the observation of `p` in `kf`; the point is erased when fewer than 2
+    /// observations remain (ORB-SLAM2 `EraseObservation`).
+    pub fn erase_observation(&mut self, p: PointId, kf: KfId) {
+        let Some(mp) = self.points.get_mut(&p) else {
+            return;
+        };
+        if let Some(idx) = mp.observations.remove(&kf)
+            && let Some(k) = self.keyframes.get_mut(&kf)
+        {
+            k.points[idx] = None;
+        }
+        if mp.observations.len() < 2 {
+            self.erase_point(p);
+        }
+    }
+
+    /// Removes a point and every reference to it.
+    pub fn erase_point(&mut self, p: PointId) {
+        if let Some(mp) = self.points.remove(&p) {
+            for (kf, idx) in mp.observations {
+                if let Some(k) = self.keyframes.get_mut(&kf)
+                    && k.points[idx] == Some(p)
+                {
+                    k.points[idx] = None;
+                }
+            }
+        }
+    }
+
+    /// Recomputes normal, distance bounds and representative descriptor of a point.
+    pub fn update_point(&mut self, p: PointId, pyr: &ScalePyramid) {
+        let Some(mp) = self.points.get(&p) else {
+            return;
+        };
+        let mut normal = Vector3::zeros();
+        let mut descs = Vec::with_capacity(mp.observations.len());
+        for (kf, &idx) in &mp.observations {
+            let k = &self.keyframes[kf];
+            let d = mp.pos - k.center();
+            normal += d / d.norm().max(1e-12);
+            descs.push(k.keypoints[idx].descriptor);
+        }
+        let first = mp
+            .observations
+            .keys()
+            .next()
+            .copied()
+            .unwrap_or(mp.first_kf);
+        let k = &self.keyframes[&first];
+        let idx = mp.observations[&first];
+        let dist = (mp.pos - k.center()).norm();
+        let level = k.keypoints[idx].octave;
+        let max_dist = dist * pyr.factor(level);
+        let min_dist = max_dist / pyr.factors[ScalePyramid::LEVELS - 1];
+        // Distinctive descriptor: least median distance to the others.
+        let mut best = (u32::MAX, 0);
+        for (i, a) in descs.iter().enumerate() {
+            let mut d: Vec<u32> = descs.iter().map(|b| hamming(a, b)).collect();
+            d.sort_unstable();
+            let med = d[(d.len() - 1) / 2];
+            if med < best.0 {
+                best = (med, i);
+            }
+        }
+        let desc = descs[best.1];
+        let mp = self.points.get_mut(&p).unwrap();
+        mp.normal = normal.normalize();
+        mp.max_dist = max_dist;
+        mp.min_dist = min_dist;
+        mp.descriptor = desc;
+    }
+
+    /// Rebuilds the covisibility edges of `kf` (and the reverse edges), and gives it a
+    /// spanning-tree parent (the most covisible keyframe) if it has none.
+    pub fn update_connections(&mut self, kf: KfId) {
+        let mut counts: BTreeMap<KfId, u32> = BTreeMap::new();
+        for p in self.keyframes[&kf].points.iter().flatten() {
+            if let Some(mp) = self.points.get(p) {
+                for &other in mp.observations.keys() {
+                    if other != kf {
+                        *counts.entry(other).or_default() += 1;
+                    }
+                }
+            }
+        }
+        let Some((&best_kf, &best_w)) =
+            counts.iter().max_by(|a, b| a.1.cmp(b.1).then(b.0.cmp(a.0)))
+        else {
+            return;
+        };
+        let mut edges: BTreeMap<KfId, u32> = counts
+            .iter()
+            .filter(|x| *x.1 >= 15)
+            .map(|(&k, &w)| (k, w))
+            .collect();
+        if edges.is_empty() {
+            edges.insert(best_kf, best_w);
+        }
+        // Drop stale reverse edges, then add the new ones.
+        let old: Vec<KfId> = self.keyframes[&kf].covisibility.keys().copied().collect();
+        for o in old {
+            if let Some(k) = self.keyframes.get_mut(&o) {
+                k.covisibility.remove(&kf);
+            }
+        }
+        for (&o, &w) in &edges {
+            if let Some(k) = self.keyframes.get_mut(&o) {
+                k.covisibility.insert(kf, w);
+            }
+        }
+        let me = self.keyframes.get_mut(&kf).unwrap();
+        me.covisibility = edges;
+        if me.parent.is_none() && kf != *self.keyframes.keys().next().unwrap() {
+            self.keyframes.get_mut(&kf).unwrap().parent = Some(best_kf);
+            self.keyframes
+                .get_mut(&best_kf)
+                .unwrap()
+                .children
+                .insert(kf);
+        }
+    }
+
+    /// Removes a keyframe: its observations, its covisibility edges; its children are
+    /// re-parented to its parent (a simplification of ORB-SLAM2's spanning-tree repair).
+    pub fn erase_keyframe(&mut self, kf: KfId) {
+        let Some(k) = self.keyframes.get(&kf) else {
+            return;
+        };
+        let pts: Vec<PointId> = k.points.iter().flatten().copied().collect();
+        let covis: Vec<KfId> = k.covisibility.keys().copied().collect();
+        let parent = k.parent;
+        let children: Vec<KfId> = k.children.iter().copied().collect();
+        for p in pts {
+            self.erase_observation(p, kf);
+        }
+        for o in covis {
+            if let Some(x) = self.keyframes.get_mut(&o) {
+                x.covisibility.remove(&kf);
+            }
+        }
+        if let Some(par) = parent {
+            if let Some(pk) = self.keyframes.get_mut(&par) {
+                pk.children.remove(&kf);
+                pk.children.extend(children.iter().copied());
+            }
+            for c in &children {
+                if let Some(ck) = self.keyframes.get_mut(c) {
+                    ck.parent = Some(par);
+                }
+            }
+        }
+        self.keyframes.remove(&kf);
+    }
+}

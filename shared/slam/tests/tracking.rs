@@ -1,0 +1,61 @@
+//! Tracking a synthetic street along the real KITTI 00 trajectory: never lost, and the
+//! KITTI metric / ATE against the known trajectory.
+
+use std::path::Path;
+
+use nfslam_eval::{Trajectory, ate, kitti_odometry};
+use nfslam_geometry::{Se3, StereoCamera};
+use nfslam_slam::synthetic::{ObservationNoise, observe, street_world};
+use nfslam_slam::{Tracker, TrackerParams, TrackingState};
+
+fn kitti00(n: usize) -> Vec<Se3> {
+    let p = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../../shared/realdata/kitti-poses/00.txt"
+    );
+    let mut v = Trajectory::read(Path::new(p)).unwrap().poses;
+    v.truncate(n);
+    v
+}
+
+fn run(n: usize) -> (Vec<Se3>, Vec<Se3>, usize, usize) {
+    let cam = StereoCamera::kitti_00();
+    let gt = kitti00(n);
+    let world = street_world(&gt, 80, 1);
+    let mut tracker = Tracker::new(TrackerParams::new(cam));
+    let noise = ObservationNoise::default();
+    let mut est = Vec::new();
+    let mut lost = 0;
+    for (i, pose) in gt.iter().enumerate() {
+        let obs = observe(&world, &cam, pose, i as u64, &noise, 2);
+        let r = tracker.track(&obs).unwrap();
+        match r.pose_wc {
+            Some(p) => est.push(p),
+            None => {
+                lost += 1;
+                est.push(*est.last().unwrap_or(&Se3::identity()));
+            }
+        }
+        assert_ne!(r.state, TrackingState::NotInitialized, "frame {i}");
+    }
+    (est, gt, lost, tracker.map.keyframes.len())
+}
+
+#[test]
+fn synthetic_street_is_tracked_accurately() {
+    let (est, gt, lost, kfs) = run(150);
+    assert_eq!(lost, 0, "frames lost");
+    let a = ate(&est, &gt, false).unwrap();
+    let k = kitti_odometry(&est, &gt).unwrap();
+    eprintln!(
+        "ATE {:.3} m over {:.1} m ({:.3} %), t_rel {:.3} %, r_rel {:.4} deg/100m, {} keyframes",
+        a.rmse,
+        a.path_length,
+        100.0 * a.rmse / a.path_length,
+        k.t_rel_percent,
+        k.r_rel_deg_per_100m,
+        kfs
+    );
+    assert!(a.rmse < 0.005 * a.path_length, "ATE {} m", a.rmse);
+    assert!(k.t_rel_percent < 1.0, "t_rel {}", k.t_rel_percent);
+}
