@@ -11,6 +11,7 @@
 //! Architecture invariant: a pure, deterministic library (seeded RNG, no wall clock, no IPC;
 //! threads only split work whose results are combined in a fixed order).
 
+pub mod bench;
 pub mod cli;
 pub mod lidar;
 pub mod output;

@@ -23,6 +23,9 @@ pub struct MeshObject {
     pub centre: [f64; 3],
     /// Bounding sphere radius.
     pub radius: f64,
+    /// Skip triangles facing away from the camera (closed meshes with outward
+    /// counter-clockwise triangles, such as marching-cubes output).
+    pub cull_back: bool,
 }
 
 impl MeshObject {
@@ -225,6 +228,19 @@ pub fn rasterise(objects: &[MeshObject], view: &View) -> GBuffer {
                     b: [0.0, 0.0, 1.0],
                 },
             ];
+            if obj.cull_back {
+                let (a, b, c) = (v[0].p, v[1].p, v[2].p);
+                let e1 = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
+                let e2 = [c[0] - a[0], c[1] - a[1], c[2] - a[2]];
+                let n = [
+                    e1[1] * e2[2] - e1[2] * e2[1],
+                    e1[2] * e2[0] - e1[0] * e2[2],
+                    e1[0] * e2[1] - e1[1] * e2[0],
+                ];
+                if n[0] * a[0] + n[1] * a[1] + n[2] * a[2] >= 0.0 {
+                    continue;
+                }
+            }
             let n_in = v.iter().filter(|x| x.p[2] >= view.near).count();
             match n_in {
                 0 => continue,

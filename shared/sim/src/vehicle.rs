@@ -370,7 +370,7 @@ fn sd_polygon(p: P2, v: &[P2]) -> f64 {
 /// Exact SDF of a 2D shape (distance `d2`) extruded over `|z| <= half`.
 fn extrude(d2: f64, z: f64, half: f64) -> f64 {
     let w = [d2, z.abs() - half];
-    w[0].max(w[1]).min(0.0) + (w[0].max(0.0).hypot(w[1].max(0.0)))
+    w[0].max(w[1]).min(0.0) + (len2(w[0].max(0.0), w[1].max(0.0)))
 }
 
 /// Exact SDF of an axis-aligned box of half sizes `b` centred at the origin.
@@ -384,7 +384,13 @@ fn sd_box(p: [f64; 3], b: [f64; 3]) -> f64 {
 /// half length `half`, edge rounding `round`.
 fn sd_rounded_cylinder(r: f64, z: f64, radius: f64, half: f64, round: f64) -> f64 {
     let d = [r - radius + round, z.abs() - half + round];
-    d[0].max(d[1]).min(0.0) + d[0].max(0.0).hypot(d[1].max(0.0)) - round
+    d[0].max(d[1]).min(0.0) + len2(d[0].max(0.0), d[1].max(0.0)) - round
+}
+
+/// `sqrt(a^2 + b^2)` without libm's slow overflow-safe `hypot` (values here are metres).
+#[inline]
+fn len2(a: f64, b: f64) -> f64 {
+    (a * a + b * b).sqrt()
 }
 
 /// Polynomial smooth minimum (1-Lipschitz when `a` and `b` are).
@@ -501,7 +507,7 @@ impl Vehicle {
         let zc = p.track / 2.0 * z.signum();
         // Tyre centre slightly below its radius so the box clip gives a contact patch.
         let hc = rw - OVERSHOOT;
-        let rad = (x - ax).hypot(h - hc);
+        let rad = len2(x - ax, h - hc);
         sd_rounded_cylinder(rad, z - zc, rw, p.tyre_width / 2.0, 0.04)
     }
 
@@ -524,7 +530,7 @@ impl Vehicle {
             self.axles[1]
         };
         let inner = p.track / 2.0 - p.tyre_width / 2.0 - 0.06;
-        let rad = (x - ax).hypot(h - rw);
+        let rad = len2(x - ax, h - rw);
         let well = extrude(rad - (rw + 0.07), z.abs() - (inner + 2.0), 2.0);
         d = d.max(-well);
         if p.bed_depth > 0.0 {
@@ -729,14 +735,14 @@ impl Vehicle {
         let hl = self.half[0];
         let hw = self.half[2];
         let tyre = self.tyres(x, h, z);
-        let body = self.body(x, h, z);
-        if tyre <= body + 1e-4 {
+        // Only points near a tyre can be on it (and only then is the body evaluated).
+        if tyre < 0.02 && tyre <= self.body(x, h, z) + 1e-4 {
             let ax = if (x - self.axles[0]).abs() < (x - self.axles[1]).abs() {
                 self.axles[0]
             } else {
                 self.axles[1]
             };
-            let rad = (x - ax).hypot(h - pr.wheel_radius);
+            let rad = len2(x - ax, h - pr.wheel_radius);
             let outer_face = z.abs() > pr.track / 2.0 + pr.tyre_width / 2.0 - 0.05;
             return if outer_face && rad < 0.62 * pr.wheel_radius {
                 Material::Rim

@@ -230,6 +230,7 @@ pub fn build(path: &Path, cfg: &WorldConfig) -> World {
             o.vertex([pw.x, pw.y, pw.z], [nw.x, nw.y, nw.z], *v);
         }
         o.tris = mesh.triangles.clone();
+        o.cull_back = true;
         b.push(o);
         cars.push(Car {
             id: (i + 1) as u16,
