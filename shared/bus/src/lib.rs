@@ -16,6 +16,7 @@ mod ack;
 mod bus;
 mod error;
 mod publisher;
+pub mod runtime;
 mod subscriber;
 
 pub use ack::{AckPublisher, AckSubscriber};

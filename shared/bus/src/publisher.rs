@@ -41,6 +41,9 @@ struct Port<M: std::fmt::Debug + 'static> {
     _wake_event: event::PortFactory<Ipc>,
     wake: Notifier<Ipc>,
     timeout: Duration,
+    /// Bytes zeroed at the end of every loaned builder before a message is built.
+    zero_len: usize,
+    zeros: Vec<u8>,
 }
 
 impl<M: std::fmt::Debug + 'static> Port<M> {
@@ -83,7 +86,29 @@ impl<M: std::fmt::Debug + 'static> Port<M> {
             _wake_event: wake_event,
             wake,
             timeout,
+            zero_len: opts.initial_message_bytes.saturating_sub(4096).max(1024),
+            zeros: Vec::new(),
         })
+    }
+
+    /// Loans a builder whose memory is zeroed over `zero_len` bytes. The FlatBuffers builder
+    /// assumes zeroed memory (it leaves padding and absent vtable entries untouched), but
+    /// iceoryx2 hands out recycled chunks: without this, vtables would hold garbage and
+    /// identical messages would differ in their padding bytes.
+    fn loan_zeroed(
+        &mut self,
+    ) -> Result<iceoryx2::sample_mut_uninit::SampleMutUninit<Ipc, Fb<M>, ()>, BusError> {
+        if self.zeros.len() < self.zero_len {
+            self.zeros = vec![0; self.zero_len];
+        }
+        let mut sample = self
+            .publisher
+            .loan_flatbuffer()
+            .map_err(|e| ipc("loan", &self.service_name, e))?;
+        let fbb = sample.flatbuffer_builder();
+        fbb.create_vector(&self.zeros[..self.zero_len]);
+        fbb.reset();
+        Ok(sample)
     }
 
     fn send(
@@ -180,37 +205,49 @@ impl<T: Topic> Publisher<T> {
     /// finished header and returns the root table. Returns the message's sequence number.
     pub fn publish<F>(&mut self, meta: &MessageMeta<'_>, build: F) -> Result<u64, BusError>
     where
-        F: FnOnce(&mut ShmBuilder, WIPOffset<Header<'static>>) -> WIPOffset<T::Root<'static>>,
+        F: FnMut(&mut ShmBuilder, WIPOffset<Header<'static>>) -> WIPOffset<T::Root<'static>>,
     {
         self.prepare(meta, build)?.send()
     }
 
     /// Builds one message in shared memory without sending it yet (benchmarks stamp the
-    /// moment of sending). The sequence number is consumed even if the message is dropped.
+    /// moment of sending). `build` may be called twice when the message outgrows the
+    /// publisher's zeroed memory (see [`Port::loan_zeroed`]).
     pub fn prepare<F>(
         &mut self,
         meta: &MessageMeta<'_>,
-        build: F,
+        mut build: F,
     ) -> Result<Prepared<'_, T>, BusError>
     where
-        F: FnOnce(&mut ShmBuilder, WIPOffset<Header<'static>>) -> WIPOffset<T::Root<'static>>,
+        F: FnMut(&mut ShmBuilder, WIPOffset<Header<'static>>) -> WIPOffset<T::Root<'static>>,
     {
         let seq = self.seq;
-        let mut sample = self
-            .port
-            .publisher
-            .loan_flatbuffer()
-            .map_err(|e| ipc("loan", &self.port.service_name, e))?;
-        let fbb = sample.flatbuffer_builder();
-        let header = build_header(fbb, &self.producer, seq, meta);
-        let root = build(fbb, header);
-        let sample = sample.assume_init(WIPOffset::new(root.value()));
-        self.seq += 1;
-        Ok(Prepared {
-            port: &self.port,
-            sample,
-            seq,
-        })
+        loop {
+            let zeroed = self.port.zero_len;
+            let mut sample = self.port.loan_zeroed()?;
+            let fbb = sample.flatbuffer_builder();
+            let header = build_header(fbb, &self.producer, seq, meta);
+            let root = build(fbb, header);
+            let sample = sample.assume_init(WIPOffset::new(root.value()));
+            let len = sample.payload_bytes().len();
+            if len + 64 > zeroed {
+                // Part of the message may lie in memory that was not zeroed: build it again
+                // in a larger zeroed area (and keep that size for the next messages).
+                self.port.zero_len = (len * 2).next_power_of_two();
+                tracing::warn!(
+                    "topic {}: a {len}-byte message outgrew the {zeroed}-byte initial buffer; raise TopicOptions::initial_message_bytes",
+                    self.port.info.name
+                );
+                drop(sample);
+                continue;
+            }
+            self.seq += 1;
+            return Ok(Prepared {
+                port: &self.port,
+                sample,
+                seq,
+            });
+        }
     }
 }
 
@@ -258,6 +295,22 @@ pub fn build_header<'a, A: flatbuffers::Allocator + 'a>(
             inputs: Some(inputs),
         },
     )
+}
+
+const RAW_CHUNK: usize = 4096;
+
+/// A block of bytes pushed verbatim into a FlatBuffers builder (alignment 1).
+struct RawChunk<'a>(&'a [u8; RAW_CHUNK]);
+
+impl flatbuffers::Push for RawChunk<'_> {
+    type Output = [u8; RAW_CHUNK];
+
+    // SAFETY: the builder hands us `dst` with at least `size()` = RAW_CHUNK bytes; we only
+    // copy RAW_CHUNK bytes into it with a bounds-checked safe copy.
+    #[allow(unsafe_code)]
+    unsafe fn push(&self, dst: &mut [u8], _written_len: usize) {
+        dst[..RAW_CHUNK].copy_from_slice(self.0);
+    }
 }
 
 /// Republishes finished FlatBuffers of any topic byte for byte (MCAP playback and replay).
@@ -311,8 +364,15 @@ impl RawPublisher {
             .loan_flatbuffer()
             .map_err(|e| ipc("loan", &self.port.service_name, e))?;
         let fbb = sample.flatbuffer_builder();
-        // The builder grows downwards: pushing the body back to front lays it out in order.
-        for &b in bytes[4..].iter().rev() {
+        // The builder grows downwards: pushing the body back to front lays it out in order,
+        // every byte written explicitly (recycled chunks are not zeroed).
+        let body = &bytes[4..];
+        let split = body.len() % RAW_CHUNK;
+        let (head, chunks) = body.split_at(split);
+        for chunk in chunks.chunks_exact(RAW_CHUNK).rev() {
+            fbb.push(RawChunk(chunk.try_into().expect("exact chunk")));
+        }
+        for &b in head.iter().rev() {
             fbb.push(b);
         }
         let root = WIPOffset::<RawMarker>::new((bytes.len() - root_offset) as u32);

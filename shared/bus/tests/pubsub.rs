@@ -139,3 +139,42 @@ fn a_different_schema_version_is_a_clear_error() {
         "{text}"
     );
 }
+
+/// Publishes a varied sequence (fields present, then absent) and returns every received buffer.
+fn publish_sequence(tag: &str) -> Vec<Vec<u8>> {
+    let bus = Bus::new(&prefix(tag), "test").unwrap();
+    let info = StereoFrameTopic::INFO;
+    let sub = RawSubscriber::new(&bus, info, &TopicOptions::for_topic(info)).unwrap();
+    let mut publ = Publisher::<StereoFrameTopic>::with_defaults(&bus, "player").unwrap();
+    let cam = StereoCamera::kitti_00();
+    let mut out = Vec::new();
+    for k in 0..12u64 {
+        let w = if k % 3 == 0 { 320 } else { 1241 };
+        let (l, r) = (image(w, 100, k as u8), image(w, 100, 3));
+        // Alternate default (omitted) and set header fields, so stale vtable bytes would show.
+        let meta = MessageMeta {
+            frame_id: if k % 2 == 0 { 0 } else { k },
+            stamp_ns: if k % 4 == 1 { 0 } else { 10 * k },
+            inputs: &[],
+        };
+        publ.publish(&meta, |fbb, h| build::stereo_frame(fbb, h, &cam, &l, &r))
+            .unwrap();
+        let (msg, header) = sub.recv_timeout(Duration::from_secs(5)).unwrap().unwrap();
+        assert_eq!(header.frame_id, meta.frame_id);
+        assert_eq!(header.stamp_ns, meta.stamp_ns);
+        out.push(msg.bytes().to_vec());
+    }
+    out
+}
+
+#[test]
+fn recycled_shared_memory_gives_valid_and_identical_bytes() {
+    // iceoryx2 recycles chunks without zeroing them; the publisher must still produce valid
+    // buffers (no stale vtable entries) and the same bytes for the same messages.
+    let a = publish_sequence("recycle-a");
+    let b = publish_sequence("recycle-b");
+    assert_eq!(a.len(), b.len());
+    for (k, (x, y)) in a.iter().zip(&b).enumerate() {
+        assert!(x == y, "message {k} differs between two identical runs");
+    }
+}

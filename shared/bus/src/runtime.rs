@@ -1,0 +1,112 @@
+//! What every service process needs around the bus: a shutdown flag set by SIGINT/SIGTERM
+//! and a once-per-second Health heartbeat for the supervisor.
+
+use crate::bus::Bus;
+use crate::error::BusError;
+use crate::publisher::{MessageMeta, Publisher};
+use nfslam_msgs::markers::HealthTopic;
+use nfslam_msgs::{Health, HealthArgs, ServiceState};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+/// Set once SIGINT or SIGTERM arrived: finish what is queued, then exit.
+#[derive(Clone, Debug)]
+pub struct Shutdown(Arc<AtomicBool>);
+
+impl Shutdown {
+    /// Registers SIGINT and SIGTERM handlers that set the flag.
+    pub fn install() -> std::io::Result<Self> {
+        let flag = Arc::new(AtomicBool::new(false));
+        signal_hook::flag::register(signal_hook::consts::SIGINT, flag.clone())?;
+        signal_hook::flag::register(signal_hook::consts::SIGTERM, flag.clone())?;
+        Ok(Self(flag))
+    }
+
+    /// Whether a shutdown was requested.
+    pub fn requested(&self) -> bool {
+        self.0.load(Ordering::Relaxed)
+    }
+
+    /// Requests a shutdown from inside the process.
+    pub fn request(&self) {
+        self.0.store(true, Ordering::Relaxed);
+    }
+}
+
+/// Counters a service reports in its heartbeat.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Counters {
+    /// Inputs processed.
+    pub processed: u64,
+    /// Messages published.
+    pub published: u64,
+    /// Inputs dropped or lost.
+    pub dropped: u64,
+}
+
+/// Publishes a Health message at most once per period.
+pub struct Heartbeat {
+    publisher: Publisher<HealthTopic>,
+    service: String,
+    period: Duration,
+    last: Option<Instant>,
+}
+
+impl std::fmt::Debug for Heartbeat {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Heartbeat")
+            .field("service", &self.service)
+            .finish()
+    }
+}
+
+impl Heartbeat {
+    /// Heartbeat of `service`, once per second.
+    pub fn new(bus: &Bus, service: &str) -> Result<Self, BusError> {
+        Ok(Self {
+            publisher: Publisher::with_defaults(bus, service)?,
+            service: service.to_string(),
+            period: Duration::from_secs(1),
+            last: None,
+        })
+    }
+
+    /// Publishes when a period has passed since the last beat.
+    pub fn tick(&mut self, state: ServiceState, c: Counters) -> Result<(), BusError> {
+        if self.last.is_some_and(|t| t.elapsed() < self.period) {
+            return Ok(());
+        }
+        self.beat(state, c, "")
+    }
+
+    /// Publishes now (state changes, final counters).
+    pub fn beat(
+        &mut self,
+        state: ServiceState,
+        c: Counters,
+        message: &str,
+    ) -> Result<(), BusError> {
+        self.last = Some(Instant::now());
+        let service = self.service.clone();
+        self.publisher
+            .publish(&MessageMeta::default(), |fbb, header| {
+                let service = fbb.create_string(&service);
+                let message = fbb.create_string(message);
+                Health::create(
+                    fbb,
+                    &HealthArgs {
+                        header: Some(header),
+                        service: Some(service),
+                        pid: std::process::id(),
+                        state,
+                        processed: c.processed,
+                        published: c.published,
+                        dropped: c.dropped,
+                        message: Some(message),
+                    },
+                )
+            })?;
+        Ok(())
+    }
+}
