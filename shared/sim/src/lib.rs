@@ -8,6 +8,16 @@
 //! - [`raster`], [`shade`], [`render`]: a z-buffer triangle rasteriser whose G-buffer gives the
 //!   grey image, depth and instance ids of both cameras in one pass each.
 //!
+//! - [`lidar`]: a 64-beam lidar whose points lie exactly on the world's triangles.
+//! - [`output`]: a whole sequence in KITTI odometry layout with ground truth (see its docs for
+//!   the directory layout), and the shape dataset export; [`cli`] is `nfslam sim`.
+//!
+//! Conventions: world frame = the first left camera's frame (KITTI: x right, y down, z
+//! forward), poses are `T_world_camera`, the road is flat 1.65 m below the camera for
+//! procedural drives, the velodyne frame is KITTI's (x forward, y left, z up; `Tr` in
+//! `calib.txt`), 10 Hz, metres and seconds. Object frame and normalized shape frame: see
+//! [`vehicle`].
+//!
 //! Architecture invariant: a pure, deterministic library (seeded RNG, no wall clock, no IPC;
 //! threads only split work whose results are combined in a fixed order).
 
