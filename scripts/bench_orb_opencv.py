@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Times OpenCV's ORB (one thread) on an image, for `nfslam bench frontend`.
 
-Prints one JSON object: {"median_ms", "n_keypoints", "opencv_version"}. Same settings as the
+Prints one JSON object: {"median_ms", "median_cpu_ms" (thread CPU time), "n_keypoints",
+"opencv_version"}. Same settings as the
 Rust extractor's KITTI defaults: nfeatures, scale 1.2, 8 levels, FAST threshold 20.
 """
 import argparse
@@ -25,14 +26,17 @@ def main():
     orb = cv2.ORB_create(nfeatures=args.features, scaleFactor=1.2, nlevels=8, fastThreshold=20)
     orb.detectAndCompute(img, None)  # warm-up
     times = []
+    cpu = []
     n = 0
     for _ in range(max(1, args.iterations)):
         t = time.perf_counter()
+        c = time.thread_time()
         kps, _desc = orb.detectAndCompute(img, None)
+        cpu.append((time.thread_time() - c) * 1e3)
         times.append((time.perf_counter() - t) * 1e3)
         n = len(kps)
-    print(json.dumps({"median_ms": statistics.median(times), "n_keypoints": n,
-                      "opencv_version": cv2.__version__}))
+    print(json.dumps({"median_ms": statistics.median(times), "median_cpu_ms": statistics.median(cpu),
+                      "n_keypoints": n, "opencv_version": cv2.__version__}))
 
 
 if __name__ == "__main__":

@@ -12,6 +12,27 @@ use crate::frontend::{Frontend, FrontendConfig, StereoFeatures};
 use crate::orb::OrbExtractor;
 use crate::stereo::compute_stereo_matches;
 
+/// CPU time of the calling thread in nanoseconds (`CLOCK_THREAD_CPUTIME_ID`), or `None` where
+/// unavailable. Unlike wall time it does not count time spent waiting for a core, which matters
+/// on a shared machine.
+pub fn thread_cpu_ns() -> Option<u64> {
+    let t = nix::time::clock_gettime(nix::time::ClockId::CLOCK_THREAD_CPUTIME_ID).ok()?;
+    Some(t.tv_sec() as u64 * 1_000_000_000 + t.tv_nsec() as u64)
+}
+
+/// Times `f` once: (wall ms, thread CPU ms or NaN).
+pub fn time_once<T>(f: impl FnOnce() -> T) -> (f64, f64, T) {
+    let c0 = thread_cpu_ns();
+    let t = Instant::now();
+    let out = f();
+    let wall = t.elapsed().as_secs_f64() * 1e3;
+    let cpu = match (c0, thread_cpu_ns()) {
+        (Some(a), Some(b)) => (b - a) as f64 * 1e-6,
+        _ => f64::NAN,
+    };
+    (wall, cpu, out)
+}
+
 /// Median of a sample (milliseconds); 0 for an empty one.
 pub fn median(v: &mut [f64]) -> f64 {
     if v.is_empty() {
@@ -107,14 +128,20 @@ pub struct FrontendTiming {
     /// ORB extraction of the left image, one thread (pyramid, FAST, quadtree, orientation,
     /// blur, descriptors).
     pub extract_ms: f64,
+    /// The same, thread CPU time (robust to other processes on the machine).
+    pub extract_cpu_ms: f64,
     /// Keypoints of that extraction.
     pub extract_keypoints: usize,
     /// Stereo matching alone (features precomputed).
     pub stereo_ms: f64,
+    /// The same, thread CPU time.
+    pub stereo_cpu_ms: f64,
     /// Whole front-end per stereo frame, 2 threads, with densification on the given boxes.
     pub frontend_ms: f64,
     /// Whole front-end per stereo frame, 1 thread, with densification.
     pub frontend_1thread_ms: f64,
+    /// The same, thread CPU time: the total work per stereo frame, robust to machine load.
+    pub frontend_1thread_cpu_ms: f64,
     /// Whole front-end per stereo frame, 2 threads, without densification.
     pub frontend_plain_ms: f64,
     /// Stereo matches of the full front-end.
@@ -135,11 +162,12 @@ pub fn time_frontend(
     let iterations = iterations.max(1);
     let ex = OrbExtractor::new(config.orb.clone())?;
     let mut t_ext = Vec::new();
+    let mut c_ext = Vec::new();
     let mut n_ext = 0;
     for _ in 0..iterations {
-        let t = Instant::now();
-        let f = ex.extract(left);
-        t_ext.push(t.elapsed().as_secs_f64() * 1e3);
+        let (wall, cpu, f) = time_once(|| ex.extract(left));
+        t_ext.push(wall);
+        c_ext.push(cpu);
         n_ext = f.keypoints.len();
         progress();
     }
@@ -148,47 +176,55 @@ pub fn time_frontend(
     let fl = ex.describe(&pl, ex.detect(&pl));
     let fr = ex.describe(&pr, ex.detect(&pr));
     let mut t_st = Vec::new();
+    let mut c_st = Vec::new();
     for _ in 0..iterations {
-        let t = Instant::now();
-        let m = compute_stereo_matches(
-            &fl,
-            &pl,
-            &fr,
-            &pr,
-            ex.scales(),
-            camera.bf() as f32,
-            camera.baseline as f32,
-        );
-        t_st.push(t.elapsed().as_secs_f64() * 1e3);
+        let (wall, cpu, m) = time_once(|| {
+            compute_stereo_matches(
+                &fl,
+                &pl,
+                &fr,
+                &pr,
+                ex.scales(),
+                camera.bf() as f32,
+                camera.baseline as f32,
+            )
+        });
+        t_st.push(wall);
+        c_st.push(cpu);
         std::hint::black_box(m);
         progress();
     }
-    let mut run = |threads: usize, densify: bool| -> Result<(f64, usize), crate::VisionError> {
-        let mut c = config.clone();
-        c.threads = threads;
-        c.densify = densify;
-        let mut fe = Frontend::new(c, camera)?;
-        let mut ts = Vec::new();
-        let mut n = 0;
-        for i in 0..iterations {
-            let t = Instant::now();
-            let out = fe.process(i as u64, left, right, detections)?;
-            ts.push(t.elapsed().as_secs_f64() * 1e3);
-            n = out.stats.n_stereo;
-            progress();
-        }
-        Ok((median(&mut ts), n))
-    };
-    let (frontend_ms, stereo_matches) = run(2, true)?;
-    let (frontend_1thread_ms, _) = run(1, true)?;
-    let (frontend_plain_ms, _) = run(2, false)?;
+    let mut run =
+        |threads: usize, densify: bool| -> Result<(f64, f64, usize), crate::VisionError> {
+            let mut c = config.clone();
+            c.threads = threads;
+            c.densify = densify;
+            let mut fe = Frontend::new(c, camera)?;
+            let mut ts = Vec::new();
+            let mut cs = Vec::new();
+            let mut n = 0;
+            for i in 0..iterations {
+                let (wall, cpu, out) = time_once(|| fe.process(i as u64, left, right, detections));
+                ts.push(wall);
+                cs.push(cpu);
+                n = out?.stats.n_stereo;
+                progress();
+            }
+            Ok((median(&mut ts), median(&mut cs), n))
+        };
+    let (frontend_ms, _, stereo_matches) = run(2, true)?;
+    let (frontend_1thread_ms, frontend_1thread_cpu_ms, _) = run(1, true)?;
+    let (frontend_plain_ms, _, _) = run(2, false)?;
     Ok(FrontendTiming {
         iterations,
         extract_ms: median(&mut t_ext),
+        extract_cpu_ms: median(&mut c_ext),
         extract_keypoints: n_ext,
         stereo_ms: median(&mut t_st),
+        stereo_cpu_ms: median(&mut c_st),
         frontend_ms,
         frontend_1thread_ms,
+        frontend_1thread_cpu_ms,
         frontend_plain_ms,
         stereo_matches,
     })
@@ -199,6 +235,8 @@ pub fn time_frontend(
 pub struct OpencvTiming {
     /// Median `detectAndCompute` time, milliseconds.
     pub median_ms: f64,
+    /// Median thread CPU time (`time.thread_time`), milliseconds.
+    pub median_cpu_ms: f64,
     /// Keypoints returned.
     pub n_keypoints: usize,
     /// OpenCV version.

@@ -59,24 +59,28 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         )?)
     };
     let ratio = opencv.as_ref().map(|o| timing.extract_ms / o.median_ms);
+    let ratio_cpu = opencv
+        .as_ref()
+        .map(|o| timing.extract_cpu_ms / o.median_cpu_ms);
     let gain = densification_gain(&config, camera, &left, &right, &dets)?;
     if args.json {
         let v = serde_json::json!({
             "timing": timing,
             "opencv": opencv,
             "extract_ratio_vs_opencv": ratio,
+            "extract_cpu_ratio_vs_opencv": ratio_cpu,
             "densification": gain,
         });
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
         println!(
-            "ORB extraction (1 thread): {:.2} ms median, {} keypoints",
-            timing.extract_ms, timing.extract_keypoints
+            "ORB extraction (1 thread): {:.2} ms median wall, {:.2} ms CPU, {} keypoints",
+            timing.extract_ms, timing.extract_cpu_ms, timing.extract_keypoints
         );
-        if let (Some(o), Some(r)) = (&opencv, ratio) {
+        if let (Some(o), Some(r), Some(rc)) = (&opencv, ratio, ratio_cpu) {
             println!(
-                "OpenCV {} ORB (1 thread):  {:.2} ms median, {} keypoints; ratio ours/OpenCV {:.2}",
-                o.opencv_version, o.median_ms, o.n_keypoints, r
+                "OpenCV {} ORB (1 thread):  {:.2} ms median wall, {:.2} ms CPU, {} keypoints; ratio ours/OpenCV {:.2} wall, {:.2} CPU",
+                o.opencv_version, o.median_ms, o.median_cpu_ms, o.n_keypoints, r, rc
             );
         }
         println!(

@@ -145,31 +145,19 @@ pub fn score_map(
             let c = centre[i];
             let hi = c.saturating_add(t);
             let lo = c.saturating_sub(t);
-            let b = |p: u8| (p > hi) as u16;
-            let d = |p: u8| (p < lo) as u16;
-            let mb = b(r0[i])
-                | (b(r1[i]) << 1)
-                | (b(r2[i]) << 2)
-                | (b(r3[i]) << 3)
-                | (b(r4[i]) << 4)
-                | (b(r5[i]) << 5)
-                | (b(r6[i]) << 6)
-                | (b(r7[i]) << 7);
-            let md = d(r0[i])
-                | (d(r1[i]) << 1)
-                | (d(r2[i]) << 2)
-                | (d(r3[i]) << 3)
-                | (d(r4[i]) << 4)
-                | (d(r5[i]) << 5)
-                | (d(r6[i]) << 6)
-                | (d(r7[i]) << 7);
-            let mb = mb | (mb << 8);
-            let md = md | (md << 8);
-            let mut rb = mb & (mb >> 1);
-            rb &= rb >> 2;
-            let mut rd = md & (md >> 1);
-            rd &= rd >> 2;
-            cand[i] = (((rb | rd) & 0xFF) != 0) as u8;
+            let v = [r0[i], r1[i], r2[i], r3[i], r4[i], r5[i], r6[i], r7[i]];
+            let b: [u8; 8] = std::array::from_fn(|j| (v[j] > hi) as u8);
+            let d: [u8; 8] = std::array::from_fn(|j| (v[j] < lo) as u8);
+            let pb: [u8; 8] = std::array::from_fn(|j| b[j] & b[(j + 1) & 7]);
+            let pd: [u8; 8] = std::array::from_fn(|j| d[j] & d[(j + 1) & 7]);
+            let mut any_b = 0u8;
+            let mut any_d = 0u8;
+            for j in 0..8 {
+                any_b |= pb[j] & pb[(j + 2) & 7];
+                any_d |= pd[j] & pd[(j + 2) & 7];
+            }
+            // Bit 0: may be a corner with a darker centre ring (circle brighter), bit 1: lighter.
+            cand[i] = any_b | (any_d << 1);
         }
         let row_out = &mut scores[(y - y0) * w..(y - y0 + 1) * w];
         for (chunk_i, chunk) in cand.chunks(8).enumerate() {
@@ -256,25 +244,47 @@ pub fn detect_in_cell(
     for y in sy0..sy1 {
         let base = (y - map.y0) * map.w;
         let seg = &map.scores[base + sx0 - map.x0..base + sx1 - map.x0];
-        for (i, &v) in seg.iter().enumerate() {
-            if v < t {
+        for (ci, chunk) in seg.chunks(16).enumerate() {
+            if chunk.iter().fold(0u8, |m, &v| m.max(v)) < t {
                 continue;
             }
-            let x = sx0 + i;
-            if v > s(x - 1, y - 1)
-                && v > s(x, y - 1)
-                && v > s(x + 1, y - 1)
-                && v > s(x - 1, y)
-                && v > s(x + 1, y)
-                && v > s(x - 1, y + 1)
-                && v > s(x, y + 1)
-                && v > s(x + 1, y + 1)
-            {
-                out.push(Corner {
-                    x: x as u32,
-                    y: y as u32,
-                    score: v,
-                });
+            for (k, &v) in chunk.iter().enumerate() {
+                if v < t {
+                    continue;
+                }
+                let x = sx0 + ci * 16 + k;
+                // A neighbour below `t` (or outside the cell, which counts as 0) never beats
+                // `v >= t`, so only neighbours inside the cell are compared, with raw scores.
+                let interior = x > ax0 && x + 1 < ax1 && y > ay0 && y + 1 < ay1;
+                let keep = if interior && x > map.x0 && y > map.y0 {
+                    let i = base + x - map.x0;
+                    let (up, dn) = (i - map.w, i + map.w);
+                    let sc = &map.scores;
+                    v > sc[up - 1]
+                        && v > sc[up]
+                        && v > sc[up + 1]
+                        && v > sc[i - 1]
+                        && v > sc[i + 1]
+                        && v > sc[dn - 1]
+                        && v > sc[dn]
+                        && v > sc[dn + 1]
+                } else {
+                    v > s(x - 1, y - 1)
+                        && v > s(x, y - 1)
+                        && v > s(x + 1, y - 1)
+                        && v > s(x - 1, y)
+                        && v > s(x + 1, y)
+                        && v > s(x - 1, y + 1)
+                        && v > s(x, y + 1)
+                        && v > s(x + 1, y + 1)
+                };
+                if keep {
+                    out.push(Corner {
+                        x: x as u32,
+                        y: y as u32,
+                        score: v,
+                    });
+                }
             }
         }
     }

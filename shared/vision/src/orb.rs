@@ -533,26 +533,26 @@ impl OrbExtractor {
 
     /// Intensity-centroid orientation (`IC_Angle`) at a level pixel, degrees.
     fn ic_angle(&self, img: &GreyImage, x: i32, y: i32) -> f32 {
-        let stride = img.stride as isize;
-        let c = y as isize * stride + x as isize;
+        let stride = img.stride as usize;
+        let (x, y) = (x as usize, y as usize);
+        let hp = HALF_PATCH_SIZE as usize;
         let d = &img.data;
+        let row = |yy: usize, half: usize| &d[yy * stride + x - half..yy * stride + x + half + 1];
         let mut m01 = 0i32;
         let mut m10 = 0i32;
-        for u in -HALF_PATCH_SIZE..=HALF_PATCH_SIZE {
-            m10 += u * d[(c + u as isize) as usize] as i32;
+        for (k, &p) in row(y, hp).iter().enumerate() {
+            m10 += (k as i32 - hp as i32) * p as i32;
         }
-        for v in 1..=HALF_PATCH_SIZE {
+        for v in 1..=hp {
+            let dd = self.umax[v] as usize;
+            let (up, dn) = (row(y + v, dd), row(y - v, dd));
             let mut v_sum = 0i32;
-            let dd = self.umax[v as usize];
-            let up = c + v as isize * stride;
-            let dn = c - v as isize * stride;
-            for u in -dd..=dd {
-                let plus = d[(up + u as isize) as usize] as i32;
-                let minus = d[(dn + u as isize) as usize] as i32;
+            for (k, (&plus, &minus)) in up.iter().zip(dn).enumerate() {
+                let (plus, minus) = (plus as i32, minus as i32);
                 v_sum += plus - minus;
-                m10 += u * (plus + minus);
+                m10 += (k as i32 - dd as i32) * (plus + minus);
             }
-            m01 += v * v_sum;
+            m01 += v as i32 * v_sum;
         }
         fast_atan2(m01 as f32, m10 as f32)
     }
@@ -571,6 +571,22 @@ impl OrbExtractor {
     }
 }
 
+/// The 512 pattern points as `f32` columns (x, y), point `2 i` and `2 i + 1` of test `i`.
+fn pattern_points() -> &'static ([f32; 512], [f32; 512]) {
+    static POINTS: std::sync::OnceLock<([f32; 512], [f32; 512])> = std::sync::OnceLock::new();
+    POINTS.get_or_init(|| {
+        let mut px = [0f32; 512];
+        let mut py = [0f32; 512];
+        for (i, p) in BIT_PATTERN_31.iter().enumerate() {
+            px[2 * i] = p[0] as f32;
+            py[2 * i] = p[1] as f32;
+            px[2 * i + 1] = p[2] as f32;
+            py[2 * i + 1] = p[3] as f32;
+        }
+        (px, py)
+    })
+}
+
 /// `computeOrbDescriptor`: the 256 tests of the learned pattern rotated by the keypoint angle,
 /// sampled at `cvRound` of the rotated offsets around the keypoint's level pixel.
 pub fn compute_descriptor(img: &GreyImage, kp: &KeyPoint) -> Descriptor {
@@ -583,26 +599,23 @@ pub fn compute_descriptor(img: &GreyImage, kp: &KeyPoint) -> Descriptor {
     let data = &img.data;
     // Rotated offsets of the 512 sample points: |offset| <= 13 * sqrt(2) < 18.5, so keypoints
     // 19 px inside the level (all of ORB-SLAM2's) need no bounds handling; others are clamped.
-    let mut dx = [0isize; 512];
-    let mut dy = [0isize; 512];
-    for (i, p) in BIT_PATTERN_31.iter().enumerate() {
-        for j in 0..2 {
-            let (px, py) = (p[2 * j] as f32, p[2 * j + 1] as f32);
-            dy[2 * i + j] = cv_round_small(px * b + py * a) as isize;
-            dx[2 * i + j] = cv_round_small(px * a - py * b) as isize;
-        }
-    }
-    let mut idx = [0usize; 512];
+    let (px, py) = pattern_points();
+    let mut idx = [0u32; 512];
     if x >= 19 && y >= 19 && x + 19 < w && y + 19 < h {
-        let c = y * stride + x;
+        let c = (y * stride + x) as i32;
+        let st = stride as i32;
         for k in 0..512 {
-            idx[k] = (c + dy[k] * stride + dx[k]) as usize;
+            let dy = cv_round_small(px[k] * b + py[k] * a);
+            let dx = cv_round_small(px[k] * a - py[k] * b);
+            idx[k] = (c + dy * st + dx) as u32;
         }
     } else {
         for k in 0..512 {
-            let yy = (y + dy[k]).clamp(0, h - 1);
-            let xx = (x + dx[k]).clamp(0, w - 1);
-            idx[k] = (yy * stride + xx) as usize;
+            let dy = cv_round_small(px[k] * b + py[k] * a) as isize;
+            let dx = cv_round_small(px[k] * a - py[k] * b) as isize;
+            let yy = (y + dy).clamp(0, h - 1);
+            let xx = (x + dx).clamp(0, w - 1);
+            idx[k] = (yy * stride + xx) as u32;
         }
     }
     let mut desc = [0u8; 32];
@@ -610,7 +623,7 @@ pub fn compute_descriptor(img: &GreyImage, kp: &KeyPoint) -> Descriptor {
         let mut val = 0u8;
         for bit in 0..8 {
             let k = 2 * (i * 8 + bit);
-            val |= ((data[idx[k]] < data[idx[k + 1]]) as u8) << bit;
+            val |= ((data[idx[k] as usize] < data[idx[k + 1] as usize]) as u8) << bit;
         }
         *byte = val;
     }

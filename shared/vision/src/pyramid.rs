@@ -20,8 +20,10 @@ pub(crate) fn cv_round(v: f32) -> i32 {
 /// `cv_round` for `|v| < 2^22` (branch-free, vectorisable).
 #[inline]
 pub(crate) fn cv_round_small(v: f32) -> i32 {
+    // v + 1.5 * 2^23 holds round-half-even(v) in its low mantissa bits: read them directly
+    // (no float-to-int conversion, so loops of it vectorise).
     const MAGIC: f32 = 12_582_912.0;
-    ((v + MAGIC) - MAGIC) as i32
+    (v + MAGIC).to_bits() as i32 - MAGIC.to_bits() as i32
 }
 
 /// Bilinear resize of an 8-bit image with OpenCV's `INTER_LINEAR` conventions: pixel centres
@@ -116,29 +118,31 @@ pub fn gaussian_blur_7x7(src: &GreyImage) -> GreyImage {
             *p = row[reflect101(i as isize - 3, w as isize)] as u16;
         }
         let out = &mut tmp[y * w..(y + 1) * w];
-        out.iter_mut().for_each(|o| *o = 0);
-        for (k, &wk) in GAUSS7.iter().enumerate() {
-            let wk = wk as u16;
-            for (o, &p) in out.iter_mut().zip(&padded[k..k + w]) {
-                *o += wk * p;
-            }
+        let g: [u16; 7] = GAUSS7.map(|v| v as u16);
+        for (x, o) in out.iter_mut().enumerate() {
+            let p = &padded[x..x + 7];
+            *o = g[0] * p[0]
+                + g[1] * p[1]
+                + g[2] * p[2]
+                + g[3] * p[3]
+                + g[4] * p[4]
+                + g[5] * p[5]
+                + g[6] * p[6];
         }
     }
-    // Vertical pass.
+    // Vertical pass: one sweep over the 7 source rows of each output row.
     let mut dst = GreyImage::new(src.width, src.height);
-    let mut acc = vec![0u32; w];
     for y in 0..h {
-        acc.iter_mut().for_each(|a| *a = 1 << 15);
-        for k in 0..7 {
+        let rows: [&[u16]; 7] = std::array::from_fn(|k| {
             let sy = reflect101(y as isize + k as isize - 3, h as isize);
-            let row = &tmp[sy * w..(sy + 1) * w];
-            let wk = GAUSS7[k];
-            for (a, &v) in acc.iter_mut().zip(row) {
-                *a += wk * v as u32;
-            }
-        }
+            &tmp[sy * w..(sy + 1) * w]
+        });
         let out = &mut dst.data[y * w..(y + 1) * w];
-        for (o, &a) in out.iter_mut().zip(&acc) {
+        for (x, o) in out.iter_mut().enumerate() {
+            let mut a = 1u32 << 15;
+            for k in 0..7 {
+                a += GAUSS7[k] * rows[k][x] as u32;
+            }
             *o = (a >> 16) as u8;
         }
     }
@@ -211,6 +215,10 @@ mod tests {
         for i in -2000..2000 {
             let v = i as f32 * 0.137;
             assert_eq!(cv_round(v), v.round_ties_even() as i32);
+            assert_eq!(cv_round_small(v), v.round_ties_even() as i32);
+        }
+        for v in [0.5f32, 1.5, 2.5, -0.5, -1.5, -2.5, 18.49, -18.5] {
+            assert_eq!(cv_round_small(v), v.round_ties_even() as i32, "{v}");
         }
     }
 
