@@ -340,3 +340,45 @@ mod tests {
         assert_eq!(q0.take(5), DetectionLookup::GiveUp);
     }
 }
+
+#[cfg(test)]
+mod png_tests {
+    use super::*;
+
+    #[test]
+    fn reads_a_16_bit_mots_png_and_reports_bad_files() {
+        let dir = std::env::temp_dir().join(format!("nfslam-vision-mots-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("000000.png");
+        // 6x3 map: car 1003 at columns 1-2 of rows 0-1, pedestrian 2001 at (5, 2).
+        let (w, h) = (6u32, 3u32);
+        let mut ids = vec![0u16; 18];
+        for &(x, y) in &[(1, 0), (2, 0), (1, 1), (2, 1)] {
+            ids[y * 6 + x] = 1003;
+        }
+        ids[2 * 6 + 5] = 2001;
+        {
+            let f = std::fs::File::create(&path).unwrap();
+            let mut enc = png::Encoder::new(std::io::BufWriter::new(f), w, h);
+            enc.set_color(png::ColorType::Grayscale);
+            enc.set_depth(png::BitDepth::Sixteen);
+            let mut wr = enc.write_header().unwrap();
+            let bytes: Vec<u8> = ids.iter().flat_map(|v| v.to_be_bytes()).collect();
+            wr.write_image_data(&bytes).unwrap();
+        }
+        let d = read_mots_png(&path).unwrap();
+        assert_eq!(d.len(), 2);
+        assert_eq!((d[0].track_id, d[0].class_id), (1003, CLASS_CAR));
+        assert_eq!(d[0].bbox, [1.0, 0.0, 2.0, 1.0]);
+        assert_eq!(d[0].mask.as_ref().unwrap().area(), 4);
+        assert_eq!((d[1].track_id, d[1].class_id), (2001, CLASS_PEDESTRIAN));
+        std::fs::write(dir.join("bad.png"), b"not a png").unwrap();
+        let err = read_mots_png(&dir.join("bad.png")).unwrap_err().to_string();
+        assert!(err.contains("bad.png"), "{err}");
+        let err = read_box_json(&dir.join("missing.json"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("missing.json"), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
