@@ -20,6 +20,33 @@ pub struct CameraImage {
     pub depth: Vec<f32>,
     /// Car instance id per pixel (0 = not a car; the MOTS value is `1000 + id`).
     pub instance: Vec<u16>,
+    /// Semantic class per pixel: [`CLASS_SKY`], [`CLASS_GROUND`], [`CLASS_BUILDING`],
+    /// [`CLASS_FURNITURE`] or [`CLASS_CAR`].
+    pub class: Vec<u8>,
+}
+
+/// Sky (nothing hit).
+pub const CLASS_SKY: u8 = 0;
+/// Road, kerbs, pavements, verges.
+pub const CLASS_GROUND: u8 = 1;
+/// Façades and walls.
+pub const CLASS_BUILDING: u8 = 2;
+/// Poles, signs, trees.
+pub const CLASS_FURNITURE: u8 = 3;
+/// Vehicles.
+pub const CLASS_CAR: u8 = 4;
+
+fn class_of(kind: &SurfaceKind) -> u8 {
+    match kind {
+        SurfaceKind::Road | SurfaceKind::Kerb | SurfaceKind::Pavement | SurfaceKind::Grass => {
+            CLASS_GROUND
+        }
+        SurfaceKind::Facade(_) | SurfaceKind::Wall { .. } => CLASS_BUILDING,
+        SurfaceKind::Pole | SurfaceKind::Sign | SurfaceKind::Trunk | SurfaceKind::Crown => {
+            CLASS_FURNITURE
+        }
+        SurfaceKind::Car(_) => CLASS_CAR,
+    }
 }
 
 impl CameraImage {
@@ -101,6 +128,7 @@ fn shade_view(
     let vehicles: Vec<&Vehicle> = world.cars.iter().map(|c| &c.vehicle).collect();
     let mut img = GreyImage::new(view.width as u32, view.height as u32);
     let mut instance = vec![0u16; view.width * view.height];
+    let mut class = vec![CLASS_SKY; view.width * view.height];
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ stream.wrapping_mul(0x9e37_79b9_7f4a_7c15));
     for y in 0..view.height {
         for x in 0..view.width {
@@ -129,6 +157,7 @@ fn shade_view(
                 let l = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt().max(1e-9);
                 n = [n[0] / l, n[1] / l, n[2] / l];
                 let kind = &world.surfaces[obj.surface as usize];
+                class[i] = class_of(kind);
                 if let SurfaceKind::Car(ci) = kind {
                     instance[i] = world.cars[*ci].id;
                 }
@@ -147,6 +176,7 @@ fn shade_view(
         image: img,
         depth: g.depth.clone(),
         instance,
+        class,
     }
 }
 

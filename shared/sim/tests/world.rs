@@ -419,3 +419,39 @@ fn output_is_kitti_layout_and_deterministic() {
     );
     let _ = Drive::Procedural(DriveKind::Loop);
 }
+
+#[test]
+fn orb_corners_appear_on_cars_facades_and_road() {
+    use nfslam_sim::render::{CLASS_BUILDING, CLASS_CAR, CLASS_GROUND};
+    let traj = procedural(5, 12, DriveKind::Street);
+    let s = scene();
+    let cam = StereoCamera::kitti_00();
+    let cfg = RenderConfig {
+        noise: 1.5,
+        seed: 5,
+        far: 120.0,
+    };
+    let img = nfslam_sim::render::render_camera(&s.world, &cam, &traj.poses[6], &cfg, 0);
+    let orb =
+        nfslam_vision::orb::OrbExtractor::new(nfslam_vision::orb::OrbConfig::kitti()).unwrap();
+    let f = orb.extract(&img.image);
+    let mut count = [0usize; 5];
+    for k in &f.keypoints {
+        let i = k.y.round() as usize * cam.width as usize + k.x.round() as usize;
+        count[img.class[i] as usize] += 1;
+    }
+    let n = f.keypoints.len();
+    println!("ORB keypoints per class (sky, ground, building, furniture, car): {count:?} of {n}");
+    assert!(n > 1000, "{n} ORB keypoints");
+    for (c, name) in [
+        (CLASS_CAR, "cars"),
+        (CLASS_BUILDING, "façades"),
+        (CLASS_GROUND, "road"),
+    ] {
+        assert!(
+            count[c as usize] > n / 20,
+            "only {} of {n} keypoints on {name}: {count:?}",
+            count[c as usize]
+        );
+    }
+}
