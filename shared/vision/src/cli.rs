@@ -84,13 +84,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             );
         }
         println!(
-            "stereo matching:           {:.2} ms median",
-            timing.stereo_ms
+            "stereo matching:           {:.2} ms median wall, {:.2} ms CPU",
+            timing.stereo_ms, timing.stereo_cpu_ms
         );
         println!(
-            "front-end per stereo frame: {:.2} ms (2 threads), {:.2} ms (1 thread), {:.2} ms without densification; {} stereo matches",
+            "front-end per stereo frame: {:.2} ms (2 threads), {:.2} ms (1 thread; {:.2} ms CPU), {:.2} ms without densification; {} stereo matches",
             timing.frontend_ms,
             timing.frontend_1thread_ms,
+            timing.frontend_1thread_cpu_ms,
             timing.frontend_plain_ms,
             timing.stereo_matches
         );

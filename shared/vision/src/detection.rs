@@ -352,7 +352,7 @@ mod png_tests {
         let path = dir.join("000000.png");
         // 6x3 map: car 1003 at columns 1-2 of rows 0-1, pedestrian 2001 at (5, 2).
         let (w, h) = (6u32, 3u32);
-        let mut ids = vec![0u16; 18];
+        let mut ids = [0u16; 18];
         for &(x, y) in &[(1, 0), (2, 0), (1, 1), (2, 1)] {
             ids[y * 6 + x] = 1003;
         }

@@ -199,6 +199,12 @@ impl Frontend {
         right_orb.roi_min_features = (config.orb.roi_min_features as f32 * f).round() as usize;
         right_orb.roi_max_features = (config.orb.roi_max_features as f32 * f).round() as usize;
         let right_extractor = OrbExtractor::new(right_orb)?;
+        if camera.width < 2 * 19 || camera.height < 2 * 19 {
+            return Err(VisionError::Config(format!(
+                "camera image {}x{} is too small for ORB (at least 38x38)",
+                camera.width, camera.height
+            )));
+        }
         if !(camera.baseline > 0.0 && camera.fx > 0.0) {
             return Err(VisionError::Config(format!(
                 "camera needs positive fx and baseline, got fx {} baseline {}",

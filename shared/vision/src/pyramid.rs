@@ -36,6 +36,9 @@ pub fn resize_linear(src: &GreyImage, dw: u32, dh: u32) -> GreyImage {
     let sh = src.height as usize;
     let dwu = dw as usize;
     let dhu = dh as usize;
+    if sw == 0 || sh == 0 || dwu == 0 || dhu == 0 {
+        return GreyImage::new(dw, dh);
+    }
     let scale_x = 1.0 / (dw as f64 / sw as f64);
     let scale_y = 1.0 / (dh as f64 / sh as f64);
     let coeffs = |d: usize, scale: f64, n: usize| -> (usize, i32, i32) {
@@ -55,26 +58,37 @@ pub fn resize_linear(src: &GreyImage, dw: u32, dh: u32) -> GreyImage {
     };
     let xs: Vec<(usize, i32, i32)> = (0..dwu).map(|d| coeffs(d, scale_x, sw)).collect();
     let stride = src.stride as usize;
-    let hrow = |y: usize, out: &mut [i32]| {
+    // Horizontal pass, stored as OpenCV's vertical SIMD pass consumes it: `(row value) >> 4`,
+    // which fits i16.
+    let hrow = |y: usize, out: &mut [i16]| {
         let row = &src.data[y * stride..y * stride + sw];
         for (o, &(sx, a0, a1)) in out.iter_mut().zip(&xs) {
             let p1 = if sx + 1 < sw { row[sx + 1] } else { row[sx] } as i32;
-            *o = row[sx] as i32 * a0 + p1 * a1;
+            *o = ((row[sx] as i32 * a0 + p1 * a1) >> 4) as i16;
         }
     };
     let mut dst = GreyImage::new(dw, dh);
-    let mut r0 = vec![0i32; dwu];
-    let mut r1 = vec![0i32; dwu];
+    let mut r0 = vec![0i16; dwu];
+    let mut r1 = vec![0i16; dwu];
+    let mut rows_in: (usize, usize) = (usize::MAX, usize::MAX);
     for dy in 0..dhu {
         let (sy, b0, b1) = coeffs(dy, scale_y, sh);
         let sy1 = (sy + 1).min(sh - 1);
-        hrow(sy, &mut r0);
-        hrow(sy1, &mut r1);
+        if rows_in != (sy, sy1) {
+            if rows_in.1 == sy {
+                std::mem::swap(&mut r0, &mut r1);
+            } else {
+                hrow(sy, &mut r0);
+            }
+            hrow(sy1, &mut r1);
+            rows_in = (sy, sy1);
+        }
+        let (b0, b1) = (b0 as i16 as i32, b1 as i16 as i32);
         let out = &mut dst.data[dy * dwu..(dy + 1) * dwu];
         for i in 0..dwu {
-            // OpenCV's VResizeLinearVec_32s8u: (((r0 >> 4) * b0) >> 16) + (((r1 >> 4) * b1) >> 16),
-            // then (x + 2) >> 2.
-            let v = (((r0[i] >> 4) * b0) >> 16) + (((r1[i] >> 4) * b1) >> 16);
+            // OpenCV's VResizeLinearVec_32s8u: mulhi(r0 >> 4, b0) + mulhi(r1 >> 4, b1), then
+            // (x + 2) >> 2 (i16 arithmetic, pmulhw).
+            let v = (((r0[i] as i32 * b0) >> 16) as i16) + (((r1[i] as i32 * b1) >> 16) as i16);
             out[i] = ((v + 2) >> 2).clamp(0, 255) as u8;
         }
     }
