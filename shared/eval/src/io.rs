@@ -41,6 +41,9 @@ pub enum EvalError {
     /// Estimated and ground-truth trajectories cannot be associated.
     #[error("cannot associate trajectories: {0}")]
     Association(String),
+    /// A KITTI pose file could not be read or written (`nfslam-kitti`).
+    #[error(transparent)]
+    Kitti(#[from] nfslam_kitti::KittiError),
     /// A metric needs more poses (or a longer path) than given.
     #[error("not enough data: {0}")]
     NotEnough(String),
@@ -121,10 +124,28 @@ impl Trajectory {
             path: path.to_path_buf(),
             source,
         })?;
+        let first = text
+            .lines()
+            .map(|l| l.split('#').next().unwrap_or("").trim())
+            .find(|l| !l.is_empty());
+        if first.is_some_and(|l| l.split_whitespace().count() == 12) {
+            // KITTI pose files are nfslam-kitti's format: one parser for the project.
+            // nfslam-kitti converts the (6-digit, slightly non-orthonormal) matrix without
+            // renormalising the quaternion; a non-unit quaternion breaks `inverse()`.
+            let poses = nfslam_kitti::read_poses(path)?;
+            return Ok(Self::from_poses(
+                poses
+                    .iter()
+                    .map(nfslam_geometry::lie::renormalize)
+                    .collect(),
+            ));
+        }
         Self::parse(path, &text).map(|(t, _)| t)
     }
 
-    /// Parses file contents (`path` only names the source in errors); returns the detected format.
+    /// Parses in-memory contents (`path` only names the source in errors); returns the detected
+    /// format. Files are read with [`Trajectory::read`], which hands KITTI files to
+    /// `nfslam-kitti`.
     pub fn parse(path: &Path, text: &str) -> Result<(Self, TrajectoryFormat), EvalError> {
         let mut format = None;
         let mut stamps = Vec::new();
@@ -234,8 +255,11 @@ impl Trajectory {
         s
     }
 
-    /// Writes the trajectory to `path` in `format`.
+    /// Writes the trajectory to `path` in `format` (KITTI through `nfslam-kitti`).
     pub fn write(&self, path: &Path, format: TrajectoryFormat) -> Result<(), EvalError> {
+        if format == TrajectoryFormat::Kitti {
+            return Ok(nfslam_kitti::write_poses(path, &self.poses)?);
+        }
         std::fs::write(path, self.to_text(format)).map_err(|source| EvalError::Io {
             path: path.to_path_buf(),
             source,

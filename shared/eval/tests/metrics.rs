@@ -101,7 +101,9 @@ fn rigid_transform_of_kitti_sequences_gives_zero_error() {
         let k = kitti_odometry(&est, &gt).unwrap();
         assert!(
             k.t_rel_percent < 1e-8 && k.r_rel_deg_per_100m < 1e-6,
-            "{seq}: {k:?}"
+            "{seq}: t_rel {} r_rel {}",
+            k.t_rel_percent,
+            k.r_rel_deg_per_100m
         );
         let a = ate(&est, &gt, false).unwrap();
         // 04 is an almost straight line, which leaves the roll about it ill-conditioned.

@@ -143,6 +143,22 @@ mod tests {
     }
 
     #[test]
+    fn renormalize_restores_a_unit_rotation() {
+        let t = se3_exp(&xi([0.3, -0.2, 0.5, 1.0, 2.0, 3.0]));
+        let q = *t.rotation.quaternion() * 0.7;
+        let bad = Se3::from_parts(t.translation, UnitQuaternion::new_unchecked(q));
+        let p = nalgebra::Point3::new(1.0, -2.0, 5.0);
+        // A non-unit quaternion breaks T^-1 T = I; the renormalised pose does not.
+        assert!(((bad.inverse() * (bad * p)) - p).norm() > 0.1);
+        let good = renormalize(&bad);
+        assert!(((good.inverse() * (good * p)) - p).norm() < 1e-12);
+        assert!(good.rotation.angle_to(&t.rotation) < 1e-12);
+        let d = xi([0.01, 0.0, 0.0, 0.0, 0.1, 0.0]);
+        let u = se3_left_update(&d, &t);
+        assert!((u.rotation.quaternion().norm() - 1.0).abs() < 1e-15);
+    }
+
+    #[test]
     fn adjoint_conjugates() {
         let t = se3_exp(&xi([0.3, 0.2, -0.5, 1.0, -2.0, 0.5]));
         let x = xi([0.01, -0.02, 0.03, 0.1, 0.05, -0.2]);

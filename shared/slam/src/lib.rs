@@ -11,6 +11,8 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod ba;
+pub mod bench;
+pub mod cli;
 pub mod frame;
 pub mod graph;
 pub mod map;

@@ -59,3 +59,66 @@ fn synthetic_street_is_tracked_accurately() {
     assert!(a.rmse < 0.005 * a.path_length, "ATE {} m", a.rmse);
     assert!(k.t_rel_percent < 1.0, "t_rel {}", k.t_rel_percent);
 }
+
+#[test]
+fn same_input_gives_identical_output_and_a_consistent_map() {
+    let cam = StereoCamera::kitti_00();
+    let gt = kitti00(40);
+    let world = street_world(&gt, 60, 3);
+    let noise = ObservationNoise::default();
+    let obs: Vec<_> = gt
+        .iter()
+        .enumerate()
+        .map(|(i, p)| observe(&world, &cam, p, i as u64, &noise, 4))
+        .collect();
+    let run = || {
+        let mut t = Tracker::new(TrackerParams::new(cam));
+        let poses: Vec<_> = obs.iter().map(|o| t.track(o).unwrap().pose_wc).collect();
+        (poses, t)
+    };
+    let (a, ta) = run();
+    let (b, _) = run();
+    assert_eq!(a, b, "two runs differ");
+    let map = &ta.map;
+    assert!(map.keyframes.len() >= 2);
+    let first = *map.keyframes.keys().next().unwrap();
+    for (id, kf) in &map.keyframes {
+        // Spanning tree: every keyframe but the first has a live parent that lists it.
+        if *id != first {
+            let p = kf.parent.expect("parent");
+            assert!(map.keyframes[&p].children.contains(id), "kf {id}");
+        }
+        // Covisibility is symmetric and points back-reference their observations.
+        for (o, w) in &kf.covisibility {
+            assert_eq!(
+                map.keyframes[o].covisibility.get(id),
+                Some(w),
+                "kf {id} - {o}"
+            );
+        }
+        for (i, p) in kf.points.iter().enumerate() {
+            if let Some(p) = p {
+                assert_eq!(map.points[p].observations.get(id), Some(&i));
+            }
+        }
+    }
+}
+
+#[test]
+fn bad_input_is_an_error_naming_frame_and_field() {
+    let cam = StereoCamera::kitti_00();
+    let gt = kitti00(1);
+    let world = street_world(&gt, 20, 5);
+    let mut obs = observe(&world, &cam, &gt[0], 7, &ObservationNoise::default(), 1);
+    obs.keypoints[3].depth = f32::NAN;
+    let mut t = Tracker::new(TrackerParams::new(cam));
+    let e = t.track(&obs).unwrap_err().to_string();
+    assert!(
+        e.contains("frame 7") && e.contains("keypoint 3") && e.contains("depth"),
+        "{e}"
+    );
+    obs.keypoints[3].depth = 5.0;
+    obs.keypoints[4].octave = 9;
+    let e = t.track(&obs).unwrap_err().to_string();
+    assert!(e.contains("octave 9"), "{e}");
+}

@@ -119,3 +119,78 @@ pub trait Factor: Send + Sync {
     /// Robust kernel.
     fn robust(&self) -> Robust;
 }
+
+/// Largest difference between a factor's analytic Jacobians and central finite differences
+/// (step `h`, left perturbation for poses), relative to `1 + |J|`: the check every new factor
+/// type should pass in its tests.
+pub fn jacobian_error(factor: &dyn Factor, values: &Values, h: f64) -> Option<f64> {
+    let lin = factor.linearize(values)?;
+    let mut worst: f64 = 0.0;
+    for (k, var) in factor.variables().iter().enumerate() {
+        for c in 0..var.dim() {
+            let mut plus = values.clone();
+            let mut minus = values.clone();
+            match *var {
+                VarId::Pose(i) => {
+                    let mut d = nalgebra::Vector6::zeros();
+                    d[c] = h;
+                    plus.poses[i] = nfslam_geometry::lie::se3_left_update(&d, &values.poses[i]);
+                    minus.poses[i] = nfslam_geometry::lie::se3_left_update(&-d, &values.poses[i]);
+                }
+                VarId::Point(j) => {
+                    plus.points[j][c] += h;
+                    minus.points[j][c] -= h;
+                }
+            }
+            let rp = factor.error(&plus)?;
+            let rm = factor.error(&minus)?;
+            for r in 0..lin.dim {
+                let fd = (rp.residual[r] - rm.residual[r]) / (2.0 * h);
+                let an = lin.jacobians[k][r][c];
+                worst = worst.max((fd - an).abs() / (1.0 + an.abs()));
+            }
+        }
+    }
+    Some(worst)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Vector6;
+    use nfslam_geometry::lie::se3_exp;
+    use nfslam_geometry::{StereoCamera, StereoObservation};
+
+    #[test]
+    fn stereo_and_mono_factor_jacobians_match_finite_differences() {
+        let cam = StereoCamera::kitti_00();
+        let values = Values {
+            poses: vec![se3_exp(&Vector6::new(0.1, -0.05, 0.02, 0.5, -0.3, 2.0))],
+            points: vec![Vector3::new(3.0, -1.0, 18.0)],
+        };
+        let obs = StereoObservation {
+            u_left: 710.0,
+            v: 160.0,
+            u_right: 690.0,
+        };
+        let s = stereo::StereoFactor::new(0, 0, cam, obs, 1.44, Robust::None);
+        let m = mono::MonoFactor::new(0, 0, cam, [710.0, 160.0], 1.2, Robust::None);
+        assert!(jacobian_error(&s, &values, 1e-6).unwrap() < 1e-5);
+        assert!(jacobian_error(&m, &values, 1e-6).unwrap() < 1e-5);
+        // Whitening: chi2 scales with 1 / sigma^2.
+        let s1 = stereo::StereoFactor::new(0, 0, cam, obs, 1.0, Robust::None);
+        let ratio = s1.error(&values).unwrap().chi2() / s.error(&values).unwrap().chi2();
+        assert!((ratio - 1.44 * 1.44).abs() < 1e-9);
+    }
+
+    #[test]
+    fn huber_is_continuous_and_downweights() {
+        let k = Robust::Huber(2.0);
+        let (a, wa) = k.apply(4.0 - 1e-9);
+        let (b, wb) = k.apply(4.0 + 1e-9);
+        assert!((a - b).abs() < 1e-6 && (wa - wb).abs() < 1e-6);
+        let (c, w) = k.apply(100.0);
+        assert!((c - (2.0 * 2.0 * 10.0 - 4.0)).abs() < 1e-12);
+        assert!((w - 0.2).abs() < 1e-12);
+    }
+}

@@ -1,0 +1,156 @@
+//! Benchmarks behind `nfslam bench slam`: per-frame tracking time and local BA time on the
+//! synthetic street (2000 features per frame, 10 local keyframes), plus the accuracy of the same
+//! run against its ground truth.
+//!
+//! Timing uses the wall clock here only, never inside the algorithms.
+
+use std::time::Instant;
+
+use nfslam_geometry::{Se3, StereoCamera};
+use serde::Serialize;
+
+use crate::ba::bundle_adjust;
+use crate::synthetic::{ObservationNoise, observe, street_world};
+use crate::tracker::{LocalProblem, Tracker, TrackerParams, TrackingState};
+
+/// Benchmark settings.
+#[derive(Clone, Debug)]
+pub struct BenchConfig {
+    /// Ground-truth trajectory (`T_world_camera`), e.g. a KITTI pose file.
+    pub trajectory: Vec<Se3>,
+    /// World points per metre of path.
+    pub points_per_metre: usize,
+    /// Seed of world and observations.
+    pub seed: u64,
+    /// Local BA repetitions.
+    pub ba_repeats: usize,
+}
+
+/// Timing statistics in milliseconds.
+#[derive(Clone, Debug, Serialize)]
+pub struct Timing {
+    /// Median.
+    pub median_ms: f64,
+    /// 90th percentile.
+    pub p90_ms: f64,
+    /// Largest.
+    pub max_ms: f64,
+    /// Samples.
+    pub count: usize,
+}
+
+impl Timing {
+    fn of(mut v: Vec<f64>) -> Self {
+        v.sort_by(f64::total_cmp);
+        let n = v.len();
+        let at = |q: f64| {
+            if n == 0 {
+                f64::NAN
+            } else {
+                v[((n - 1) as f64 * q).round() as usize]
+            }
+        };
+        Self {
+            median_ms: at(0.5),
+            p90_ms: at(0.9),
+            max_ms: at(1.0),
+            count: n,
+        }
+    }
+}
+
+/// What the benchmark measured.
+#[derive(Clone, Debug, Serialize)]
+pub struct BenchReport {
+    /// Frames fed.
+    pub frames: usize,
+    /// Frames lost.
+    pub lost: usize,
+    /// Mean keypoints per frame.
+    pub mean_features: f64,
+    /// Keyframes in the final map.
+    pub keyframes: usize,
+    /// Map points in the final map.
+    pub map_points: usize,
+    /// `Tracker::track` on frames that made no keyframe.
+    pub tracking: Timing,
+    /// `Tracker::track` on keyframe frames (includes the synchronous local mapping).
+    pub tracking_with_local_mapping: Timing,
+    /// Local BA (build + 5 + 10 LM iterations) over the last keyframe and its 9 best covisible.
+    pub local_ba: Timing,
+    /// Local BA problem size: (free + fixed poses, points, observations).
+    pub local_ba_size: (usize, usize, usize),
+    /// Estimated poses `T_world_camera` (last good pose repeated when lost).
+    #[serde(skip)]
+    pub estimate: Vec<Se3>,
+}
+
+/// Runs the benchmark.
+pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(usize, usize)) -> BenchReport {
+    let cam = StereoCamera::kitti_00();
+    let world = street_world(&cfg.trajectory, cfg.points_per_metre, cfg.seed);
+    let noise = ObservationNoise::default();
+    let mut tracker = Tracker::new(TrackerParams::new(cam));
+    let (mut t_plain, mut t_kf) = (Vec::new(), Vec::new());
+    let mut estimate = Vec::with_capacity(cfg.trajectory.len());
+    let mut lost = 0;
+    let mut features = 0usize;
+    for (i, pose) in cfg.trajectory.iter().enumerate() {
+        let obs = observe(&world, &cam, pose, i as u64, &noise, cfg.seed + 1);
+        features += obs.keypoints.len();
+        let t0 = Instant::now();
+        let r = tracker.track(&obs);
+        let ms = t0.elapsed().as_secs_f64() * 1e3;
+        let r = match r {
+            Ok(r) => r,
+            Err(_) => {
+                lost += 1;
+                estimate.push(*estimate.last().unwrap_or(&Se3::identity()));
+                continue;
+            }
+        };
+        if i > 0 {
+            if r.keyframe.is_some() {
+                t_kf.push(ms);
+            } else {
+                t_plain.push(ms);
+            }
+        }
+        match r.pose_wc {
+            Some(p) if r.state == TrackingState::Ok => estimate.push(p),
+            _ => {
+                lost += 1;
+                estimate.push(*estimate.last().unwrap_or(&Se3::identity()));
+            }
+        }
+        progress(i + 1, cfg.trajectory.len());
+    }
+    // Local BA on the final map, repeated on fresh copies.
+    let last = *tracker.map.keyframes.keys().next_back().unwrap_or(&0);
+    let mut t_ba = Vec::new();
+    let mut size = (0, 0, 0);
+    if let Some(k) = tracker.map.keyframes.get(&last) {
+        let mut local = vec![last];
+        local.extend(k.best_covisibles(9));
+        local.sort_unstable();
+        for _ in 0..cfg.ba_repeats.max(1) {
+            let t0 = Instant::now();
+            let mut p = LocalProblem::build(&tracker.map, &local, &tracker.pyramid, &cam);
+            let _ = bundle_adjust(&mut p.graph, (5, 10));
+            t_ba.push(t0.elapsed().as_secs_f64() * 1e3);
+            size = (p.pose_ids.len(), p.point_ids.len(), p.factor_obs.len());
+        }
+    }
+    BenchReport {
+        frames: cfg.trajectory.len(),
+        lost,
+        mean_features: features as f64 / cfg.trajectory.len().max(1) as f64,
+        keyframes: tracker.map.keyframes.len(),
+        map_points: tracker.map.points.len(),
+        tracking: Timing::of(t_plain),
+        tracking_with_local_mapping: Timing::of(t_kf),
+        local_ba: Timing::of(t_ba),
+        local_ba_size: size,
+        estimate,
+    }
+}
