@@ -8,7 +8,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::raster::{GBuffer, NO_OBJECT, View, rasterise};
 use crate::shade::shade;
-use crate::vehicle::{Vehicle, gauss};
+use crate::vehicle::Vehicle;
 use crate::world::{SurfaceKind, World};
 
 /// One rendered camera image with its per-pixel ground truth.
@@ -117,6 +117,16 @@ pub fn right_pose(cam: &StereoCamera, t_world_left: &Se3) -> Se3 {
     t_world_left * Se3::translation(cam.baseline, 0.0, 0.0)
 }
 
+/// Two independent standard normals (Box-Muller).
+fn gauss_pair(rng: &mut ChaCha8Rng) -> (f64, f64) {
+    use rand::RngExt;
+    let u1: f64 = rng.random::<f64>().max(1e-300);
+    let u2: f64 = rng.random();
+    let r = (-2.0 * u1.ln()).sqrt();
+    let (s, c) = (std::f64::consts::TAU * u2).sin_cos();
+    (r * c, r * s)
+}
+
 /// Shades a G-buffer into a camera image.
 fn shade_view(
     world: &World,
@@ -130,6 +140,7 @@ fn shade_view(
     let mut instance = vec![0u16; view.width * view.height];
     let mut class = vec![CLASS_SKY; view.width * view.height];
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ stream.wrapping_mul(0x9e37_79b9_7f4a_7c15));
+    let mut spare: Option<f64> = None;
     for y in 0..view.height {
         for x in 0..view.width {
             let i = y * view.width + x;
@@ -165,7 +176,16 @@ fn shade_view(
                 shade(kind, &vehicles, tex, n, fp)
             };
             let noisy = if cfg.noise > 0.0 {
-                v + cfg.noise * gauss(&mut rng)
+                // Box-Muller gives two normals per draw: use both.
+                let n = match spare.take() {
+                    Some(n) => n,
+                    None => {
+                        let (a, b) = gauss_pair(&mut rng);
+                        spare = Some(b);
+                        a
+                    }
+                };
+                v + cfg.noise * n
             } else {
                 v
             };

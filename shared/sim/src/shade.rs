@@ -23,13 +23,26 @@ pub fn hash01(x: i64, y: i64, z: i64, seed: u32) -> f64 {
     (hash(x, y, z, seed) >> 8) as f64 / (1u32 << 24) as f64
 }
 
+/// `floor` without a libm call (the baseline x86-64 target has no rounding instruction).
+#[inline]
+fn ffloor(x: f64) -> f64 {
+    let i = x as i64 as f64;
+    if i > x { i - 1.0 } else { i }
+}
+
+/// Fractional part `x - floor(x)` in [0, 1).
+#[inline]
+fn ffract(x: f64) -> f64 {
+    x - ffloor(x)
+}
+
 fn smooth(t: f64) -> f64 {
     t * t * (3.0 - 2.0 * t)
 }
 
 /// 2D value noise in [0, 1].
 pub fn value_noise2(p: [f64; 2], seed: u32) -> f64 {
-    let (x, y) = (p[0].floor(), p[1].floor());
+    let (x, y) = (ffloor(p[0]), ffloor(p[1]));
     let (fx, fy) = (smooth(p[0] - x), smooth(p[1] - y));
     let (xi, yi) = (x as i64, y as i64);
     let a = hash01(xi, yi, 0, seed);
@@ -43,7 +56,7 @@ pub fn value_noise2(p: [f64; 2], seed: u32) -> f64 {
 
 /// 3D value noise in [0, 1].
 pub fn value_noise3(p: [f64; 3], seed: u32) -> f64 {
-    let f = [p[0].floor(), p[1].floor(), p[2].floor()];
+    let f = [ffloor(p[0]), ffloor(p[1]), ffloor(p[2])];
     let t = [
         smooth(p[0] - f[0]),
         smooth(p[1] - f[1]),
@@ -117,16 +130,16 @@ pub fn shade(
     let v = match kind {
         SurfaceKind::Road => road(tex[0], tex[1], fp),
         SurfaceKind::Kerb => {
-            let joint = band((tex[0] / 0.9).fract() - 0.5, 0.47, fp / 0.9);
+            let joint = band(ffract(tex[0] / 0.9) - 0.5, 0.47, fp / 0.9);
             0.55 * (0.85 + 0.15 * joint) + fbm2([tex[0], tex[1]], 0.2, fp, 7) * 0.1
         }
         SurfaceKind::Pavement => {
-            let a = (tex[0] / 0.6).fract() - 0.5;
-            let bb = (tex[1] / 0.6).fract() - 0.5;
+            let a = ffract(tex[0] / 0.6) - 0.5;
+            let bb = ffract(tex[1] / 0.6) - 0.5;
             let slab = band(a, 0.47, fp / 0.6) * band(bb, 0.47, fp / 0.6);
             let tint = hash01(
-                (tex[0] / 0.6).floor() as i64,
-                (tex[1] / 0.6).floor() as i64,
+                ffloor(tex[0] / 0.6) as i64,
+                ffloor(tex[1] / 0.6) as i64,
                 3,
                 11,
             );
@@ -161,13 +174,13 @@ fn road(lat: f64, s: f64, fp: f64) -> f64 {
     // Patches of repair.
     v += 0.04 * (value_noise2([lat / 3.0, s / 5.0], 2) - 0.5);
     // Dashed centre line: 3 m dash, 6 m gap, 12 cm wide.
-    let dash = band(((s / 9.0).fract()) * 9.0 - 1.5, 1.5, fp);
+    let dash = band((ffract(s / 9.0)) * 9.0 - 1.5, 1.5, fp);
     let centre = band(lat, 0.06, fp) * dash;
     // Solid edge lines 0.3 m from the kerbs... only on the carriageway side of parking.
     let edge = band(lat.abs() - (super::world::ROAD_HALF - 2.3), 0.06, fp);
     // Parking bay ticks every 5.5 m.
     let tick = band(lat.abs() - (super::world::ROAD_HALF - 1.2), 1.1, fp)
-        * band((s / 5.5).fract() - 0.5, 0.5 - 0.07 / 5.5, fp / 5.5).mul_add(-1.0, 1.0);
+        * band(ffract(s / 5.5) - 0.5, 0.5 - 0.07 / 5.5, fp / 5.5).mul_add(-1.0, 1.0);
     let paint = centre.max(edge).max(tick * 0.8);
     v * (1.0 - paint) + 0.8 * paint
 }
@@ -178,12 +191,12 @@ fn facade(st: &FacadeStyle, u: f64, h: f64, fp: f64) -> f64 {
     let (ww, wh) = (st.window[0] as f64, st.window[1] as f64);
     let mut wall = st.albedo as f64;
     if st.brick && detail(0.15, fp) > 0.0 {
-        let row = (h / 0.075).floor();
+        let row = ffloor(h / 0.075);
         let shift = if row as i64 % 2 == 0 { 0.0 } else { 0.11 };
-        let bu = ((u + shift) / 0.22).fract() - 0.5;
-        let bv = (h / 0.075).fract() - 0.5;
+        let bu = ffract((u + shift) / 0.22) - 0.5;
+        let bv = ffract(h / 0.075) - 0.5;
         let mortar = 1.0 - band(bu, 0.45, fp / 0.22) * band(bv, 0.4, fp / 0.075);
-        let tint = hash01(((u + shift) / 0.22).floor() as i64, row as i64, 5, st.seed);
+        let tint = hash01(ffloor((u + shift) / 0.22) as i64, row as i64, 5, st.seed);
         wall *= 1.0 + detail(0.15, fp) * (0.08 * (tint - 0.5) - 0.12 * mortar);
     } else {
         wall *= 1.0 + fbm2([u, h], 1.2, fp, st.seed) * 0.25;
@@ -192,12 +205,12 @@ fn facade(st: &FacadeStyle, u: f64, h: f64, fp: f64) -> f64 {
     if h < 0.45 {
         wall *= 0.7;
     }
-    let ledge = band((h / storey).fract() * storey - 0.05, 0.06, fp);
+    let ledge = band(ffract(h / storey) * storey - 0.05, 0.06, fp);
     wall = wall * (1.0 - 0.3 * ledge) + 0.3 * ledge * 0.85;
-    let floor = (h / storey).floor();
-    let in_bay = (u / bay).fract() * bay - bay / 2.0;
-    let bay_i = (u / bay).floor() as i64;
-    let in_storey = (h / storey).fract() * storey - storey * 0.55;
+    let floor = ffloor(h / storey);
+    let in_bay = ffract(u / bay) * bay - bay / 2.0;
+    let bay_i = ffloor(u / bay) as i64;
+    let in_storey = ffract(h / storey) * storey - storey * 0.55;
     if floor == 0.0 && st.shop {
         // Shop window with a frame, a fascia above.
         let glass =
