@@ -64,78 +64,9 @@ pub fn bundle_adjust(g: &mut Graph, iters: (usize, usize)) -> Result<BaReport, S
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::graph::stereo::StereoFactor;
-    use crate::graph::{Factor, Robust, Values};
-    use nalgebra::{Point3, Vector3, Vector6};
-    use nfslam_geometry::lie::{se3_exp, se3_log};
-    use nfslam_geometry::{Se3, StereoCamera};
-    use rand::{RngExt, SeedableRng};
-    use rand_chacha::ChaCha8Rng;
-
-    /// Keyframes 1 m apart along +z, points in a street-like box; returns (truth, graph with
-    /// perturbed values, observation count).
-    fn synthetic(n_kf: usize, n_pts: usize, seed: u64) -> (Values, Graph) {
-        let cam = StereoCamera::kitti_00();
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let poses: Vec<Se3> = (0..n_kf)
-            .map(|i| {
-                let t_wc = se3_exp(&Vector6::new(0.0, 0.02 * i as f64, 0.0, 0.0, 0.0, i as f64));
-                t_wc.inverse()
-            })
-            .collect();
-        let points: Vec<Vector3<f64>> = (0..n_pts)
-            .map(|_| {
-                Vector3::new(
-                    rng.random_range(-12.0..12.0),
-                    rng.random_range(-4.0..1.5),
-                    rng.random_range(6.0..45.0),
-                )
-            })
-            .collect();
-        let truth = Values {
-            poses: poses.clone(),
-            points: points.clone(),
-        };
-        let mut noisy = truth.clone();
-        for (i, p) in noisy.poses.iter_mut().enumerate() {
-            if i >= 2 {
-                let d = Vector6::from_fn(|k, _| {
-                    rng.random_range(-1.0..1.0) * if k < 3 { 0.005 } else { 0.1 }
-                });
-                *p = se3_exp(&d) * *p;
-            }
-        }
-        for p in noisy.points.iter_mut() {
-            *p += Vector3::from_fn(|_, _| rng.random_range(-0.3..0.3));
-        }
-        let mut g = Graph::new(noisy);
-        g.fixed_poses[0] = true;
-        g.fixed_poses[1] = true;
-        for (i, t) in poses.iter().enumerate() {
-            for (j, x) in points.iter().enumerate() {
-                let pc = (t * Point3::from(*x)).coords;
-                let Some(mut z) = cam.project(&pc) else {
-                    continue;
-                };
-                if !cam.contains(z.u_left, z.v) || z.u_right < 0.0 {
-                    continue;
-                }
-                z.u_left += rng.random_range(-0.3..0.3);
-                z.v += rng.random_range(-0.3..0.3);
-                z.u_right += rng.random_range(-0.3..0.3);
-                let f: Box<dyn Factor> = Box::new(StereoFactor::new(
-                    i,
-                    j,
-                    cam,
-                    z,
-                    1.0,
-                    Robust::Huber(CHI2_STEREO_95.sqrt()),
-                ));
-                g.add_factor(f);
-            }
-        }
-        (truth, g)
-    }
+    use nfslam_geometry::StereoCamera;
+    use nfslam_geometry::lie::se3_log;
+    use crate::synthetic::ba_problem as synthetic;
 
     #[test]
     fn perturbed_poses_and_points_converge_back() {

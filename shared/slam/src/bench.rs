@@ -80,6 +80,10 @@ pub struct BenchReport {
     pub local_ba: Timing,
     /// Local BA problem size: (free + fixed poses, points, observations).
     pub local_ba_size: (usize, usize, usize),
+    /// Local BA on a synthetic problem of realistic size (10 keyframes, 8000 points).
+    pub local_ba_synthetic: Timing,
+    /// Its size: (poses, points, observations).
+    pub local_ba_synthetic_size: (usize, usize, usize),
     /// Estimated poses `T_world_camera` (last good pose repeated when lost).
     #[serde(skip)]
     pub estimate: Vec<Se3>,
@@ -141,7 +145,18 @@ pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(usize, usize)) -> BenchRe
             size = (p.pose_ids.len(), p.point_ids.len(), p.factor_obs.len());
         }
     }
+    let mut t_syn = Vec::new();
+    let mut syn_size = (0, 0, 0);
+    for r in 0..cfg.ba_repeats.max(1) {
+        let (_, mut g) = crate::synthetic::ba_problem(10, 8000, cfg.seed + r as u64);
+        syn_size = (g.values.poses.len(), g.values.points.len(), g.factors.len());
+        let t0 = Instant::now();
+        let _ = bundle_adjust(&mut g, (5, 10));
+        t_syn.push(t0.elapsed().as_secs_f64() * 1e3);
+    }
     BenchReport {
+        local_ba_synthetic: Timing::of(t_syn),
+        local_ba_synthetic_size: syn_size,
         frames: cfg.trajectory.len(),
         lost,
         mean_features: features as f64 / cfg.trajectory.len().max(1) as f64,

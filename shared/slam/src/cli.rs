@@ -112,6 +112,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         b.local_ba.median_ms,
         b.local_ba_size
     );
+    println!(
+        "local BA (synthetic, poses/points/observations {:?}) median {:.2} ms",
+        b.local_ba_synthetic_size, b.local_ba_synthetic.median_ms
+    );
     let a = &output.accuracy;
     println!(
         "ATE {:.3} m over {:.1} m ({:.3} %), t_rel {:?} %, r_rel {:?} deg/100m",

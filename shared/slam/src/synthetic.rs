@@ -14,6 +14,12 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::frame::{Descriptor, FrameObservation, Keypoint};
+use crate::graph::solver::Graph;
+use crate::graph::stereo::StereoFactor;
+use crate::graph::{Factor, Robust, Values};
+use nalgebra::Vector6;
+use nfslam_geometry::CHI2_STEREO_95;
+use nfslam_geometry::lie::se3_exp;
 
 /// Points of a synthetic street.
 #[derive(Clone, Debug)]
@@ -225,4 +231,70 @@ pub fn observe(
         stamp_ns: frame_id * 100_000_000,
         keypoints: kps,
     }
+}
+
+/// A bundle-adjustment problem with known truth: `n_kf` keyframes 1 m apart along +z (the
+/// first two fixed), `n_pts` points in a street-like box, stereo observations with +-0.3 px
+/// noise; poses (except the fixed) and points perturbed. Returns (truth, graph).
+pub fn ba_problem(n_kf: usize, n_pts: usize, seed: u64) -> (Values, Graph) {
+    let cam = StereoCamera::kitti_00();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let poses: Vec<Se3> = (0..n_kf)
+        .map(|i| {
+            let t_wc = se3_exp(&Vector6::new(0.0, 0.02 * i as f64, 0.0, 0.0, 0.0, i as f64));
+            t_wc.inverse()
+        })
+        .collect();
+    let points: Vec<Vector3<f64>> = (0..n_pts)
+        .map(|_| {
+            Vector3::new(
+                rng.random_range(-12.0..12.0),
+                rng.random_range(-4.0..1.5),
+                rng.random_range(6.0..45.0),
+            )
+        })
+        .collect();
+    let truth = Values {
+        poses: poses.clone(),
+        points: points.clone(),
+    };
+    let mut noisy = truth.clone();
+    for (i, p) in noisy.poses.iter_mut().enumerate() {
+        if i >= 2 {
+            let d = Vector6::from_fn(|k, _| {
+                rng.random_range(-1.0..1.0) * if k < 3 { 0.005 } else { 0.1 }
+            });
+            *p = se3_exp(&d) * *p;
+        }
+    }
+    for p in noisy.points.iter_mut() {
+        *p += Vector3::from_fn(|_, _| rng.random_range(-0.3..0.3));
+    }
+    let mut g = Graph::new(noisy);
+    g.fixed_poses[0] = true;
+    g.fixed_poses[1] = true;
+    for (i, t) in poses.iter().enumerate() {
+        for (j, x) in points.iter().enumerate() {
+            let pc = (t * Point3::from(*x)).coords;
+            let Some(mut z) = cam.project(&pc) else {
+                continue;
+            };
+            if !cam.contains(z.u_left, z.v) || z.u_right < 0.0 {
+                continue;
+            }
+            z.u_left += rng.random_range(-0.3..0.3);
+            z.v += rng.random_range(-0.3..0.3);
+            z.u_right += rng.random_range(-0.3..0.3);
+            let f: Box<dyn Factor> = Box::new(StereoFactor::new(
+                i,
+                j,
+                cam,
+                z,
+                1.0,
+                Robust::Huber(CHI2_STEREO_95.sqrt()),
+            ));
+            g.add_factor(f);
+        }
+    }
+    (truth, g)
 }

@@ -114,6 +114,10 @@ pub trait Factor: Send + Sync {
     fn error(&self, values: &Values) -> Option<Linearization> {
         self.linearize(values)
     }
+    /// Squared whitened error only (the solver's cost evaluations); override for speed.
+    fn chi2(&self, values: &Values) -> Option<f64> {
+        self.error(values).map(|l| l.chi2())
+    }
     /// Evaluates the whitened residual and its Jacobians; `None` when undefined.
     fn linearize(&self, values: &Values) -> Option<Linearization>;
     /// Robust kernel.
@@ -177,6 +181,12 @@ mod tests {
         let m = mono::MonoFactor::new(0, 0, cam, [710.0, 160.0], 1.2, Robust::None);
         assert!(jacobian_error(&s, &values, 1e-6).unwrap() < 1e-5);
         assert!(jacobian_error(&m, &values, 1e-6).unwrap() < 1e-5);
+        // The fast chi2 path agrees with the full linearisation.
+        for f in [&s as &dyn Factor, &m] {
+            let a = f.chi2(&values).unwrap();
+            let b = f.linearize(&values).unwrap().chi2();
+            assert!((a - b).abs() < 1e-9 * (1.0 + b), "{a} vs {b}");
+        }
         // Whitening: chi2 scales with 1 / sigma^2.
         let s1 = stereo::StereoFactor::new(0, 0, cam, obs, 1.0, Robust::None);
         let ratio = s1.error(&values).unwrap().chi2() / s.error(&values).unwrap().chi2();

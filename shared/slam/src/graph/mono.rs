@@ -73,6 +73,17 @@ impl Factor for MonoFactor {
         Some(l)
     }
 
+    fn chi2(&self, values: &Values) -> Option<f64> {
+        let (VarId::Pose(i), VarId::Point(j)) = (self.vars[0], self.vars[1]) else {
+            return None;
+        };
+        let t = &values.poses[i];
+        let p = t.rotation * values.points[j] + t.translation.vector;
+        let z = self.camera.project(&p)?;
+        let e = [z.u_left - self.uv[0], z.v - self.uv[1]];
+        Some((e[0] * e[0] + e[1] * e[1]) * self.inv_sigma * self.inv_sigma)
+    }
+
     fn robust(&self) -> Robust {
         self.kernel
     }

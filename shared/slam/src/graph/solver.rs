@@ -141,7 +141,7 @@ impl Graph {
 
     /// Squared whitened error of factor `i` at the current values (`None` if undefined).
     pub fn chi2(&self, i: usize) -> Option<f64> {
-        self.factors[i].error(&self.values).map(|l| l.chi2())
+        self.factors[i].chi2(&self.values)
     }
 
     /// Total robust cost of the active factors; undefined factors count as infinite.
@@ -494,8 +494,8 @@ fn cost_of(factors: &[Box<dyn Factor>], active: &[bool], values: &Values) -> f64
         if !a {
             continue;
         }
-        match f.error(values) {
-            Some(l) => c += f.robust().apply(l.chi2()).0,
+        match f.chi2(values) {
+            Some(x) => c += f.robust().apply(x).0,
             None => return f64::INFINITY,
         }
     }

@@ -66,6 +66,21 @@ impl Factor for StereoFactor {
         Some(l)
     }
 
+    fn chi2(&self, values: &Values) -> Option<f64> {
+        let (VarId::Pose(i), VarId::Point(j)) = (self.vars[0], self.vars[1]) else {
+            return None;
+        };
+        let t = &values.poses[i];
+        let p = t.rotation * values.points[j] + t.translation.vector;
+        let z = self.camera.project(&p)?;
+        let e = [
+            z.u_left - self.obs.u_left,
+            z.v - self.obs.v,
+            z.u_right - self.obs.u_right,
+        ];
+        Some((e[0] * e[0] + e[1] * e[1] + e[2] * e[2]) * self.inv_sigma * self.inv_sigma)
+    }
+
     fn robust(&self) -> Robust {
         self.kernel
     }
