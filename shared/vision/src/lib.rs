@@ -21,7 +21,7 @@
 //!    The right image is extracted with `right_features_factor` (default 2) times the feature
 //!    budget: its keypoints are only match candidates, and since each image's quadtree picks its
 //!    own corners, plain ORB-SLAM2 (factor 1) finds a counterpart for only about half of the left
-//!    keypoints (844 of 2003 on the KITTI test pair; 1047 with factor 2, 1560 with factor 2 and
+//!    keypoints (844 of 2003 on the KITTI test pair; 1047 with factor 2, 1556 with factor 2 and
 //!    densification). The left keypoints, which are what SLAM uses, are unchanged.
 //! 4. Instance tagging: a left keypoint inside a detection's mask (or box, without mask) gets
 //!    the detection's `track_id`; with overlaps the smallest box wins.
@@ -58,11 +58,11 @@
 //!
 //! # Measured on the KITTI test pair (`realdata/kitti-stereo-pair`, `cars.json` boxes)
 //! Tests in `tests/realdata.rs` and `scripts/check_frontend.py` (OpenCV) check: >= 1500 stereo
-//! matches (1560), disparities against an independent ZNCC block matcher (median 0.37 px, 87%
+//! matches (1556), disparities against an independent ZNCC block matcher (median 0.37 px, 87%
 //! within 1 px) and OpenCV SGBM (median 0.43 px, 95% within 3 px), descriptors equal to OpenCV's
 //! ORB on the same keypoints (0.6 of 256 bits on average: the pattern table is right), and the
-//! densification gain on the 4 cars: keypoints 220 -> 1030, stereo matches 143 -> 700, points
-//! closer than 40 baselines 78 -> 476.
+//! densification gain on the 4 cars: keypoints 220 -> 1030, stereo matches 143 -> 695, points
+//! closer than 40 baselines 79 -> 471.
 //!
 //! # Conventions
 //! - Keypoint coordinates are level-0 pixels (pixel centres at integers), `angle` in degrees

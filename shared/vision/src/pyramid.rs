@@ -118,46 +118,44 @@ fn reflect101(i: isize, n: isize) -> usize {
 }
 
 /// 7x7 Gaussian blur, sigma 2, border reflect-101 (`GaussianBlur(img, img, Size(7, 7), 2, 2,
-/// BORDER_REFLECT_101)`), separable, 8+8 bit fixed point, rounded to nearest.
+/// BORDER_REFLECT_101)`), separable with 8-bit fixed-point taps: an exact vertical pass in u16,
+/// then a horizontal pass with per-tap `(v * w) >> 8` (`pmulhuw`) and rounding, all in 16-bit
+/// lanes. Within one grey level of the exact fixed-point result.
 pub fn gaussian_blur_7x7(src: &GreyImage) -> GreyImage {
     let w = src.width as usize;
     let h = src.height as usize;
     let stride = src.stride as usize;
-    let mut tmp = vec![0u16; w * h];
-    // Horizontal pass with a padded row (tap-major loops vectorise).
+    let mut dst = GreyImage::new(src.width, src.height);
+    if w == 0 || h == 0 {
+        return dst;
+    }
+    let g16: [u16; 7] = GAUSS7.map(|v| v as u16);
+    let g_hi: [u16; 7] = GAUSS7.map(|v| (v << 8) as u16);
+    let mut vert = vec![0u16; w];
     let mut padded = vec![0u16; w + 6];
     for y in 0..h {
-        let row = &src.data[y * stride..y * stride + w];
-        for (i, p) in padded.iter_mut().enumerate() {
-            *p = row[reflect101(i as isize - 3, w as isize)] as u16;
-        }
-        let out = &mut tmp[y * w..(y + 1) * w];
-        let g: [u16; 7] = GAUSS7.map(|v| v as u16);
-        for (x, o) in out.iter_mut().enumerate() {
-            let p = &padded[x..x + 7];
-            *o = g[0] * p[0]
-                + g[1] * p[1]
-                + g[2] * p[2]
-                + g[3] * p[3]
-                + g[4] * p[4]
-                + g[5] * p[5]
-                + g[6] * p[6];
-        }
-    }
-    // Vertical pass: one sweep over the 7 source rows of each output row.
-    let mut dst = GreyImage::new(src.width, src.height);
-    for y in 0..h {
-        let rows: [&[u16]; 7] = std::array::from_fn(|k| {
+        let rows: [&[u8]; 7] = std::array::from_fn(|k| {
             let sy = reflect101(y as isize + k as isize - 3, h as isize);
-            &tmp[sy * w..(sy + 1) * w]
+            &src.data[sy * stride..sy * stride + w]
         });
+        for (x, v) in vert.iter_mut().enumerate() {
+            let mut a = 0u16;
+            for k in 0..7 {
+                a += g16[k] * rows[k][x] as u16;
+            }
+            *v = a;
+        }
+        for (i, p) in padded.iter_mut().enumerate() {
+            *p = vert[reflect101(i as isize - 3, w as isize)];
+        }
         let out = &mut dst.data[y * w..(y + 1) * w];
         for (x, o) in out.iter_mut().enumerate() {
-            let mut a = 1u32 << 15;
+            let p = &padded[x..x + 7];
+            let mut a = 128u16;
             for k in 0..7 {
-                a += GAUSS7[k] * rows[k][x] as u32;
+                a += ((p[k] as u32 * g_hi[k] as u32) >> 16) as u16;
             }
-            *o = (a >> 16) as u8;
+            *o = (a >> 8) as u8;
         }
     }
     dst
@@ -249,6 +247,58 @@ mod tests {
         assert!(b.get(10, 10) > b.get(11, 10) && b.get(11, 10) > b.get(12, 10));
         assert_eq!(b.get(9, 10), b.get(11, 10));
         assert_eq!(b.get(10, 14), 0);
+    }
+
+    #[test]
+    fn blur_is_within_one_level_of_the_exact_convolution() {
+        let mut img = GreyImage::new(40, 30);
+        let mut s = 12345u64;
+        for y in 0..30 {
+            for x in 0..40 {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                img.set(x, y, (s >> 56) as u8);
+            }
+        }
+        let b = gaussian_blur_7x7(&img);
+        // Reference: the same 8-bit taps (within 1.5/256 of the normalised Gaussian
+        // exp(-i^2 / 8)) in exact arithmetic; this checks the fixed-point passes.
+        let g: Vec<f64> = GAUSS7.iter().map(|&v| v as f64).collect();
+        let sum: f64 = g.iter().sum();
+        let cont: Vec<f64> = (-3..=3)
+            .map(|i: i32| (-(i * i) as f64 / 8.0).exp())
+            .collect();
+        let csum: f64 = cont.iter().sum();
+        for (q, c) in g.iter().zip(&cont) {
+            assert!(
+                (q / 256.0 - c / csum).abs() < 1.5 / 256.0,
+                "tap {q} vs {}",
+                c / csum
+            );
+        }
+        let mut off = 0;
+        for y in 0..30isize {
+            for x in 0..40isize {
+                let mut a = 0.0;
+                for (j, gy) in g.iter().enumerate() {
+                    for (i, gx) in g.iter().enumerate() {
+                        let yy = reflect101(y + j as isize - 3, 30);
+                        let xx = reflect101(x + i as isize - 3, 40);
+                        a += gx * gy * img.get(xx as u32, yy as u32) as f64;
+                    }
+                }
+                let exact = a / (sum * sum);
+                let d = (b.get(x as u32, y as u32) as f64 - exact).abs();
+                assert!(
+                    d <= 1.0,
+                    "({x},{y}): {} vs {exact}",
+                    b.get(x as u32, y as u32)
+                );
+                off += (d > 0.5) as usize;
+            }
+        }
+        assert!(off < 60, "{off} of 1200 pixels not rounded to nearest");
     }
 
     #[test]
