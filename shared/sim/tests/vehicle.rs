@@ -261,3 +261,39 @@ fn materials_separate_glass_wheels_and_paint() {
         assert!(counts["Paint"] > counts["Window"]);
     }
 }
+
+#[test]
+fn shape_dataset_export_writes_params_meshes_and_samples() {
+    let dir = std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("shapes");
+    let _ = std::fs::remove_dir_all(&dir);
+    let cfg = nfslam_sim::output::ShapesConfig {
+        split: Split::Val,
+        count: 2,
+        resolution: 24,
+        samples: 100,
+        seed: 1,
+    };
+    nfslam_sim::output::export_shapes(&cfg, &dir, |_, _| {}).unwrap();
+    for i in 0..2 {
+        let json: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.join(format!("{i:04}.json"))).unwrap())
+                .unwrap();
+        let seed = json["seed"].as_u64().unwrap();
+        assert_eq!(seed, split_seeds(Split::Val, 2)[i]);
+        let v = Vehicle::new(VehicleParams::sample(seed));
+        assert_eq!(
+            json["params"]["length"].as_f64().unwrap(),
+            v.params().length
+        );
+        let bytes = std::fs::read(dir.join(format!("{i:04}.sdf.bin"))).unwrap();
+        assert_eq!(bytes.len(), 100 * 16);
+        // Each record's SDF is the normalized SDF at its point (float32).
+        for rec in bytes.chunks_exact(16).take(10) {
+            let f = |k: usize| f32::from_le_bytes(rec[4 * k..4 * k + 4].try_into().unwrap()) as f64;
+            let d = v.sdf_normalized([f(0), f(1), f(2)]);
+            assert!((d - f(3)).abs() < 1e-5, "{d} vs {}", f(3));
+        }
+        let mesh = nfslam_mesh::Mesh::read_ply(&dir.join(format!("{i:04}.ply"))).unwrap();
+        assert!(mesh.triangles.len() > 100);
+    }
+}
