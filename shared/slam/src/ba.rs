@@ -64,13 +64,13 @@ pub fn bundle_adjust(g: &mut Graph, iters: (usize, usize)) -> Result<BaReport, S
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::synthetic::ba_problem as synthetic;
     use nfslam_geometry::StereoCamera;
     use nfslam_geometry::lie::se3_log;
-    use crate::synthetic::ba_problem as synthetic;
 
     #[test]
     fn perturbed_poses_and_points_converge_back() {
-        let (truth, mut g) = synthetic(8, 400, 11);
+        let (truth, mut g) = synthetic(8, 400, usize::MAX, 11);
         let before = g.cost();
         let r = bundle_adjust(&mut g, (5, 10)).unwrap();
         assert!(r.second.final_cost < 1e-2 * before, "{before} -> {r:?}");
@@ -100,7 +100,7 @@ mod tests {
             r.outliers.len()
         );
         // Deterministic: the same problem gives the same bytes.
-        let (_, mut g2) = synthetic(8, 400, 11);
+        let (_, mut g2) = synthetic(8, 400, usize::MAX, 11);
         bundle_adjust(&mut g2, (5, 10)).unwrap();
         assert_eq!(g.values.poses, g2.values.poses);
         assert_eq!(g.values.points, g2.values.points);
@@ -109,7 +109,7 @@ mod tests {
     #[test]
     fn schur_step_equals_dense_gauss_newton_step() {
         // One undamped step through the Schur path must equal the full dense GN step.
-        let (_, g) = synthetic(4, 60, 5);
+        let (_, g) = synthetic(4, 60, usize::MAX, 5);
         let st_values = g.values.clone();
         // Dense: assemble J over all free variables by finite composition of factor Jacobians.
         let free_poses: Vec<usize> = (0..4).filter(|i| !g.fixed_poses[*i]).collect();

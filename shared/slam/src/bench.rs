@@ -80,7 +80,8 @@ pub struct BenchReport {
     pub local_ba: Timing,
     /// Local BA problem size: (free + fixed poses, points, observations).
     pub local_ba_size: (usize, usize, usize),
-    /// Local BA on a synthetic problem of realistic size (10 keyframes, 8000 points).
+    /// Local BA on a synthetic problem of realistic size (10 keyframes, at most 2000
+    /// observations each, 8000 candidate points).
     pub local_ba_synthetic: Timing,
     /// Its size: (poses, points, observations).
     pub local_ba_synthetic_size: (usize, usize, usize),
@@ -148,7 +149,7 @@ pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(usize, usize)) -> BenchRe
     let mut t_syn = Vec::new();
     let mut syn_size = (0, 0, 0);
     for r in 0..cfg.ba_repeats.max(1) {
-        let (_, mut g) = crate::synthetic::ba_problem(10, 8000, cfg.seed + r as u64);
+        let (_, mut g) = crate::synthetic::ba_problem(10, 8000, 2000, cfg.seed + r as u64);
         syn_size = (g.values.poses.len(), g.values.points.len(), g.factors.len());
         let t0 = Instant::now();
         let _ = bundle_adjust(&mut g, (5, 10));

@@ -235,8 +235,9 @@ pub fn observe(
 
 /// A bundle-adjustment problem with known truth: `n_kf` keyframes 1 m apart along +z (the
 /// first two fixed), `n_pts` points in a street-like box, stereo observations with +-0.3 px
-/// noise; poses (except the fixed) and points perturbed. Returns (truth, graph).
-pub fn ba_problem(n_kf: usize, n_pts: usize, seed: u64) -> (Values, Graph) {
+/// noise, at most `max_obs_per_kf` per keyframe; poses (except the fixed) and points perturbed.
+/// Returns (truth, graph).
+pub fn ba_problem(n_kf: usize, n_pts: usize, max_obs_per_kf: usize, seed: u64) -> (Values, Graph) {
     let cam = StereoCamera::kitti_00();
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let poses: Vec<Se3> = (0..n_kf)
@@ -274,7 +275,18 @@ pub fn ba_problem(n_kf: usize, n_pts: usize, seed: u64) -> (Values, Graph) {
     g.fixed_poses[0] = true;
     g.fixed_poses[1] = true;
     for (i, t) in poses.iter().enumerate() {
-        for (j, x) in points.iter().enumerate() {
+        // Each keyframe keeps at most `max_obs_per_kf` observations (a random subset, like a
+        // detector's feature budget).
+        let mut order: Vec<usize> = (0..points.len()).collect();
+        for k in (1..order.len()).rev() {
+            order.swap(k, rng.random_range(0..=k));
+        }
+        let mut kept = 0;
+        for j in order {
+            if kept >= max_obs_per_kf {
+                break;
+            }
+            let x = &points[j];
             let pc = (t * Point3::from(*x)).coords;
             let Some(mut z) = cam.project(&pc) else {
                 continue;
@@ -294,6 +306,7 @@ pub fn ba_problem(n_kf: usize, n_pts: usize, seed: u64) -> (Values, Graph) {
                 Robust::Huber(CHI2_STEREO_95.sqrt()),
             ));
             g.add_factor(f);
+            kept += 1;
         }
     }
     (truth, g)

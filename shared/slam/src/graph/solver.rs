@@ -119,6 +119,10 @@ pub(crate) struct Normal {
 
 const NO_W: usize = usize::MAX;
 
+/// One chunk's share of the point elimination: `W V^-1 W^T` (upper block triangle),
+/// `W V^-1 b_p`, and the inverted point blocks.
+type SchurPart = (Vec<f64>, Vec<f64>, Vec<Matrix3<f64>>);
+
 impl Graph {
     /// An empty graph over `values` with nothing fixed.
     pub fn new(values: Values) -> Self {
@@ -338,35 +342,93 @@ impl Graph {
         lambda: f64,
     ) -> Option<(Vec<f64>, Vec<Vector3<f64>>)> {
         let n = 6 * st.n_pose;
-        let mut s = ne.s.clone();
-        let mut bc = ne.bc.clone();
-        let mut vinv = Vec::with_capacity(st.n_point);
-        for p in 0..st.n_point {
-            let vd = ne.v[p] + Matrix3::identity() * lambda;
-            let vi = vd.try_inverse()?;
-            let (a, b) = st.w_range[p];
-            for k in a..b {
-                let y = ne.w[k] * vi;
-                let ck = st.w_pose[k];
-                let yb = y * ne.bp[p];
-                for i in 0..6 {
-                    bc[6 * ck + i] -= yb[i];
-                }
-                for m in a..b {
-                    let cm = st.w_pose[m];
-                    let blk = y * ne.w[m].transpose();
+        // Point elimination in a fixed number of chunks (independent of the thread count), each
+        // into its own partial S; partials are summed in chunk order, so the bytes of the
+        // result never depend on how many threads ran.
+        const CHUNKS: usize = 8;
+        let per = st.n_point.div_ceil(CHUNKS).max(1);
+        let work = |c: usize| -> Option<SchurPart> {
+            let (p0, p1) = ((c * per).min(st.n_point), ((c + 1) * per).min(st.n_point));
+            let mut s = vec![0.0; if p1 > p0 { n * n } else { 0 }];
+            let mut bc = vec![0.0; if p1 > p0 { n } else { 0 }];
+            let mut vinv = Vec::with_capacity(p1 - p0);
+            for p in p0..p1 {
+                let vi = (ne.v[p] + Matrix3::identity() * lambda).try_inverse()?;
+                let (a, b) = st.w_range[p];
+                for k in a..b {
+                    let y = ne.w[k] * vi;
+                    let ck = st.w_pose[k];
+                    let yb = y * ne.bp[p];
                     for i in 0..6 {
-                        for j in 0..6 {
-                            s[(6 * ck + i) * n + 6 * cm + j] -= blk[(i, j)];
+                        bc[6 * ck + i] += yb[i];
+                    }
+                    // Upper block triangle only: W poses are sorted, so cm >= ck for m >= k.
+                    for m in k..b {
+                        let cm = st.w_pose[m];
+                        let blk = y * ne.w[m].transpose();
+                        for i in 0..6 {
+                            let row = (6 * ck + i) * n + 6 * cm;
+                            for j in 0..6 {
+                                s[row + j] += blk[(i, j)];
+                            }
                         }
                     }
                 }
+                vinv.push(vi);
             }
-            vinv.push(vi);
+            Some((s, bc, vinv))
+        };
+        let threads = std::thread::available_parallelism()
+            .map_or(1, |t| t.get())
+            .min(CHUNKS);
+        let mut parts: Vec<Option<SchurPart>> = vec![None; CHUNKS];
+        if threads <= 1 || st.n_point < 256 {
+            for (c, slot) in parts.iter_mut().enumerate() {
+                *slot = Some(work(c)?);
+            }
+        } else {
+            let results: Vec<Vec<(usize, Option<_>)>> = std::thread::scope(|sc| {
+                let handles: Vec<_> = (0..threads)
+                    .map(|t| {
+                        let work = &work;
+                        sc.spawn(move || {
+                            (t..CHUNKS)
+                                .step_by(threads)
+                                .map(|c| (c, work(c)))
+                                .collect::<Vec<_>>()
+                        })
+                    })
+                    .collect();
+                handles
+                    .into_iter()
+                    .map(|h| h.join().expect("Schur worker panicked"))
+                    .collect()
+            });
+            for (c, r) in results.into_iter().flatten() {
+                parts[c] = Some(r?);
+            }
+        }
+        let mut s = ne.s.clone();
+        let mut bc = ne.bc.clone();
+        let mut vinv = Vec::with_capacity(st.n_point);
+        for part in parts.into_iter().flatten() {
+            let (ps, pb, pv) = part;
+            for (x, d) in s.iter_mut().zip(&ps) {
+                *x -= d;
+            }
+            for (x, d) in bc.iter_mut().zip(&pb) {
+                *x -= d;
+            }
+            vinv.extend(pv);
         }
         let dxc: Vec<f64> = if n > 0 {
+            // The Schur update touched the upper block triangle; U itself is symmetric.
             let a = Mat::<f64>::from_fn(n, n, |i, j| {
-                let v = 0.5 * (s[i * n + j] + s[j * n + i]);
+                let v = if i / 6 <= j / 6 {
+                    s[i * n + j]
+                } else {
+                    s[j * n + i]
+                };
                 if i == j { v + lambda } else { v }
             });
             let rhs = Mat::<f64>::from_fn(n, 1, |i, _| bc[i]);
