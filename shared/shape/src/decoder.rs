@@ -134,7 +134,9 @@ impl Workspace {
             width,
             n: 0,
             x: vec![0.0; capacity * 3],
-            acts: (0..N_LAYERS - 1).map(|_| vec![0.0; capacity * width]).collect(),
+            acts: (0..N_LAYERS - 1)
+                .map(|_| vec![0.0; capacity * width])
+                .collect(),
             out: vec![0.0; capacity],
             g_a: vec![0.0; capacity * width],
             g_b: vec![0.0; capacity * width],
@@ -186,7 +188,11 @@ impl Decoder {
     pub fn from_layers(width: usize, params: Vec<(Vec<f64>, Vec<f64>)>) -> Result<Decoder, String> {
         let shapes = layer_shapes(width);
         if params.len() != shapes.len() {
-            return Err(format!("{} layers, expected {}", params.len(), shapes.len()));
+            return Err(format!(
+                "{} layers, expected {}",
+                params.len(),
+                shapes.len()
+            ));
         }
         let mut layers = Vec::new();
         for (l, ((w, b), (i, o))) in params.into_iter().zip(shapes).enumerate() {
@@ -240,7 +246,10 @@ impl Decoder {
     /// errors, not data errors).
     pub fn forward(&self, points: &[[f64; 3]], z: &[f64; CODE_DIM], ws: &mut Workspace) {
         let n = points.len();
-        assert!(n <= ws.capacity && ws.width == self.width, "workspace too small");
+        assert!(
+            n <= ws.capacity && ws.width == self.width,
+            "workspace too small"
+        );
         let w = self.width;
         ws.n = n;
         ws.z = *z;
@@ -281,7 +290,19 @@ impl Decoder {
             gemm(self.backend, n, w, w, a_in, w, &lay.wt, w, a_out, w, true);
             if l == SKIP_LAYER {
                 // x part of the re-injected input: rows w..w+3 of W4^T.
-                gemm(self.backend, n, 3, w, &ws.x, 3, &lay.wt[w * w..], w, a_out, w, true);
+                gemm(
+                    self.backend,
+                    n,
+                    3,
+                    w,
+                    &ws.x,
+                    3,
+                    &lay.wt[w * w..],
+                    w,
+                    a_out,
+                    w,
+                    true,
+                );
             }
             relu(&mut a_out[..n * w]);
         }
@@ -372,7 +393,19 @@ impl Decoder {
             }
             if l == SKIP_LAYER {
                 let ld = w + INPUT_DIM;
-                gemm(be, n, w, ld, &ws.g_a, w, &lay.w, ld, &mut ws.g_skip, ld, false);
+                gemm(
+                    be,
+                    n,
+                    w,
+                    ld,
+                    &ws.g_a,
+                    w,
+                    &lay.w,
+                    ld,
+                    &mut ws.g_skip,
+                    ld,
+                    false,
+                );
                 for r in 0..n {
                     let row = &ws.g_skip[r * ld..(r + 1) * ld];
                     if let Some(jx) = jac_x.as_deref_mut() {
@@ -401,7 +434,7 @@ impl Decoder {
         }
         // Layer 0.
         let l0 = &self.layers[0];
-        if let Some(g) = grads.as_deref_mut() {
+        if let Some(g) = grads {
             let (dw, db) = &mut g.layers[0];
             for r in 0..n {
                 for j in 0..w {
@@ -421,7 +454,19 @@ impl Decoder {
             }
         }
         if jac_x.is_some() || jac_z.is_some() {
-            gemm(be, n, w, INPUT_DIM, &ws.g_a, w, &l0.w, INPUT_DIM, &mut ws.g_skip, INPUT_DIM, false);
+            gemm(
+                be,
+                n,
+                w,
+                INPUT_DIM,
+                &ws.g_a,
+                w,
+                &l0.w,
+                INPUT_DIM,
+                &mut ws.g_skip,
+                INPUT_DIM,
+                false,
+            );
             for r in 0..n {
                 let row = &ws.g_skip[r * INPUT_DIM..(r + 1) * INPUT_DIM];
                 if let Some(jx) = jac_x.as_deref_mut() {

@@ -68,7 +68,8 @@ impl Similarity {
         let r = &self.rotation;
         let mut x = [0.0; 3];
         for i in 0..3 {
-            x[i] = self.scale * (r[i][0] * p[0] + r[i][1] * p[1] + r[i][2] * p[2]) + self.translation[i];
+            x[i] = self.scale * (r[i][0] * p[0] + r[i][1] * p[1] + r[i][2] * p[2])
+                + self.translation[i];
         }
         x
     }
@@ -228,7 +229,11 @@ impl Fitter {
         let mut hz = [[0.0; N_PARAMS]; N_PARAMS];
         let mut data_cost = 0.0;
         let inv_n = 1.0 / n.max(1) as f64;
-        let np = if opts.optimise_pose { N_PARAMS } else { CODE_DIM };
+        let np = if opts.optimise_pose {
+            N_PARAMS
+        } else {
+            CODE_DIM
+        };
         let sdf = self.ws.sdf();
         for k in 0..n {
             let r = sdf[k];
@@ -318,7 +323,11 @@ impl Fitter {
         init_pose: &Similarity,
         opts: &FitOptions,
     ) -> FitResult {
-        let np = if opts.optimise_pose { N_PARAMS } else { CODE_DIM };
+        let np = if opts.optimise_pose {
+            N_PARAMS
+        } else {
+            CODE_DIM
+        };
         let mut latent = *init_latent;
         let mut pose = *init_pose;
         let mut lin = self.linearise(model, points, &latent, &pose, opts, true);
@@ -340,7 +349,11 @@ impl Fitter {
             for i in 0..CODE_DIM {
                 cand[i] += delta[i];
             }
-            let cand_pose = if opts.optimise_pose { pose.retract(&delta[CODE_DIM..]) } else { pose };
+            let cand_pose = if opts.optimise_pose {
+                pose.retract(&delta[CODE_DIM..])
+            } else {
+                pose
+            };
             let new = self.linearise(model, points, &cand, &cand_pose, opts, true);
             iterations += 1;
             if new.cost < lin.cost {
@@ -378,7 +391,11 @@ impl Fitter {
         init_pose: &Similarity,
         opts: &FitOptions,
     ) -> FitResult {
-        let np = if opts.optimise_pose { N_PARAMS } else { CODE_DIM };
+        let np = if opts.optimise_pose {
+            N_PARAMS
+        } else {
+            CODE_DIM
+        };
         let mut latent = *init_latent;
         let mut pose = *init_pose;
         let (b1, b2, eps) = (0.9, 0.999, 1e-8);

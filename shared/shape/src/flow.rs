@@ -161,7 +161,11 @@ impl KernelLayer {
             // Newton on the log-tail: d/dx log C = C'/C, d/dx -log(1-C) = C'/(1-C).
             let (a, b) = self.log_cdf_both(d, x);
             let ld = self.log_density(d, x);
-            let slope = if lower { (ld - a).exp() } else { (ld - b).exp() };
+            let slope = if lower {
+                (ld - a).exp()
+            } else {
+                (ld - b).exp()
+            };
             let mut xn = x - gx / slope;
             if !(xn.is_finite() && xn > lo && xn < hi) {
                 xn = 0.5 * (lo + hi);
@@ -198,11 +202,14 @@ pub struct FlowTrace {
     pub n_layers: usize,
 }
 
+/// Gradients of one `[orthogonal, kernel]` pair: Householder vectors, mu, log_s.
+pub type LayerGrads = (Vec<[f64; D]>, Vec<Vec<f64>>, Vec<Vec<f64>>);
+
 /// Gradients of a loss with respect to the flow parameters (same layout as [`Flow`]).
 #[derive(Debug, Clone, PartialEq)]
 pub struct FlowGrads {
     /// Per layer: Householder vectors, mu, log_s.
-    pub layers: Vec<(Vec<[f64; D]>, Vec<Vec<f64>>, Vec<Vec<f64>>)>,
+    pub layers: Vec<LayerGrads>,
 }
 
 impl FlowGrads {
@@ -248,7 +255,8 @@ impl Flow {
                     for x in v.iter_mut() {
                         // Box-Muller from two uniforms.
                         let (u1, u2): (f64, f64) = (rng.random(), rng.random());
-                        *x = (-2.0 * (1.0 - u1).ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos();
+                        *x = (-2.0 * (1.0 - u1).ln()).sqrt()
+                            * (2.0 * std::f64::consts::PI * u2).cos();
                     }
                     v
                 })

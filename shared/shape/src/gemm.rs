@@ -74,7 +74,11 @@ pub fn gemm(
                 ldc,
             )
             .transpose_mut();
-            let acc = if accumulate { Accum::Add } else { Accum::Replace };
+            let acc = if accumulate {
+                Accum::Add
+            } else {
+                Accum::Replace
+            };
             faer::linalg::matmul::matmul(cm, acc, a, b, 1.0, Par::Seq);
         }
     }
@@ -116,7 +120,9 @@ mod tests {
     fn backends_agree_with_naive_product() {
         let (n, k, m) = (7, 5, 4);
         let a: Vec<f64> = (0..n * 6).map(|i| ((i * 37 % 11) as f64) - 5.0).collect();
-        let b: Vec<f64> = (0..k * 9).map(|i| ((i * 13 % 7) as f64) * 0.5 - 1.0).collect();
+        let b: Vec<f64> = (0..k * 9)
+            .map(|i| ((i * 13 % 7) as f64) * 0.5 - 1.0)
+            .collect();
         let mut naive = vec![0.0; n * m];
         for r in 0..n {
             for j in 0..m {
@@ -136,7 +142,9 @@ mod tests {
         }
         // Contiguous operands: both backends.
         let ac: Vec<f64> = (0..n * k).map(|i| ((i * 37 % 11) as f64) - 5.0).collect();
-        let bc: Vec<f64> = (0..k * m).map(|i| ((i * 13 % 7) as f64) * 0.5 - 1.0).collect();
+        let bc: Vec<f64> = (0..k * m)
+            .map(|i| ((i * 13 % 7) as f64) * 0.5 - 1.0)
+            .collect();
         for be in [Backend::Native, Backend::Faer] {
             let mut c = vec![1.0; n * m];
             gemm(be, n, k, m, &ac, k, &bc, m, &mut c, m, false);

@@ -6,6 +6,12 @@
 //!
 //! Architecture invariant: a pure, deterministic library; no IPC, no wall clock in results.
 
+// Index loops mirror the equations in the numeric kernels; iterator rewrites obscure them.
+#![allow(clippy::needless_range_loop)]
+
+pub mod bench;
+pub mod cli;
+pub mod data;
 pub mod decoder;
 pub mod flow;
 pub mod gemm;
@@ -15,6 +21,7 @@ pub mod train;
 pub use decoder::{CODE_DIM, Decoder, DecoderGrads, Workspace};
 pub use flow::Flow;
 pub mod fit;
+pub mod mesh;
 pub mod model;
 
 pub use fit::{FitOptions, FitResult, Fitter, Similarity};

@@ -96,7 +96,10 @@ fn f64_bytes(v: &[f64]) -> Vec<u8> {
 impl ShapeModel {
     /// Paths of the two files for a base path (extension replaced).
     pub fn paths(base: &Path) -> (PathBuf, PathBuf) {
-        (base.with_extension("safetensors"), base.with_extension("json"))
+        (
+            base.with_extension("safetensors"),
+            base.with_extension("json"),
+        )
     }
 
     /// Writes `base.safetensors` and `base.json` (deterministic bytes).
@@ -104,22 +107,42 @@ impl ShapeModel {
         let (st, js) = Self::paths(base);
         let mut tensors: Vec<(String, Vec<usize>, Vec<u8>)> = Vec::new();
         for (l, lay) in self.decoder.layers.iter().enumerate() {
-            tensors.push((format!("decoder.{l}.weight"), vec![lay.n_out, lay.n_in], f64_bytes(&lay.w)));
-            tensors.push((format!("decoder.{l}.bias"), vec![lay.n_out], f64_bytes(&lay.b)));
+            tensors.push((
+                format!("decoder.{l}.weight"),
+                vec![lay.n_out, lay.n_in],
+                f64_bytes(&lay.w),
+            ));
+            tensors.push((
+                format!("decoder.{l}.bias"),
+                vec![lay.n_out],
+                f64_bytes(&lay.b),
+            ));
         }
         if let Some(f) = &self.flow {
             for (l, (h, k)) in f.layers.iter().enumerate() {
                 let hv: Vec<f64> = h.vectors.iter().flatten().cloned().collect();
-                tensors.push((format!("flow.{l}.householder"), vec![h.vectors.len(), CODE_DIM], f64_bytes(&hv)));
+                tensors.push((
+                    format!("flow.{l}.householder"),
+                    vec![h.vectors.len(), CODE_DIM],
+                    f64_bytes(&hv),
+                ));
                 let kk = k.mu[0].len();
                 let mu: Vec<f64> = k.mu.iter().flatten().cloned().collect();
                 let ls: Vec<f64> = k.log_s.iter().flatten().cloned().collect();
                 tensors.push((format!("flow.{l}.mu"), vec![CODE_DIM, kk], f64_bytes(&mu)));
-                tensors.push((format!("flow.{l}.log_s"), vec![CODE_DIM, kk], f64_bytes(&ls)));
+                tensors.push((
+                    format!("flow.{l}.log_s"),
+                    vec![CODE_DIM, kk],
+                    f64_bytes(&ls),
+                ));
             }
         }
         let codes: Vec<f64> = self.codes.iter().flatten().cloned().collect();
-        tensors.push(("codes".into(), vec![self.codes.len(), CODE_DIM], f64_bytes(&codes)));
+        tensors.push((
+            "codes".into(),
+            vec![self.codes.len(), CODE_DIM],
+            f64_bytes(&codes),
+        ));
         tensors.sort_by(|a, b| a.0.cmp(&b.0));
         let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
             .iter()
@@ -135,20 +158,32 @@ impl ShapeModel {
             path: st.clone(),
             what: e.to_string(),
         })?;
-        std::fs::write(&st, bytes).map_err(|e| ModelError::Io { path: st.clone(), source: e })?;
+        std::fs::write(&st, bytes).map_err(|e| ModelError::Io {
+            path: st.clone(),
+            source: e,
+        })?;
         let json = serde_json::to_string_pretty(&self.config).expect("config serialises");
-        std::fs::write(&js, json + "\n").map_err(|e| ModelError::Io { path: js.clone(), source: e })
+        std::fs::write(&js, json + "\n").map_err(|e| ModelError::Io {
+            path: js.clone(),
+            source: e,
+        })
     }
 
     /// Loads `base.safetensors` + `base.json`, checking every shape and value.
     pub fn load(base: &Path) -> Result<ShapeModel, ModelError> {
         let (st, js) = Self::paths(base);
-        let text = std::fs::read_to_string(&js).map_err(|e| ModelError::Io { path: js.clone(), source: e })?;
+        let text = std::fs::read_to_string(&js).map_err(|e| ModelError::Io {
+            path: js.clone(),
+            source: e,
+        })?;
         let config: ModelConfig = serde_json::from_str(&text).map_err(|e| ModelError::Format {
             path: js.clone(),
             what: format!("bad config: {e}"),
         })?;
-        let ferr = |what: String| ModelError::Format { path: js.clone(), what };
+        let ferr = |what: String| ModelError::Format {
+            path: js.clone(),
+            what,
+        };
         if config.code_dim != CODE_DIM || config.n_layers != N_LAYERS {
             return Err(ferr(format!(
                 "code_dim {} / n_layers {} unsupported (expected {CODE_DIM} / {N_LAYERS})",
@@ -158,16 +193,31 @@ impl ShapeModel {
         if config.kind == ModelKind::Nf && config.flow_layers == 0 {
             return Err(ferr("kind nf needs flow_layers > 0".into()));
         }
-        let bytes = std::fs::read(&st).map_err(|e| ModelError::Io { path: st.clone(), source: e })?;
-        let serr = |what: String| ModelError::Format { path: st.clone(), what };
-        let tensors = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| serr(format!("not a safetensors file: {e}")))?;
+        let bytes = std::fs::read(&st).map_err(|e| ModelError::Io {
+            path: st.clone(),
+            source: e,
+        })?;
+        let serr = |what: String| ModelError::Format {
+            path: st.clone(),
+            what,
+        };
+        let tensors = safetensors::SafeTensors::deserialize(&bytes)
+            .map_err(|e| serr(format!("not a safetensors file: {e}")))?;
         let get = |name: &str, shape: &[usize]| -> Result<Vec<f64>, ModelError> {
-            let t = tensors.tensor(name).map_err(|_| serr(format!("missing tensor {name}")))?;
+            let t = tensors
+                .tensor(name)
+                .map_err(|_| serr(format!("missing tensor {name}")))?;
             if t.dtype() != safetensors::Dtype::F64 {
-                return Err(serr(format!("tensor {name}: dtype {:?}, expected F64", t.dtype())));
+                return Err(serr(format!(
+                    "tensor {name}: dtype {:?}, expected F64",
+                    t.dtype()
+                )));
             }
             if t.shape() != shape {
-                return Err(serr(format!("tensor {name}: shape {:?}, expected {shape:?}", t.shape())));
+                return Err(serr(format!(
+                    "tensor {name}: shape {:?}, expected {shape:?}",
+                    t.shape()
+                )));
             }
             let v: Vec<f64> = t
                 .data()
@@ -181,7 +231,10 @@ impl ShapeModel {
         };
         let mut params = Vec::new();
         for (l, (i, o)) in layer_shapes(config.width).into_iter().enumerate() {
-            params.push((get(&format!("decoder.{l}.weight"), &[o, i])?, get(&format!("decoder.{l}.bias"), &[o])?));
+            params.push((
+                get(&format!("decoder.{l}.weight"), &[o, i])?,
+                get(&format!("decoder.{l}.bias"), &[o])?,
+            ));
         }
         let decoder = Decoder::from_layers(config.width, params).map_err(serr)?;
         let flow = if config.kind == ModelKind::Nf {
@@ -201,7 +254,9 @@ impl ShapeModel {
                     })
                     .collect::<Vec<_>>();
                 if vectors.iter().any(|v| v.iter().all(|&x| x == 0.0)) {
-                    return Err(serr(format!("flow.{l}.householder: zero reflection vector")));
+                    return Err(serr(format!(
+                        "flow.{l}.householder: zero reflection vector"
+                    )));
                 }
                 layers.push((
                     Householder { vectors },
@@ -230,7 +285,12 @@ impl ShapeModel {
                 v
             })
             .collect();
-        Ok(ShapeModel { config, decoder, flow, codes })
+        Ok(ShapeModel {
+            config,
+            decoder,
+            flow,
+            codes,
+        })
     }
 
     /// z for a latent: G_phi(w) for NF models, the latent itself for the baseline.

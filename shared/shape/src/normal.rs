@@ -117,7 +117,9 @@ mod tests {
 
     #[test]
     fn inverse_round_trips_including_far_tails() {
-        for &x in &[-40.0, -30.5, -29.0, -12.0, -5.0, -2.0, -0.3, 0.0, 0.7, 3.0, 8.0, 20.0] {
+        for &x in &[
+            -40.0, -30.5, -29.0, -12.0, -5.0, -2.0, -0.3, 0.0, 0.7, 3.0, 8.0, 20.0,
+        ] {
             let lo = log_cdf(x);
             let up = log_cdf(-x);
             let back = inv_cdf_log(lo, up);

@@ -164,9 +164,19 @@ pub fn batch_loss_and_grad(
             let fc = f.clamp(-clamp, clamp);
             loss += (fc - t).abs() * inv;
             let inside = f > -clamp && f < clamp;
-            seed[k] = if inside && fc != t { (fc - t).signum() * inv } else { 0.0 };
+            seed[k] = if inside && fc != t {
+                (fc - t).signum() * inv
+            } else {
+                0.0
+            };
         }
-        decoder.backward(&mut ws, &seed[..idx.len()], None, Some(&mut jz[..idx.len()]), Some(&mut grads));
+        decoder.backward(
+            &mut ws,
+            &seed[..idx.len()],
+            None,
+            Some(&mut jz[..idx.len()]),
+            Some(&mut grads),
+        );
         let mut gz = [0.0; CODE_DIM];
         for row in &jz[..idx.len()] {
             for k in 0..CODE_DIM {
@@ -342,7 +352,13 @@ pub fn train_flow(
     config: &FlowTrainConfig,
     mut progress: impl FnMut(usize, f64),
 ) -> Flow {
-    let mut flow = Flow::init(codes, config.layers, config.reflections, config.kernels, config.seed);
+    let mut flow = Flow::init(
+        codes,
+        config.layers,
+        config.reflections,
+        config.kernels,
+        config.seed,
+    );
     let mut p = flow.params();
     let mut m = vec![0.0; p.len()];
     let mut v = vec![0.0; p.len()];
@@ -368,4 +384,160 @@ pub fn train_flow(
         flow.set_params(&best.1);
     }
     flow
+}
+
+/// Errors of checkpoint I/O.
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    /// File access failed.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: std::path::PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// Content is wrong.
+    #[error("{path}: {what}")]
+    Format {
+        /// The file.
+        path: std::path::PathBuf,
+        /// What is wrong.
+        what: String,
+    },
+}
+
+#[derive(Serialize, Deserialize)]
+struct CheckpointMeta {
+    step: usize,
+    n_shapes: usize,
+    config: DecoderTrainConfig,
+}
+
+impl DecoderTrainer {
+    /// Writes `base.safetensors` + `base.json` with everything needed to resume bit-exactly.
+    pub fn save_checkpoint(&self, base: &std::path::Path) -> Result<(), CheckpointError> {
+        let st = base.with_extension("safetensors");
+        let js = base.with_extension("json");
+        let flat = |v: &[[f64; CODE_DIM]]| -> Vec<f64> { v.iter().flatten().cloned().collect() };
+        let steps: Vec<f64> = self.code_steps.iter().map(|&s| s as f64).collect();
+        let tensors: Vec<(&str, Vec<f64>)> = vec![
+            ("code_steps", steps),
+            ("codes", flat(&self.codes)),
+            ("decoder", decoder_params(&self.decoder)),
+            ("m_codes", flat(&self.m_codes)),
+            ("m_dec", self.m_dec.clone()),
+            ("v_codes", flat(&self.v_codes)),
+            ("v_dec", self.v_dec.clone()),
+        ];
+        let bytes: Vec<(String, Vec<u8>, usize)> = tensors
+            .iter()
+            .map(|(n, v)| {
+                (
+                    n.to_string(),
+                    v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                    v.len(),
+                )
+            })
+            .collect();
+        let views: Vec<(String, safetensors::tensor::TensorView)> = bytes
+            .iter()
+            .map(|(n, b, len)| {
+                (
+                    n.clone(),
+                    safetensors::tensor::TensorView::new(safetensors::Dtype::F64, vec![*len], b)
+                        .expect("tensor"),
+                )
+            })
+            .collect();
+        let data = safetensors::serialize(views, None).map_err(|e| CheckpointError::Format {
+            path: st.clone(),
+            what: e.to_string(),
+        })?;
+        // Write to temporary names then rename, so an interrupted save never leaves a torn file.
+        let tmp = st.with_extension("safetensors.tmp");
+        std::fs::write(&tmp, data).map_err(|e| CheckpointError::Io {
+            path: tmp.clone(),
+            source: e,
+        })?;
+        std::fs::rename(&tmp, &st).map_err(|e| CheckpointError::Io {
+            path: st.clone(),
+            source: e,
+        })?;
+        let meta = CheckpointMeta {
+            step: self.step,
+            n_shapes: self.codes.len(),
+            config: self.config.clone(),
+        };
+        std::fs::write(&js, serde_json::to_string_pretty(&meta).expect("meta")).map_err(|e| {
+            CheckpointError::Io {
+                path: js.clone(),
+                source: e,
+            }
+        })
+    }
+
+    /// Loads a checkpoint written by [`DecoderTrainer::save_checkpoint`].
+    pub fn load_checkpoint(base: &std::path::Path) -> Result<DecoderTrainer, CheckpointError> {
+        let st = base.with_extension("safetensors");
+        let js = base.with_extension("json");
+        let text = std::fs::read_to_string(&js).map_err(|e| CheckpointError::Io {
+            path: js.clone(),
+            source: e,
+        })?;
+        let meta: CheckpointMeta =
+            serde_json::from_str(&text).map_err(|e| CheckpointError::Format {
+                path: js.clone(),
+                what: e.to_string(),
+            })?;
+        let bytes = std::fs::read(&st).map_err(|e| CheckpointError::Io {
+            path: st.clone(),
+            source: e,
+        })?;
+        let ferr = |what: String| CheckpointError::Format {
+            path: st.clone(),
+            what,
+        };
+        let t = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| ferr(e.to_string()))?;
+        let mut tr = DecoderTrainer::new(meta.config.clone(), meta.n_shapes);
+        let get = |name: &str, len: usize| -> Result<Vec<f64>, CheckpointError> {
+            let v = t
+                .tensor(name)
+                .map_err(|_| ferr(format!("missing tensor {name}")))?;
+            if v.shape() != [len] || v.dtype() != safetensors::Dtype::F64 {
+                return Err(ferr(format!(
+                    "tensor {name}: shape {:?}, expected [{len}] f64",
+                    v.shape()
+                )));
+            }
+            let out: Vec<f64> = v
+                .data()
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().expect("8")))
+                .collect();
+            if out.iter().any(|x| !x.is_finite()) {
+                return Err(ferr(format!("tensor {name}: non-finite value")));
+            }
+            Ok(out)
+        };
+        let np = tr.decoder.n_params();
+        let nc = meta.n_shapes * CODE_DIM;
+        let unflat = |v: Vec<f64>| -> Vec<[f64; CODE_DIM]> {
+            v.chunks_exact(CODE_DIM)
+                .map(|c| c.try_into().expect("16"))
+                .collect()
+        };
+        set_decoder_params(&mut tr.decoder, &get("decoder", np)?);
+        tr.codes = unflat(get("codes", nc)?);
+        tr.m_codes = unflat(get("m_codes", nc)?);
+        tr.v_codes = unflat(get("v_codes", nc)?);
+        tr.m_dec = get("m_dec", np)?;
+        tr.v_dec = get("v_dec", np)?;
+        tr.code_steps = get("code_steps", meta.n_shapes)?
+            .into_iter()
+            .map(|v| v as u64)
+            .collect();
+        tr.step = meta.step;
+        Ok(tr)
+    }
 }

@@ -1,5 +1,7 @@
 //! Finite-difference checks of every analytic derivative of the decoder and the flow.
 
+#![allow(clippy::needless_range_loop)]
+
 use nfslam_shape::decoder::{CODE_DIM, Decoder, DecoderGrads, INPUT_DIM, N_LAYERS, SKIP_LAYER};
 use nfslam_shape::flow::{Flow, FlowGrads};
 use nfslam_shape::gemm::Backend;
@@ -27,7 +29,10 @@ fn reference_sdf(d: &Decoder, x: [f64; 3], z: &[f64; CODE_DIM]) -> f64 {
         };
         let mut out = vec![0.0; lay.n_out];
         for j in 0..lay.n_out {
-            out[j] = lay.b[j] + (0..lay.n_in).map(|i| lay.w[j * lay.n_in + i] * inp[i]).sum::<f64>();
+            out[j] = lay.b[j]
+                + (0..lay.n_in)
+                    .map(|i| lay.w[j * lay.n_in + i] * inp[i])
+                    .sum::<f64>();
             if l < N_LAYERS - 1 {
                 out[j] = out[j].max(0.0);
             }
@@ -38,7 +43,12 @@ fn reference_sdf(d: &Decoder, x: [f64; 3], z: &[f64; CODE_DIM]) -> f64 {
 }
 
 fn rel_close(a: &[f64], b: &[f64], tol: f64) -> bool {
-    let diff: f64 = a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt();
+    let diff: f64 = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).powi(2))
+        .sum::<f64>()
+        .sqrt();
     let nb: f64 = b.iter().map(|x| x * x).sum::<f64>().sqrt();
     diff <= tol * nb.max(1e-8)
 }
@@ -141,9 +151,7 @@ fn decoder_parameter_gradients_match_finite_differences() {
     let z: [f64; CODE_DIM] = rand_vec(&mut rng, 0.5);
     let pts: Vec<[f64; 3]> = (0..20).map(|_| rand_vec(&mut rng, 1.0)).collect();
     let seed: Vec<f64> = (0..20).map(|_| rng.random::<f64>() - 0.5).collect();
-    let loss = |d: &Decoder| -> f64 {
-        d.sdf(&pts, &z).iter().zip(&seed).map(|(s, c)| s * c).sum()
-    };
+    let loss = |d: &Decoder| -> f64 { d.sdf(&pts, &z).iter().zip(&seed).map(|(s, c)| s * c).sum() };
     let mut ws = d.workspace(20);
     d.forward(&pts, &z, &mut ws);
     let mut g = DecoderGrads::zeros(16);
@@ -174,7 +182,11 @@ fn decoder_parameter_gradients_match_finite_differences() {
             if (fd - fd2).abs() > 1e-7 * (1.0 + fd.abs()) {
                 continue;
             }
-            let an = if is_w { g.layers[l].0[idx] } else { g.layers[l].1[idx] };
+            let an = if is_w {
+                g.layers[l].0[idx]
+            } else {
+                g.layers[l].1[idx]
+            };
             assert!(
                 (an - fd).abs() <= 1e-4 * fd.abs().max(1e-3),
                 "layer {l} {} {idx}: {an} vs {fd}",
@@ -217,7 +229,10 @@ fn flow_round_trips_in_both_directions_including_tails() {
             let z = f.forward(&w);
             let w2 = f.inverse(&z);
             for k in 0..CODE_DIM {
-                assert!((w[k] - w2[k]).abs() < 1e-8 * (1.0 + w[k].abs()), "{w:?} {w2:?}");
+                assert!(
+                    (w[k] - w2[k]).abs() < 1e-8 * (1.0 + w[k].abs()),
+                    "{w:?} {w2:?}"
+                );
             }
             assert!(z.iter().all(|v| v.is_finite()));
         }
@@ -228,7 +243,10 @@ fn flow_round_trips_in_both_directions_including_tails() {
     w[5] = -12.0;
     let z = f.forward(&w);
     let w2 = f.inverse(&z);
-    assert!((w2[0] - 12.0).abs() < 1e-6 && (w2[5] + 12.0).abs() < 1e-6, "{w2:?}");
+    assert!(
+        (w2[0] - 12.0).abs() < 1e-6 && (w2[5] + 12.0).abs() < 1e-6,
+        "{w2:?}"
+    );
 }
 
 #[test]
@@ -251,9 +269,15 @@ fn flow_jacobian_and_log_density_match_finite_differences() {
         }
         // log p(z) = log N(w) - log|det dz/dw|.
         let det = determinant(jac);
-        let lp_w: f64 = w.iter().map(|v| -0.5 * v * v - 0.918_938_533_204_672_8).sum();
+        let lp_w: f64 = w
+            .iter()
+            .map(|v| -0.5 * v * v - 0.918_938_533_204_672_8)
+            .sum();
         let lp = f.log_density(&z);
-        assert!((lp - (lp_w - det.abs().ln())).abs() < 1e-6 * lp.abs().max(1.0), "{lp}");
+        assert!(
+            (lp - (lp_w - det.abs().ln())).abs() < 1e-6 * lp.abs().max(1.0),
+            "{lp}"
+        );
     }
 }
 
@@ -261,7 +285,9 @@ fn determinant(mut a: [[f64; CODE_DIM]; CODE_DIM]) -> f64 {
     let n = CODE_DIM;
     let mut det = 1.0;
     for c in 0..n {
-        let p = (c..n).max_by(|&i, &j| a[i][c].abs().total_cmp(&a[j][c].abs())).unwrap();
+        let p = (c..n)
+            .max_by(|&i, &j| a[i][c].abs().total_cmp(&a[j][c].abs()))
+            .unwrap();
         if p != c {
             a.swap(p, c);
             det = -det;

@@ -1,0 +1,342 @@
+//! `nfslam bench shapes`: the paper's Tables I and II on held-out procedural shapes.
+//!
+//! Protocol: shapes from the Test split of the procedural family (never used in training),
+//! everything in each shape's normalized frame. Cases: complete (1000 area-uniform surface
+//! points) and partial (50 points visible from each of 10 viewpoints evenly spread around the
+//! vehicle at 20 degrees elevation, one fit per view, chamfer averaged over the views), each
+//! clean and with isotropic Gaussian noise of sigma 1 % and 2 % of the object size (the
+//! diagonal of the shape's bounding box). Every fit starts from the zero latent (w = 0 for NF,
+//! z = 0 for DeepSDF). Chamfer (the paper's bidirectional d_CD, x 1000) is between 5000
+//! samples of the marching-cubes mesh of the fitted code (resolution 48 over [-1, 1]^3) and 5000
+//! ground-truth surface samples. A fit whose mesh is empty counts as a failure and is scored
+//! with the chamfer of a single point at the origin.
+
+use crate::decoder::CODE_DIM;
+use crate::fit::{FitOptions, Fitter, Similarity};
+use crate::model::ShapeModel;
+use nfslam_mesh::chamfer_bidirectional;
+use nfslam_sim::vehicle::{Split, Vehicle, VehicleParams, split_seeds};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+/// Bench settings.
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchConfig {
+    /// Held-out shapes (first N of the Test split).
+    pub shapes: usize,
+    /// Marching cubes resolution for the fitted meshes.
+    pub resolution: usize,
+    /// Samples per surface for the chamfer distance.
+    pub chamfer_samples: usize,
+    /// Fitting options shared by all rows (GN iterations, Adam iterations, prior, Huber).
+    pub gn_iterations: usize,
+    /// Adam steps.
+    pub adam_iterations: usize,
+    /// Prior weight lambda.
+    pub prior_weight: f64,
+    /// Huber threshold.
+    pub huber: Option<f64>,
+}
+
+impl Default for BenchConfig {
+    fn default() -> Self {
+        BenchConfig {
+            shapes: 10,
+            resolution: 48,
+            chamfer_samples: 5000,
+            gn_iterations: 20,
+            adam_iterations: 200,
+            prior_weight: 1e-4,
+            huber: Some(0.02),
+        }
+    }
+}
+
+/// One row of a table.
+#[derive(Debug, Clone, Serialize)]
+pub struct Row {
+    /// NF-GN, NF-Adam, DeepSDF-GN or DeepSDF-Adam.
+    pub method: String,
+    /// Median chamfer x 1000 over shapes.
+    pub median: f64,
+    /// Mean chamfer x 1000.
+    pub mean: f64,
+    /// Standard deviation of chamfer x 1000.
+    pub std: f64,
+    /// Median wall time of one fit (ms).
+    pub median_fit_ms: f64,
+    /// Median iterations of one fit.
+    pub median_iterations: f64,
+    /// Fits whose mesh was empty.
+    pub failures: usize,
+}
+
+/// One table (a case).
+#[derive(Debug, Clone, Serialize)]
+pub struct Table {
+    /// e.g. "complete, noise 1 %".
+    pub case: String,
+    /// Points per fit.
+    pub points_per_fit: usize,
+    /// Rows.
+    pub rows: Vec<Row>,
+}
+
+/// The whole report.
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchReport {
+    /// Settings.
+    pub config: BenchConfig,
+    /// Tables.
+    pub tables: Vec<Table>,
+}
+
+fn gauss(rng: &mut ChaCha8Rng) -> f64 {
+    use rand::RngExt;
+    let (u1, u2): (f64, f64) = (rng.random(), rng.random());
+    (-2.0 * (1.0 - u1).ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
+}
+
+fn stats(v: &[f64]) -> (f64, f64, f64) {
+    let mut s = v.to_vec();
+    s.sort_by(|a, b| a.total_cmp(b));
+    let n = s.len().max(1) as f64;
+    let med = if s.is_empty() {
+        f64::NAN
+    } else if s.len() % 2 == 1 {
+        s[s.len() / 2]
+    } else {
+        0.5 * (s[s.len() / 2 - 1] + s[s.len() / 2])
+    };
+    let mean = s.iter().sum::<f64>() / n;
+    let std = (s.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n).sqrt();
+    (med, mean, std)
+}
+
+/// Runs the bench with the NF and DeepSDF models; `progress(done, total)` after each shape.
+pub fn run_shapes_bench(
+    nf: &ShapeModel,
+    deepsdf: &ShapeModel,
+    cfg: &BenchConfig,
+    mut progress: impl FnMut(usize, usize),
+) -> BenchReport {
+    let methods: [(&str, &ShapeModel, bool); 4] = [
+        ("NF-GN", nf, true),
+        ("NF-Adam", nf, false),
+        ("DeepSDF-GN", deepsdf, true),
+        ("DeepSDF-Adam", deepsdf, false),
+    ];
+    let cases: [(&str, bool, f64); 6] = [
+        ("complete", false, 0.0),
+        ("complete, noise 1 %", false, 0.01),
+        ("complete, noise 2 %", false, 0.02),
+        ("partial", true, 0.0),
+        ("partial, noise 1 %", true, 0.01),
+        ("partial, noise 2 %", true, 0.02),
+    ];
+    // [case][method] -> per-shape chamfers, fit times, iterations, failures.
+    let mut ch = vec![vec![Vec::new(); 4]; cases.len()];
+    let mut times = vec![vec![Vec::new(); 4]; cases.len()];
+    let mut iters = vec![vec![Vec::new(); 4]; cases.len()];
+    let mut fails = vec![vec![0usize; 4]; cases.len()];
+    let mut fitter_nf = Fitter::new(nf, 1000);
+    let mut fitter_ds = Fitter::new(deepsdf, 1000);
+    let opts = FitOptions {
+        max_iterations: cfg.gn_iterations,
+        adam_iterations: cfg.adam_iterations,
+        prior_weight: cfg.prior_weight,
+        huber: cfg.huber,
+        ..Default::default()
+    };
+    let seeds = split_seeds(Split::Test, cfg.shapes);
+    for (si, &seed) in seeds.iter().enumerate() {
+        let v = Vehicle::new(VehicleParams::sample(seed));
+        let norm = v.normalization();
+        let gt: Vec<[f64; 3]> = v
+            .surface_points(cfg.chamfer_samples, seed ^ 0x67)
+            .iter()
+            .map(|p| norm.to_normalized(*p))
+            .collect();
+        let (lo, hi) = bounds(&gt);
+        let size =
+            ((hi[0] - lo[0]).powi(2) + (hi[1] - lo[1]).powi(2) + (hi[2] - lo[2]).powi(2)).sqrt();
+        let complete: Vec<[f64; 3]> = v
+            .surface_points(1000, seed ^ 0xc0)
+            .iter()
+            .map(|p| norm.to_normalized(*p))
+            .collect();
+        let views: Vec<Vec<[f64; 3]>> = (0..10)
+            .map(|k| {
+                let a = 2.0 * std::f64::consts::PI * k as f64 / 10.0;
+                let el = 20f64.to_radians();
+                // Object frame: x forward, y down, z left; viewpoints above the ground (y < 0).
+                let dir = [a.cos() * el.cos(), -el.sin(), a.sin() * el.cos()];
+                v.partial_points(dir, 50, seed ^ (0x9a + k))
+                    .iter()
+                    .map(|p| norm.to_normalized(*p))
+                    .collect()
+            })
+            .collect();
+        for (ci, (_, partial, noise)) in cases.iter().enumerate() {
+            let sets: Vec<Vec<[f64; 3]>> = if *partial {
+                views.clone()
+            } else {
+                vec![complete.clone()]
+            };
+            let mut rng = ChaCha8Rng::seed_from_u64(seed ^ (ci as u64 * 7919));
+            let sets: Vec<Vec<[f64; 3]>> = sets
+                .into_iter()
+                .map(|s| {
+                    s.into_iter()
+                        .map(|p| {
+                            let sg = noise * size;
+                            [
+                                p[0] + sg * gauss(&mut rng),
+                                p[1] + sg * gauss(&mut rng),
+                                p[2] + sg * gauss(&mut rng),
+                            ]
+                        })
+                        .collect()
+                })
+                .collect();
+            for (mi, (_, model, gn)) in methods.iter().enumerate() {
+                let fitter = if model.flow.is_some() {
+                    &mut fitter_nf
+                } else {
+                    &mut fitter_ds
+                };
+                let mut per_view = Vec::new();
+                for pts in &sets {
+                    if pts.is_empty() {
+                        continue;
+                    }
+                    let t0 = std::time::Instant::now();
+                    let r = if *gn {
+                        fitter.fit_gn(model, pts, &[0.0; CODE_DIM], &Similarity::identity(), &opts)
+                    } else {
+                        fitter.fit_adam(
+                            model,
+                            pts,
+                            &[0.0; CODE_DIM],
+                            &Similarity::identity(),
+                            &opts,
+                        )
+                    };
+                    times[ci][mi].push(t0.elapsed().as_secs_f64() * 1e3);
+                    iters[ci][mi].push(r.iterations as f64);
+                    let mesh = crate::mesh::decoder_mesh(model, &r.code, cfg.resolution);
+                    let mut s = mesh.sample_surface(cfg.chamfer_samples, seed ^ 0x5a);
+                    if s.is_empty() {
+                        fails[ci][mi] += 1;
+                        s = vec![[0.0; 3]];
+                    }
+                    per_view.push(chamfer_bidirectional(&s, &gt) * 1000.0);
+                }
+                ch[ci][mi].push(per_view.iter().sum::<f64>() / per_view.len().max(1) as f64);
+            }
+        }
+        progress(si + 1, seeds.len());
+    }
+    let tables = cases
+        .iter()
+        .enumerate()
+        .map(|(ci, (name, partial, _))| Table {
+            case: name.to_string(),
+            points_per_fit: if *partial { 50 } else { 1000 },
+            rows: methods
+                .iter()
+                .enumerate()
+                .map(|(mi, (m, _, _))| {
+                    let (median, mean, std) = stats(&ch[ci][mi]);
+                    Row {
+                        method: m.to_string(),
+                        median,
+                        mean,
+                        std,
+                        median_fit_ms: stats(&times[ci][mi]).0,
+                        median_iterations: stats(&iters[ci][mi]).0,
+                        failures: fails[ci][mi],
+                    }
+                })
+                .collect(),
+        })
+        .collect();
+    BenchReport {
+        config: cfg.clone(),
+        tables,
+    }
+}
+
+fn bounds(p: &[[f64; 3]]) -> ([f64; 3], [f64; 3]) {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for q in p {
+        for k in 0..3 {
+            lo[k] = lo[k].min(q[k]);
+            hi[k] = hi[k].max(q[k]);
+        }
+    }
+    (lo, hi)
+}
+
+impl BenchReport {
+    /// Markdown tables (chamfer x 1000; best median/mean/std of each table in bold).
+    pub fn markdown(&self) -> String {
+        let mut s = String::new();
+        for t in &self.tables {
+            s += &format!(
+                "\n**{}** ({} points per fit, {} shapes)\n\n",
+                t.case, t.points_per_fit, self.config.shapes
+            );
+            s += "| Method | Median | Mean | Std | Median fit (ms) | Median iterations | Failures |\n";
+            s += "|---|---|---|---|---|---|---|\n";
+            let best = |f: fn(&Row) -> f64| t.rows.iter().map(f).fold(f64::INFINITY, f64::min);
+            let (bm, bmean, bstd) = (best(|r| r.median), best(|r| r.mean), best(|r| r.std));
+            let fmt = |v: f64, b: f64| {
+                if v == b {
+                    format!("**{v:.4}**")
+                } else {
+                    format!("{v:.4}")
+                }
+            };
+            for r in &t.rows {
+                s += &format!(
+                    "| {} | {} | {} | {} | {:.2} | {:.0} | {} |\n",
+                    r.method,
+                    fmt(r.median, bm),
+                    fmt(r.mean, bmean),
+                    fmt(r.std, bstd),
+                    r.median_fit_ms,
+                    r.median_iterations,
+                    r.failures
+                );
+            }
+        }
+        s
+    }
+
+    /// CSV, one line per (case, method).
+    pub fn csv(&self) -> String {
+        let mut s = String::from(
+            "case,points_per_fit,method,median,mean,std,median_fit_ms,median_iterations,failures\n",
+        );
+        for t in &self.tables {
+            for r in &t.rows {
+                s += &format!(
+                    "\"{}\",{},{},{:.6},{:.6},{:.6},{:.3},{},{}\n",
+                    t.case,
+                    t.points_per_fit,
+                    r.method,
+                    r.median,
+                    r.mean,
+                    r.std,
+                    r.median_fit_ms,
+                    r.median_iterations,
+                    r.failures
+                );
+            }
+        }
+        s
+    }
+}
