@@ -21,18 +21,20 @@ pub struct RecorderBench {
     pub height: u32,
     /// Bytes of one StereoFrame message.
     pub frame_bytes: usize,
-    /// StereoFrame payload MB/s (10^6 bytes) with zstd chunks, wall clock, finish included.
+    /// StereoFrame payload MB/s (10^6 bytes) with zstd chunks, wall clock, finish (and its
+    /// fsync) included; on a loaded machine wall time exceeds CPU time.
     pub mb_per_s: f64,
     /// The same without compression.
     pub mb_per_s_uncompressed: f64,
-    /// CPU time per frame (mean over the run, finish included) with zstd chunks.
+    /// CPU time of the writing thread per frame (total over a round / frames, finish included)
+    /// with zstd chunks.
     pub cpu_ms_per_frame_compressed: f64,
     /// The same without compression.
     pub cpu_ms_per_frame_uncompressed: f64,
-    /// Median CPU time of one `write` call with zstd chunks.
-    pub cpu_ms_per_write_median_compressed: f64,
-    /// Median CPU time of one `write` call without compression.
-    pub cpu_ms_per_write_median_uncompressed: f64,
+    /// Zstd level used.
+    pub zstd_level: u32,
+    /// Rounds per mode (the figures are medians over rounds, modes alternating).
+    pub rounds: usize,
     /// Fraction of one core the recorder needs at 30 Hz with zstd chunks.
     pub core_fraction_30hz_compressed: f64,
     /// Fraction of one core at 30 Hz without compression (the cost beyond compression).
@@ -102,14 +104,19 @@ pub fn stereo_frame_bytes(k: u64, width: u32, height: u32) -> Vec<u8> {
 struct Mode {
     wall_s: f64,
     cpu_ns_total: u64,
-    median_write_ns: u64,
     file_bytes: u64,
     schedstat: bool,
 }
 
-fn run_mode(path: &Path, frames: &[Vec<u8>], compress: bool) -> Result<Mode, RecordError> {
+fn run_mode(
+    path: &Path,
+    frames: &[Vec<u8>],
+    compress: bool,
+    zstd_level: u32,
+) -> Result<Mode, RecordError> {
     let opts = WriterOptions {
         compress,
+        zstd_level,
         ..WriterOptions::default()
     };
     let run = RunInfo {
@@ -121,15 +128,8 @@ fn run_mode(path: &Path, frames: &[Vec<u8>], compress: bool) -> Result<Mode, Rec
     let start = Instant::now();
     let cpu0 = cpu();
     let mut w = RecordingWriter::create_with(path, &run, &opts)?;
-    let mut per_write = Vec::with_capacity(frames.len());
     for f in frames {
-        let (c, t) = (cpu(), Instant::now());
         w.write(StereoFrameTopic::INFO, f)?;
-        per_write.push(if schedstat {
-            cpu() - c
-        } else {
-            t.elapsed().as_nanos() as u64
-        });
     }
     let stats = w.finish()?;
     let wall_s = start.elapsed().as_secs_f64();
@@ -138,25 +138,49 @@ fn run_mode(path: &Path, frames: &[Vec<u8>], compress: bool) -> Result<Mode, Rec
     } else {
         (wall_s * 1e9) as u64
     };
-    per_write.sort_unstable();
     Ok(Mode {
         wall_s,
         cpu_ns_total,
-        median_write_ns: per_write.get(per_write.len() / 2).copied().unwrap_or(0),
         file_bytes: stats.file_bytes,
         schedstat,
     })
 }
 
-/// Writes `frames` distinct `width`x`height` stereo frames to a temporary MCAP, once with zstd
-/// chunks and once without, and reports throughput and CPU cost. Frames are built before the
-/// clock starts. Temporary files are removed.
+/// Rounds per mode in [`recorder_throughput`].
+pub const ROUNDS: usize = 3;
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Writes `frames` distinct `width`x`height` stereo frames to a temporary MCAP, with zstd
+/// chunks (the recorder's default level) and without, [`ROUNDS`] rounds each, alternating, and
+/// reports medians. Frames are built before the clock starts. Temporary files are removed.
 pub fn recorder_throughput(
     frames: usize,
     width: u32,
     height: u32,
 ) -> Result<RecorderBench, RecordError> {
+    recorder_throughput_with(
+        frames,
+        width,
+        height,
+        WriterOptions::default().zstd_level,
+        ROUNDS,
+    )
+}
+
+/// [`recorder_throughput`] with an explicit zstd level and number of rounds.
+pub fn recorder_throughput_with(
+    frames: usize,
+    width: u32,
+    height: u32,
+    zstd_level: u32,
+    rounds: usize,
+) -> Result<RecorderBench, RecordError> {
     let frames = frames.max(1);
+    let rounds = rounds.max(1);
     let data: Vec<Vec<u8>> = (0..frames as u64)
         .map(|k| stereo_frame_bytes(k, width, height))
         .collect();
@@ -164,29 +188,36 @@ pub fn recorder_throughput(
     let tag = format!("nfslam-record-bench-{}", std::process::id());
     let pz = dir.join(format!("{tag}-zstd.mcap"));
     let pu = dir.join(format!("{tag}-none.mcap"));
-    let z = run_mode(&pz, &data, true);
-    let u = run_mode(&pu, &data, false);
-    let _ = std::fs::remove_file(&pz);
-    let _ = std::fs::remove_file(&pu);
-    let (z, u) = (z?, u?);
+    let mut zs = Vec::new();
+    let mut us = Vec::new();
+    for _ in 0..rounds {
+        let z = run_mode(&pz, &data, true, zstd_level);
+        let u = run_mode(&pu, &data, false, zstd_level);
+        let _ = std::fs::remove_file(&pz);
+        let _ = std::fs::remove_file(&pu);
+        zs.push(z?);
+        us.push(u?);
+    }
     let payload: usize = data.iter().map(Vec::len).sum();
-    let ms = |ns: u64| ns as f64 * 1e-6;
-    let per_frame = |m: &Mode| ms(m.cpu_ns_total) / frames as f64;
+    let ms_per_frame = |m: &Mode| m.cpu_ns_total as f64 * 1e-6 / frames as f64;
+    let cpu_z = median(zs.iter().map(ms_per_frame).collect());
+    let cpu_u = median(us.iter().map(ms_per_frame).collect());
+    let mbps = |v: &[Mode]| median(v.iter().map(|m| payload as f64 / m.wall_s / 1e6).collect());
     Ok(RecorderBench {
         frames,
         width,
         height,
         frame_bytes: data[0].len(),
-        mb_per_s: payload as f64 / z.wall_s / 1e6,
-        mb_per_s_uncompressed: payload as f64 / u.wall_s / 1e6,
-        cpu_ms_per_frame_compressed: per_frame(&z),
-        cpu_ms_per_frame_uncompressed: per_frame(&u),
-        cpu_ms_per_write_median_compressed: ms(z.median_write_ns),
-        cpu_ms_per_write_median_uncompressed: ms(u.median_write_ns),
-        core_fraction_30hz_compressed: per_frame(&z) * 30.0 / 1000.0,
-        core_fraction_30hz_uncompressed: per_frame(&u) * 30.0 / 1000.0,
-        compression_ratio: z.file_bytes as f64 / u.file_bytes.max(1) as f64,
-        cpu_time_from_schedstat: z.schedstat && u.schedstat,
+        mb_per_s: mbps(&zs),
+        mb_per_s_uncompressed: mbps(&us),
+        cpu_ms_per_frame_compressed: cpu_z,
+        cpu_ms_per_frame_uncompressed: cpu_u,
+        zstd_level,
+        rounds,
+        core_fraction_30hz_compressed: cpu_z * 30.0 / 1000.0,
+        core_fraction_30hz_uncompressed: cpu_u * 30.0 / 1000.0,
+        compression_ratio: zs[0].file_bytes as f64 / us[0].file_bytes.max(1) as f64,
+        cpu_time_from_schedstat: zs.iter().chain(&us).all(|m| m.schedstat),
     })
 }
 
@@ -209,7 +240,7 @@ mod tests {
 
     #[test]
     fn small_benchmark_reports_consistent_figures() {
-        let b = recorder_throughput(3, 128, 64).unwrap();
+        let b = recorder_throughput_with(3, 128, 64, 3, 1).unwrap();
         assert_eq!(b.frames, 3);
         assert!(b.frame_bytes > 2 * 128 * 64);
         assert!(b.mb_per_s > 0.0 && b.mb_per_s_uncompressed > 0.0);

@@ -18,7 +18,8 @@ pub struct RecordedMessage {
     pub bytes: Vec<u8>,
 }
 
-/// An opened, checked recording (held in memory).
+/// An opened, checked recording. The file is read into memory whole (no mmap: the workspace
+/// forbids `unsafe`); messages are decompressed chunk by chunk as they are visited.
 pub struct Recording {
     path: PathBuf,
     data: Vec<u8>,
@@ -320,6 +321,23 @@ impl Recording {
             what: format!("message {index} of the file"),
             detail: e.to_string(),
         })
+    }
+
+    /// Streams every NF-SLAM message, verified, in file (= recording) order to `f` without
+    /// collecting them (for long recordings); `f` may stop early by returning an error.
+    pub fn for_each_message(
+        &self,
+        mut f: impl FnMut(RecordedMessage) -> Result<(), RecordError>,
+    ) -> Result<(), RecordError> {
+        self.for_each(|i, info, _, data| match info {
+            Some(info) => f(RecordedMessage {
+                topic: info,
+                header: self.header(i, info, data)?,
+                bytes: data.to_vec(),
+            }),
+            None => Ok(()),
+        })
+        .map(|_| ())
     }
 
     /// Every NF-SLAM message, verified, in file (= recording) order.

@@ -19,7 +19,9 @@ use std::path::{Path, PathBuf};
 pub struct WriterOptions {
     /// Zstd-compress chunks (false: uncompressed chunks, still indexed).
     pub compress: bool,
-    /// Zstd level (fixed, single-threaded: the bytes do not depend on the machine).
+    /// Zstd level (fixed, single-threaded: the bytes do not depend on the machine). Level 1:
+    /// on 1241x376 stereo frames it costs ~2.6 ms CPU per frame against ~8.2 ms at level 3
+    /// (`examples/recorder_bench`), for a ratio of ~0.76 instead of ~0.54.
     pub zstd_level: u32,
     /// Target uncompressed chunk size in bytes.
     pub chunk_size: u64,
@@ -31,7 +33,7 @@ impl Default for WriterOptions {
     fn default() -> Self {
         Self {
             compress: true,
-            zstd_level: 3,
+            zstd_level: 1,
             chunk_size: 4 << 20,
             foxglove: true,
         }

@@ -469,3 +469,22 @@ fn uncompressed_recordings_read_back_the_same() {
     assert_eq!(s.compression, vec![String::new()]);
     assert!(s.foxglove.is_empty());
 }
+
+#[test]
+fn streaming_visits_the_same_messages_as_collecting() {
+    let path = tmp("stream.mcap");
+    write(&path, &run_messages(5));
+    let rec = Recording::open(&path).unwrap();
+    let all = rec.messages().unwrap();
+    let mut streamed = Vec::new();
+    rec.for_each_message(|m| {
+        streamed.push((m.topic.name, m.header.seq, m.bytes));
+        Ok(())
+    })
+    .unwrap();
+    assert_eq!(streamed.len(), all.len());
+    for (a, (name, seq, bytes)) in all.iter().zip(&streamed) {
+        assert_eq!((a.topic.name, a.header.seq), (*name, *seq));
+        assert!(a.bytes == *bytes);
+    }
+}
