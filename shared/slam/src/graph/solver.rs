@@ -10,10 +10,10 @@
 
 use faer::Mat;
 use faer::linalg::solvers::Solve;
-use nalgebra::{Matrix3, Matrix6x3, Vector3, Vector6};
+use nalgebra::{Matrix3, Matrix6, Matrix6x3, SVector, Vector3, Vector6};
 use nfslam_geometry::lie::se3_left_update;
 
-use super::{Factor, Linearization, Values, VarId};
+use super::{Factor, Values, VarId};
 
 /// Errors of graph construction and solving.
 #[derive(Debug, thiserror::Error)]
@@ -290,43 +290,57 @@ impl Graph {
             let (_, weight) = f.robust().apply(l.chi2());
             let vars = f.variables();
             let slots = &st.slots[fi];
+            // Zero-padded 6x6 Jacobians and residual: fixed-size products are fast.
+            let r = SVector::<f64, 6>::from_fn(|i, _| if i < l.dim { l.residual[i] } else { 0.0 });
+            let mut jw: [Matrix6<f64>; super::MAX_VARS] = [Matrix6::zeros(); super::MAX_VARS];
+            let mut jt: [Matrix6<f64>; super::MAX_VARS] = [Matrix6::zeros(); super::MAX_VARS];
             for a in 0..vars.len() {
-                let da = vars[a].dim();
+                if matches!(slots[a], Slot::Fixed) {
+                    continue;
+                }
+                let ja = Matrix6::from_fn(|row, c| {
+                    if row < l.dim {
+                        l.jacobians[a][row][c]
+                    } else {
+                        0.0
+                    }
+                });
+                jt[a] = ja.transpose();
+                jw[a] = ja * weight;
+            }
+            for a in 0..vars.len() {
                 match slots[a] {
                     Slot::Fixed => {}
                     Slot::Pose(ca) => {
-                        for i in 0..da {
-                            ne.bc[6 * ca + i] -= weight * jt_r(&l, a, i);
+                        let g = jt[a] * r * weight;
+                        for i in 0..6 {
+                            ne.bc[6 * ca + i] -= g[i];
                         }
                         for b in 0..vars.len() {
                             match slots[b] {
                                 Slot::Pose(cb) => {
+                                    let h = jt[a] * jw[b];
                                     for i in 0..6 {
+                                        let row = (6 * ca + i) * n + 6 * cb;
                                         for j in 0..6 {
-                                            ne.s[(6 * ca + i) * n + 6 * cb + j] +=
-                                                weight * jt_j(&l, a, i, b, j);
+                                            ne.s[row + j] += h[(i, j)];
                                         }
                                     }
                                 }
                                 Slot::Point(_) => {
+                                    let h = jt[a] * jw[b];
                                     let wk = st.w_slot[fi][a];
-                                    for i in 0..6 {
-                                        for j in 0..3 {
-                                            ne.w[wk][(i, j)] += weight * jt_j(&l, a, i, b, j);
-                                        }
-                                    }
+                                    ne.w[wk] += h.fixed_view::<6, 3>(0, 0);
                                 }
                                 Slot::Fixed => {}
                             }
                         }
                     }
                     Slot::Point(p) => {
-                        for i in 0..3 {
-                            ne.bp[p][i] -= weight * jt_r(&l, a, i);
-                            for j in 0..3 {
-                                ne.v[p][(i, j)] += weight * jt_j(&l, a, i, a, j);
-                            }
-                        }
+                        let g = jt[a] * r * weight;
+                        let h = jt[a] * jw[a];
+                        ne.bp[p] -= g.fixed_rows::<3>(0);
+                        ne.v[p] += h.fixed_view::<3, 3>(0, 0);
                     }
                 }
             }
@@ -564,16 +578,34 @@ fn cost_of(factors: &[Box<dyn Factor>], active: &[bool], values: &Values) -> f64
     c
 }
 
-#[inline]
-fn jt_r(l: &Linearization, a: usize, i: usize) -> f64 {
-    (0..l.dim)
-        .map(|r| l.jacobians[a][r][i] * l.residual[r])
-        .sum()
-}
+#[cfg(test)]
+mod profile {
+    use super::*;
 
-#[inline]
-fn jt_j(l: &Linearization, a: usize, i: usize, b: usize, j: usize) -> f64 {
-    (0..l.dim)
-        .map(|r| l.jacobians[a][r][i] * l.jacobians[b][r][j])
-        .sum()
+    /// Timing breakdown of one LM iteration on the realistic synthetic problem:
+    /// `cargo test --release -p nfslam-slam --lib profile -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn profile_local_ba() {
+        let (_, mut g) = crate::synthetic::ba_problem(10, 8000, 2000, 1);
+        let t = std::time::Instant::now();
+        let st = g.structure().unwrap();
+        let t_struct = t.elapsed();
+        let t = std::time::Instant::now();
+        let ne = g.assemble(&st);
+        let t_asm = t.elapsed();
+        let t = std::time::Instant::now();
+        let (dxc, dxp) = g.solve(&st, &ne, 1e-3).unwrap();
+        let t_solve = t.elapsed();
+        let t = std::time::Instant::now();
+        let v = g.apply(&st, &dxc, &dxp);
+        let c = cost_of(&g.factors, &g.active, &v);
+        let t_cost = t.elapsed();
+        let t = std::time::Instant::now();
+        let r = g.optimize(&LmOptions::default()).unwrap();
+        let t_opt = t.elapsed();
+        eprintln!(
+            "structure {t_struct:?} assemble {t_asm:?} solve {t_solve:?} apply+cost {t_cost:?} ({c:.1}); optimize {t_opt:?} {r:?}"
+        );
+    }
 }
