@@ -134,6 +134,8 @@ struct Builder<'a> {
     surfaces: Vec<SurfaceKind>,
     /// For each path sample: whether it lies on a stretch the path already covered.
     revisit: Vec<bool>,
+    /// Side-street junctions: (path sample, side +1 right / -1 left).
+    junctions: Vec<(usize, f64)>,
 }
 
 impl Builder<'_> {
@@ -182,7 +184,9 @@ pub fn build(path: &Path, cfg: &WorldConfig) -> World {
         objects: Vec::new(),
         surfaces: Vec::new(),
         revisit: vec![false; n],
+        junctions: Vec::new(),
     };
+    let mut cars_spec_junction: Vec<(Vehicle, Se3)> = Vec::new();
     // Stretches driven a second time in the same place reuse the first pass's road.
     let far = (40.0 / PATH_STEP) as usize;
     for i in 0..n {
@@ -195,7 +199,18 @@ pub fn build(path: &Path, cfg: &WorldConfig) -> World {
         });
     }
     road(&mut b);
-    let mut cars_spec = Vec::new();
+    // Side streets every 70-160 m, alternating sides at random.
+    let mut sj = rng.random_range(30.0..90.0f64);
+    while sj < path.length() - 30.0 {
+        let k = (sj / PATH_STEP) as usize;
+        let side = if rng.random::<bool>() { 1.0 } else { -1.0 };
+        if !b.revisit[k] {
+            b.junctions.push((k, side));
+        }
+        sj += rng.random_range(70.0..160.0);
+    }
+    side_streets(&mut b, &mut rng, &mut cars_spec_junction);
+    let mut cars_spec = std::mem::take(&mut cars_spec_junction);
     for side in [1.0, -1.0] {
         buildings(&mut b, &mut rng, side);
         street_furniture(&mut b, &mut rng, side);
@@ -332,12 +347,17 @@ fn buildings(b: &mut Builder, rng: &mut ChaCha8Rng, side: f64) {
         let height = rng.random_range(5.5..16.0f64);
         let depth = rng.random_range(8.0..14.0);
         let off = ROAD_HALF + PAVEMENT + setback;
-        let ok = (i..=i1).all(|k| {
-            let p = path.points[k];
-            let r = path.right(k);
-            let q = [p[0] + side * off * r[0], p[1], p[2] + side * off * r[1]];
-            !b.blocked(q, k, off + 2.0)
-        });
+        let near_junction = b
+            .junctions
+            .iter()
+            .any(|&(k, sd)| sd == side && k + 9 >= i && k <= i1 + 9);
+        let ok = !near_junction
+            && (i..=i1).all(|k| {
+                let p = path.points[k];
+                let r = path.right(k);
+                let q = [p[0] + side * off * r[0], p[1], p[2] + side * off * r[1]];
+                !b.blocked(q, k, off + 2.0)
+            });
         if ok {
             let style = FacadeStyle {
                 albedo: rng.random_range(0.35..0.85),
@@ -437,6 +457,60 @@ fn buildings(b: &mut Builder, rng: &mut ChaCha8Rng, side: f64) {
     }
 }
 
+/// Side streets: a road stub leaving the main road at each junction (flush with the
+/// pavement), sometimes with a car waiting in it.
+fn side_streets(b: &mut Builder, rng: &mut ChaCha8Rng, cars: &mut Vec<(Vehicle, Se3)>) {
+    let path = b.path;
+    let road_s = b.surface(SurfaceKind::Road);
+    let up = [0.0, -1.0, 0.0];
+    let half = 3.6;
+    let len = PAVEMENT + 30.0;
+    let junctions = b.junctions.clone();
+    for (k, side) in junctions {
+        let p = path.points[k];
+        let t = path.tangents[k];
+        let r = path.right(k);
+        // Stub axis: along `side * r`, across: along t. Slightly above the pavement.
+        let y = p[1] - KERB - 0.004;
+        let pt = |along: f64, across: f64| {
+            let a = ROAD_HALF + along;
+            [
+                p[0] + side * a * r[0] + across * t[0],
+                y,
+                p[2] + side * a * r[1] + across * t[1],
+            ]
+        };
+        let mut o = MeshObject::new(road_s);
+        let steps = 6;
+        for j in 0..steps {
+            let a0 = len * j as f64 / steps as f64;
+            let a1 = len * (j + 1) as f64 / steps as f64;
+            let v0 = o.vertex(pt(a0, -half), up, [-half, a0, 0.0]);
+            let v1 = o.vertex(pt(a0, half), up, [half, a0, 0.0]);
+            let v2 = o.vertex(pt(a1, half), up, [half, a1, 0.0]);
+            let v3 = o.vertex(pt(a1, -half), up, [-half, a1, 0.0]);
+            o.quad(v0, v1, v2, v3);
+        }
+        b.push(o);
+        if rng.random::<f64>() < 0.6 {
+            let params = VehicleParams::sample(rng.random());
+            let vehicle = Vehicle::new(params);
+            let h = vehicle.half_extents();
+            let along = rng.random_range(PAVEMENT + h[0] + 1.0..PAVEMENT + 14.0);
+            let across = rng.random_range(-1.2..1.2);
+            let g = pt(along, across);
+            // Facing the main road or away from it, a little skewed.
+            let dir = if rng.random::<bool>() { -side } else { side };
+            let (fx, fz) = (dir * r[0], dir * r[1]);
+            let heading = fz.atan2(fx) + rng.random_range(-0.15..0.15);
+            let theta = (-heading.sin()).atan2(heading.cos());
+            let rot = nalgebra::UnitQuaternion::from_axis_angle(&Vector3::y_axis(), theta);
+            let pose = Se3::from_parts(nalgebra::Translation3::new(g[0], g[1] - h[1], g[2]), rot);
+            cars.push((vehicle, pose));
+        }
+    }
+}
+
 /// A vertical prism (poles, trunks) of `sides` sides.
 fn prism(o: &mut MeshObject, base: [f64; 3], radius: f64, height: f64, sides: usize) {
     for k in 0..sides {
@@ -530,7 +604,11 @@ fn street_furniture(b: &mut Builder, rng: &mut ChaCha8Rng, side: f64) {
         };
         let (g, t) = path.at(s, side * lat);
         let ground = [g[0], g[1] - KERB, g[2]];
-        if !b.blocked(ground, k, lat + 1.0) {
+        let in_junction = b
+            .junctions
+            .iter()
+            .any(|&(kj, sd)| sd == side && (kj as f64 - s / PATH_STEP).abs() < 5.0);
+        if !in_junction && !b.blocked(ground, k, lat + 1.0) {
             if is_tree {
                 let h = rng.random_range(2.2..3.4);
                 let r = rng.random_range(1.3..2.3);
@@ -607,7 +685,11 @@ fn parked_cars(
         }
         let lat = side * (ROAD_HALF - params.width / 2.0 - rng.random_range(0.15..0.45));
         let k = (s_c / PATH_STEP) as usize;
-        if take && k < path.points.len() {
+        let mouth = b
+            .junctions
+            .iter()
+            .any(|&(kj, sd)| sd == side && (kj as f64 - s_c / PATH_STEP).abs() < 4.0 + l / 2.0);
+        if take && !mouth && k < path.points.len() {
             let (g, t) = path.at(s_c, lat);
             if !b.blocked(g, k, ROAD_HALF + 1.0) && !b.revisit[k] {
                 let vehicle = Vehicle::new(params);

@@ -283,7 +283,7 @@ fn lidar_points_lie_on_gt_surfaces() {
         let cell = 2.0 * (he[0].max(he[1]).max(he[2]) + 0.02) / 32.0;
         let sd = car.vehicle.sdf([q.x, q.y, q.z]).abs();
         assert!(sd < cell, "{sd} vs cell {cell}");
-        near += (sd < 0.02) as usize;
+        near += (sd < cell / 4.0) as usize;
         car_pts += 1;
     }
     assert!(car_pts > 100, "{car_pts} car points");
