@@ -62,9 +62,16 @@ pub struct DerivedMessage {
 
 /// Turns NF-SLAM messages into Foxglove messages; keeps the state some channels need
 /// (the trajectory so far).
-#[derive(Debug, Default)]
+#[derive(Debug)]
 pub struct FoxgloveDeriver {
     trajectory: Vec<fg::Pose>,
+    images: bool,
+}
+
+impl Default for FoxgloveDeriver {
+    fn default() -> Self {
+        Self::with_images(true)
+    }
 }
 
 /// Foxglove timestamp of a nanosecond stamp (saturating past year 2106).
@@ -147,9 +154,17 @@ fn raw_image(img: &msgs::Image<'_>, frame_id: &str, stamp_ns: u64) -> fg::RawIma
 }
 
 impl FoxgloveDeriver {
-    /// A deriver with no history.
+    /// A deriver with no history, writing every channel.
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// A deriver that writes the image channels only when `images` is true.
+    pub fn with_images(images: bool) -> Self {
+        Self {
+            trajectory: Vec::new(),
+            images,
+        }
     }
 
     /// Appends the Foxglove messages derived from one verified NF-SLAM message to `out`.
@@ -183,8 +198,10 @@ impl FoxgloveDeriver {
         out: &mut Vec<DerivedMessage>,
     ) -> Result<(), String> {
         let t = header.stamp_ns;
-        encode(LEFT_IMAGE, &raw_image(&m.left(), LEFT_FRAME, t), out)?;
-        encode(RIGHT_IMAGE, &raw_image(&m.right(), RIGHT_FRAME, t), out)?;
+        if self.images {
+            encode(LEFT_IMAGE, &raw_image(&m.left(), LEFT_FRAME, t), out)?;
+            encode(RIGHT_IMAGE, &raw_image(&m.right(), RIGHT_FRAME, t), out)?;
+        }
         if let Some(c) = m.calibration() {
             encode(LEFT_CALIBRATION, &calibration(c, LEFT_FRAME, t, 0.0), out)?;
             let tx = -c.fx() * c.baseline();

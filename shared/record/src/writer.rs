@@ -27,6 +27,9 @@ pub struct WriterOptions {
     pub chunk_size: u64,
     /// Write the derived Foxglove channels.
     pub foxglove: bool,
+    /// Include the Foxglove image channels (they store every image a second time: a recorded
+    /// KITTI frame takes ~1.9x the space with them). Calibration, tf and trajectory stay.
+    pub foxglove_images: bool,
 }
 
 impl Default for WriterOptions {
@@ -36,6 +39,7 @@ impl Default for WriterOptions {
             zstd_level: 1,
             chunk_size: 4 << 20,
             foxglove: true,
+            foxglove_images: true,
         }
     }
 }
@@ -117,7 +121,9 @@ impl RecordingWriter {
             path: path.to_path_buf(),
             writer,
             channels: BTreeMap::new(),
-            foxglove: opts.foxglove.then(FoxgloveDeriver::new),
+            foxglove: opts
+                .foxglove
+                .then(|| FoxgloveDeriver::with_images(opts.foxglove_images)),
             foxglove_channels: BTreeMap::new(),
             scratch: Vec::new(),
             gaps: GapTracker::new(),

@@ -468,6 +468,21 @@ fn uncompressed_recordings_read_back_the_same() {
     let s = rec.summary().unwrap();
     assert_eq!(s.compression, vec![String::new()]);
     assert!(s.foxglove.is_empty());
+
+    // Foxglove without images: calibration, tf and trajectory only.
+    let opts = WriterOptions {
+        foxglove_images: false,
+        ..WriterOptions::default()
+    };
+    let mut w = RecordingWriter::create_with(&path, &run_info(), &opts).unwrap();
+    for (info, bytes) in &msgs {
+        w.write(info, bytes).unwrap();
+    }
+    w.finish().unwrap();
+    let s = Recording::open(&path).unwrap().summary().unwrap();
+    let channels: Vec<&str> = s.foxglove.iter().map(|c| c.channel.as_str()).collect();
+    assert!(!channels.contains(&fx::LEFT_IMAGE) && !channels.contains(&fx::RIGHT_IMAGE));
+    assert!(channels.contains(&fx::LEFT_CALIBRATION) && channels.contains(&fx::TRAJECTORY));
 }
 
 #[test]
