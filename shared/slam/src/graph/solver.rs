@@ -597,6 +597,7 @@ mod profile {
         let t = std::time::Instant::now();
         let (dxc, dxp) = g.solve(&st, &ne, 1e-3).unwrap();
         let t_solve = t.elapsed();
+
         let t = std::time::Instant::now();
         let v = g.apply(&st, &dxc, &dxp);
         let c = cost_of(&g.factors, &g.active, &v);
