@@ -12,7 +12,7 @@ use nfslam_bus::{
 };
 use nfslam_msgs::markers::HealthTopic;
 use nfslam_msgs::{Health, HealthArgs, ServiceState, TOPICS, TopicInfo, topic_by_name};
-use nfslam_record::{RecordingWriter, RunInfo};
+use nfslam_record::{RecordingWriter, RunInfo, WriterOptions};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -38,6 +38,9 @@ struct Args {
     /// Launch configuration text or name, written into the run metadata.
     #[arg(long, default_value = "")]
     config: String,
+    /// Leave out the Foxglove image channels (they store every image a second time).
+    #[arg(long)]
+    no_foxglove_images: bool,
     /// Subscriber buffer per topic (messages).
     #[arg(long, default_value_t = 64)]
     buffer: usize,
@@ -123,7 +126,11 @@ fn run(args: Args) -> anyhow::Result<i32> {
         source: args.source_desc.clone(),
         config: args.config.clone(),
     };
-    let mut writer = RecordingWriter::create(&args.out, &run)?;
+    let opts = WriterOptions {
+        foxglove_images: !args.no_foxglove_images,
+        ..WriterOptions::default()
+    };
+    let mut writer = RecordingWriter::create_with(&args.out, &run, &opts)?;
     tracing::info!(
         prefix = %args.prefix,
         out = %args.out.display(),
