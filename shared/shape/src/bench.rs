@@ -7,7 +7,7 @@
 //! clean and with isotropic Gaussian noise of sigma 1 % and 2 % of the object size (the
 //! diagonal of the shape's bounding box). Every fit starts from the zero latent (w = 0 for NF,
 //! z = 0 for DeepSDF). Chamfer (the paper's bidirectional d_CD, x 1000) is between 5000
-//! samples of the marching-cubes mesh of the fitted code (resolution 48 over [-1, 1]^3) and 5000
+//! samples of the marching-cubes mesh of the fitted code (resolution 32 over [-1, 1]^3 by default) and 5000
 //! ground-truth surface samples. A fit whose mesh is empty counts as a failure and is scored
 //! with the chamfer of a single point at the origin.
 
@@ -37,18 +37,21 @@ pub struct BenchConfig {
     pub prior_weight: f64,
     /// Huber threshold.
     pub huber: Option<f64>,
+    /// Worker threads over shapes (changes fit times under load, never the chamfers).
+    pub threads: usize,
 }
 
 impl Default for BenchConfig {
     fn default() -> Self {
         BenchConfig {
             shapes: 10,
-            resolution: 48,
+            resolution: 32,
             chamfer_samples: 5000,
             gn_iterations: 20,
-            adam_iterations: 200,
+            adam_iterations: 100,
             prior_weight: 1e-4,
             huber: Some(0.02),
+            threads: 1,
         }
     }
 }
@@ -135,13 +138,6 @@ pub fn run_shapes_bench(
         ("partial, noise 1 %", true, 0.01),
         ("partial, noise 2 %", true, 0.02),
     ];
-    // [case][method] -> per-shape chamfers, fit times, iterations, failures.
-    let mut ch = vec![vec![Vec::new(); 4]; cases.len()];
-    let mut times = vec![vec![Vec::new(); 4]; cases.len()];
-    let mut iters = vec![vec![Vec::new(); 4]; cases.len()];
-    let mut fails = vec![vec![0usize; 4]; cases.len()];
-    let mut fitter_nf = Fitter::new(nf, 1000);
-    let mut fitter_ds = Fitter::new(deepsdf, 1000);
     let opts = FitOptions {
         max_iterations: cfg.gn_iterations,
         adam_iterations: cfg.adam_iterations,
@@ -150,7 +146,9 @@ pub fn run_shapes_bench(
         ..Default::default()
     };
     let seeds = split_seeds(Split::Test, cfg.shapes);
-    for (si, &seed) in seeds.iter().enumerate() {
+    // Per shape: [case][method] -> (chamfer, fit times, iterations, failures).
+    type ShapeOut = Vec<Vec<(f64, Vec<f64>, Vec<f64>, usize)>>;
+    let eval_shape = |seed: u64, fitter_nf: &mut Fitter, fitter_ds: &mut Fitter| -> ShapeOut {
         let v = Vehicle::new(VehicleParams::sample(seed));
         let norm = v.normalization();
         let gt: Vec<[f64; 3]> = v
@@ -178,6 +176,7 @@ pub fn run_shapes_bench(
                     .collect()
             })
             .collect();
+        let mut out: ShapeOut = Vec::new();
         for (ci, (_, partial, noise)) in cases.iter().enumerate() {
             let sets: Vec<Vec<[f64; 3]>> = if *partial {
                 views.clone()
@@ -200,13 +199,17 @@ pub fn run_shapes_bench(
                         .collect()
                 })
                 .collect();
-            for (mi, (_, model, gn)) in methods.iter().enumerate() {
+            let mut row = Vec::new();
+            for (_, model, gn) in methods.iter() {
                 let fitter = if model.flow.is_some() {
-                    &mut fitter_nf
+                    &mut *fitter_nf
                 } else {
-                    &mut fitter_ds
+                    &mut *fitter_ds
                 };
                 let mut per_view = Vec::new();
+                let mut times = Vec::new();
+                let mut iters = Vec::new();
+                let mut fails = 0;
                 for pts in &sets {
                     if pts.is_empty() {
                         continue;
@@ -223,20 +226,71 @@ pub fn run_shapes_bench(
                             &opts,
                         )
                     };
-                    times[ci][mi].push(t0.elapsed().as_secs_f64() * 1e3);
-                    iters[ci][mi].push(r.iterations as f64);
+                    times.push(t0.elapsed().as_secs_f64() * 1e3);
+                    iters.push(r.iterations as f64);
                     let mesh = crate::mesh::decoder_mesh(model, &r.code, cfg.resolution);
                     let mut s = mesh.sample_surface(cfg.chamfer_samples, seed ^ 0x5a);
                     if s.is_empty() {
-                        fails[ci][mi] += 1;
+                        fails += 1;
                         s = vec![[0.0; 3]];
                     }
                     per_view.push(chamfer_bidirectional(&s, &gt) * 1000.0);
                 }
-                ch[ci][mi].push(per_view.iter().sum::<f64>() / per_view.len().max(1) as f64);
+                let c = per_view.iter().sum::<f64>() / per_view.len().max(1) as f64;
+                row.push((c, times, iters, fails));
+            }
+            out.push(row);
+        }
+        out
+    };
+    // Shapes are independent: spread them over threads; results are gathered by shape index,
+    // so the chamfer figures do not depend on the thread count (fit times do).
+    let threads = cfg.threads.max(1);
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let per_shape: Vec<(usize, ShapeOut)> = std::thread::scope(|sc| {
+        let handles: Vec<_> = (0..threads)
+            .map(|t| {
+                let seeds = &seeds;
+                let eval_shape = &eval_shape;
+                let done = &done;
+                sc.spawn(move || {
+                    let mut fnf = Fitter::new(nf, 1000);
+                    let mut fds = Fitter::new(deepsdf, 1000);
+                    let mut res = Vec::new();
+                    for si in (t..seeds.len()).step_by(threads) {
+                        res.push((si, eval_shape(seeds[si], &mut fnf, &mut fds)));
+                        done.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    }
+                    res
+                })
+            })
+            .collect();
+        let mut all: Vec<(usize, ShapeOut)> = Vec::new();
+        for h in handles {
+            while !h.is_finished() {
+                progress(done.load(std::sync::atomic::Ordering::Relaxed), seeds.len());
+                std::thread::sleep(std::time::Duration::from_millis(200));
+            }
+            all.extend(h.join().expect("bench thread panicked"));
+        }
+        all.sort_by_key(|r| r.0);
+        all
+    });
+    progress(seeds.len(), seeds.len());
+    let mut ch = vec![vec![Vec::new(); 4]; cases.len()];
+    let mut times = vec![vec![Vec::new(); 4]; cases.len()];
+    let mut iters = vec![vec![Vec::new(); 4]; cases.len()];
+    let mut fails = vec![vec![0usize; 4]; cases.len()];
+    for (_, out) in &per_shape {
+        for ci in 0..cases.len() {
+            for mi in 0..4 {
+                let (c, t, it, f) = &out[ci][mi];
+                ch[ci][mi].push(*c);
+                times[ci][mi].extend_from_slice(t);
+                iters[ci][mi].extend_from_slice(it);
+                fails[ci][mi] += f;
             }
         }
-        progress(si + 1, seeds.len());
     }
     let tables = cases
         .iter()

@@ -275,11 +275,14 @@ pub struct BenchArgs {
     #[arg(long, default_value_t = 10)]
     pub shapes: usize,
     /// Marching cubes resolution.
-    #[arg(long, default_value_t = 48)]
+    #[arg(long, default_value_t = 32)]
     pub resolution: usize,
     /// Adam iterations.
-    #[arg(long, default_value_t = 200)]
+    #[arg(long, default_value_t = 100)]
     pub adam_iterations: usize,
+    /// Worker threads over shapes (chamfers are identical for any count; fit times are not).
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
     /// Write Markdown and CSV here (`shapes.md`, `shapes.csv`).
     #[arg(long, default_value = "target/bench-shapes")]
     pub out: PathBuf,
@@ -301,6 +304,7 @@ pub fn run_bench(args: BenchArgs) -> anyhow::Result<()> {
         shapes: args.shapes,
         resolution: args.resolution,
         adam_iterations: args.adam_iterations,
+        threads: args.threads,
         ..Default::default()
     };
     let pb = bar(args.shapes as u64, "shapes");
