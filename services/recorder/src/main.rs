@@ -42,7 +42,7 @@ struct Args {
     #[arg(long)]
     no_foxglove_images: bool,
     /// Subscriber buffer per topic (messages).
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = nfslam_bus::MAX_READER_BUFFER)]
     buffer: usize,
 }
 

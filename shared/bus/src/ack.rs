@@ -158,9 +158,13 @@ impl AckSubscriber {
             if now >= deadline {
                 return Ok(false);
             }
-            self.listener
+            if let Err(e) = self
+                .listener
                 .timed_wait(|_| {}, (deadline - now).min(Duration::from_millis(100)))
-                .map_err(|e| ipc("wait ack", &self.service.name, e))?;
+                && !crate::subscriber::interrupted(&e)
+            {
+                return Err(ipc("wait ack", &self.service.name, e));
+            }
         }
     }
 }

@@ -15,6 +15,9 @@ pub(crate) type Fb<T> = iceoryx2::prelude::Flatbuffer<T>;
 /// Opened pub/sub service of a topic.
 pub(crate) type PubSubService<T> = publish_subscribe::PortFactory<Ipc, Fb<T>, ()>;
 
+/// Largest buffer a reader may ask for (the recorder asks for it; services use less).
+pub const MAX_READER_BUFFER: usize = 16;
+
 /// Attribute key holding the schema version of a topic's service.
 const VERSION_KEY: &str = "nfslam.schema_version";
 /// Attribute key holding the schema name of a topic's service.
@@ -152,7 +155,7 @@ impl Bus {
             .publish_subscribe::<Fb<T>>()
             .flatbuffer_schema_path(&schema)
             .enable_safe_overflow(false)
-            .subscriber_max_buffer_size(opts.subscriber_buffer)
+            .subscriber_max_buffer_size(opts.subscriber_buffer.max(MAX_READER_BUFFER))
             .history_size(0)
             .max_subscribers(opts.max_subscribers)
             .max_publishers(opts.max_publishers)
@@ -208,6 +211,7 @@ impl Bus {
 /// Removes the shared-memory resources left behind by dead processes (e.g. after `kill -9`).
 /// Returns (cleaned, failed) node counts.
 pub fn cleanup_dead_nodes() -> (u64, u64) {
+    set_log_level_from_env_or(LogLevel::Error);
     let config = iceoryx2::config::Config::global_config();
     let mut cleaned = 0;
     let mut failed = 0;
@@ -221,4 +225,18 @@ pub fn cleanup_dead_nodes() -> (u64, u64) {
         CallbackProgression::Continue
     });
     (cleaned, failed)
+}
+
+/// Number of iceoryx2 nodes whose process died without cleaning up.
+pub fn dead_node_count() -> usize {
+    set_log_level_from_env_or(LogLevel::Error);
+    let config = iceoryx2::config::Config::global_config();
+    let mut dead = 0;
+    let _ = Node::<Ipc>::list(config, |state| {
+        if matches!(state, NodeState::Dead(_)) {
+            dead += 1;
+        }
+        CallbackProgression::Continue
+    });
+    dead
 }

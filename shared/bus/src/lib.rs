@@ -20,7 +20,7 @@ pub mod runtime;
 mod subscriber;
 
 pub use ack::{AckPublisher, AckSubscriber};
-pub use bus::{Bus, TopicOptions, cleanup_dead_nodes};
+pub use bus::{Bus, MAX_READER_BUFFER, TopicOptions, cleanup_dead_nodes, dead_node_count};
 pub use error::BusError;
 pub use publisher::{
     MessageMeta, Prepared, Publisher, RawMarker, RawPublisher, ShmBuilder, build_header,

@@ -6,6 +6,7 @@ use crate::publisher::RawMarker;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::subscriber::Subscriber as IoxSubscriber;
 use iceoryx2::sample::Sample;
+use iceoryx2::service::port_factory::PortFactory as _;
 use iceoryx2::service::port_factory::event;
 use nfslam_msgs::{HeaderView, Topic, TopicInfo};
 use std::marker::PhantomData;
@@ -41,7 +42,7 @@ impl<T: Topic> Received<T> {
 struct Port<M: std::fmt::Debug + 'static> {
     info: &'static TopicInfo,
     service_name: String,
-    _service: PubSubService<M>,
+    service: PubSubService<M>,
     subscriber: IoxSubscriber<Ipc, Fb<M>, ()>,
     _event: event::PortFactory<Ipc>,
     listener: Listener<Ipc>,
@@ -64,7 +65,7 @@ impl<M: std::fmt::Debug + 'static> Port<M> {
         Ok(Self {
             info,
             service_name,
-            _service: service,
+            service,
             subscriber,
             _event: event,
             listener,
@@ -103,9 +104,13 @@ impl<M: std::fmt::Debug + 'static> Port<M> {
             if now >= deadline {
                 return Ok(None);
             }
-            self.listener
-                .timed_wait(|_| {}, deadline - now)
-                .map_err(|e| ipc("wait", &self.service_name, e))?;
+            if let Err(e) = self.listener.timed_wait(|_| {}, deadline - now) {
+                // A signal (e.g. SIGTERM asking us to drain) interrupts the wait: not an error.
+                if !interrupted(&e) {
+                    return Err(ipc("wait", &self.service_name, e));
+                }
+                return self.try_take();
+            }
         }
     }
 }
@@ -141,6 +146,11 @@ impl<T: Topic> Subscriber<T> {
     /// The next message if one is waiting.
     pub fn try_recv(&self) -> Result<Option<(Received<T>, HeaderView)>, BusError> {
         self.port.try_take()
+    }
+
+    /// Number of processes publishing this topic right now.
+    pub fn publishers(&self) -> usize {
+        self.port.service.dynamic_config().number_of_publishers()
     }
 
     /// The next message, sleeping on the topic's event up to `timeout`.
@@ -220,10 +230,16 @@ impl RunWaiter {
 
     /// Sleeps until a publish happens in the run or `timeout` passes; true when woken.
     pub fn wait(&self, timeout: Duration) -> Result<bool, BusError> {
-        let n = self
-            .listener
-            .timed_wait(|_| {}, timeout)
-            .map_err(|e| ipc("wait", "run wake event", e))?;
-        Ok(n > 0)
+        match self.listener.timed_wait(|_| {}, timeout) {
+            Ok(n) => Ok(n > 0),
+            // A signal (e.g. SIGTERM asking us to drain) interrupts the wait: not an error.
+            Err(e) if interrupted(&e) => Ok(true),
+            Err(e) => Err(ipc("wait", "run wake event", e)),
+        }
     }
+}
+
+/// Whether a listener wait ended because a signal arrived.
+pub(crate) fn interrupted(e: &impl std::fmt::Debug) -> bool {
+    format!("{e:?}").contains("Interrupt")
 }

@@ -1,0 +1,222 @@
+//! `nfslam-frontend`: wires the bus to `nfslam-vision`. Reads StereoFrame and Detections,
+//! matches them by frame id (a frame waits at most `--detections-wait-frames` newer frames
+//! for its detections, then is processed without densification and counted), and publishes
+//! one FrameFeatures per frame naming the inputs it consumed.
+
+use anyhow::{Context, Result};
+use clap::Parser;
+use nfslam_bus::runtime::{Counters, Heartbeat, Shutdown};
+use nfslam_bus::{Bus, MessageMeta, Publisher, Received, RunWaiter, Subscriber};
+use nfslam_msgs::markers::{DetectionsTopic, FrameFeaturesTopic, StereoFrameTopic};
+use nfslam_msgs::{
+    FrameFeatures, FrameFeaturesArgs, InputRef, Keypoint, ServiceState, TopicId, build,
+};
+use nfslam_vision::{Detection, Frontend, FrontendConfig, RleMask, StereoFeatures};
+use std::collections::{BTreeMap, VecDeque};
+use std::time::Duration;
+
+/// The front-end process.
+#[derive(Parser, Debug)]
+#[command(version, about)]
+struct Args {
+    /// Run prefix shared by every process of the run.
+    #[arg(long)]
+    prefix: String,
+    /// Frames a stereo frame may wait for its detections when a detector publishes.
+    #[arg(long, default_value_t = 2)]
+    detections_wait_frames: u64,
+    /// Worker threads for left/right extraction (results never depend on it).
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+}
+
+fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    if let Err(e) = run(Args::parse()) {
+        tracing::error!("frontend: {e:#}");
+        eprintln!("nfslam-frontend: error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+/// A stereo frame copied out of shared memory (samples are returned to the publisher at once,
+/// so a waiting frame never holds the publisher's memory).
+struct Pending {
+    frame_id: u64,
+    stamp_ns: u64,
+    calibration: nfslam_msgs::StereoCalibration,
+    left: nfslam_geometry::GreyImage,
+    right: nfslam_geometry::GreyImage,
+}
+
+fn pending_of(msg: &Received<StereoFrameTopic>, frame_id: u64, stamp_ns: u64) -> Result<Pending> {
+    let root = msg.root();
+    let calibration = *root
+        .calibration()
+        .with_context(|| format!("frame {frame_id}: StereoFrame without calibration"))?;
+    let left = build::grey_image(&root.left())
+        .map_err(|e| anyhow::anyhow!("frame {frame_id}: left {e}"))?;
+    let right = build::grey_image(&root.right())
+        .map_err(|e| anyhow::anyhow!("frame {frame_id}: right {e}"))?;
+    Ok(Pending {
+        frame_id,
+        stamp_ns,
+        calibration,
+        left,
+        right,
+    })
+}
+
+fn detections_of(msg: &Received<DetectionsTopic>) -> Result<Vec<Detection>> {
+    let root = msg.root();
+    let (w, h) = (root.width(), root.height());
+    let mut out = Vec::new();
+    for inst in root.instances().iter().flat_map(|v| v.iter()) {
+        let b = inst.box_().copied().unwrap_or_default();
+        let mask = match inst.mask_rle() {
+            Some(runs) if !runs.is_empty() => Some(
+                RleMask::from_runs(w, h, runs.iter().collect()).map_err(|e| {
+                    anyhow::anyhow!("detections: bad mask of track {}: {e}", inst.track_id())
+                })?,
+            ),
+            _ => None,
+        };
+        out.push(Detection {
+            class_id: inst.class_id(),
+            score: inst.score(),
+            bbox: [b.x_min(), b.y_min(), b.x_max(), b.y_max()],
+            mask,
+            track_id: inst.track_id(),
+        });
+    }
+    Ok(out)
+}
+
+fn publish(
+    publisher: &mut Publisher<FrameFeaturesTopic>,
+    p: &Pending,
+    features: &StereoFeatures,
+    calibration: &nfslam_msgs::StereoCalibration,
+    inputs: &[InputRef],
+) -> Result<()> {
+    let keypoints: Vec<Keypoint> = features
+        .features
+        .iter()
+        .map(|f| {
+            Keypoint::new(
+                f.x,
+                f.y,
+                f.angle,
+                f.response,
+                f.size,
+                f.u_right,
+                f.depth,
+                f.instance_id,
+                f.octave,
+            )
+        })
+        .collect();
+    let descriptors: Vec<u8> = features
+        .features
+        .iter()
+        .flat_map(|f| f.descriptor.iter().copied())
+        .collect();
+    let meta = MessageMeta {
+        frame_id: p.frame_id,
+        stamp_ns: p.stamp_ns,
+        inputs,
+    };
+    publisher.publish(&meta, |fbb, header| {
+        let kp = fbb.create_vector(&keypoints);
+        let desc = fbb.create_vector(&descriptors);
+        FrameFeatures::create(
+            fbb,
+            &FrameFeaturesArgs {
+                header: Some(header),
+                calibration: Some(calibration),
+                keypoints: Some(kp),
+                descriptors: Some(desc),
+            },
+        )
+    })?;
+    Ok(())
+}
+
+fn run(args: Args) -> Result<()> {
+    let shutdown = Shutdown::install().context("installing signal handlers")?;
+    let bus = Bus::new(&args.prefix, "frontend")?;
+    let frames = Subscriber::<StereoFrameTopic>::with_defaults(&bus)?;
+    let dets = Subscriber::<DetectionsTopic>::with_defaults(&bus)?;
+    let mut publisher = Publisher::<FrameFeaturesTopic>::with_defaults(&bus, "frontend")?;
+    let waiter = RunWaiter::new(&bus)?;
+    let mut heartbeat = Heartbeat::new(&bus, "frontend")?;
+    let mut frontend: Option<(Frontend, nfslam_msgs::StereoCalibration)> = None;
+    let mut pending: VecDeque<Pending> = VecDeque::new();
+    let mut detections: BTreeMap<u64, Vec<Detection>> = BTreeMap::new();
+    let mut consumed: Vec<InputRef> = Vec::new();
+    let mut counters = Counters::default();
+    let mut newest = 0u64;
+    heartbeat.beat(ServiceState::Running, counters, "")?;
+    loop {
+        let stopping = shutdown.requested();
+        // Take everything queued, in a fixed order: frames, then detections.
+        while let Some((msg, header)) = frames.try_recv()? {
+            consumed.push(InputRef::new(TopicId::StereoFrame, header.seq));
+            newest = newest.max(header.frame_id);
+            pending.push_back(pending_of(&msg, header.frame_id, header.stamp_ns)?);
+        }
+        while let Some((msg, header)) = dets.try_recv()? {
+            consumed.push(InputRef::new(TopicId::Detections, header.seq));
+            detections.insert(header.frame_id, detections_of(&msg)?);
+        }
+        let detector = dets.publishers() > 0;
+        while let Some(p) = pending.front() {
+            let have = detections.contains_key(&p.frame_id);
+            let waited_enough = newest.saturating_sub(p.frame_id) >= args.detections_wait_frames;
+            if detector && !have && !waited_enough && !stopping {
+                break;
+            }
+            let p = pending.pop_front().expect("front exists");
+            let (left, right) = (&p.left, &p.right);
+            if frontend.is_none() {
+                let camera = nfslam_msgs::camera_from_calibration(&p.calibration);
+                let mut f = Frontend::new(FrontendConfig::default(), camera)?;
+                f.set_threads(args.threads);
+                frontend = Some((f, p.calibration));
+            }
+            let (f, calib) = frontend.as_mut().expect("created");
+            let features = match detections.remove(&p.frame_id) {
+                Some(d) => f.process(p.frame_id, left, right, &d)?,
+                None if detector => {
+                    counters.dropped += 1;
+                    f.process_without_detections(p.frame_id, left, right)?
+                }
+                None => f.process(p.frame_id, left, right, &[])?,
+            };
+            // Detections of frames already processed can no longer be used.
+            detections.retain(|&k, _| k > p.frame_id);
+            publish(&mut publisher, &p, &features, calib, &consumed)?;
+            consumed.clear();
+            counters.processed += 1;
+            counters.published += 1;
+        }
+        heartbeat.tick(ServiceState::Running, counters)?;
+        if stopping && pending.is_empty() {
+            break;
+        }
+        waiter.wait(Duration::from_millis(100))?;
+    }
+    heartbeat.beat(ServiceState::Stopped, counters, "")?;
+    tracing::info!(
+        "processed {} frames ({} without their detections)",
+        counters.processed,
+        counters.dropped
+    );
+    Ok(())
+}

@@ -1,0 +1,442 @@
+//! `nfslam bench ipc`: one-way latency and throughput of 1241x376 stereo frames between two
+//! processes, through the zero-copy bus and through a Unix-domain socket that copies the same
+//! bytes, measured in the same run. Both sides stamp CLOCK_MONOTONIC, which is shared by every
+//! process of the machine: latency = receive stamp - send stamp of the same frame.
+
+use anyhow::{Context, Result, bail};
+use nfslam_bus::{
+    AckPublisher, AckSubscriber, Bus, MessageMeta, Publisher, RawSubscriber, Subscriber,
+    TopicOptions,
+};
+use nfslam_geometry::{GreyImage, StereoCamera};
+use nfslam_msgs::markers::StereoFrameTopic;
+use nfslam_msgs::{Topic, build};
+use serde::Serialize;
+use std::io::{Read, Write};
+use std::os::unix::net::{UnixListener, UnixStream};
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+/// Arguments of `nfslam bench ipc`.
+#[derive(clap::Args, Debug)]
+pub struct IpcArgs {
+    /// Frames per measurement.
+    #[arg(long, default_value_t = 300)]
+    pub frames: usize,
+    /// Frames sent before measuring.
+    #[arg(long, default_value_t = 30)]
+    pub warmup: usize,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Arguments of the hidden peer process.
+#[derive(clap::Args, Debug)]
+pub struct PeerArgs {
+    /// bus or socket.
+    #[arg(long)]
+    pub mode: String,
+    /// Bus prefix or socket path.
+    #[arg(long)]
+    pub address: String,
+    /// Frames to receive.
+    #[arg(long)]
+    pub frames: usize,
+    /// Where to write the receive stamps (little-endian u64 per frame).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Acknowledge every frame (latency mode) or not (throughput mode).
+    #[arg(long)]
+    pub ack: bool,
+}
+
+fn mono_ns() -> u64 {
+    let t = nix::time::clock_gettime(nix::time::ClockId::CLOCK_MONOTONIC).expect("CLOCK_MONOTONIC");
+    t.tv_sec() as u64 * 1_000_000_000 + t.tv_nsec() as u64
+}
+
+/// Latency percentiles in microseconds.
+#[derive(Debug, Serialize)]
+pub struct Latency {
+    /// Median.
+    pub p50_us: f64,
+    /// 99th percentile.
+    pub p99_us: f64,
+    /// Mean.
+    pub mean_us: f64,
+}
+
+fn latency(send: &[u64], recv: &[u64]) -> Latency {
+    let mut d: Vec<f64> = send
+        .iter()
+        .zip(recv)
+        .map(|(s, r)| (*r as f64 - *s as f64) / 1000.0)
+        .collect();
+    d.sort_by(f64::total_cmp);
+    let pick = |q: f64| d[((d.len() as f64 - 1.0) * q).round() as usize];
+    Latency {
+        p50_us: pick(0.5),
+        p99_us: pick(0.99),
+        mean_us: d.iter().sum::<f64>() / d.len() as f64,
+    }
+}
+
+/// One transport's figures.
+#[derive(Debug, Serialize)]
+pub struct Transport {
+    /// One-way latency with one frame in flight.
+    pub latency: Latency,
+    /// Frames per second back to back.
+    pub throughput_fps: f64,
+    /// Megabytes (1e6) per second back to back.
+    pub throughput_mb_s: f64,
+}
+
+/// The report.
+#[derive(Debug, Serialize)]
+pub struct IpcReport {
+    /// Bytes of one StereoFrame message (two 1241x376 grey images plus header).
+    pub frame_bytes: usize,
+    /// Frames per measurement.
+    pub frames: usize,
+    /// The zero-copy bus.
+    pub bus: Transport,
+    /// The Unix-domain-socket baseline.
+    pub socket: Transport,
+    /// Socket p50 latency / bus p50 latency.
+    pub latency_ratio_p50: f64,
+    /// Bus throughput / socket throughput.
+    pub throughput_ratio: f64,
+    /// Median cost of building a frame in shared memory and sending it (publisher side), µs.
+    pub publish_p50_us: f64,
+    /// The same with a second subscriber (e.g. the recorder) attached, µs.
+    pub publish_with_recorder_p50_us: f64,
+}
+
+fn frame_images(k: usize) -> (GreyImage, GreyImage) {
+    let (w, h) = (1241u32, 376u32);
+    let mk = |off: usize| {
+        let data = (0..(w * h) as usize)
+            .map(|i| ((i % w as usize) ^ (i / w as usize) ^ (k + off)) as u8)
+            .collect();
+        GreyImage::from_vec(w, h, data).expect("sized")
+    };
+    (mk(0), mk(17))
+}
+
+fn spawn_peer(
+    mode: &str,
+    address: &str,
+    frames: usize,
+    out: &std::path::Path,
+    ack: bool,
+) -> Result<Child> {
+    let exe = std::env::current_exe()?;
+    let mut cmd = Command::new(exe);
+    cmd.args([
+        "bench-ipc-peer",
+        "--mode",
+        mode,
+        "--address",
+        address,
+        "--frames",
+    ])
+    .arg(frames.to_string())
+    .arg("--out")
+    .arg(out)
+    .stdin(Stdio::null());
+    if ack {
+        cmd.arg("--ack");
+    }
+    cmd.spawn()
+        .context("cannot start the benchmark peer process")
+}
+
+fn read_stamps(path: &std::path::Path, n: usize) -> Result<Vec<u64>> {
+    let bytes = std::fs::read(path)
+        .with_context(|| format!("peer wrote no stamps to {}", path.display()))?;
+    if bytes.len() != n * 8 {
+        bail!(
+            "{}: expected {n} stamps, found {}",
+            path.display(),
+            bytes.len() / 8
+        );
+    }
+    Ok(bytes
+        .chunks_exact(8)
+        .map(|c| u64::from_le_bytes(c.try_into().expect("8")))
+        .collect())
+}
+
+fn wait_peer(mut child: Child) -> Result<()> {
+    let status = child.wait()?;
+    if !status.success() {
+        bail!("benchmark peer failed: {status}");
+    }
+    Ok(())
+}
+
+/// Bus side: returns (send stamps, recv stamps, publish durations in µs).
+fn bus_pass(
+    total: usize,
+    ack: bool,
+    extra_subscriber: bool,
+    dir: &std::path::Path,
+) -> Result<(Vec<u64>, Vec<u64>, Vec<f64>)> {
+    let prefix = format!(
+        "nfslam-bench-{}-{}",
+        std::process::id(),
+        if ack { "lat" } else { "tput" }
+    );
+    let bus = Bus::new(&prefix, "bench")?;
+    let opts = TopicOptions {
+        subscriber_buffer: 4,
+        ..TopicOptions::for_topic(StereoFrameTopic::INFO)
+    };
+    let mut publisher = Publisher::<StereoFrameTopic>::new(&bus, "bench", &opts)?;
+    let mut acks = if ack {
+        Some(AckSubscriber::new(&bus, "bench")?)
+    } else {
+        None
+    };
+    let _extra = if extra_subscriber {
+        Some(RawSubscriber::new(&bus, StereoFrameTopic::INFO, &opts)?)
+    } else {
+        None
+    };
+    let out = dir.join(format!("bus-{}.stamps", if ack { "lat" } else { "tput" }));
+    let child = spawn_peer("bus", &prefix, total, &out, ack)?;
+    let want = 1 + usize::from(extra_subscriber);
+    if !publisher.wait_for_subscribers(want, Duration::from_secs(20)) {
+        bail!("benchmark peer did not subscribe");
+    }
+    let cam = StereoCamera::kitti_00();
+    let frames: Vec<_> = (0..4).map(frame_images).collect();
+    let mut send = Vec::with_capacity(total);
+    let mut publish_us = Vec::with_capacity(total);
+    for k in 0..total {
+        let (l, r) = &frames[k % frames.len()];
+        let t0 = mono_ns();
+        let meta = MessageMeta {
+            frame_id: k as u64,
+            stamp_ns: k as u64,
+            inputs: &[],
+        };
+        let prepared =
+            publisher.prepare(&meta, |fbb, h| build::stereo_frame(fbb, h, &cam, l, r))?;
+        let t = mono_ns();
+        prepared.send()?;
+        publish_us.push((mono_ns() - t0) as f64 / 1000.0);
+        send.push(t);
+        if let Some(a) = acks.as_mut()
+            && !a.wait_for(k as u64, Duration::from_secs(10))?
+        {
+            bail!("benchmark peer stopped acknowledging at frame {k}");
+        }
+        if let Some(x) = &_extra {
+            while x.try_recv()?.is_some() {}
+        }
+    }
+    wait_peer(child)?;
+    Ok((send, read_stamps(&out, total)?, publish_us))
+}
+
+fn socket_pass(
+    total: usize,
+    ack: bool,
+    dir: &std::path::Path,
+    bytes: &[u8],
+) -> Result<(Vec<u64>, Vec<u64>)> {
+    let path = dir.join(format!("bench-{}.sock", if ack { "lat" } else { "tput" }));
+    let _ = std::fs::remove_file(&path);
+    let listener =
+        UnixListener::bind(&path).with_context(|| format!("cannot bind {}", path.display()))?;
+    let out = dir.join(format!("sock-{}.stamps", if ack { "lat" } else { "tput" }));
+    let child = spawn_peer("socket", &path.display().to_string(), total, &out, ack)?;
+    let (mut stream, _) = listener.accept()?;
+    let mut send = Vec::with_capacity(total);
+    let len = (bytes.len() as u64).to_le_bytes();
+    let mut one = [0u8; 1];
+    for _ in 0..total {
+        let t = mono_ns();
+        stream.write_all(&len)?;
+        stream.write_all(bytes)?;
+        send.push(t);
+        if ack {
+            stream.read_exact(&mut one)?;
+        }
+    }
+    wait_peer(child)?;
+    Ok((send, read_stamps(&out, total)?))
+}
+
+/// The peer process: receives frames, stamps them, writes the stamps.
+pub fn peer(args: PeerArgs) -> Result<()> {
+    let mut stamps = Vec::with_capacity(args.frames * 8);
+    match args.mode.as_str() {
+        "bus" => {
+            let bus = Bus::new(&args.address, "bench-peer")?;
+            let opts = TopicOptions {
+                subscriber_buffer: 4,
+                ..TopicOptions::for_topic(StereoFrameTopic::INFO)
+            };
+            let sub = Subscriber::<StereoFrameTopic>::new(&bus, &opts)?;
+            let acks = if args.ack {
+                Some(AckPublisher::new(&bus, "bench")?)
+            } else {
+                None
+            };
+            for _ in 0..args.frames {
+                let (msg, header) = sub
+                    .recv_timeout(Duration::from_secs(20))?
+                    .context("benchmark peer: no frame within 20 s")?;
+                let t = mono_ns();
+                // Read the message in place, as a consumer would.
+                let root = msg.root();
+                std::hint::black_box(root.left().width());
+                stamps.extend_from_slice(&t.to_le_bytes());
+                drop(msg);
+                if let Some(a) = &acks {
+                    a.ack(header.frame_id)?;
+                }
+            }
+        }
+        "socket" => {
+            let mut stream = UnixStream::connect(&args.address)?;
+            let mut len = [0u8; 8];
+            let mut buf = Vec::new();
+            for _ in 0..args.frames {
+                stream.read_exact(&mut len)?;
+                buf.resize(u64::from_le_bytes(len) as usize, 0);
+                stream.read_exact(&mut buf)?;
+                let t = mono_ns();
+                let root = StereoFrameTopic::root(&buf)
+                    .map_err(|e| anyhow::anyhow!("socket peer: {e}"))?;
+                std::hint::black_box(root.left().width());
+                stamps.extend_from_slice(&t.to_le_bytes());
+                if args.ack {
+                    stream.write_all(&[1])?;
+                }
+            }
+        }
+        m => bail!("unknown peer mode {m}"),
+    }
+    std::fs::write(&args.out, stamps)?;
+    Ok(())
+}
+
+fn throughput(send: &[u64], recv: &[u64], bytes: usize) -> (f64, f64) {
+    let span = (recv[recv.len() - 1] - send[0]) as f64 / 1e9;
+    let fps = send.len() as f64 / span;
+    (fps, fps * bytes as f64 / 1e6)
+}
+
+/// Runs the benchmark.
+pub fn run(args: IpcArgs) -> Result<()> {
+    if args.frames < 10 {
+        bail!("--frames must be at least 10");
+    }
+    let dir = std::env::temp_dir().join(format!("nfslam-bench-ipc-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let total = args.frames + args.warmup;
+    let w = args.warmup;
+    let bar = indicatif::ProgressBar::new(5);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{msg} [{bar:20}] {pos}/{len}").expect("template"),
+    );
+
+    // The exact bytes the socket baseline sends: one StereoFrame message.
+    let cam = StereoCamera::kitti_00();
+    let (l, r) = frame_images(0);
+    let mut fbb = flatbuffers::FlatBufferBuilder::new();
+    let header = nfslam_bus::build_header(&mut fbb, "bench", 0, &MessageMeta::default());
+    let root = build::stereo_frame(&mut fbb, header, &cam, &l, &r);
+    fbb.finish(root, None);
+    let bytes = fbb.finished_data().to_vec();
+
+    bar.set_message("bus latency");
+    let (bs, br, pub1) = bus_pass(total, true, false, &dir)?;
+    bar.inc(1);
+    bar.set_message("bus latency + recorder");
+    let (_, _, pub2) = bus_pass(total, true, true, &dir)?;
+    bar.inc(1);
+    bar.set_message("bus throughput");
+    let (ts, tr, _) = bus_pass(total, false, false, &dir)?;
+    bar.inc(1);
+    bar.set_message("socket latency");
+    let (ss, sr) = socket_pass(total, true, &dir, &bytes)?;
+    bar.inc(1);
+    bar.set_message("socket throughput");
+    let (us, ur) = socket_pass(total, false, &dir, &bytes)?;
+    bar.finish_and_clear();
+    let _ = std::fs::remove_dir_all(&dir);
+
+    let median = |v: &[f64]| {
+        let mut v = v.to_vec();
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (bfps, bmb) = throughput(&ts[w..], &tr[w..], bytes.len());
+    let (sfps, smb) = throughput(&us[w..], &ur[w..], bytes.len());
+    let bus = Transport {
+        latency: latency(&bs[w..], &br[w..]),
+        throughput_fps: bfps,
+        throughput_mb_s: bmb,
+    };
+    let socket = Transport {
+        latency: latency(&ss[w..], &sr[w..]),
+        throughput_fps: sfps,
+        throughput_mb_s: smb,
+    };
+    let report = IpcReport {
+        frame_bytes: bytes.len(),
+        frames: args.frames,
+        latency_ratio_p50: socket.latency.p50_us / bus.latency.p50_us,
+        throughput_ratio: bus.throughput_fps / socket.throughput_fps,
+        bus,
+        socket,
+        publish_p50_us: median(&pub1[w..]),
+        publish_with_recorder_p50_us: median(&pub2[w..]),
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!(
+            "stereo frame message: {} bytes, {} frames per measurement",
+            report.frame_bytes, report.frames
+        );
+        println!(
+            "{:<22} {:>10} {:>10} {:>10} {:>12} {:>10}",
+            "transport", "p50 us", "p99 us", "mean us", "frames/s", "MB/s"
+        );
+        for (name, t) in [
+            ("iceoryx2 zero-copy", &report.bus),
+            ("unix socket (copy)", &report.socket),
+        ] {
+            println!(
+                "{:<22} {:>10.1} {:>10.1} {:>10.1} {:>12.0} {:>10.0}",
+                name,
+                t.latency.p50_us,
+                t.latency.p99_us,
+                t.latency.mean_us,
+                t.throughput_fps,
+                t.throughput_mb_s
+            );
+        }
+        println!(
+            "latency ratio socket/bus (p50): {:.1}x",
+            report.latency_ratio_p50
+        );
+        println!(
+            "throughput ratio bus/socket: {:.1}x",
+            report.throughput_ratio
+        );
+        println!(
+            "publisher cost per frame (build in shm + send), p50: {:.0} us alone, {:.0} us with a recorder subscribed",
+            report.publish_p50_us, report.publish_with_recorder_p50_us
+        );
+    }
+    Ok(())
+}

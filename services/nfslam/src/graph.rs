@@ -1,0 +1,72 @@
+//! The services the launcher knows: their binaries, the topics they read, and the order in
+//! which a run starts and stops them.
+
+use nfslam_msgs::TopicId;
+
+/// Static description of one service process.
+#[derive(Debug)]
+pub struct ServiceSpec {
+    /// Service name in launch configs and headers (`producer`).
+    pub name: &'static str,
+    /// Binary name, found next to the `nfslam` executable.
+    pub binary: &'static str,
+    /// Topics it subscribes to (`None` = every topic).
+    pub inputs: Option<&'static [TopicId]>,
+    /// Topics it publishes.
+    pub outputs: &'static [TopicId],
+    /// Position in the graph, upstream first: stopping follows this order, starting the
+    /// reverse, so that readers exist before writers and drain after them.
+    pub stage: u8,
+}
+
+/// Every service of the system (the object pipeline adds its own entries).
+pub static SERVICES: &[ServiceSpec] = &[
+    ServiceSpec {
+        name: "player",
+        binary: "nfslam-player",
+        inputs: Some(&[]),
+        outputs: &[TopicId::StereoFrame, TopicId::Detections],
+        stage: 0,
+    },
+    ServiceSpec {
+        name: "frontend",
+        binary: "nfslam-frontend",
+        inputs: Some(&[TopicId::StereoFrame, TopicId::Detections]),
+        outputs: &[TopicId::FrameFeatures],
+        stage: 2,
+    },
+    ServiceSpec {
+        name: "recorder",
+        binary: "nfslam-recorder",
+        inputs: None,
+        outputs: &[],
+        stage: 9,
+    },
+];
+
+/// The spec of a service by name.
+pub fn spec(name: &str) -> Option<&'static ServiceSpec> {
+    SERVICES.iter().find(|s| s.name == name)
+}
+
+/// Whether a service reads a topic.
+pub fn reads(spec: &ServiceSpec, topic: TopicId) -> bool {
+    spec.inputs.is_none_or(|t| t.contains(&topic))
+}
+
+/// Path of a service binary: next to the running `nfslam` executable.
+pub fn binary_path(spec: &ServiceSpec) -> anyhow::Result<std::path::PathBuf> {
+    let exe = std::env::current_exe()?;
+    let dir = exe
+        .parent()
+        .ok_or_else(|| anyhow::anyhow!("cannot locate the directory of {}", exe.display()))?;
+    let path = dir.join(spec.binary);
+    if !path.is_file() {
+        anyhow::bail!(
+            "service binary {} not found next to nfslam in {} (build every binary: cargo build --release --bins)",
+            spec.binary,
+            dir.display()
+        );
+    }
+    Ok(path)
+}

@@ -1,0 +1,429 @@
+//! `nfslam replay RUN.mcap --service NAME`: re-runs one service process from its recorded
+//! inputs and compares what it publishes with the recorded outputs, byte for byte.
+//!
+//! A service names in each output header the inputs it consumed since its previous output;
+//! replay publishes exactly those recorded inputs (verbatim) before waiting for the next
+//! output, so the service sees its inputs in the order it consumed them during the run.
+//! The recorder is replayed by feeding it every recorded message and comparing the new
+//! recording with the old one topic by topic. Health messages are diagnostics (process ids,
+//! wall-clock cadence) and are never compared.
+
+use crate::graph::{self, ServiceSpec};
+use anyhow::{Context, Result, bail};
+use nfslam_bus::{Bus, RawPublisher, RawSubscriber, TopicOptions};
+use nfslam_msgs::{TopicId, TopicInfo};
+use nfslam_record::{RecordedMessage, Recording};
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+/// Arguments of `nfslam replay`.
+#[derive(clap::Args, Debug)]
+pub struct ReplayArgs {
+    /// The recording.
+    pub recording: PathBuf,
+    /// The service to re-run (e.g. recorder, frontend).
+    #[arg(long)]
+    pub service: String,
+    /// Seconds to wait for each output.
+    #[arg(long, default_value_t = 60.0)]
+    pub timeout_s: f64,
+    /// Print the report as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// The first difference found.
+#[derive(Debug, Serialize)]
+pub struct Mismatch {
+    /// Topic of the differing message.
+    pub topic: String,
+    /// Index of the message among the compared messages of that topic.
+    pub index: usize,
+    /// Frame id of the recorded message.
+    pub frame_id: u64,
+    /// Producer sequence number of the recorded message.
+    pub seq: u64,
+    /// Byte offset of the first difference (or the shorter length).
+    pub first_differing_byte: usize,
+    /// Recorded length.
+    pub recorded_len: usize,
+    /// Replayed length.
+    pub replayed_len: usize,
+    /// Human description.
+    pub detail: String,
+}
+
+/// What replay found.
+#[derive(Debug, Serialize)]
+pub struct ReplayReport {
+    /// The recording.
+    pub recording: String,
+    /// The service.
+    pub service: String,
+    /// Inputs published.
+    pub inputs_published: usize,
+    /// Outputs compared.
+    pub outputs_compared: usize,
+    /// Whether every output matched.
+    pub identical: bool,
+    /// The first mismatch, if any.
+    pub first_mismatch: Option<Mismatch>,
+}
+
+fn first_difference(a: &[u8], b: &[u8]) -> usize {
+    a.iter()
+        .zip(b)
+        .position(|(x, y)| x != y)
+        .unwrap_or(a.len().min(b.len()))
+}
+
+fn mismatch(topic: &str, index: usize, rec: &RecordedMessage, replayed: Option<&[u8]>) -> Mismatch {
+    match replayed {
+        Some(bytes) => Mismatch {
+            topic: topic.into(),
+            index,
+            frame_id: rec.header.frame_id,
+            seq: rec.header.seq,
+            first_differing_byte: first_difference(&rec.bytes, bytes),
+            recorded_len: rec.bytes.len(),
+            replayed_len: bytes.len(),
+            detail: format!(
+                "{topic} message {index} (frame {}, seq {}) differs at byte {} (recorded {} bytes, replayed {})",
+                rec.header.frame_id,
+                rec.header.seq,
+                first_difference(&rec.bytes, bytes),
+                rec.bytes.len(),
+                bytes.len()
+            ),
+        },
+        None => Mismatch {
+            topic: topic.into(),
+            index,
+            frame_id: rec.header.frame_id,
+            seq: rec.header.seq,
+            first_differing_byte: 0,
+            recorded_len: rec.bytes.len(),
+            replayed_len: 0,
+            detail: format!(
+                "{topic} message {index} (frame {}, seq {}) was recorded but the replayed service did not produce it",
+                rec.header.frame_id, rec.header.seq
+            ),
+        },
+    }
+}
+
+fn spawn_service(spec: &ServiceSpec, args: &[String], log: &std::path::Path) -> Result<Child> {
+    let bin = graph::binary_path(spec)?;
+    let file =
+        std::fs::File::create(log).with_context(|| format!("cannot create {}", log.display()))?;
+    Command::new(&bin)
+        .args(args)
+        .stdin(Stdio::null())
+        .stdout(file.try_clone()?)
+        .stderr(file)
+        .spawn()
+        .with_context(|| format!("cannot start {}", bin.display()))
+}
+
+fn stop(child: &mut Child, wait: Duration) -> Result<std::process::ExitStatus> {
+    let pid = nix::unistd::Pid::from_raw(child.id() as i32);
+    let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
+    let start = std::time::Instant::now();
+    loop {
+        if let Some(st) = child.try_wait()? {
+            return Ok(st);
+        }
+        if start.elapsed() > wait {
+            let _ = child.kill();
+            return Ok(child.wait()?);
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn publishers(bus: &Bus, topics: &[&'static TopicInfo]) -> Result<BTreeMap<u8, RawPublisher>> {
+    let mut out = BTreeMap::new();
+    for info in topics {
+        out.insert(
+            info.id.0,
+            RawPublisher::new(bus, info, &TopicOptions::for_topic(info))?,
+        );
+    }
+    Ok(out)
+}
+
+fn wait_subscribed(pubs: &BTreeMap<u8, RawPublisher>, timeout: Duration, what: &str) -> Result<()> {
+    for (id, p) in pubs {
+        if !p.wait_for_subscribers(1, timeout) {
+            let name = nfslam_msgs::topic_by_id(TopicId(*id)).map_or("?", |t| t.name);
+            bail!(
+                "{what} did not subscribe to {name} within {:.0} s",
+                timeout.as_secs_f64()
+            );
+        }
+    }
+    Ok(())
+}
+
+fn by_topic(v: Vec<&RecordedMessage>) -> BTreeMap<u8, Vec<&RecordedMessage>> {
+    let mut m: BTreeMap<u8, Vec<&RecordedMessage>> = BTreeMap::new();
+    for x in v {
+        m.entry(x.topic.id.0).or_default().push(x);
+    }
+    m
+}
+
+/// Replays the recorder: feed every recorded message, compare the new file topic by topic.
+fn replay_recorder(
+    args: &ReplayArgs,
+    messages: &[RecordedMessage],
+    dir: &std::path::Path,
+) -> Result<ReplayReport> {
+    let spec = graph::spec("recorder").expect("known service");
+    let prefix = format!("nfslam-replay-{}", std::process::id());
+    let out = dir.join("replayed.mcap");
+    let log = dir.join("recorder.log");
+    let bus = Bus::new(&prefix, "replay")?;
+    let data: Vec<&RecordedMessage> = messages
+        .iter()
+        .filter(|m| m.topic.id != TopicId::Health)
+        .collect();
+    let mut topics: Vec<&'static TopicInfo> = data.iter().map(|m| m.topic).collect();
+    topics.sort_by_key(|t| t.id.0);
+    topics.dedup_by_key(|t| t.id.0);
+    let mut pubs = publishers(&bus, &topics)?;
+    let mut child = spawn_service(
+        spec,
+        &[
+            "--prefix".into(),
+            prefix.clone(),
+            "--out".into(),
+            out.display().to_string(),
+        ],
+        &log,
+    )?;
+    let timeout = Duration::from_secs_f64(args.timeout_s);
+    wait_subscribed(&pubs, timeout, "the recorder")?;
+    let bar = indicatif::ProgressBar::new(data.len() as u64);
+    for m in &data {
+        pubs.get_mut(&m.topic.id.0)
+            .expect("publisher per topic")
+            .publish(&m.bytes)?;
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let status = stop(&mut child, timeout)?;
+    if !status.success() {
+        bail!(
+            "the replayed recorder failed ({status}); its log is {}",
+            log.display()
+        );
+    }
+    let replayed = Recording::open(&out)?.messages()?;
+    let old = by_topic(data.clone());
+    let new = by_topic(
+        replayed
+            .iter()
+            .filter(|m| m.topic.id != TopicId::Health)
+            .collect(),
+    );
+    let mut first = None;
+    let mut compared = 0;
+    'outer: for (id, recs) in &old {
+        let empty = Vec::new();
+        let reps = new.get(id).unwrap_or(&empty);
+        for (i, rec) in recs.iter().enumerate() {
+            compared += 1;
+            match reps.get(i) {
+                Some(r) if r.bytes == rec.bytes => {}
+                Some(r) => {
+                    first = Some(mismatch(rec.topic.name, i, rec, Some(&r.bytes)));
+                    break 'outer;
+                }
+                None => {
+                    first = Some(mismatch(rec.topic.name, i, rec, None));
+                    break 'outer;
+                }
+            }
+        }
+        if first.is_none() && reps.len() > recs.len() {
+            let extra = reps[recs.len()];
+            first = Some(Mismatch {
+                topic: extra.topic.name.into(),
+                index: recs.len(),
+                frame_id: extra.header.frame_id,
+                seq: extra.header.seq,
+                first_differing_byte: 0,
+                recorded_len: 0,
+                replayed_len: extra.bytes.len(),
+                detail: format!(
+                    "the replayed recording holds {} extra {} messages",
+                    reps.len() - recs.len(),
+                    extra.topic.name
+                ),
+            });
+            break;
+        }
+    }
+    Ok(ReplayReport {
+        recording: args.recording.display().to_string(),
+        service: "recorder".into(),
+        inputs_published: data.len(),
+        outputs_compared: compared,
+        identical: first.is_none(),
+        first_mismatch: first,
+    })
+}
+
+/// Replays a processing service from the input references of its recorded outputs.
+fn replay_service(
+    args: &ReplayArgs,
+    spec: &'static ServiceSpec,
+    messages: &[RecordedMessage],
+    dir: &std::path::Path,
+) -> Result<ReplayReport> {
+    let inputs = spec.inputs.unwrap_or(&[]);
+    if inputs.is_empty() {
+        bail!(
+            "{} is a source (it reads no topic): there is nothing to replay it from; replay a service that consumes its output instead",
+            spec.name
+        );
+    }
+    let outputs: Vec<&RecordedMessage> = messages
+        .iter()
+        .filter(|m| spec.outputs.contains(&m.topic.id) && m.header.producer == spec.name)
+        .collect();
+    if outputs.is_empty() {
+        bail!(
+            "{}: the recording holds no output of {}",
+            args.recording.display(),
+            spec.name
+        );
+    }
+    // Recorded inputs by (topic, producer sequence number).
+    let mut by_ref: BTreeMap<(u8, u64), &RecordedMessage> = BTreeMap::new();
+    for m in messages.iter().filter(|m| inputs.contains(&m.topic.id)) {
+        if by_ref.insert((m.topic.id.0, m.header.seq), m).is_some() {
+            bail!(
+                "{}: two {} messages carry seq {}: input references are ambiguous",
+                args.recording.display(),
+                m.topic.name,
+                m.header.seq
+            );
+        }
+    }
+    let prefix = format!("nfslam-replay-{}", std::process::id());
+    let bus = Bus::new(&prefix, "replay")?;
+    // Only the topics the service actually consumed: a publisher on a topic that had none
+    // during the run (e.g. detections without a detector) would change its behaviour.
+    let consumed: std::collections::BTreeSet<u8> = outputs
+        .iter()
+        .flat_map(|o| o.header.inputs.iter().map(|(t, _)| t.0))
+        .collect();
+    let input_topics: Vec<&'static TopicInfo> = inputs
+        .iter()
+        .filter(|id| consumed.contains(&id.0))
+        .filter_map(|id| nfslam_msgs::topic_by_id(*id))
+        .collect();
+    let mut pubs = publishers(&bus, &input_topics)?;
+    let mut subs = BTreeMap::new();
+    for id in spec.outputs {
+        let info = nfslam_msgs::topic_by_id(*id).expect("registered");
+        subs.insert(
+            id.0,
+            RawSubscriber::new(&bus, info, &TopicOptions::for_topic(info))?,
+        );
+    }
+    let log = dir.join(format!("{}.log", spec.name));
+    let mut child = spawn_service(spec, &["--prefix".into(), prefix.clone()], &log)?;
+    let timeout = Duration::from_secs_f64(args.timeout_s);
+    wait_subscribed(&pubs, timeout, spec.name)?;
+    let mut published = 0;
+    let mut first = None;
+    let mut compared = 0;
+    let mut index_per_topic: BTreeMap<u8, usize> = BTreeMap::new();
+    let bar = indicatif::ProgressBar::new(outputs.len() as u64);
+    for out in &outputs {
+        for (topic, seq) in &out.header.inputs {
+            let Some(input) = by_ref.remove(&(topic.0, *seq)) else {
+                continue; // already published (an input may be named once only)
+            };
+            pubs.get_mut(&topic.0)
+                .with_context(|| format!("{} consumed a topic it does not declare", spec.name))?
+                .publish(&input.bytes)?;
+            published += 1;
+        }
+        let index = index_per_topic.entry(out.topic.id.0).or_default();
+        let sub = &subs[&out.topic.id.0];
+        let got = sub.recv_timeout(timeout)?;
+        compared += 1;
+        match got {
+            Some((msg, _)) if msg.bytes() == out.bytes.as_slice() => {}
+            Some((msg, _)) => {
+                first = Some(mismatch(out.topic.name, *index, out, Some(msg.bytes())));
+                break;
+            }
+            None => {
+                first = Some(mismatch(out.topic.name, *index, out, None));
+                break;
+            }
+        }
+        *index += 1;
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let _ = stop(&mut child, Duration::from_secs(10))?;
+    Ok(ReplayReport {
+        recording: args.recording.display().to_string(),
+        service: spec.name.into(),
+        inputs_published: published,
+        outputs_compared: compared,
+        identical: first.is_none(),
+        first_mismatch: first,
+    })
+}
+
+/// Runs `nfslam replay`.
+pub fn run(args: ReplayArgs) -> Result<()> {
+    let spec = graph::spec(&args.service).with_context(|| {
+        format!(
+            "unknown service {:?} (known: {})",
+            args.service,
+            graph::SERVICES
+                .iter()
+                .map(|s| s.name)
+                .collect::<Vec<_>>()
+                .join(", ")
+        )
+    })?;
+    let recording = Recording::open(&args.recording)?;
+    let messages = recording.messages()?;
+    let dir = std::env::temp_dir().join(format!("nfslam-replay-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let report = if spec.name == "recorder" {
+        replay_recorder(&args, &messages, &dir)?
+    } else {
+        replay_service(&args, spec, &messages, &dir)?
+    };
+    let _ = std::fs::remove_dir_all(&dir);
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else if report.identical {
+        println!(
+            "replay of {} from {}: {} outputs identical ({} inputs published)",
+            report.service, report.recording, report.outputs_compared, report.inputs_published
+        );
+    } else if let Some(m) = &report.first_mismatch {
+        println!(
+            "replay of {} from {}: MISMATCH: {}",
+            report.service, report.recording, m.detail
+        );
+    }
+    if !report.identical {
+        bail!("replay of {} differs from the recording", report.service);
+    }
+    Ok(())
+}

@@ -1,0 +1,726 @@
+//! `nfslam run`: launches the process graph of a TOML launch config, supervises it (reaps
+//! children, restarts by policy, watches heartbeats) and stops it in order: at end of data,
+//! on SIGINT/SIGTERM, or when a service fails for good.
+
+use crate::graph::{self, ServiceSpec};
+use anyhow::{Context, Result, bail};
+use nfslam_bus::runtime::Shutdown;
+use nfslam_bus::{Bus, Subscriber};
+use nfslam_msgs::TopicId;
+use nfslam_msgs::markers::HealthTopic;
+use serde::{Deserialize, Serialize};
+use std::collections::{BTreeMap, VecDeque};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+/// The launch config shipped as `deploy/default.toml`, used when no config file is found.
+const DEFAULT_CONFIG: &str = include_str!("../../../deploy/default.toml");
+
+/// Arguments of `nfslam run`.
+#[derive(clap::Args, Debug)]
+pub struct RunArgs {
+    /// Launch config (TOML). Default: deploy/default.toml, or the built-in copy of it.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Override the source kind: sim, kitti or mcap.
+    #[arg(long)]
+    pub source: Option<SourceKind>,
+    /// Override the source path (KITTI directory or MCAP file).
+    #[arg(long)]
+    pub source_path: Option<PathBuf>,
+    /// Publish at most this many frames.
+    #[arg(long)]
+    pub frames: Option<usize>,
+    /// Override the output directory.
+    #[arg(long)]
+    pub out_dir: Option<PathBuf>,
+    /// Override the run prefix ("auto" for a fresh one).
+    #[arg(long)]
+    pub prefix: Option<String>,
+    /// Override the rate: realtime, max or lockstep.
+    #[arg(long)]
+    pub rate: Option<String>,
+    /// Print the run summary as JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Where the frames come from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum SourceKind {
+    /// A synthetic street generated on the fly.
+    Sim,
+    /// A KITTI odometry sequence directory.
+    Kitti,
+    /// The recorded inputs of an MCAP file.
+    Mcap,
+}
+
+/// A launch config (`deploy/*.toml`).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LaunchConfig {
+    /// Run-wide settings.
+    pub run: RunSection,
+    /// The source of frames.
+    pub source: SourceSection,
+    /// Restart limits.
+    #[serde(default)]
+    pub restart: RestartSection,
+    /// The services to run.
+    pub service: Vec<ServiceSection>,
+}
+
+/// `[run]`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunSection {
+    /// Run name (output subdirectory).
+    pub name: String,
+    /// Topic prefix, or "auto".
+    #[serde(default = "auto")]
+    pub prefix: String,
+    /// Output directory.
+    pub out_dir: PathBuf,
+    /// realtime | max | lockstep.
+    #[serde(default = "lockstep")]
+    pub rate: String,
+    /// Topic whose recording the player waits for in lockstep.
+    #[serde(default = "stereo_frame")]
+    pub lockstep_topic: String,
+    /// Seconds without heartbeat before a service counts as hung.
+    #[serde(default = "fifteen")]
+    pub heartbeat_timeout_s: f64,
+    /// Shape workers (object pipeline).
+    #[serde(default)]
+    pub shape_workers: usize,
+    /// Seconds a publisher waits for a reader with a full buffer before dropping its copy.
+    #[serde(default = "ten")]
+    pub delivery_timeout_s: f64,
+}
+
+fn ten() -> f64 {
+    10.0
+}
+
+fn auto() -> String {
+    "auto".into()
+}
+fn lockstep() -> String {
+    "lockstep".into()
+}
+fn stereo_frame() -> String {
+    "stereo_frame".into()
+}
+fn fifteen() -> f64 {
+    15.0
+}
+
+/// `[source]`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SourceSection {
+    /// sim | kitti | mcap.
+    pub kind: SourceKind,
+    /// Sim preset.
+    #[serde(default)]
+    pub preset: Option<String>,
+    /// Sim seed.
+    #[serde(default)]
+    pub seed: Option<u64>,
+    /// KITTI directory or MCAP file.
+    #[serde(default)]
+    pub path: Option<PathBuf>,
+    /// Publish at most this many frames.
+    #[serde(default)]
+    pub frames: Option<usize>,
+}
+
+/// `[restart]`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RestartSection {
+    /// Restarts allowed per window.
+    pub max_restarts: usize,
+    /// Window in seconds.
+    pub window_s: f64,
+}
+
+impl Default for RestartSection {
+    fn default() -> Self {
+        Self {
+            max_restarts: 3,
+            window_s: 60.0,
+        }
+    }
+}
+
+/// Restart policy of one service.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RestartPolicy {
+    /// A failure ends the run.
+    Never,
+    /// Restart after a failure, within the `[restart]` limits.
+    OnFailure,
+}
+
+/// `[[service]]`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ServiceSection {
+    /// Service name (see `graph::SERVICES`).
+    pub name: String,
+    /// Restart policy.
+    #[serde(default = "never")]
+    pub restart: RestartPolicy,
+    /// Extra command-line arguments.
+    #[serde(default)]
+    pub args: Vec<String>,
+}
+
+fn never() -> RestartPolicy {
+    RestartPolicy::Never
+}
+
+/// What a run reports at the end.
+#[derive(Debug, Serialize)]
+pub struct RunSummary {
+    /// The recording.
+    pub recording: PathBuf,
+    /// Run prefix used.
+    pub prefix: String,
+    /// Stale iceoryx2 nodes of dead processes removed at start.
+    pub stale_nodes_removed: u64,
+    /// Exit status per service ("ok", "exit N", "signal N").
+    pub services: BTreeMap<String, String>,
+    /// Restarts per service.
+    pub restarts: BTreeMap<String, usize>,
+    /// Frames the source published (from its last heartbeat).
+    pub frames_published: u64,
+    /// Messages the source could not deliver to a reader that stopped reading (dead reader).
+    pub undelivered: u64,
+    /// Wall time in seconds.
+    pub seconds: f64,
+    /// Whether every service ended cleanly.
+    pub ok: bool,
+}
+
+/// Reads a launch config, naming the file in errors.
+pub fn load_config(path: Option<&Path>) -> Result<(LaunchConfig, String)> {
+    let (text, origin) = match path {
+        Some(p) => (
+            std::fs::read_to_string(p)
+                .with_context(|| format!("cannot read launch config {}", p.display()))?,
+            p.display().to_string(),
+        ),
+        None => {
+            let p = Path::new("deploy/default.toml");
+            match std::fs::read_to_string(p) {
+                Ok(t) => (t, p.display().to_string()),
+                Err(_) => (
+                    DEFAULT_CONFIG.to_string(),
+                    "built-in deploy/default.toml".to_string(),
+                ),
+            }
+        }
+    };
+    let config: LaunchConfig =
+        toml::from_str(&text).with_context(|| format!("invalid launch config {origin}"))?;
+    for s in &config.service {
+        if graph::spec(&s.name).is_none() {
+            bail!(
+                "launch config {origin}: unknown service {:?} (known: {})",
+                s.name,
+                graph::SERVICES
+                    .iter()
+                    .map(|s| s.name)
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+        }
+    }
+    if !config.service.iter().any(|s| s.name == "player") {
+        bail!("launch config {origin}: the graph needs a player (the source)");
+    }
+    if !["realtime", "max", "lockstep"].contains(&config.run.rate.as_str()) {
+        bail!(
+            "launch config {origin}: rate must be realtime, max or lockstep, not {:?}",
+            config.run.rate
+        );
+    }
+    Ok((config, text))
+}
+
+struct Running {
+    section: ServiceSection,
+    spec: &'static ServiceSpec,
+    args: Vec<String>,
+    log: PathBuf,
+    child: Option<Child>,
+    status: Option<ExitStatus>,
+    restarts: VecDeque<Instant>,
+    total_restarts: usize,
+    last_beat: Instant,
+    stopping: bool,
+}
+
+fn spawn(bin: &Path, args: &[String], log: &Path) -> Result<Child> {
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(log)
+        .with_context(|| format!("cannot open log {}", log.display()))?;
+    let mut cmd = Command::new(bin);
+    cmd.args(args)
+        .stdin(Stdio::null())
+        .stdout(file.try_clone()?)
+        .stderr(file);
+    // Own process group: a terminal Ctrl-C reaches only the launcher, which then stops the
+    // graph in order instead of every process dying at once.
+    std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
+    cmd.spawn()
+        .with_context(|| format!("cannot start {}", bin.display()))
+}
+
+fn terminate(child: &Child) {
+    let pid = nix::unistd::Pid::from_raw(child.id() as i32);
+    let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
+}
+
+fn describe(status: &ExitStatus) -> String {
+    use std::os::unix::process::ExitStatusExt;
+    match (status.code(), status.signal()) {
+        (Some(0), _) => "ok".into(),
+        (Some(c), _) => format!("exit {c}"),
+        (None, Some(s)) => format!("signal {s}"),
+        _ => "unknown".into(),
+    }
+}
+
+fn tail(path: &Path, lines: usize) -> String {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let all: Vec<&str> = text.lines().collect();
+    all[all.len().saturating_sub(lines)..].join("\n")
+}
+
+/// Prepares the source and returns the player's source arguments and the frame count if known.
+fn source_args(
+    config: &LaunchConfig,
+    run_dir: &Path,
+) -> Result<(Vec<String>, Option<usize>, String)> {
+    let src = &config.source;
+    let limit = |n: usize| src.frames.map_or(n, |f| f.min(n));
+    match src.kind {
+        SourceKind::Kitti => {
+            let dir = src
+                .path
+                .clone()
+                .context("source kind kitti needs a path (--source-path DIR or [source] path)")?;
+            let seq = nfslam_kitti::OdometrySequence::open(&dir)?;
+            let n = limit(seq.len);
+            Ok((
+                vec![
+                    "--kitti".into(),
+                    dir.display().to_string(),
+                    "--frames".into(),
+                    n.to_string(),
+                ],
+                Some(n),
+                format!("kitti:{}", dir.display()),
+            ))
+        }
+        SourceKind::Mcap => {
+            let file = src
+                .path
+                .clone()
+                .context("source kind mcap needs a path (--source-path FILE or [source] path)")?;
+            let mut args = vec!["--mcap".into(), file.display().to_string()];
+            if let Some(f) = src.frames {
+                args.extend(["--frames".into(), f.to_string()]);
+            }
+            Ok((args, src.frames, format!("mcap:{}", file.display())))
+        }
+        SourceKind::Sim => {
+            let preset = src.preset.clone().unwrap_or_else(|| "small".into());
+            let seed = src.seed.unwrap_or(1);
+            let dir = run_dir.join(format!("sim-{preset}-{seed}"));
+            crate::sim_source::generate(&dir, &preset, seed, src.frames)?;
+            let seq = nfslam_kitti::OdometrySequence::open(&dir)?;
+            let n = limit(seq.len);
+            Ok((
+                vec![
+                    "--kitti".into(),
+                    dir.display().to_string(),
+                    "--frames".into(),
+                    n.to_string(),
+                ],
+                Some(n),
+                format!("sim:{preset}:seed={seed}"),
+            ))
+        }
+    }
+}
+
+/// Runs the graph to completion.
+pub fn run(args: RunArgs) -> Result<()> {
+    let started = Instant::now();
+    let (mut config, _text) = load_config(args.config.as_deref())?;
+    if let Some(k) = args.source {
+        config.source.kind = k;
+    }
+    if let Some(p) = &args.source_path {
+        config.source.path = Some(p.clone());
+    }
+    if let Some(f) = args.frames {
+        config.source.frames = Some(f);
+    }
+    if let Some(d) = &args.out_dir {
+        config.run.out_dir = d.clone();
+    }
+    if let Some(p) = &args.prefix {
+        config.run.prefix = p.clone();
+    }
+    if let Some(r) = &args.rate {
+        if !["realtime", "max", "lockstep"].contains(&r.as_str()) {
+            bail!("--rate must be realtime, max or lockstep, not {r:?}");
+        }
+        config.run.rate = r.clone();
+    }
+    let shutdown = Shutdown::install().context("installing signal handlers")?;
+
+    // Stale shared memory of processes that died without cleaning up (e.g. kill -9).
+    let (stale, failed) = nfslam_bus::cleanup_dead_nodes();
+    if stale > 0 || failed > 0 {
+        tracing::info!(
+            "removed stale iceoryx2 resources of {stale} dead node(s) ({failed} could not be removed)"
+        );
+    }
+
+    let run_dir = config.run.out_dir.join(&config.run.name);
+    let log_dir = run_dir.join("logs");
+    std::fs::create_dir_all(&log_dir)
+        .with_context(|| format!("cannot create {}", log_dir.display()))?;
+    let recording = run_dir.join("run.mcap");
+    let prefix = if config.run.prefix == "auto" {
+        format!("nfslam-{}-{}", config.run.name, std::process::id())
+    } else {
+        config.run.prefix.clone()
+    };
+    let (player_source, total_frames, source_desc) = source_args(&config, &run_dir)?;
+    let lockstep = config.run.rate == "lockstep";
+
+    let bus = Bus::new(&prefix, "launcher")?;
+    let health = Subscriber::<HealthTopic>::with_defaults(&bus)?;
+
+    // Order services by graph stage: start downstream (readers) first, the source last.
+    let mut services: Vec<Running> = Vec::new();
+    for section in &config.service {
+        let spec = graph::spec(&section.name).expect("validated");
+        let mut a = vec!["--prefix".to_string(), prefix.clone()];
+        match spec.name {
+            "player" => {
+                a.extend(player_source.iter().cloned());
+                a.extend(["--rate".into(), config.run.rate.clone()]);
+                let readers = config
+                    .service
+                    .iter()
+                    .filter(|s| {
+                        graph::reads(
+                            graph::spec(&s.name).expect("validated"),
+                            TopicId::StereoFrame,
+                        )
+                    })
+                    .count();
+                a.extend(["--wait-subscribers".into(), readers.to_string()]);
+                a.extend([
+                    "--delivery-timeout-s".into(),
+                    config.run.delivery_timeout_s.to_string(),
+                ]);
+            }
+            "recorder" => {
+                a.extend(["--out".into(), recording.display().to_string()]);
+                a.extend(["--source-desc".into(), source_desc.clone()]);
+                if lockstep {
+                    a.extend(["--lockstep-topic".into(), config.run.lockstep_topic.clone()]);
+                }
+            }
+            _ => {}
+        }
+        a.extend(section.args.iter().cloned());
+        services.push(Running {
+            section: section.clone(),
+            spec,
+            args: a,
+            log: log_dir.join(format!("{}.log", spec.name)),
+            child: None,
+            status: None,
+            restarts: VecDeque::new(),
+            total_restarts: 0,
+            last_beat: Instant::now(),
+            stopping: false,
+        });
+    }
+    services.sort_by_key(|s| std::cmp::Reverse(s.spec.stage));
+    for s in &services {
+        let _ = std::fs::remove_file(&s.log);
+    }
+    tracing::info!(
+        "run {} (prefix {prefix}): {} -> {}",
+        config.run.name,
+        source_desc,
+        recording.display()
+    );
+    // Downstream first, one stage at a time: each service must report ready (its first
+    // heartbeat, sent once it has subscribed) before the next starts, so that no exchange
+    // (heartbeats included) happens before the recorder listens.
+    let ready_timeout = Duration::from_secs(60);
+    let mut stages: Vec<u8> = services
+        .iter()
+        .filter(|s| s.spec.name != "player")
+        .map(|s| s.spec.stage)
+        .collect();
+    stages.sort_unstable_by(|a, b| b.cmp(a));
+    stages.dedup();
+    for stage in stages {
+        for s in services
+            .iter_mut()
+            .filter(|s| s.spec.stage == stage && s.spec.name != "player")
+        {
+            let bin = graph::binary_path(s.spec)?;
+            s.child = Some(spawn(&bin, &s.args, &s.log)?);
+            tracing::debug!("started {} ({})", s.spec.name, s.args.join(" "));
+        }
+        let mut waiting: Vec<&str> = services
+            .iter()
+            .filter(|s| s.spec.stage == stage && s.spec.name != "player")
+            .map(|s| s.spec.name)
+            .collect();
+        let since = Instant::now();
+        while !waiting.is_empty() {
+            if let Some((msg, _)) = health.recv_timeout(Duration::from_millis(200))? {
+                let name = msg.root().service().unwrap_or_default().to_string();
+                waiting.retain(|w| *w != name);
+            }
+            for s in services.iter_mut() {
+                if let Some(st) = s.child.as_mut().and_then(|c| c.try_wait().ok().flatten()) {
+                    bail!(
+                        "{} exited during start-up ({}); last log lines ({}):\n{}",
+                        s.spec.name,
+                        describe(&st),
+                        s.log.display(),
+                        tail(&s.log, 12)
+                    );
+                }
+            }
+            if since.elapsed() > ready_timeout || shutdown.requested() {
+                for s in services.iter().filter_map(|s| s.child.as_ref()) {
+                    terminate(s);
+                }
+                bail!(
+                    "{} did not report ready within {:.0} s",
+                    waiting.join(", "),
+                    ready_timeout.as_secs_f64()
+                );
+            }
+        }
+    }
+    for s in services.iter_mut().filter(|s| s.spec.name == "player") {
+        let bin = graph::binary_path(s.spec)?;
+        s.child = Some(spawn(&bin, &s.args, &s.log)?);
+        tracing::debug!("started {} ({})", s.spec.name, s.args.join(" "));
+    }
+    for s in services.iter_mut() {
+        s.last_beat = Instant::now();
+    }
+
+    let bar = indicatif::ProgressBar::new(total_frames.unwrap_or(0) as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{spinner} {msg} [{bar:30}] {pos}/{len} frames {elapsed}",
+        )
+        .expect("valid template")
+        .progress_chars("=> "),
+    );
+    bar.set_message(format!("{} ", config.run.name));
+    let heartbeat_timeout = Duration::from_secs_f64(config.run.heartbeat_timeout_s);
+    let window = Duration::from_secs_f64(config.restart.window_s);
+    let mut frames_published = 0u64;
+    let mut undelivered = 0u64;
+    let mut failure: Option<String> = None;
+    let mut draining = false;
+
+    // Supervision loop.
+    loop {
+        // Heartbeats: mark services alive; track the source's progress.
+        while let Some((msg, _)) = health.try_recv()? {
+            let root = msg.root();
+            let name = root.service().unwrap_or_default().to_string();
+            if let Some(s) = services.iter_mut().find(|s| s.spec.name == name) {
+                s.last_beat = Instant::now();
+            }
+            if name == "player" {
+                frames_published = root.published();
+                undelivered = root.dropped();
+                bar.set_position(frames_published);
+            }
+        }
+        if shutdown.requested() && !draining {
+            tracing::warn!("signal received: stopping the graph");
+            draining = true;
+            failure.get_or_insert_with(|| "stopped by signal".into());
+        }
+        let mut any_running = false;
+        for s in services.iter_mut() {
+            let Some(child) = s.child.as_mut() else {
+                continue;
+            };
+            match child.try_wait()? {
+                None => {
+                    any_running = true;
+                    if !s.stopping && s.last_beat.elapsed() > heartbeat_timeout {
+                        tracing::error!(
+                            "{} sent no heartbeat for {:.0} s: killing it",
+                            s.spec.name,
+                            heartbeat_timeout.as_secs_f64()
+                        );
+                        let _ = child.kill();
+                    }
+                }
+                Some(status) => {
+                    s.child = None;
+                    s.status = Some(status);
+                    if status.success() {
+                        tracing::info!("{} finished", s.spec.name);
+                        if s.spec.name == "player" && !draining {
+                            draining = true; // end of data
+                        }
+                        continue;
+                    }
+                    if s.stopping && s.spec.name != "recorder" {
+                        continue;
+                    }
+                    let now = Instant::now();
+                    while s
+                        .restarts
+                        .front()
+                        .is_some_and(|t| now.duration_since(*t) > window)
+                    {
+                        s.restarts.pop_front();
+                    }
+                    let why = describe(&status);
+                    if s.section.restart == RestartPolicy::OnFailure
+                        && !draining
+                        && s.restarts.len() < config.restart.max_restarts
+                    {
+                        tracing::warn!(
+                            "{} failed ({why}); restarting ({} of {} per {:.0} s)",
+                            s.spec.name,
+                            s.restarts.len() + 1,
+                            config.restart.max_restarts,
+                            window.as_secs_f64()
+                        );
+                        s.restarts.push_back(now);
+                        s.total_restarts += 1;
+                        let bin = graph::binary_path(s.spec)?;
+                        s.child = Some(spawn(&bin, &s.args, &s.log)?);
+                        s.last_beat = Instant::now();
+                        any_running = true;
+                    } else {
+                        let msg = format!(
+                            "{} failed ({why}); last log lines ({}):\n{}",
+                            s.spec.name,
+                            s.log.display(),
+                            tail(&s.log, 12)
+                        );
+                        tracing::error!("{msg}");
+                        failure.get_or_insert(msg);
+                        draining = true;
+                    }
+                }
+            }
+        }
+        if draining {
+            // Stop in graph order: the first stage still running gets SIGTERM, drains its
+            // inputs and exits; the next stage follows once it is gone.
+            let mut order: Vec<usize> = (0..services.len()).collect();
+            order.sort_by_key(|&i| services[i].spec.stage);
+            for i in order {
+                let s = &mut services[i];
+                if let Some(child) = s.child.as_ref() {
+                    if !s.stopping {
+                        s.stopping = true;
+                        tracing::debug!("stopping {}", s.spec.name);
+                        terminate(child);
+                    }
+                    break;
+                }
+            }
+        }
+        if !any_running && services.iter().all(|s| s.child.is_none()) {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    bar.finish_and_clear();
+
+    let mut statuses = BTreeMap::new();
+    let mut restarts = BTreeMap::new();
+    let mut ok = failure.is_none();
+    for s in &services {
+        let st = s
+            .status
+            .as_ref()
+            .map_or("not started".to_string(), describe);
+        if st != "ok" {
+            ok = false;
+        }
+        statuses.insert(s.spec.name.to_string(), st);
+        restarts.insert(s.spec.name.to_string(), s.total_restarts);
+    }
+    let summary = RunSummary {
+        recording: recording.clone(),
+        prefix,
+        stale_nodes_removed: stale,
+        services: statuses,
+        restarts,
+        frames_published,
+        undelivered,
+        seconds: started.elapsed().as_secs_f64(),
+        ok,
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        println!(
+            "run {}: {} frames in {:.1} s -> {}",
+            config.run.name,
+            summary.frames_published,
+            summary.seconds,
+            recording.display()
+        );
+        for (name, st) in &summary.services {
+            println!("  {name:<10} {st}");
+        }
+        if summary.undelivered > 0 {
+            println!(
+                "  warning: {} message(s) could not be delivered to a reader that stopped reading (see logs/player.log)",
+                summary.undelivered
+            );
+        }
+        println!("summarise it with: nfslam inspect {}", recording.display());
+    }
+    if let Some(f) = failure {
+        bail!("run {} failed: {f}", config.run.name);
+    }
+    if !ok {
+        bail!(
+            "run {} ended with failed services (see {})",
+            config.run.name,
+            log_dir.display()
+        );
+    }
+    Ok(())
+}
