@@ -665,6 +665,14 @@ pub fn run(args: RunArgs) -> Result<()> {
         std::thread::sleep(Duration::from_millis(50));
     }
     bar.finish_and_clear();
+    // The source's last heartbeat (final counters) may still be queued.
+    while let Some((msg, _)) = health.try_recv()? {
+        let root = msg.root();
+        if root.service() == Some("player") {
+            frames_published = root.published();
+            undelivered = root.dropped();
+        }
+    }
 
     let mut statuses = BTreeMap::new();
     let mut restarts = BTreeMap::new();

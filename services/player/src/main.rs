@@ -159,6 +159,7 @@ fn run(args: Args) -> Result<()> {
                 args.rate
             );
             heartbeat.beat(ServiceState::Running, counters, "")?;
+            let mut readers = Readers(publisher.subscribers());
             for i in args.start..end {
                 if shutdown.requested() {
                     tracing::warn!("stopped by signal after {} frames", counters.published);
@@ -181,6 +182,7 @@ fn run(args: Args) -> Result<()> {
                     build::stereo_frame(fbb, h, &seq.camera, &left, &right)
                 });
                 delivered(sent.map(|_| ()), &mut counters)?;
+                readers.check(publisher.subscribers(), i as u64, &mut counters);
                 counters.published += 1;
                 pacer.after(i as u64)?;
                 heartbeat.tick(ServiceState::Running, counters)?;
@@ -201,6 +203,24 @@ fn topic_options(args: &Args, info: &'static nfslam_msgs::TopicInfo) -> TopicOpt
     TopicOptions {
         delivery_timeout: Duration::from_secs_f64(args.delivery_timeout_s),
         ..TopicOptions::for_topic(info)
+    }
+}
+
+/// Watches the number of readers: one that disappears mid-run (crashed, killed) misses every
+/// later frame, so it is reported and counted like an undelivered message.
+struct Readers(usize);
+
+impl Readers {
+    fn check(&mut self, now: usize, frame_id: u64, counters: &mut Counters) {
+        if now < self.0 {
+            counters.dropped += (self.0 - now) as u64;
+            tracing::error!(
+                "{} stereo_frame reader(s) disappeared: frame {frame_id} and later were not delivered to them ({} -> {now} readers); continuing with the others",
+                self.0 - now,
+                self.0
+            );
+        }
+        self.0 = now;
     }
 }
 
