@@ -236,7 +236,7 @@ fn a_killed_subscriber_is_survived_and_reported() {
     make_kitti_dir(&seq, 40);
     let config = write_config(&dir, "kill", "realtime", false);
     let prefix = format!("nfslam-it-kill-{}", std::process::id());
-    let mut run = Command::new(bin("nfslam"))
+    let run = Command::new(bin("nfslam"))
         .args([
             "run",
             "--config",
