@@ -178,7 +178,7 @@ impl Decoder {
         let mut d = Decoder {
             width,
             layers,
-            backend: Backend::Native,
+            backend: Backend::default(),
         };
         d.refresh();
         d
@@ -217,7 +217,7 @@ impl Decoder {
         let mut d = Decoder {
             width,
             layers,
-            backend: Backend::Native,
+            backend: Backend::default(),
         };
         d.refresh();
         Ok(d)

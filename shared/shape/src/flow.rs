@@ -170,7 +170,9 @@ impl KernelLayer {
             if !(xn.is_finite() && xn > lo && xn < hi) {
                 xn = 0.5 * (lo + hi);
             }
-            if (xn - x).abs() <= 1e-15 * (1.0 + x.abs()) || hi - lo <= 1e-15 * (1.0 + x.abs()) {
+            // Converged when the Newton step is at rounding level (quadratic convergence makes
+            // the next step negligible) or the bracket has collapsed.
+            if (xn - x).abs() <= 1e-13 * (1.0 + x.abs()) || hi - lo <= 1e-14 * (1.0 + x.abs()) {
                 return xn;
             }
             x = xn;

@@ -8,10 +8,10 @@
 /// Which matrix-product implementation the decoder uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Backend {
-    /// Hand-written loops (default).
-    #[default]
+    /// Hand-written loops.
     Native,
-    /// faer `matmul` with `Par::Seq`.
+    /// faer `matmul` with `Par::Seq` (default).
+    #[default]
     Faer,
 }
 

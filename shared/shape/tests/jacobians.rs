@@ -56,6 +56,7 @@ fn rel_close(a: &[f64], b: &[f64], tol: f64) -> bool {
 #[test]
 fn decoder_forward_matches_reference_and_backends_agree() {
     let mut d = Decoder::new(24, 3);
+    d.backend = Backend::Native;
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     for l in &mut d.layers {
         for b in &mut l.b {
