@@ -27,6 +27,12 @@ enum Command {
     Inspect(nfslam_record::cli::InspectArgs),
     /// Generate a synthetic street in KITTI layout (or, `sim shapes`, the shape dataset).
     Sim(nfslam_sim::cli::Args),
+    /// Train models.
+    #[command(subcommand)]
+    Train(TrainCommand),
+    /// Evaluate results against ground truth.
+    #[command(subcommand)]
+    Eval(EvalCommand),
     /// Benchmarks.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -36,9 +42,56 @@ enum Command {
 }
 
 #[derive(Subcommand)]
+enum TrainCommand {
+    /// Train the NF-DeepSDF shape model (auto-decoder, then the flow) and the DeepSDF baseline.
+    Shape(nfslam_shape::cli::TrainArgs),
+}
+
+#[derive(Subcommand)]
+enum EvalCommand {
+    /// Trajectory accuracy: ATE (SE3/Sim3), RPE and the KITTI odometry metric.
+    Traj(nfslam_eval::cli::Args),
+}
+
+#[derive(Subcommand)]
 enum BenchCommand {
     /// Zero-copy bus vs a Unix-socket copy: latency, throughput, recorder cost.
     Ipc(bench_ipc::IpcArgs),
+    /// Front-end on the real KITTI pair: ORB extraction vs OpenCV, stereo matching, whole frame.
+    Frontend(nfslam_vision::cli::Args),
+    /// Mapper: tracking per frame and local bundle adjustment.
+    Slam(nfslam_slam::cli::Args),
+    /// Shape fitting on held-out shapes: the paper's Tables I and II.
+    Shapes(nfslam_shape::cli::BenchArgs),
+    /// Rendering of the synthetic world: time per stereo frame.
+    Render(RenderArgs),
+}
+
+/// Arguments of `nfslam bench render`.
+#[derive(clap::Args)]
+struct RenderArgs {
+    /// Frames to render.
+    #[arg(long, default_value_t = 10)]
+    frames: usize,
+    /// World seed.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+fn bench_render(a: RenderArgs) -> anyhow::Result<()> {
+    let r = nfslam_sim::bench::render_bench(a.frames, a.seed);
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+    } else {
+        println!(
+            "{} stereo frames 1241x376: median {:.3} s (min {:.3}, max {:.3}); world build {:.2} s",
+            r.frames, r.median_stereo_s, r.min_stereo_s, r.max_stereo_s, r.world_build_s
+        );
+    }
+    Ok(())
 }
 
 fn main() {
@@ -55,7 +108,13 @@ fn main() {
         Command::Replay(a) => replay::run(a),
         Command::Inspect(a) => nfslam_record::cli::inspect(a),
         Command::Sim(a) => nfslam_sim::cli::run(a),
+        Command::Train(TrainCommand::Shape(a)) => nfslam_shape::cli::run(a),
+        Command::Eval(EvalCommand::Traj(a)) => nfslam_eval::cli::run(a),
         Command::Bench(BenchCommand::Ipc(a)) => bench_ipc::run(a),
+        Command::Bench(BenchCommand::Frontend(a)) => nfslam_vision::cli::run(a),
+        Command::Bench(BenchCommand::Slam(a)) => nfslam_slam::cli::run(a),
+        Command::Bench(BenchCommand::Shapes(a)) => nfslam_shape::cli::run_bench(a),
+        Command::Bench(BenchCommand::Render(a)) => bench_render(a),
         Command::BenchIpcPeer(a) => bench_ipc::peer(a),
     };
     if let Err(e) = result {
