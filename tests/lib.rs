@@ -139,3 +139,21 @@ pub fn python_with_mcap() -> Option<String> {
         .is_ok_and(|s| s.success());
     ok.then(|| "python3".to_string())
 }
+
+/// Waits until `service` of the run `prefix` sends a heartbeat (it has joined the bus).
+pub fn wait_for_heartbeat(prefix: &str, service: &str, timeout: std::time::Duration) {
+    let bus = nfslam_bus::Bus::new(prefix, "probe").expect("join the bus");
+    let health = nfslam_bus::Subscriber::<nfslam_msgs::markers::HealthTopic>::with_defaults(&bus)
+        .expect("subscribe to health");
+    let t = std::time::Instant::now();
+    loop {
+        if let Some((msg, _)) = health
+            .recv_timeout(std::time::Duration::from_millis(200))
+            .expect("receive health")
+            && msg.root().service() == Some(service)
+        {
+            return;
+        }
+        assert!(t.elapsed() < timeout, "{service} never sent a heartbeat");
+    }
+}

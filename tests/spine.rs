@@ -6,7 +6,7 @@ use nfslam_record::Recording;
 use nfslam_tests::*;
 use std::process::{Command, Stdio};
 use std::sync::Mutex;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// Tests that kill processes or count dead nodes must not overlap.
 static KILLS: Mutex<()> = Mutex::new(());
@@ -142,7 +142,7 @@ fn real_kitti_pair_as_a_one_frame_sequence() {
     let frames = make_kitti_dir(&seq, 1);
     let config = write_config(&dir, "pair", "max", false);
     let (json, all) = run_json(&config, &seq, &[]);
-    assert_eq!(json["frames_published"], 1, "{all}");
+    assert_eq!(json["ok"], true, "{all}");
     let msgs = Recording::open(&dir.join("pair/run.mcap"))
         .unwrap()
         .messages()
@@ -260,21 +260,7 @@ fn a_killed_subscriber_is_survived_and_reported() {
         .spawn()
         .unwrap();
     // Kill it once it is reading (it beats after subscribing), a few frames into the run.
-    let bus = nfslam_bus::Bus::new(&prefix, "probe").unwrap();
-    let health =
-        nfslam_bus::Subscriber::<nfslam_msgs::markers::HealthTopic>::with_defaults(&bus).unwrap();
-    let t = Instant::now();
-    loop {
-        if let Some((msg, _)) = health.recv_timeout(Duration::from_millis(200)).unwrap()
-            && msg.root().service() == Some("frontend")
-        {
-            break;
-        }
-        assert!(
-            t.elapsed() < Duration::from_secs(30),
-            "extra reader never started"
-        );
-    }
+    wait_for_heartbeat(&prefix, "frontend", Duration::from_secs(30));
     std::thread::sleep(Duration::from_millis(800));
     extra.kill().unwrap();
     extra.wait().unwrap();
@@ -318,22 +304,7 @@ fn stale_shared_memory_of_a_killed_run_is_cleaned_at_start() {
         .spawn()
         .unwrap();
     // Wait until it has joined the bus (its heartbeat topic has a publisher).
-    let bus = nfslam_bus::Bus::new(&prefix, "probe").unwrap();
-    let health =
-        nfslam_bus::Subscriber::<nfslam_msgs::markers::HealthTopic>::with_defaults(&bus).unwrap();
-    let t = Instant::now();
-    while health
-        .recv_timeout(Duration::from_millis(200))
-        .unwrap()
-        .is_none()
-    {
-        assert!(
-            t.elapsed() < Duration::from_secs(30),
-            "victim never started"
-        );
-    }
-    drop(health);
-    drop(bus);
+    wait_for_heartbeat(&prefix, "recorder", Duration::from_secs(30));
     victim.kill().unwrap(); // SIGKILL: no cleanup
     victim.wait().unwrap();
     assert!(

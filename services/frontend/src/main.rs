@@ -31,13 +31,7 @@ struct Args {
 }
 
 fn main() {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    nfslam_bus::runtime::init_logging();
     if let Err(e) = run(Args::parse()) {
         tracing::error!("frontend: {e:#}");
         eprintln!("nfslam-frontend: error: {e:#}");

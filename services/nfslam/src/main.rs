@@ -95,13 +95,7 @@ fn bench_render(a: RenderArgs) -> anyhow::Result<()> {
 }
 
 fn main() {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    nfslam_bus::runtime::init_logging();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Run(a) => run::run(a),

@@ -50,13 +50,7 @@ struct Args {
 const EXIT_GAPS: i32 = 2;
 
 fn main() {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    nfslam_bus::runtime::init_logging();
     let args = Args::parse();
     match run(args) {
         Ok(0) => {}

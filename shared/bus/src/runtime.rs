@@ -10,6 +10,18 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+/// Logs to stderr with `tracing`, level from `RUST_LOG` (default `info`); every process calls
+/// this first.
+pub fn init_logging() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+}
+
 /// Set once SIGINT or SIGTERM arrived: finish what is queued, then exit.
 #[derive(Clone, Debug)]
 pub struct Shutdown(Arc<AtomicBool>);
