@@ -50,6 +50,9 @@ pub struct PeerArgs {
     /// Acknowledge every frame (latency mode) or not (throughput mode).
     #[arg(long)]
     pub ack: bool,
+    /// Reference only: poll instead of sleeping on the event (isolates the wake-up cost).
+    #[arg(long)]
+    pub poll: bool,
 }
 
 fn mono_ns() -> u64 {
@@ -109,6 +112,9 @@ pub struct IpcReport {
     pub latency_ratio_p50: f64,
     /// Bus throughput / socket throughput.
     pub throughput_ratio: f64,
+    /// Reference only: bus latency with a polling reader (no wake-up), which isolates the
+    /// transport cost from the operating system's wake-up of a sleeping process.
+    pub bus_polling_reader_latency: Latency,
     /// Median cost of building a frame in shared memory and sending it (publisher side), µs.
     pub publish_p50_us: f64,
     /// The same with a second subscriber (e.g. the recorder) attached, µs.
@@ -132,6 +138,7 @@ fn spawn_peer(
     frames: usize,
     out: &std::path::Path,
     ack: bool,
+    poll: bool,
 ) -> Result<Child> {
     let exe = std::env::current_exe()?;
     let mut cmd = Command::new(exe);
@@ -149,6 +156,9 @@ fn spawn_peer(
     .stdin(Stdio::null());
     if ack {
         cmd.arg("--ack");
+    }
+    if poll {
+        cmd.arg("--poll");
     }
     cmd.spawn()
         .context("cannot start the benchmark peer process")
@@ -183,13 +193,15 @@ fn bus_pass(
     total: usize,
     ack: bool,
     extra_subscriber: bool,
+    poll: bool,
     dir: &std::path::Path,
 ) -> Result<(Vec<u64>, Vec<u64>, Vec<f64>)> {
-    let prefix = format!(
-        "nfslam-bench-{}-{}",
-        std::process::id(),
-        if ack { "lat" } else { "tput" }
-    );
+    let tag = match (ack, poll) {
+        (_, true) => "poll",
+        (true, false) => "lat",
+        (false, false) => "tput",
+    };
+    let prefix = format!("nfslam-bench-{}-{tag}", std::process::id());
     let bus = Bus::new(&prefix, "bench")?;
     let opts = TopicOptions {
         subscriber_buffer: 4,
@@ -206,8 +218,8 @@ fn bus_pass(
     } else {
         None
     };
-    let out = dir.join(format!("bus-{}.stamps", if ack { "lat" } else { "tput" }));
-    let child = spawn_peer("bus", &prefix, total, &out, ack)?;
+    let out = dir.join(format!("bus-{tag}.stamps"));
+    let child = spawn_peer("bus", &prefix, total, &out, ack, poll)?;
     let want = 1 + usize::from(extra_subscriber);
     if !publisher.wait_for_subscribers(want, Duration::from_secs(20)) {
         bail!("benchmark peer did not subscribe");
@@ -254,7 +266,14 @@ fn socket_pass(
     let listener =
         UnixListener::bind(&path).with_context(|| format!("cannot bind {}", path.display()))?;
     let out = dir.join(format!("sock-{}.stamps", if ack { "lat" } else { "tput" }));
-    let child = spawn_peer("socket", &path.display().to_string(), total, &out, ack)?;
+    let child = spawn_peer(
+        "socket",
+        &path.display().to_string(),
+        total,
+        &out,
+        ack,
+        false,
+    )?;
     let (mut stream, _) = listener.accept()?;
     let mut send = Vec::with_capacity(total);
     let len = (bytes.len() as u64).to_le_bytes();
@@ -289,9 +308,21 @@ pub fn peer(args: PeerArgs) -> Result<()> {
                 None
             };
             for _ in 0..args.frames {
-                let (msg, header) = sub
-                    .recv_timeout(Duration::from_secs(20))?
-                    .context("benchmark peer: no frame within 20 s")?;
+                let (msg, header) = if args.poll {
+                    let start = std::time::Instant::now();
+                    loop {
+                        if let Some(m) = sub.try_recv()? {
+                            break m;
+                        }
+                        if start.elapsed() > Duration::from_secs(20) {
+                            bail!("benchmark peer: no frame within 20 s");
+                        }
+                        std::hint::spin_loop();
+                    }
+                } else {
+                    sub.recv_timeout(Duration::from_secs(20))?
+                        .context("benchmark peer: no frame within 20 s")?
+                };
                 let t = mono_ns();
                 // Read the message in place, as a consumer would.
                 let root = msg.root();
@@ -342,7 +373,7 @@ pub fn run(args: IpcArgs) -> Result<()> {
     std::fs::create_dir_all(&dir)?;
     let total = args.frames + args.warmup;
     let w = args.warmup;
-    let bar = indicatif::ProgressBar::new(5);
+    let bar = indicatif::ProgressBar::new(6);
     bar.set_style(
         indicatif::ProgressStyle::with_template("{msg} [{bar:20}] {pos}/{len}").expect("template"),
     );
@@ -357,13 +388,16 @@ pub fn run(args: IpcArgs) -> Result<()> {
     let bytes = fbb.finished_data().to_vec();
 
     bar.set_message("bus latency");
-    let (bs, br, pub1) = bus_pass(total, true, false, &dir)?;
+    let (bs, br, pub1) = bus_pass(total, true, false, false, &dir)?;
     bar.inc(1);
     bar.set_message("bus latency + recorder");
-    let (_, _, pub2) = bus_pass(total, true, true, &dir)?;
+    let (_, _, pub2) = bus_pass(total, true, true, false, &dir)?;
+    bar.inc(1);
+    bar.set_message("bus latency, polling reader");
+    let (ps, pr, _) = bus_pass(total, true, false, true, &dir)?;
     bar.inc(1);
     bar.set_message("bus throughput");
-    let (ts, tr, _) = bus_pass(total, false, false, &dir)?;
+    let (ts, tr, _) = bus_pass(total, false, false, false, &dir)?;
     bar.inc(1);
     bar.set_message("socket latency");
     let (ss, sr) = socket_pass(total, true, &dir, &bytes)?;
@@ -397,6 +431,7 @@ pub fn run(args: IpcArgs) -> Result<()> {
         throughput_ratio: bus.throughput_fps / socket.throughput_fps,
         bus,
         socket,
+        bus_polling_reader_latency: latency(&ps[w..], &pr[w..]),
         publish_p50_us: median(&pub1[w..]),
         publish_with_recorder_p50_us: median(&pub2[w..]),
     };
