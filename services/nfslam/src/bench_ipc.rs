@@ -461,6 +461,10 @@ pub fn run(args: IpcArgs) -> Result<()> {
             );
         }
         println!(
+            "reference, polling reader (no wake-up): p50 {:.1} us, p99 {:.1} us",
+            report.bus_polling_reader_latency.p50_us, report.bus_polling_reader_latency.p99_us
+        );
+        println!(
             "latency ratio socket/bus (p50): {:.1}x",
             report.latency_ratio_p50
         );
