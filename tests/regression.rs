@@ -47,3 +47,51 @@ fn the_fixture_is_a_complete_recording() {
     assert_eq!(count("stereo_frame"), Some(3));
     assert_eq!(count("frame_features"), Some(3));
 }
+
+/// Replaying a test drive through the whole graph (`nfslam run --source mcap`) reproduces the
+/// recorded inputs and the front-end's recorded outputs byte for byte.
+#[test]
+fn a_recording_replayed_through_the_graph_reproduces_its_outputs() {
+    let dir = temp_dir("regress-graph");
+    let fixture = repo().join(FIXTURE);
+    let config = repo().join("deploy/default.toml");
+    let out = nfslam(&[
+        "run",
+        "--config",
+        config.to_str().unwrap(),
+        "--source",
+        "mcap",
+        "--source-path",
+        fixture.to_str().unwrap(),
+        "--out-dir",
+        dir.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(out.status.success(), "{}", text(&out));
+    let old = nfslam_record::Recording::open(&fixture)
+        .unwrap()
+        .messages()
+        .unwrap();
+    let new = nfslam_record::Recording::open(&dir.join("default/run.mcap"))
+        .unwrap()
+        .messages()
+        .unwrap();
+    for topic in [
+        nfslam_msgs::TopicId::StereoFrame,
+        nfslam_msgs::TopicId::FrameFeatures,
+    ] {
+        let a: Vec<_> = old
+            .iter()
+            .filter(|m| m.topic.id == topic)
+            .map(|m| &m.bytes)
+            .collect();
+        let b: Vec<_> = new
+            .iter()
+            .filter(|m| m.topic.id == topic)
+            .map(|m| &m.bytes)
+            .collect();
+        assert_eq!(a.len(), 3);
+        assert!(a == b, "{topic:?} differs from the recording");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
