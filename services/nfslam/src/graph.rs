@@ -70,3 +70,33 @@ pub fn binary_path(spec: &ServiceSpec) -> anyhow::Result<std::path::PathBuf> {
     }
     Ok(path)
 }
+
+/// Starts a service with its output appended to `log`, in its own process group: a terminal
+/// Ctrl-C reaches only the launcher, which then stops the graph in order.
+pub fn spawn(
+    spec: &ServiceSpec,
+    args: &[String],
+    log: &std::path::Path,
+) -> anyhow::Result<std::process::Child> {
+    use anyhow::Context;
+    let bin = binary_path(spec)?;
+    let file = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(log)
+        .with_context(|| format!("cannot open log {}", log.display()))?;
+    let mut cmd = std::process::Command::new(&bin);
+    cmd.args(args)
+        .stdin(std::process::Stdio::null())
+        .stdout(file.try_clone()?)
+        .stderr(file);
+    std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
+    cmd.spawn()
+        .with_context(|| format!("cannot start {}", bin.display()))
+}
+
+/// Asks a service to drain and exit (SIGTERM).
+pub fn terminate(child: &std::process::Child) {
+    let pid = nix::unistd::Pid::from_raw(child.id() as i32);
+    let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
+}

@@ -16,7 +16,7 @@ use nfslam_record::{RecordedMessage, Recording};
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
+use std::process::Child;
 use std::time::Duration;
 
 /// Arguments of `nfslam replay`.
@@ -115,22 +115,8 @@ fn mismatch(topic: &str, index: usize, rec: &RecordedMessage, replayed: Option<&
     }
 }
 
-fn spawn_service(spec: &ServiceSpec, args: &[String], log: &std::path::Path) -> Result<Child> {
-    let bin = graph::binary_path(spec)?;
-    let file =
-        std::fs::File::create(log).with_context(|| format!("cannot create {}", log.display()))?;
-    Command::new(&bin)
-        .args(args)
-        .stdin(Stdio::null())
-        .stdout(file.try_clone()?)
-        .stderr(file)
-        .spawn()
-        .with_context(|| format!("cannot start {}", bin.display()))
-}
-
 fn stop(child: &mut Child, wait: Duration) -> Result<std::process::ExitStatus> {
-    let pid = nix::unistd::Pid::from_raw(child.id() as i32);
-    let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
+    graph::terminate(child);
     let start = std::time::Instant::now();
     loop {
         if let Some(st) = child.try_wait()? {
@@ -195,7 +181,7 @@ fn replay_recorder(
     topics.sort_by_key(|t| t.id.0);
     topics.dedup_by_key(|t| t.id.0);
     let mut pubs = publishers(&bus, &topics)?;
-    let mut child = spawn_service(
+    let mut child = graph::spawn(
         spec,
         &[
             "--prefix".into(),
@@ -338,7 +324,7 @@ fn replay_service(
         );
     }
     let log = dir.join(format!("{}.log", spec.name));
-    let mut child = spawn_service(spec, &["--prefix".into(), prefix.clone()], &log)?;
+    let mut child = graph::spawn(spec, &["--prefix".into(), prefix.clone()], &log)?;
     let timeout = Duration::from_secs_f64(args.timeout_s);
     wait_subscribed(&pubs, timeout, spec.name)?;
     let mut published = 0;

@@ -11,7 +11,7 @@ use nfslam_msgs::markers::HealthTopic;
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus, Stdio};
+use std::process::{Child, ExitStatus};
 use std::time::{Duration, Instant};
 
 /// The launch config shipped as `deploy/default.toml`, used when no config file is found.
@@ -267,29 +267,6 @@ struct Running {
     stopping: bool,
 }
 
-fn spawn(bin: &Path, args: &[String], log: &Path) -> Result<Child> {
-    let file = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(log)
-        .with_context(|| format!("cannot open log {}", log.display()))?;
-    let mut cmd = Command::new(bin);
-    cmd.args(args)
-        .stdin(Stdio::null())
-        .stdout(file.try_clone()?)
-        .stderr(file);
-    // Own process group: a terminal Ctrl-C reaches only the launcher, which then stops the
-    // graph in order instead of every process dying at once.
-    std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
-    cmd.spawn()
-        .with_context(|| format!("cannot start {}", bin.display()))
-}
-
-fn terminate(child: &Child) {
-    let pid = nix::unistd::Pid::from_raw(child.id() as i32);
-    let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
-}
-
 fn describe(status: &ExitStatus) -> String {
     use std::os::unix::process::ExitStatusExt;
     match (status.code(), status.signal()) {
@@ -489,8 +466,7 @@ pub fn run(args: RunArgs) -> Result<()> {
             .iter_mut()
             .filter(|s| s.spec.stage == stage && s.spec.name != "player")
         {
-            let bin = graph::binary_path(s.spec)?;
-            s.child = Some(spawn(&bin, &s.args, &s.log)?);
+            s.child = Some(graph::spawn(s.spec, &s.args, &s.log)?);
             tracing::debug!("started {} ({})", s.spec.name, s.args.join(" "));
         }
         let mut waiting: Vec<&str> = services
@@ -517,7 +493,7 @@ pub fn run(args: RunArgs) -> Result<()> {
             }
             if since.elapsed() > ready_timeout || shutdown.requested() {
                 for s in services.iter().filter_map(|s| s.child.as_ref()) {
-                    terminate(s);
+                    graph::terminate(s);
                 }
                 bail!(
                     "{} did not report ready within {:.0} s",
@@ -528,8 +504,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         }
     }
     for s in services.iter_mut().filter(|s| s.spec.name == "player") {
-        let bin = graph::binary_path(s.spec)?;
-        s.child = Some(spawn(&bin, &s.args, &s.log)?);
+        s.child = Some(graph::spawn(s.spec, &s.args, &s.log)?);
         tracing::debug!("started {} ({})", s.spec.name, s.args.join(" "));
     }
     for s in services.iter_mut() {
@@ -624,8 +599,7 @@ pub fn run(args: RunArgs) -> Result<()> {
                         );
                         s.restarts.push_back(now);
                         s.total_restarts += 1;
-                        let bin = graph::binary_path(s.spec)?;
-                        s.child = Some(spawn(&bin, &s.args, &s.log)?);
+                        s.child = Some(graph::spawn(s.spec, &s.args, &s.log)?);
                         s.last_beat = Instant::now();
                         any_running = true;
                     } else {
@@ -653,7 +627,7 @@ pub fn run(args: RunArgs) -> Result<()> {
                     if !s.stopping {
                         s.stopping = true;
                         tracing::debug!("stopping {}", s.spec.name);
-                        terminate(child);
+                        graph::terminate(child);
                     }
                     break;
                 }
