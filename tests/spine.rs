@@ -134,13 +134,13 @@ fn kitti_sequence_is_recorded_exactly_once_and_replays_identically() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// The real KITTI pair as a one-frame sequence, as fast as backpressure allows.
+/// The real KITTI pair as a one-frame sequence (lockstep: the rate with the no-loss guarantee).
 #[test]
 fn real_kitti_pair_as_a_one_frame_sequence() {
     let dir = temp_dir("pair");
     let seq = dir.join("pair-seq");
     let frames = make_kitti_dir(&seq, 1);
-    let config = write_config(&dir, "pair", "max", false);
+    let config = write_config(&dir, "pair", "lockstep", false);
     let (json, all) = run_json(&config, &seq, &[]);
     assert_eq!(json["ok"], true, "{all}");
     let msgs = Recording::open(&dir.join("pair/run.mcap"))
