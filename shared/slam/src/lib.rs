@@ -22,4 +22,5 @@ pub mod synthetic;
 pub mod tracker;
 
 pub use frame::{Descriptor, FrameObservation, Keypoint};
-pub use tracker::{FrameResult, Tracker, TrackerParams, TrackingState};
+pub use map::{KeyFrame, KfId, Map, MapChanges, MapPoint, PointId};
+pub use tracker::{FrameResult, TrackError, Tracker, TrackerParams, TrackingState};

@@ -117,9 +117,79 @@ pub struct Map {
     pub points: BTreeMap<PointId, MapPoint>,
     next_kf: KfId,
     next_point: PointId,
+    changes: ChangeLog,
+}
+
+/// What changed in the map since the last [`Map::take_changes`] (sorted ids, deterministic).
+#[derive(Clone, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct MapChanges {
+    /// Keyframes that are new or whose pose moved (local BA, loop correction, global BA).
+    pub keyframes: Vec<KfId>,
+    /// Points that are new or whose position moved.
+    pub points: Vec<PointId>,
+    /// Points removed (may include ids created and removed since the last call).
+    pub removed_points: Vec<PointId>,
+    /// Keyframes removed (culling; may include ids created and removed since the last call).
+    pub removed_keyframes: Vec<KfId>,
+    /// Whether a loop was closed since the last call.
+    pub loop_closed: bool,
+}
+
+#[derive(Clone, Debug, Default)]
+struct ChangeLog {
+    keyframes: BTreeSet<KfId>,
+    points: BTreeSet<PointId>,
+    removed_points: BTreeSet<PointId>,
+    removed_keyframes: BTreeSet<KfId>,
+    loop_closed: bool,
 }
 
 impl Map {
+    /// Returns what changed since the last call and starts a new record.
+    pub fn take_changes(&mut self) -> MapChanges {
+        let c = std::mem::take(&mut self.changes);
+        MapChanges {
+            keyframes: c
+                .keyframes
+                .into_iter()
+                .filter(|k| self.keyframes.contains_key(k))
+                .collect(),
+            points: c
+                .points
+                .into_iter()
+                .filter(|p| self.points.contains_key(p))
+                .collect(),
+            removed_points: c.removed_points.into_iter().collect(),
+            removed_keyframes: c.removed_keyframes.into_iter().collect(),
+            loop_closed: c.loop_closed,
+        }
+    }
+
+    /// Sets the pose of a keyframe (recorded as a change).
+    pub fn set_keyframe_pose(&mut self, kf: KfId, t_cw: Se3) {
+        if let Some(k) = self.keyframes.get_mut(&kf) {
+            if k.t_cw != t_cw {
+                self.changes.keyframes.insert(kf);
+            }
+            k.t_cw = t_cw;
+        }
+    }
+
+    /// Sets the position of a point (recorded as a change).
+    pub fn set_point_pos(&mut self, p: PointId, pos: Vector3<f64>) {
+        if let Some(mp) = self.points.get_mut(&p) {
+            if mp.pos != pos {
+                self.changes.points.insert(p);
+            }
+            mp.pos = pos;
+        }
+    }
+
+    /// Records that a loop was closed (reported by the next [`Map::take_changes`]).
+    pub fn mark_loop_closed(&mut self) {
+        self.changes.loop_closed = true;
+    }
+
     /// Observation count of a point with stereo observations counted twice (ORB-SLAM2).
     pub fn weighted_observations(&self, mp: &MapPoint) -> usize {
         mp.observations
@@ -134,6 +204,7 @@ impl Map {
         self.next_kf += 1;
         let id = kf.id;
         self.keyframes.insert(id, kf);
+        self.changes.keyframes.insert(id);
         id
     }
 
@@ -147,6 +218,7 @@ impl Map {
     ) -> PointId {
         let id = self.next_point;
         self.next_point += 1;
+        self.changes.points.insert(id);
         let k = &self.keyframes[&kf];
         let mut obs = BTreeMap::new();
         obs.insert(kf, idx);
@@ -196,6 +268,7 @@ impl Map {
     /// Removes a point and every reference to it.
     pub fn erase_point(&mut self, p: PointId) {
         if let Some(mp) = self.points.remove(&p) {
+            self.changes.removed_points.insert(p);
             for (kf, idx) in mp.observations {
                 if let Some(k) = self.keyframes.get_mut(&kf)
                     && k.points[idx] == Some(p)
@@ -329,5 +402,6 @@ impl Map {
             }
         }
         self.keyframes.remove(&kf);
+        self.changes.removed_keyframes.insert(kf);
     }
 }

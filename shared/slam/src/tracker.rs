@@ -25,7 +25,7 @@ use crate::graph::mono::MonoFactor;
 use crate::graph::solver::{Graph, SolveError};
 use crate::graph::stereo::StereoFactor;
 use crate::graph::{Factor, Robust, Values};
-use crate::map::{KeyFrame, KfId, Map, PointId};
+use crate::map::{KeyFrame, KfId, Map, MapChanges, PointId};
 use crate::matcher::{Frame, ProjectionQuery, search_by_descriptor, search_by_projection};
 use crate::pose_opt::{PoseObservation, optimize_pose};
 
@@ -194,6 +194,12 @@ impl Tracker {
             recent_points: Vec::new(),
             frames: 0,
         }
+    }
+
+    /// What changed in the map since the last call (new or moved keyframes and points,
+    /// removals, loop closures), sorted by id.
+    pub fn take_changes(&mut self) -> MapChanges {
+        self.map.take_changes()
     }
 
     /// Current state.
@@ -624,16 +630,13 @@ impl Tracker {
             .collect();
         erase.sort_unstable();
         for (i, &id) in problem.pose_ids.iter().enumerate() {
-            if !problem.graph.fixed_poses[i]
-                && let Some(k) = self.map.keyframes.get_mut(&id)
-            {
-                k.t_cw = problem.graph.values.poses[i];
+            if !problem.graph.fixed_poses[i] {
+                self.map
+                    .set_keyframe_pose(id, problem.graph.values.poses[i]);
             }
         }
         for (j, &id) in problem.point_ids.iter().enumerate() {
-            if let Some(mp) = self.map.points.get_mut(&id) {
-                mp.pos = problem.graph.values.points[j];
-            }
+            self.map.set_point_pos(id, problem.graph.values.points[j]);
         }
         for (p, k) in erase {
             self.map.erase_observation(p, k);

@@ -122,3 +122,57 @@ fn bad_input_is_an_error_naming_frame_and_field() {
     let e = t.track(&obs).unwrap_err().to_string();
     assert!(e.contains("octave 9"), "{e}");
 }
+
+/// A consumer that applies every `take_changes` to its own copy ends with exactly the map's
+/// keyframe poses and point positions, and two runs report identical changes.
+#[test]
+fn map_changes_replicate_the_map_and_are_deterministic() {
+    use std::collections::BTreeMap;
+    let cam = StereoCamera::kitti_00();
+    let gt = kitti00(40);
+    let world = street_world(&gt, 60, 3);
+    let noise = ObservationNoise::default();
+    let obs: Vec<_> = gt
+        .iter()
+        .enumerate()
+        .map(|(i, p)| observe(&world, &cam, p, i as u64, &noise, 4))
+        .collect();
+    let run = || {
+        let mut t = Tracker::new(TrackerParams::new(cam));
+        let mut kfs: BTreeMap<u64, Se3> = BTreeMap::new();
+        let mut pts: BTreeMap<u64, nalgebra::Vector3<f64>> = BTreeMap::new();
+        let mut log = Vec::new();
+        for o in &obs {
+            t.track(o).unwrap();
+            let c = t.take_changes();
+            assert!(c.keyframes.windows(2).all(|w| w[0] < w[1]), "sorted");
+            assert!(c.points.windows(2).all(|w| w[0] < w[1]), "sorted");
+            for k in &c.removed_keyframes {
+                kfs.remove(k);
+            }
+            for p in &c.removed_points {
+                pts.remove(p);
+            }
+            for k in &c.keyframes {
+                kfs.insert(*k, t.map.keyframes[k].t_cw);
+            }
+            for p in &c.points {
+                pts.insert(*p, t.map.points[p].pos);
+            }
+            log.push(c);
+        }
+        // Nothing happened since the last call.
+        let c = t.take_changes();
+        assert!(c.keyframes.is_empty() && c.points.is_empty() && c.removed_points.is_empty());
+        let live_kfs: BTreeMap<u64, Se3> =
+            t.map.keyframes.iter().map(|(k, v)| (*k, v.t_cw)).collect();
+        let live_pts: BTreeMap<u64, _> = t.map.points.iter().map(|(k, v)| (*k, v.pos)).collect();
+        assert_eq!(kfs, live_kfs, "replicated keyframes");
+        assert_eq!(pts, live_pts, "replicated points");
+        log
+    };
+    let a = run();
+    let b = run();
+    assert!(a.iter().filter(|c| !c.keyframes.is_empty()).count() >= 2);
+    assert_eq!(a, b, "two runs report different changes");
+}
