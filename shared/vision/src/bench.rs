@@ -9,7 +9,8 @@ use nfslam_geometry::{GreyImage, StereoCamera};
 
 use crate::detection::Detection;
 use crate::frontend::{Frontend, FrontendConfig, StereoFeatures};
-use crate::orb::OrbExtractor;
+use crate::orb::{OrbExtractor, OrbFeatures};
+use crate::pyramid::{Pyramid, gaussian_blur_7x7};
 use crate::stereo::compute_stereo_matches;
 
 /// CPU time of the calling thread in nanoseconds (`CLOCK_THREAD_CPUTIME_ID`), or `None` where
@@ -271,4 +272,134 @@ pub fn time_opencv(
     let text = String::from_utf8_lossy(&out.stdout);
     serde_json::from_str(text.trim())
         .map_err(|e| anyhow::anyhow!("{}: bad JSON output {text:?}: {e}", script.display()))
+}
+
+/// Time of each stage of the front-end's work on one image (milliseconds, thread CPU time when
+/// available, else wall time), as [`crate::frontend::extract_side`] runs them.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct SideStages {
+    /// Pyramid levels (bilinear resize).
+    pub pyramid_ms: f64,
+    /// Gaussian blur of every level.
+    pub blur_ms: f64,
+    /// FAST score maps of every level.
+    pub fast_ms: f64,
+    /// Cells (non-maximum suppression, two thresholds) and quadtree distribution.
+    pub octree_ms: f64,
+    /// Intensity-centroid orientation of the kept corners.
+    pub orientation_ms: f64,
+    /// ROI densification (cells, quadtree and orientation inside the ROIs).
+    pub roi_ms: f64,
+    /// Steered rBRIEF descriptors of all keypoints.
+    pub descriptors_ms: f64,
+    /// Sum of the stages.
+    pub total_ms: f64,
+}
+
+/// Per-stage medians of the front-end on one stereo frame, one thread.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct StageTiming {
+    /// Iterations per median.
+    pub iterations: usize,
+    /// Left image.
+    pub left: SideStages,
+    /// Right image (`right_features_factor` times the budget).
+    pub right: SideStages,
+    /// Stereo matching.
+    pub stereo_ms: f64,
+    /// Everything (left + right + stereo), the 1-thread work per stereo frame.
+    pub total_ms: f64,
+}
+
+fn stage_ms<T>(f: impl FnOnce() -> T) -> (f64, T) {
+    let (wall, cpu, out) = time_once(f);
+    (if cpu.is_finite() { cpu } else { wall }, out)
+}
+
+fn side_stages(
+    ex: &OrbExtractor,
+    img: &GreyImage,
+    rois: &[crate::orb::Roi],
+) -> (SideStages, Pyramid, OrbFeatures) {
+    let mut s = SideStages::default();
+    let (t, levels) = stage_ms(|| Pyramid::build_levels(img, ex.scales()));
+    s.pyramid_ms = t;
+    let (t, blurred) = stage_ms(|| levels.iter().map(gaussian_blur_7x7).collect::<Vec<_>>());
+    s.blur_ms = t;
+    let pyr = Pyramid { levels, blurred };
+    let (t, maps) = stage_ms(|| ex.score_maps(&pyr));
+    s.fast_ms = t;
+    let (t, corners) = stage_ms(|| ex.select_corners(&pyr, &maps));
+    s.octree_ms = t;
+    let (t, mut kps) = stage_ms(|| ex.orient(&pyr, &corners));
+    s.orientation_ms = t;
+    let (t, roi) = stage_ms(|| ex.detect_rois_with_maps(&pyr, &maps, rois, &kps));
+    s.roi_ms = t;
+    kps.extend(roi);
+    let (t, feats) = stage_ms(|| ex.describe(&pyr, kps));
+    s.descriptors_ms = t;
+    s.total_ms = s.pyramid_ms
+        + s.blur_ms
+        + s.fast_ms
+        + s.octree_ms
+        + s.orientation_ms
+        + s.roi_ms
+        + s.descriptors_ms;
+    (s, pyr, feats)
+}
+
+/// Per-stage timing of the front-end's work on one stereo frame (one thread, densification
+/// on `detections`), medians over `iterations`; the stages compose to exactly what
+/// [`Frontend::process`] computes (checked by the tests).
+pub fn stage_timing(
+    config: &FrontendConfig,
+    camera: StereoCamera,
+    left: &GreyImage,
+    right: &GreyImage,
+    detections: &[Detection],
+    iterations: usize,
+    mut progress: impl FnMut(),
+) -> Result<StageTiming, crate::VisionError> {
+    let fe = Frontend::new(config.clone(), camera)?;
+    let (rois_l, rois_r) = fe.rois(detections);
+    let mut samples: Vec<(SideStages, SideStages, f64)> = Vec::new();
+    for _ in 0..iterations.max(1) {
+        let (sl, pl, fl) = side_stages(fe.extractor(), left, &rois_l);
+        let (sr, pr, fr) = side_stages(fe.right_extractor(), right, &rois_r);
+        let (t, m) = stage_ms(|| {
+            compute_stereo_matches(
+                &fl,
+                &pl,
+                &fr,
+                &pr,
+                fe.extractor().scales(),
+                camera.bf() as f32,
+                camera.baseline as f32,
+            )
+        });
+        std::hint::black_box(m);
+        samples.push((sl, sr, t));
+        progress();
+    }
+    let med = |f: &dyn Fn(&(SideStages, SideStages, f64)) -> f64| -> f64 {
+        let mut v: Vec<f64> = samples.iter().map(f).collect();
+        median(&mut v)
+    };
+    let side = |pick: &dyn Fn(&(SideStages, SideStages, f64)) -> SideStages| SideStages {
+        pyramid_ms: med(&|s| pick(s).pyramid_ms),
+        blur_ms: med(&|s| pick(s).blur_ms),
+        fast_ms: med(&|s| pick(s).fast_ms),
+        octree_ms: med(&|s| pick(s).octree_ms),
+        orientation_ms: med(&|s| pick(s).orientation_ms),
+        roi_ms: med(&|s| pick(s).roi_ms),
+        descriptors_ms: med(&|s| pick(s).descriptors_ms),
+        total_ms: med(&|s| pick(s).total_ms),
+    };
+    Ok(StageTiming {
+        iterations: samples.len(),
+        left: side(&|s| s.0),
+        right: side(&|s| s.1),
+        stereo_ms: med(&|s| s.2),
+        total_ms: med(&|s| s.0.total_ms + s.1.total_ms + s.2),
+    })
 }

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use clap::Args as ClapArgs;
 use nfslam_geometry::StereoCamera;
 
-use crate::bench::{densification_gain, time_frontend, time_opencv};
+use crate::bench::{SideStages, densification_gain, stage_timing, time_frontend, time_opencv};
 use crate::frontend::FrontendConfig;
 
 /// Arguments of `nfslam bench frontend`.
@@ -45,7 +45,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.json {
         bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     }
+    bar.set_length((n * 6) as u64);
     let timing = time_frontend(&config, camera, &left, &right, &dets, n, || bar.inc(1))?;
+    let stages = stage_timing(&config, camera, &left, &right, &dets, n, || bar.inc(1))?;
     bar.finish_and_clear();
     let opencv = if args.no_opencv {
         None
@@ -66,6 +68,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.json {
         let v = serde_json::json!({
             "timing": timing,
+            "stages": stages,
             "opencv": opencv,
             "extract_ratio_vs_opencv": ratio,
             "extract_cpu_ratio_vs_opencv": ratio_cpu,
@@ -94,6 +97,26 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             timing.frontend_1thread_cpu_ms,
             timing.frontend_plain_ms,
             timing.stereo_matches
+        );
+        let row = |name: &str, f: &dyn Fn(&SideStages) -> f64| {
+            println!(
+                "  {name:<13} {:>7.2} {:>7.2}",
+                f(&stages.left),
+                f(&stages.right)
+            );
+        };
+        println!("stages, ms CPU (1 thread, medians): left / right");
+        row("pyramid", &|s| s.pyramid_ms);
+        row("blur", &|s| s.blur_ms);
+        row("FAST", &|s| s.fast_ms);
+        row("cells+octree", &|s| s.octree_ms);
+        row("orientation", &|s| s.orientation_ms);
+        row("ROI", &|s| s.roi_ms);
+        row("descriptors", &|s| s.descriptors_ms);
+        row("side total", &|s| s.total_ms);
+        println!(
+            "  stereo {:.2}, frame total {:.2}",
+            stages.stereo_ms, stages.total_ms
         );
         println!(
             "cars: keypoints {} -> {}, stereo matches {} -> {}, close points {} -> {}",

@@ -33,7 +33,10 @@ const CIRCLE: [(i32, i32); 16] = [
 
 /// FAST scores of the pixels of a rectangle of one image: `score >= t` exactly when the pixel is
 /// a FAST-9 corner at threshold `t`, for every `t >= min_threshold`; 0 below that and within 3
-/// pixels of the image border.
+/// pixels of the image border. `peaks` holds the score where it is strictly greater than all 8
+/// neighbours' (0 elsewhere and on the rectangle's border): inside a detection cell, away from
+/// the cell's border, non-maximum suppression at any `t >= min_threshold` keeps exactly the
+/// pixels with `peaks >= t`.
 #[derive(Clone, Debug)]
 pub struct ScoreMap {
     /// Left column of the rectangle in image pixels.
@@ -46,6 +49,8 @@ pub struct ScoreMap {
     pub h: usize,
     /// Scores, row-major over the rectangle.
     pub scores: Vec<u8>,
+    /// Scores of the strict 8-neighbour maxima, row-major over the rectangle.
+    pub peaks: Vec<u8>,
 }
 
 impl ScoreMap {
@@ -59,40 +64,82 @@ impl ScoreMap {
     }
 }
 
-/// OpenCV's `cornerScore<16>`: the largest threshold at which the pixel is a corner, i.e.
-/// `max(max over 9-arcs of min d, max over 9-arcs of min -d) - 1` with `d = centre - circle`
-/// (OpenCV's pruned loop computes the same maximum). Written as sliding minima/maxima over the
-/// doubled sequence so that it vectorises.
-#[inline]
-fn corner_score(d: &[i16; 16]) -> i16 {
-    let mut dd = [0i16; 32];
-    dd[..16].copy_from_slice(d);
-    dd[16..].copy_from_slice(d);
-    let mut mn2 = [0i16; 31];
-    let mut mx2 = [0i16; 31];
-    for k in 0..31 {
-        mn2[k] = dd[k].min(dd[k + 1]);
-        mx2[k] = dd[k].max(dd[k + 1]);
-    }
-    let mut mn4 = [0i16; 29];
-    let mut mx4 = [0i16; 29];
-    for k in 0..29 {
-        mn4[k] = mn2[k].min(mn2[k + 2]);
-        mx4[k] = mx2[k].max(mx2[k + 2]);
-    }
-    let mut best_dark = i16::MIN;
-    let mut best_bright = i16::MAX;
+/// Pixels per block of the vectorised score computation.
+const BLOCK: usize = 32;
+
+/// For each lane, the largest over the 16 arcs of 9 contiguous circle pixels of the smallest
+/// value on the arc (sliding minima of widths 2, 4, 8, then 9), in `u8` lanes.
+/// Working arrays of [`score_block`], allocated once per map (not per block).
+struct Scratch {
+    d: [[u8; BLOCK]; 16],
+    m2: [[u8; BLOCK]; 16],
+    m4: [[u8; BLOCK]; 16],
+}
+
+/// For each lane, the largest over the 16 arcs of 9 contiguous circle pixels of the smallest
+/// value on the arc (sliding minima of widths 2, 4, 8, then 9), in `u8` lanes; `s.d` holds the
+/// 16 values.
+#[inline(always)]
+fn best_arc_min(s: &mut Scratch) -> [u8; BLOCK] {
+    let Scratch { d, m2, m4 } = s;
     for k in 0..16 {
-        let mn9 = mn4[k].min(mn4[k + 4]).min(dd[k + 8]);
-        let mx9 = mx4[k].max(mx4[k + 4]).max(dd[k + 8]);
-        best_dark = best_dark.max(mn9);
-        best_bright = best_bright.min(mx9);
+        let (a, b, o) = (&d[k], &d[(k + 1) & 15], &mut m2[k]);
+        for j in 0..BLOCK {
+            o[j] = a[j].min(b[j]);
+        }
     }
-    best_dark.max(-best_bright) - 1
+    for k in 0..16 {
+        let (a, b, o) = (&m2[k], &m2[(k + 2) & 15], &mut m4[k]);
+        for j in 0..BLOCK {
+            o[j] = a[j].min(b[j]);
+        }
+    }
+    let mut best = [0u8; BLOCK];
+    for k in 0..16 {
+        let (a, b, c) = (&m4[k], &m4[(k + 4) & 15], &d[(k + 8) & 15]);
+        for j in 0..BLOCK {
+            best[j] = best[j].max(a[j].min(b[j]).min(c[j]));
+        }
+    }
+    best
+}
+
+/// FAST scores of one block of pixels (OpenCV's `cornerScore<16>`, thresholded at `t`).
+///
+/// With `d = centre - circle`, the score is `max(max over 9-arcs of min d, max over 9-arcs of
+/// min -d) - 1`. Where it is positive, it equals the same expression over the saturated
+/// differences `centre -| circle` and `circle -| centre` (a positive arc minimum is unchanged by
+/// saturation, a non-positive one becomes 0), so everything runs in `u8` lanes.
+#[inline(always)]
+fn score_block(
+    c: &[u8; BLOCK],
+    ring: &[&[u8; BLOCK]; 16],
+    t: u8,
+    out: &mut [u8; BLOCK],
+    s: &mut Scratch,
+) {
+    for k in 0..16 {
+        let (r, o) = (ring[k], &mut s.d[k]);
+        for j in 0..BLOCK {
+            o[j] = c[j].saturating_sub(r[j]);
+        }
+    }
+    let bd = best_arc_min(s);
+    for k in 0..16 {
+        let (r, o) = (ring[k], &mut s.d[k]);
+        for j in 0..BLOCK {
+            o[j] = r[j].saturating_sub(c[j]);
+        }
+    }
+    let bb = best_arc_min(s);
+    for j in 0..BLOCK {
+        let v = bd[j].max(bb[j]).saturating_sub(1);
+        out[j] = if v >= t { v } else { 0 };
+    }
 }
 
 /// Computes the FAST scores of the pixels of `[x0, x1) x [y0, y1)` (clipped to the image) for
-/// corners at `min_threshold` or above (`min_threshold >= 1`).
+/// corners at `min_threshold` or above (`min_threshold >= 1`), and their peaks.
 pub fn score_map(
     img: &GreyImage,
     x0: usize,
@@ -116,81 +163,95 @@ pub fn score_map(
     let cx1 = x1.min(width.saturating_sub(3));
     let cy0 = y0.max(3);
     let cy1 = y1.min(height.saturating_sub(3));
-    if cx1 <= cx0 || cy1 <= cy0 {
-        return ScoreMap {
-            x0,
-            y0,
-            w,
-            h,
-            scores,
+    if cx1 > cx0 && cy1 > cy0 {
+        let n = cx1 - cx0;
+        // Offsets of the circle pixels relative to the centre, in bytes.
+        let offs: [isize; 16] =
+            std::array::from_fn(|k| CIRCLE[k].1 as isize * stride as isize + CIRCLE[k].0 as isize);
+        let mut scratch = Scratch {
+            d: [[0; BLOCK]; 16],
+            m2: [[0; BLOCK]; 16],
+            m4: [[0; BLOCK]; 16],
         };
-    }
-    let n = cx1 - cx0;
-    // Offsets of the circle pixels relative to the centre, in bytes.
-    let offs: [isize; 16] =
-        std::array::from_fn(|k| CIRCLE[k].1 as isize * stride as isize + CIRCLE[k].0 as isize);
-    let mut cand = vec![0u8; n];
-    for y in cy0..cy1 {
-        let row0 = y * stride + cx0;
-        let centre = &data[row0..row0 + n];
-        // Pre-test (vectorised): a 9-pixel arc of the 16 always holds 4 consecutive of the 8
-        // even-indexed circle pixels, all brighter or all darker than the centre by `t`.
-        let ring = |j: usize| {
-            let start = (row0 as isize + offs[2 * j]) as usize;
-            &data[start..start + n]
-        };
-        let (r0, r1, r2, r3) = (ring(0), ring(1), ring(2), ring(3));
-        let (r4, r5, r6, r7) = (ring(4), ring(5), ring(6), ring(7));
-        for i in 0..n {
-            let c = centre[i];
-            let hi = c.saturating_add(t);
-            let lo = c.saturating_sub(t);
-            let v = [r0[i], r1[i], r2[i], r3[i], r4[i], r5[i], r6[i], r7[i]];
-            let b: [u8; 8] = std::array::from_fn(|j| (v[j] > hi) as u8);
-            let d: [u8; 8] = std::array::from_fn(|j| (v[j] < lo) as u8);
-            let pb: [u8; 8] = std::array::from_fn(|j| b[j] & b[(j + 1) & 7]);
-            let pd: [u8; 8] = std::array::from_fn(|j| d[j] & d[(j + 1) & 7]);
-            let mut any_b = 0u8;
-            let mut any_d = 0u8;
-            for j in 0..8 {
-                any_b |= pb[j] & pb[(j + 2) & 7];
-                any_d |= pd[j] & pd[(j + 2) & 7];
-            }
-            // Bit 0: may be a corner with a darker centre ring (circle brighter), bit 1: lighter.
-            cand[i] = any_b | (any_d << 1);
-        }
-        let row_out = &mut scores[(y - y0) * w..(y - y0 + 1) * w];
-        for (chunk_i, chunk) in cand.chunks(8).enumerate() {
-            if chunk.iter().all(|&c| c == 0) {
-                continue;
-            }
-            for (ci, &cv) in chunk.iter().enumerate() {
-                if cv == 0 {
-                    continue;
+        for y in cy0..cy1 {
+            let row0 = y * stride + cx0;
+            let rings: [&[u8]; 16] = std::array::from_fn(|k| {
+                let start = (row0 as isize + offs[k]) as usize;
+                &data[start..start + n]
+            });
+            let centre = &data[row0..row0 + n];
+            let row_out = &mut scores[(y - y0) * w + cx0 - x0..(y - y0) * w + cx0 - x0 + n];
+            let mut block = |i: usize, out: &mut [u8]| {
+                let c: &[u8; BLOCK] = centre[i..i + BLOCK].try_into().expect("block");
+                let r: [&[u8; BLOCK]; 16] =
+                    std::array::from_fn(|k| rings[k][i..i + BLOCK].try_into().expect("block"));
+                let out: &mut [u8; BLOCK] = out.try_into().expect("block");
+                score_block(c, &r, t, out, &mut scratch);
+            };
+            if n >= BLOCK {
+                let mut i = 0;
+                while i + BLOCK <= n {
+                    block(i, &mut row_out[i..i + BLOCK]);
+                    i += BLOCK;
                 }
-                let i = chunk_i * 8 + ci;
-                let pos = row0 + i;
-                let c = data[pos] as i16;
-                let mut d = [0i16; 16];
+                if i < n {
+                    // The last block overlaps the previous one: same values rewritten.
+                    block(n - BLOCK, &mut row_out[n - BLOCK..n]);
+                }
+            } else {
+                let mut c = [0u8; BLOCK];
+                c[..n].copy_from_slice(centre);
+                let mut r = [[0u8; BLOCK]; 16];
                 for k in 0..16 {
-                    d[k] = c - data[(pos as isize + offs[k]) as usize] as i16;
+                    r[k][..n].copy_from_slice(rings[k]);
                 }
-                // The score is the largest corner threshold: a corner at `t` iff score >= t.
-                let score = corner_score(&d);
-                if score < t as i16 {
-                    continue;
-                }
-                row_out[cx0 + i - x0] = score.clamp(0, 255) as u8;
+                let rr: [&[u8; BLOCK]; 16] = std::array::from_fn(|k| &r[k]);
+                let mut out = [0u8; BLOCK];
+                score_block(&c, &rr, t, &mut out, &mut scratch);
+                row_out.copy_from_slice(&out[..n]);
             }
         }
     }
+    let peaks = peak_map(&scores, w, h);
     ScoreMap {
         x0,
         y0,
         w,
         h,
         scores,
+        peaks,
     }
+}
+
+/// Scores that are strictly greater than their 8 neighbours (0 elsewhere and on the border).
+fn peak_map(scores: &[u8], w: usize, h: usize) -> Vec<u8> {
+    let mut peaks = vec![0u8; w * h];
+    if w < 3 || h < 3 {
+        return peaks;
+    }
+    let n = w - 2;
+    for y in 1..h - 1 {
+        let up = &scores[(y - 1) * w..y * w];
+        let cur = &scores[y * w..(y + 1) * w];
+        let dn = &scores[(y + 1) * w..(y + 2) * w];
+        let (ul, uc, ur) = (&up[..n], &up[1..n + 1], &up[2..n + 2]);
+        let (cl, cc, cr) = (&cur[..n], &cur[1..n + 1], &cur[2..n + 2]);
+        let (dl, dc, dr) = (&dn[..n], &dn[1..n + 1], &dn[2..n + 2]);
+        let out = &mut peaks[y * w + 1..y * w + 1 + n];
+        for i in 0..n {
+            let v = cc[i];
+            let m = ul[i]
+                .max(uc[i])
+                .max(ur[i])
+                .max(cl[i])
+                .max(cr[i])
+                .max(dl[i])
+                .max(dc[i])
+                .max(dr[i]);
+            out[i] = if v > m { v } else { 0 };
+        }
+    }
+    peaks
 }
 
 /// A FAST corner: integer pixel position in the image the map was computed on, and its score.
@@ -241,52 +302,64 @@ pub fn detect_in_cell(
     if sx1 <= sx0 || sy1 <= sy0 {
         return;
     }
-    for y in sy0..sy1 {
+    // Explicit suppression within the cell (border pixels: neighbours outside count as 0).
+    let scan_border = |y: usize, xa: usize, xb: usize, out: &mut Vec<Corner>| {
         let base = (y - map.y0) * map.w;
-        let seg = &map.scores[base + sx0 - map.x0..base + sx1 - map.x0];
-        for (ci, chunk) in seg.chunks(16).enumerate() {
-            if chunk.iter().fold(0u8, |m, &v| m.max(v)) < t {
+        if xb <= xa
+            || map.scores[base + xa - map.x0..base + xb - map.x0]
+                .iter()
+                .fold(0u8, |m, &v| m.max(v))
+                < t
+        {
+            return;
+        }
+        for x in xa..xb {
+            let v = map.scores[base + x - map.x0];
+            if v < t {
                 continue;
             }
-            for (k, &v) in chunk.iter().enumerate() {
-                if v < t {
-                    continue;
-                }
-                let x = sx0 + ci * 16 + k;
-                // A neighbour below `t` (or outside the cell, which counts as 0) never beats
-                // `v >= t`, so only neighbours inside the cell are compared, with raw scores.
-                let interior = x > ax0 && x + 1 < ax1 && y > ay0 && y + 1 < ay1;
-                let keep = if interior && x > map.x0 && y > map.y0 {
-                    let i = base + x - map.x0;
-                    let (up, dn) = (i - map.w, i + map.w);
-                    let sc = &map.scores;
-                    v > sc[up - 1]
-                        && v > sc[up]
-                        && v > sc[up + 1]
-                        && v > sc[i - 1]
-                        && v > sc[i + 1]
-                        && v > sc[dn - 1]
-                        && v > sc[dn]
-                        && v > sc[dn + 1]
-                } else {
-                    v > s(x - 1, y - 1)
-                        && v > s(x, y - 1)
-                        && v > s(x + 1, y - 1)
-                        && v > s(x - 1, y)
-                        && v > s(x + 1, y)
-                        && v > s(x - 1, y + 1)
-                        && v > s(x, y + 1)
-                        && v > s(x + 1, y + 1)
-                };
-                if keep {
+            let keep = v > s(x - 1, y - 1)
+                && v > s(x, y - 1)
+                && v > s(x + 1, y - 1)
+                && v > s(x - 1, y)
+                && v > s(x + 1, y)
+                && v > s(x - 1, y + 1)
+                && v > s(x, y + 1)
+                && v > s(x + 1, y + 1);
+            if keep {
+                out.push(Corner {
+                    x: x as u32,
+                    y: y as u32,
+                    score: v,
+                });
+            }
+        }
+    };
+    // Interior pixels (all 8 neighbours inside the cell and the map): a neighbour below `t`
+    // never beats `v >= t`, so suppression within the cell is the map's peak test.
+    let lo = (ax0 + 1).max(map.x0 + 1).max(sx0);
+    let hi = (ax1 - 1).min(map.x0 + map.w - 1).min(sx1).max(lo);
+    for y in sy0..sy1 {
+        let interior_row = y > ay0 && y + 1 < ay1 && y > map.y0 && y + 1 < map.y0 + map.h;
+        if !interior_row || lo >= hi {
+            scan_border(y, sx0, sx1, out);
+            continue;
+        }
+        scan_border(y, sx0, lo, out);
+        let base = (y - map.y0) * map.w;
+        let seg = &map.peaks[base + lo - map.x0..base + hi - map.x0];
+        if seg.iter().fold(0u8, |m, &v| m.max(v)) >= t {
+            for (k, &v) in seg.iter().enumerate() {
+                if v >= t {
                     out.push(Corner {
-                        x: x as u32,
+                        x: (lo + k) as u32,
                         y: y as u32,
                         score: v,
                     });
                 }
             }
         }
+        scan_border(y, hi, sx1, out);
     }
 }
 
@@ -348,6 +421,90 @@ mod tests {
             }
         }
         assert!(corners > 50, "noise should have corners: {corners}");
+    }
+
+    /// The largest threshold at which the pixel is a FAST-9 corner (0 if none), by search.
+    fn naive_score(img: &GreyImage, x: usize, y: usize) -> i32 {
+        (1..=255)
+            .rev()
+            .find(|&t| naive_is_corner(img, x, y, t))
+            .unwrap_or(0)
+    }
+
+    /// OpenCV's `FAST(sub, kps, t, true)` on the sub-image `[x0, x1) x [y0, y1)` from the
+    /// definition: corners at `t` at least 3 pixels inside the sub-image, kept when their score
+    /// beats all 8 neighbours' (neighbours that are not corners inside the sub-image count 0).
+    fn naive_cell(
+        img: &GreyImage,
+        (x0, y0, x1, y1): (usize, usize, usize, usize),
+        t: i32,
+    ) -> Vec<Corner> {
+        let inside = |x: usize, y: usize| x >= x0 + 3 && x + 3 < x1 && y >= y0 + 3 && y + 3 < y1;
+        let s = |x: usize, y: usize| {
+            if !inside(x, y) {
+                return 0;
+            }
+            let v = naive_score(img, x, y);
+            if v >= t { v } else { 0 }
+        };
+        let mut out = Vec::new();
+        for y in y0 + 3..y1 - 3 {
+            for x in x0 + 3..x1 - 3 {
+                let v = s(x, y);
+                if v == 0 {
+                    continue;
+                }
+                let beats = [
+                    (-1, -1),
+                    (0, -1),
+                    (1, -1),
+                    (-1, 0),
+                    (1, 0),
+                    (-1, 1),
+                    (0, 1),
+                    (1, 1),
+                ]
+                .iter()
+                .all(|&(dx, dy)| v > s((x as i32 + dx) as usize, (y as i32 + dy) as usize));
+                if beats {
+                    out.push(Corner {
+                        x: x as u32,
+                        y: y as u32,
+                        score: v as u8,
+                    });
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn cells_on_one_map_match_fast_on_each_sub_image() {
+        // Smooth-ish noise (few saturated differences) so that scores spread over many values.
+        let raw = noise_image(90, 70, 11);
+        let mut img = GreyImage::new(90, 70);
+        for y in 0..70 {
+            for x in 0..90 {
+                let v = (raw.get(x, y) as u32 + raw.get((x + 1) % 90, y) as u32) / 2;
+                img.set(x, y, v as u8);
+            }
+        }
+        let map = score_map(&img, 4, 4, 86, 66, 1);
+        let mut total = 0;
+        for &(cell, t) in &[
+            ((4, 4, 40, 40), 20),
+            ((30, 10, 66, 46), 7),
+            ((50, 30, 86, 66), 3),
+            ((10, 20, 30, 40), 12),
+            ((4, 4, 86, 66), 30),
+        ] {
+            let mut got = Vec::new();
+            detect_in_cell(&map, cell.0, cell.1, cell.2, cell.3, t as u8, &mut got);
+            let expect = naive_cell(&img, cell, t);
+            assert_eq!(got, expect, "cell {cell:?} t {t}");
+            total += got.len();
+        }
+        assert!(total > 40, "too few corners to be a test: {total}");
     }
 
     #[test]

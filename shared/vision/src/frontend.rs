@@ -158,11 +158,12 @@ pub struct SideOutput {
 /// Extracts one image: normal ORB, then ROI densification, descriptors for all.
 pub fn extract_side(extractor: &OrbExtractor, img: &GreyImage, rois: &[Roi]) -> SideOutput {
     let pyramid = extractor.pyramid(img);
-    let mut kps = extractor.detect(&pyramid);
+    let maps = extractor.score_maps(&pyramid);
+    let mut kps = extractor.detect_with_maps(&pyramid, &maps);
     let roi_kps = if rois.is_empty() {
         Vec::new()
     } else {
-        extractor.detect_rois(&pyramid, rois, &kps)
+        extractor.detect_rois_with_maps(&pyramid, &maps, rois, &kps)
     };
     let n_roi = roi_kps.len();
     kps.extend(roi_kps);
@@ -231,6 +232,11 @@ impl Frontend {
     /// The extractor.
     pub fn extractor(&self) -> &OrbExtractor {
         &self.extractor
+    }
+
+    /// The extractor of the right image (`right_features_factor` times the budgets).
+    pub fn right_extractor(&self) -> &OrbExtractor {
+        &self.right_extractor
     }
 
     /// Running counters.

@@ -261,12 +261,11 @@ fn level_geometry(img: &GreyImage) -> Option<LevelGeometry> {
 
 /// FAST over the cells of a region as ORB-SLAM2's `ComputeKeyPointsOctTree` lays them out:
 /// `nCols = width / W` cells of `ceil(width / nCols)` pixels (plus 6 of overlap), the initial
-/// threshold first and the fallback where a cell is empty. `map` holds the scores at `ini_th`
-/// over the region; the fallback scores are computed per empty cell (scores do not depend on the
-/// threshold, so this equals one map at `min_th`, and textured images rarely need it).
+/// threshold first and the fallback where a cell is empty. `map` holds the scores over the
+/// region at a threshold `<= min_th` (scores do not depend on the threshold, so one map serves
+/// both thresholds and every cell).
 #[allow(clippy::too_many_arguments)]
 fn detect_cells(
-    img: &GreyImage,
     map: &ScoreMap,
     min_x: i32,
     min_y: i32,
@@ -283,7 +282,6 @@ fn detect_cells(
     let w_cell = (width / n_cols as f32).ceil() as i32;
     let h_cell = (height / n_rows as f32).ceil() as i32;
     let mut out = Vec::new();
-    let mut cell_buf = Vec::new();
     for i in 0..n_rows {
         let ini_y = (min_y + i * h_cell) as f32;
         let mut max_yc = ini_y + h_cell as f32 + 6.0;
@@ -308,16 +306,68 @@ fn detect_cells(
                 max_xc as usize,
                 max_yc as usize,
             );
-            cell_buf.clear();
-            detect_in_cell(map, x0, y0, x1, y1, ini_th, &mut cell_buf);
-            if cell_buf.is_empty() && min_th < ini_th {
-                let fallback = score_map(img, x0, y0, x1, y1, min_th);
-                detect_in_cell(&fallback, x0, y0, x1, y1, min_th, &mut cell_buf);
+            let before = out.len();
+            detect_in_cell(map, x0, y0, x1, y1, ini_th, &mut out);
+            if out.len() == before && min_th < ini_th {
+                detect_in_cell(map, x0, y0, x1, y1, min_th, &mut out);
             }
-            out.extend_from_slice(&cell_buf);
         }
     }
     out
+}
+
+/// Occupied pixels of one level inside a bounding box (`[x0, x1) x [y0, y1)`).
+struct Occupancy {
+    x0: i32,
+    y0: i32,
+    x1: i32,
+    y1: i32,
+    cells: Vec<bool>,
+}
+
+impl Occupancy {
+    fn empty() -> Self {
+        Self {
+            x0: i32::MAX,
+            y0: i32::MAX,
+            x1: i32::MIN,
+            y1: i32::MIN,
+            cells: Vec::new(),
+        }
+    }
+
+    fn include(&mut self, x0: i32, y0: i32, x1: i32, y1: i32) {
+        self.x0 = self.x0.min(x0);
+        self.y0 = self.y0.min(y0);
+        self.x1 = self.x1.max(x1);
+        self.y1 = self.y1.max(y1);
+    }
+
+    fn allocate(&mut self) {
+        if self.x1 > self.x0 && self.y1 > self.y0 {
+            self.cells = vec![false; ((self.x1 - self.x0) * (self.y1 - self.y0)) as usize];
+        } else {
+            *self = Self::empty();
+        }
+    }
+
+    /// Marks the pixels within Chebyshev distance `r` of `(x, y)` (clipped to the box).
+    fn mark(&mut self, x: i32, y: i32, r: i32) {
+        let w = self.x1 - self.x0;
+        for yy in (y - r).max(self.y0)..=(y + r).min(self.y1 - 1) {
+            for xx in (x - r).max(self.x0)..=(x + r).min(self.x1 - 1) {
+                self.cells[((yy - self.y0) * w + xx - self.x0) as usize] = true;
+            }
+        }
+    }
+
+    fn is_taken(&self, x: i32, y: i32) -> bool {
+        x >= self.x0
+            && x < self.x1
+            && y >= self.y0
+            && y < self.y1
+            && self.cells[((y - self.y0) * (self.x1 - self.x0) + x - self.x0) as usize]
+    }
 }
 
 impl OrbExtractor {
@@ -380,24 +430,47 @@ impl OrbExtractor {
         self.describe(&pyr, kps)
     }
 
+    /// FAST score maps of every level over its detection region (16 pixels inside the border),
+    /// valid at every threshold: what [`detect_with_maps`](Self::detect_with_maps) and
+    /// [`detect_rois_with_maps`](Self::detect_rois_with_maps) read. Levels too small for ORB
+    /// have an empty map.
+    pub fn score_maps(&self, pyr: &Pyramid) -> Vec<ScoreMap> {
+        pyr.levels
+            .iter()
+            .map(|img| match level_geometry(img) {
+                Some(g) => score_map(
+                    img,
+                    g.min_x as usize,
+                    g.min_y as usize,
+                    g.max_x as usize,
+                    g.max_y as usize,
+                    1,
+                ),
+                None => score_map(img, 0, 0, 0, 0, 1),
+            })
+            .collect()
+    }
+
     /// Normal keypoint detection (`ComputeKeyPointsOctTree`), with orientation, ordered by level.
     pub fn detect(&self, pyr: &Pyramid) -> Vec<KeyPoint> {
-        let mut all = Vec::new();
+        self.detect_with_maps(pyr, &self.score_maps(pyr))
+    }
+
+    /// [`detect`](Self::detect) on precomputed [`score_maps`](Self::score_maps).
+    pub fn detect_with_maps(&self, pyr: &Pyramid, maps: &[ScoreMap]) -> Vec<KeyPoint> {
+        let corners = self.select_corners(pyr, maps);
+        self.orient(pyr, &corners)
+    }
+
+    /// The corners the per-level cells and quadtree keep (before orientation), per level.
+    pub(crate) fn select_corners(&self, pyr: &Pyramid, maps: &[ScoreMap]) -> Vec<Vec<Corner>> {
+        let mut out = Vec::with_capacity(pyr.levels.len());
         for (level, img) in pyr.levels.iter().enumerate() {
             let Some(g) = level_geometry(img) else {
                 break;
             };
-            let map = score_map(
-                img,
-                g.min_x as usize,
-                g.min_y as usize,
-                g.max_x as usize,
-                g.max_y as usize,
-                self.config.ini_th_fast,
-            );
             let corners = detect_cells(
-                img,
-                &map,
+                &maps[level],
                 g.min_x,
                 g.min_y,
                 g.max_x,
@@ -406,17 +479,24 @@ impl OrbExtractor {
                 self.config.ini_th_fast,
                 self.config.min_th_fast,
             );
-            let kept = distribute_octree(
+            out.push(distribute_octree(
                 &corners,
                 g.min_x,
                 g.max_x,
                 g.min_y,
                 g.max_y,
                 self.features_per_level[level],
-            );
-            for c in kept {
-                all.push(self.make_keypoint(img, level, c, false));
-            }
+            ));
+        }
+        out
+    }
+
+    /// Keypoints (with orientation) of per-level corners, ordered by level.
+    pub(crate) fn orient(&self, pyr: &Pyramid, corners: &[Vec<Corner>]) -> Vec<KeyPoint> {
+        let mut all = Vec::with_capacity(corners.iter().map(Vec::len).sum());
+        for (level, cs) in corners.iter().enumerate() {
+            let img = &pyr.levels[level];
+            all.extend(cs.iter().map(|&c| self.make_keypoint(img, level, c, false)));
         }
         all
     }
@@ -440,34 +520,24 @@ impl OrbExtractor {
     /// per-ROI budget spread by a quadtree over the ROI, dropping corners that duplicate
     /// `existing` keypoints or earlier ROIs' keypoints. Returns only the new keypoints.
     pub fn detect_rois(&self, pyr: &Pyramid, rois: &[Roi], existing: &[KeyPoint]) -> Vec<KeyPoint> {
-        let n_levels = pyr.levels.len();
-        // Occupancy per level for duplicate suppression.
-        let mut taken: Vec<Vec<bool>> = pyr
-            .levels
-            .iter()
-            .map(|l| vec![false; l.width as usize * l.height as usize])
-            .collect();
-        let r = self.config.roi_duplicate_radius as i32;
-        let mark = |taken: &mut Vec<Vec<bool>>, level: usize, x: i32, y: i32| {
-            let img = &pyr.levels[level];
-            let (w, h) = (img.width as i32, img.height as i32);
-            for yy in (y - r).max(0)..=(y + r).min(h - 1) {
-                for xx in (x - r).max(0)..=(x + r).min(w - 1) {
-                    taken[level][(yy * w + xx) as usize] = true;
-                }
-            }
-        };
-        for kp in existing {
-            if (kp.octave as usize) < n_levels {
-                mark(
-                    &mut taken,
-                    kp.octave as usize,
-                    kp.level_x as i32,
-                    kp.level_y as i32,
-                );
-            }
+        if rois.is_empty() {
+            return Vec::new();
         }
-        let mut out = Vec::new();
+        self.detect_rois_with_maps(pyr, &self.score_maps(pyr), rois, existing)
+    }
+
+    /// [`detect_rois`](Self::detect_rois) on precomputed [`score_maps`](Self::score_maps).
+    pub fn detect_rois_with_maps(
+        &self,
+        pyr: &Pyramid,
+        maps: &[ScoreMap],
+        rois: &[Roi],
+        existing: &[KeyPoint],
+    ) -> Vec<KeyPoint> {
+        let n_levels = pyr.levels.len();
+        // Per ROI: its budget and the usable levels (the ROI, clipped to the level's region,
+        // spans at least one cell).
+        let mut plans = Vec::new();
         for roi in rois {
             let area = roi.area();
             if area <= 0.0 || !area.is_finite() {
@@ -475,7 +545,6 @@ impl OrbExtractor {
             }
             let budget = ((area / 1000.0 * self.config.roi_density_per_kpx).round() as usize)
                 .clamp(self.config.roi_min_features, self.config.roi_max_features);
-            // Usable levels: the ROI (clipped to the level's region) spans at least one cell.
             let mut rects = Vec::new();
             for (level, img) in pyr.levels.iter().enumerate() {
                 let Some(g) = level_geometry(img) else {
@@ -490,24 +559,34 @@ impl OrbExtractor {
                     rects.push((level, x0, y0, x1, y1));
                 }
             }
-            if rects.is_empty() {
-                continue;
+            if !rects.is_empty() {
+                plans.push((budget, rects));
             }
-            let per_level =
-                features_per_level(budget, self.config.scale_factor, rects.len().max(1));
+        }
+        // Occupancy for duplicate suppression, over the bounding box of the level's ROI
+        // rectangles (every queried corner lies inside one; marks outside cannot matter).
+        let mut taken: Vec<Occupancy> = (0..n_levels).map(|_| Occupancy::empty()).collect();
+        for (_, rects) in &plans {
+            for &(level, x0, y0, x1, y1) in rects {
+                taken[level].include(x0, y0, x1, y1);
+            }
+        }
+        for occ in &mut taken {
+            occ.allocate();
+        }
+        let r = self.config.roi_duplicate_radius as i32;
+        for kp in existing {
+            if (kp.octave as usize) < n_levels {
+                taken[kp.octave as usize].mark(kp.level_x as i32, kp.level_y as i32, r);
+            }
+        }
+        let mut out = Vec::new();
+        for (budget, rects) in &plans {
+            let per_level = features_per_level(*budget, self.config.scale_factor, rects.len());
             for (k, &(level, x0, y0, x1, y1)) in rects.iter().enumerate() {
                 let img = &pyr.levels[level];
-                let map = score_map(
-                    img,
-                    x0 as usize,
-                    y0 as usize,
-                    x1 as usize,
-                    y1 as usize,
-                    self.config.roi_ini_th_fast,
-                );
                 let corners = detect_cells(
-                    img,
-                    &map,
+                    &maps[level],
                     x0,
                     y0,
                     x1,
@@ -516,14 +595,14 @@ impl OrbExtractor {
                     self.config.roi_ini_th_fast,
                     self.config.roi_min_th_fast,
                 );
-                let w = img.width as usize;
                 let fresh: Vec<Corner> = corners
                     .into_iter()
-                    .filter(|c| !taken[level][c.y as usize * w + c.x as usize])
+                    .filter(|c| !taken[level].is_taken(c.x as i32, c.y as i32))
                     .collect();
                 let kept = distribute_octree(&fresh, x0, x1, y0, y1, per_level[k]);
+                out.reserve(kept.len());
                 for c in kept {
-                    mark(&mut taken, level, c.x as i32, c.y as i32);
+                    taken[level].mark(c.x as i32, c.y as i32, r);
                     out.push(self.make_keypoint(img, level, c, true));
                 }
             }
@@ -533,25 +612,39 @@ impl OrbExtractor {
 
     /// Intensity-centroid orientation (`IC_Angle`) at a level pixel, degrees.
     fn ic_angle(&self, img: &GreyImage, x: i32, y: i32) -> f32 {
+        // Column weights -15..=15; a row of half-width `dd` uses the middle `2 dd + 1`.
+        const W: [i16; 31] = {
+            let mut w = [0i16; 31];
+            let mut k = 0;
+            while k < 31 {
+                w[k] = k as i16 - 15;
+                k += 1;
+            }
+            w
+        };
         let stride = img.stride as usize;
         let (x, y) = (x as usize, y as usize);
         let hp = HALF_PATCH_SIZE as usize;
         let d = &img.data;
         let row = |yy: usize, half: usize| &d[yy * stride + x - half..yy * stride + x + half + 1];
+        let mut m10: i32 = row(y, hp)
+            .iter()
+            .zip(&W)
+            .map(|(&p, &w)| w as i32 * p as i32)
+            .sum();
         let mut m01 = 0i32;
-        let mut m10 = 0i32;
-        for (k, &p) in row(y, hp).iter().enumerate() {
-            m10 += (k as i32 - hp as i32) * p as i32;
-        }
         for v in 1..=hp {
             let dd = self.umax[v] as usize;
             let (up, dn) = (row(y + v, dd), row(y - v, dd));
+            let w = &W[15 - dd..15 + dd + 1];
             let mut v_sum = 0i32;
-            for (k, (&plus, &minus)) in up.iter().zip(dn).enumerate() {
-                let (plus, minus) = (plus as i32, minus as i32);
-                v_sum += plus - minus;
-                m10 += (k as i32 - dd as i32) * (plus + minus);
+            let mut m = 0i32;
+            for ((&plus, &minus), &wk) in up.iter().zip(dn).zip(w) {
+                v_sum += plus as i32 - minus as i32;
+                // |w| <= 15 and plus + minus <= 510: the product fits i16 (pmaddwd).
+                m += wk as i32 * (plus as i16 + minus as i16) as i32;
             }
+            m10 += m;
             m01 += v as i32 * v_sum;
         }
         fast_atan2(m01 as f32, m10 as f32)
@@ -601,13 +694,16 @@ pub fn compute_descriptor(img: &GreyImage, kp: &KeyPoint) -> Descriptor {
     // 19 px inside the level (all of ORB-SLAM2's) need no bounds handling; others are clamped.
     let (px, py) = pattern_points();
     let mut idx = [0u32; 512];
-    if x >= 19 && y >= 19 && x + 19 < w && y + 19 < h {
+    if x >= 19 && y >= 19 && x + 19 < w && y + 19 < h && stride < 1 << 18 {
+        // Offsets in f32: the rounded rows and columns are small integers and
+        // |dy * stride + dx| < 19 * 2^18 < 2^24, so every step is exact.
+        const MAGIC: f32 = 12_582_912.0;
         let c = (y * stride + x) as i32;
-        let st = stride as i32;
+        let st = stride as f32;
         for k in 0..512 {
-            let dy = cv_round_small(px[k] * b + py[k] * a);
-            let dx = cv_round_small(px[k] * a - py[k] * b);
-            idx[k] = (c + dy * st + dx) as u32;
+            let dy = (px[k] * b + py[k] * a + MAGIC) - MAGIC;
+            let dx = (px[k] * a - py[k] * b + MAGIC) - MAGIC;
+            idx[k] = (c + (dy * st + dx) as i32) as u32;
         }
     } else {
         for k in 0..512 {

@@ -56,15 +56,29 @@ pub fn resize_linear(src: &GreyImage, dw: u32, dh: u32) -> GreyImage {
         let c0 = cv_round((1.0 - frac) * ONE as f32).clamp(-32768, 32767);
         (s as usize, c0, ONE - c0)
     };
-    let xs: Vec<(usize, i32, i32)> = (0..dwu).map(|d| coeffs(d, scale_x, sw)).collect();
+    // Per destination column: the two source columns (the second clamped) and their weights.
+    let mut ix0 = vec![0u32; dwu];
+    let mut ix1 = vec![0u32; dwu];
+    let mut wx0 = vec![0i32; dwu];
+    let mut wx1 = vec![0i32; dwu];
+    for d in 0..dwu {
+        let (sx, a0, a1) = coeffs(d, scale_x, sw);
+        ix0[d] = sx as u32;
+        ix1[d] = (sx + 1).min(sw - 1) as u32;
+        wx0[d] = a0;
+        wx1[d] = a1;
+    }
     let stride = src.stride as usize;
     // Horizontal pass, stored as OpenCV's vertical SIMD pass consumes it: `(row value) >> 4`,
     // which fits i16.
     let hrow = |y: usize, out: &mut [i16]| {
         let row = &src.data[y * stride..y * stride + sw];
-        for (o, &(sx, a0, a1)) in out.iter_mut().zip(&xs) {
-            let p1 = if sx + 1 < sw { row[sx + 1] } else { row[sx] } as i32;
-            *o = ((row[sx] as i32 * a0 + p1 * a1) >> 4) as i16;
+        let out = &mut out[..dwu];
+        let (ix0, ix1, wx0, wx1) = (&ix0[..dwu], &ix1[..dwu], &wx0[..dwu], &wx1[..dwu]);
+        for d in 0..dwu {
+            let p0 = row[ix0[d] as usize] as i32;
+            let p1 = row[ix1[d] as usize] as i32;
+            out[d] = ((p0 * wx0[d] + p1 * wx1[d]) >> 4) as i16;
         }
     };
     let mut dst = GreyImage::new(dw, dh);
@@ -83,13 +97,15 @@ pub fn resize_linear(src: &GreyImage, dw: u32, dh: u32) -> GreyImage {
             hrow(sy1, &mut r1);
             rows_in = (sy, sy1);
         }
-        let (b0, b1) = (b0 as i16 as i32, b1 as i16 as i32);
+        let (b0, b1) = (b0 as i16, b1 as i16);
         let out = &mut dst.data[dy * dwu..(dy + 1) * dwu];
-        for i in 0..dwu {
-            // OpenCV's VResizeLinearVec_32s8u: mulhi(r0 >> 4, b0) + mulhi(r1 >> 4, b1), then
-            // (x + 2) >> 2 (i16 arithmetic, pmulhw).
-            let v = (((r0[i] as i32 * b0) >> 16) as i16) + (((r1[i] as i32 * b1) >> 16) as i16);
-            out[i] = ((v + 2) >> 2).clamp(0, 255) as u8;
+        // OpenCV's VResizeLinearVec_32s8u: mulhi(r0 >> 4, b0) + mulhi(r1 >> 4, b1), then
+        // (x + 2) >> 2 (i16 arithmetic, pmulhw). The weights are in [0, 2048] and the rows in
+        // [0, 32640], so nothing wraps.
+        let mulhi = |a: i16, b: i16| ((a as i32 * b as i32) >> 16) as i16;
+        for ((o, &a), &b) in out.iter_mut().zip(&r0[..dwu]).zip(&r1[..dwu]) {
+            let v = mulhi(a, b0).wrapping_add(mulhi(b, b1)).wrapping_add(2) >> 2;
+            *o = v.clamp(0, 255) as u8;
         }
     }
     dst
@@ -138,24 +154,36 @@ pub fn gaussian_blur_7x7(src: &GreyImage) -> GreyImage {
             let sy = reflect101(y as isize + k as isize - 3, h as isize);
             &src.data[sy * stride..sy * stride + w]
         });
-        for (x, v) in vert.iter_mut().enumerate() {
-            let mut a = 0u16;
-            for k in 0..7 {
-                a += g16[k] * rows[k][x] as u16;
-            }
-            *v = a;
+        let vert = &mut vert[..w];
+        let (r0, r1, r2, r3) = (&rows[0][..w], &rows[1][..w], &rows[2][..w], &rows[3][..w]);
+        let (r4, r5, r6) = (&rows[4][..w], &rows[5][..w], &rows[6][..w]);
+        for x in 0..w {
+            vert[x] = g16[0] * r0[x] as u16
+                + g16[1] * r1[x] as u16
+                + g16[2] * r2[x] as u16
+                + g16[3] * r3[x] as u16
+                + g16[4] * r4[x] as u16
+                + g16[5] * r5[x] as u16
+                + g16[6] * r6[x] as u16;
         }
-        for (i, p) in padded.iter_mut().enumerate() {
-            *p = vert[reflect101(i as isize - 3, w as isize)];
+        padded[3..w + 3].copy_from_slice(vert);
+        for i in (0..3).chain(w + 3..w + 6) {
+            padded[i] = vert[reflect101(i as isize - 3, w as isize)];
         }
         let out = &mut dst.data[y * w..(y + 1) * w];
-        for (x, o) in out.iter_mut().enumerate() {
-            let p = &padded[x..x + 7];
-            let mut a = 128u16;
-            for k in 0..7 {
-                a += ((p[k] as u32 * g_hi[k] as u32) >> 16) as u16;
-            }
-            *o = (a >> 8) as u8;
+        let p: [&[u16]; 7] = std::array::from_fn(|k| &padded[k..k + w]);
+        let (p0, p1, p2, p3, p4, p5, p6) = (p[0], p[1], p[2], p[3], p[4], p[5], p[6]);
+        let mulhi = |v: u16, g: u16| ((v as u32 * g as u32) >> 16) as u16;
+        for x in 0..w {
+            let a = 128u16
+                + mulhi(p0[x], g_hi[0])
+                + mulhi(p1[x], g_hi[1])
+                + mulhi(p2[x], g_hi[2])
+                + mulhi(p3[x], g_hi[3])
+                + mulhi(p4[x], g_hi[4])
+                + mulhi(p5[x], g_hi[5])
+                + mulhi(p6[x], g_hi[6]);
+            out[x] = (a >> 8) as u8;
         }
     }
     dst
@@ -183,6 +211,11 @@ impl Pyramid {
     /// Builds the pyramid: level `i` has size `cvRound(w / s_i) x cvRound(h / s_i)` and is resized
     /// from level `i - 1`.
     pub fn build(img: &GreyImage, scales: &[f32]) -> Self {
+        Self::from_levels(Self::build_levels(img, scales))
+    }
+
+    /// The level images alone (no blur), as [`build`](Self::build) makes them.
+    pub fn build_levels(img: &GreyImage, scales: &[f32]) -> Vec<GreyImage> {
         let mut levels: Vec<GreyImage> = Vec::with_capacity(scales.len());
         let base = if img.stride == img.width {
             img.clone()
@@ -202,6 +235,11 @@ impl Pyramid {
             let prev = levels.last().expect("level 0 exists");
             levels.push(resize_linear(prev, w, h));
         }
+        levels
+    }
+
+    /// A pyramid of given levels: blurs each one.
+    pub fn from_levels(levels: Vec<GreyImage>) -> Self {
         let blurred = levels.iter().map(gaussian_blur_7x7).collect();
         Self { levels, blurred }
     }
