@@ -26,7 +26,7 @@ fn decoder_widths(c: &mut Criterion) {
     let mut jx = vec![[0.0; 3]; 1000];
     let mut jz = vec![[0.0; CODE_DIM]; 1000];
     for width in [32, 64, 128] {
-        for backend in [Backend::Native, Backend::Faer] {
+        for backend in [Backend::Native, Backend::Faer, Backend::Simd] {
             let mut d = Decoder::new(width, 1);
             d.backend = backend;
             let mut ws = d.workspace(1000);

@@ -29,12 +29,24 @@ fn log_sigmoid(t: f64) -> f64 {
     }
 }
 
+/// Terms more than this below the maximum of a log-sum-exp contribute less than 1e-19
+/// relative (below the f64 epsilon): they are skipped, which also keeps `exp` off its slow
+/// underflow path and subnormal numbers out of the sums.
+const LSE_CUTOFF: f64 = 44.0;
+
 fn logsumexp(v: &[f64]) -> f64 {
     let m = v.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
     if m == f64::NEG_INFINITY {
         return m;
     }
-    m + v.iter().map(|x| (x - m).exp()).sum::<f64>().ln()
+    let mut s = 0.0;
+    for &x in v {
+        let d = x - m;
+        if d > -LSE_CUTOFF {
+            s += d.exp();
+        }
+    }
+    m + s.ln()
 }
 
 /// One orthogonal layer as a product of Householder reflections.
@@ -121,64 +133,125 @@ impl KernelLayer {
             log_dydx: self.log_density(d, x) - normal::log_pdf(y),
         }
     }
-    /// Solves `y = Phi^{-1}(C(x))` for x.
-    fn invert(&self, d: usize, y: f64) -> f64 {
-        // Work in the smaller tail: target log C = log Phi(y) (y <= 0) or
-        // log(1 - C) = log Phi(-y) (y > 0).
+    /// log C(x), log(1 - C(x)) and log C'(x) in one pass (one `exp` and one `ln_1p` per
+    /// kernel plus the three log-sum-exps); `inv_s[j] = 1 / s_j`.
+    fn log_all(&self, d: usize, x: f64, inv_s: &[f64]) -> (f64, f64, f64) {
+        let k = self.k();
+        let (mu, ls) = (&self.mu[d], &self.log_s[d]);
+        let mut lo = [0.0f64; 64];
+        let mut up = [0.0f64; 64];
+        let mut de = [0.0f64; 64];
+        for j in 0..k {
+            let t = (x - mu[j]) * inv_s[j];
+            // ln(1 + e^-|t|), negligible (< 1e-19 absolute) beyond the cutoff.
+            let l1 = if t.abs() < LSE_CUTOFF {
+                (-t.abs()).exp().ln_1p()
+            } else {
+                0.0
+            };
+            let (a, b) = if t >= 0.0 {
+                (-l1, -t - l1)
+            } else {
+                (t - l1, -l1)
+            };
+            lo[j] = a;
+            up[j] = b;
+            de[j] = a + b - ls[j];
+        }
+        let lk = (k as f64).ln();
+        (
+            logsumexp(&lo[..k]) - lk,
+            logsumexp(&up[..k]) - lk,
+            logsumexp(&de[..k]) - lk,
+        )
+    }
+
+    /// Solves `y = Phi^{-1}(C(x))` for x; returns x, log dy/dx at x, and the number of CDF
+    /// evaluations and bisection steps it took.
+    ///
+    /// Works in the smaller tail: `g(x) = log C(x) - log Phi(y)` for `y <= 0`, or
+    /// `g(x) = log Phi(-y) - log(1 - C(x))` for `y > 0`; g is increasing, and its residual is
+    /// a relative error of the tail probability, meaningful down to the far tails. Newton on g
+    /// inside an exact bracket (every kernel at the target quantile: all kernels below / above
+    /// p bound the mixture); a step leaving the bracket is replaced by bisection. The start is
+    /// the mean of the kernel quantiles. Stops when `|g| <= 1e-13` (the floating-point floor
+    /// of a log-probability of order one), after a Newton step below `1e-12 (1 + |x|)`, or
+    /// when the bracket has collapsed to that width (100 evaluations at most).
+    fn invert_counted(&self, d: usize, y: f64) -> (f64, f64, usize, usize) {
         let lower = y <= 0.0;
         let target = normal::log_cdf(if lower { y } else { -y });
-        // Exact bracket: all kernels at the target quantile (logit of the target p).
         // logit(p) = log p - log(1 - p), with log(1 - p) = ln(-expm1(log p)).
         let lp = target;
         let l1mp = (-lp.exp_m1()).ln();
         let logit = if lower { lp - l1mp } else { l1mp - lp };
         let k = self.k();
+        let mut inv_s = [0.0f64; 64];
         let mut lo = f64::INFINITY;
         let mut hi = f64::NEG_INFINITY;
+        let mut mean = 0.0;
         for j in 0..k {
-            let x = self.mu[d][j] + self.log_s[d][j].exp() * logit;
-            lo = lo.min(x);
-            hi = hi.max(x);
+            let s = self.log_s[d][j].exp();
+            inv_s[j] = 1.0 / s;
+            let xq = self.mu[d][j] + s * logit;
+            lo = lo.min(xq);
+            hi = hi.max(xq);
+            mean += xq;
         }
-        let g = |x: f64| -> f64 {
-            let (a, b) = self.log_cdf_both(d, x);
-            if lower { a - target } else { target - b }
-        }; // increasing in x
-        if hi - lo <= 0.0 {
-            return lo;
-        }
-        let mut x = 0.5 * (lo + hi);
-        for _ in 0..200 {
-            let gx = g(x);
-            if gx == 0.0 {
-                return x;
+        let inv_s = &inv_s[..k];
+        let log_phi_y = normal::log_pdf(y);
+        let mut x = (mean / k as f64).clamp(lo, hi);
+        let mut evals = 0;
+        let mut bisections = 0;
+        loop {
+            let (a, b, ld) = self.log_all(d, x, inv_s);
+            evals += 1;
+            let g = if lower { a - target } else { target - b };
+            let done = |x: f64| (x, ld - log_phi_y);
+            if g.abs() <= 1e-13 || evals >= 100 {
+                let (x, l) = done(x);
+                return (x, l, evals, bisections);
             }
-            if gx > 0.0 {
+            if g > 0.0 {
                 hi = x;
             } else {
                 lo = x;
             }
-            // Newton on the log-tail: d/dx log C = C'/C, d/dx -log(1-C) = C'/(1-C).
-            let (a, b) = self.log_cdf_both(d, x);
-            let ld = self.log_density(d, x);
-            let slope = if lower {
-                (ld - a).exp()
+            // d/dx log C = C'/C; d/dx -log(1 - C) = C'/(1 - C).
+            let slope = (ld - if lower { a } else { b }).exp();
+            let step = g / slope;
+            let tol = 1e-12 * (1.0 + x.abs());
+            if step.abs() <= tol {
+                // Quadratic convergence: the last step's own error is negligible, so take it
+                // (log dy/dx changes by a relative 1e-12 at most).
+                let (_, l) = done(x);
+                return (x - step, l, evals, bisections);
+            }
+            if hi - lo <= tol {
+                let (x, l) = done(x);
+                return (x, l, evals, bisections);
+            }
+            let xn = x - step;
+            x = if xn.is_finite() && xn > lo && xn < hi {
+                xn
             } else {
-                (ld - b).exp()
+                bisections += 1;
+                0.5 * (lo + hi)
             };
-            let mut xn = x - gx / slope;
-            if !(xn.is_finite() && xn > lo && xn < hi) {
-                xn = 0.5 * (lo + hi);
-            }
-            // Converged when the Newton step is at rounding level (quadratic convergence makes
-            // the next step negligible) or the bracket has collapsed.
-            if (xn - x).abs() <= 1e-13 * (1.0 + x.abs()) || hi - lo <= 1e-14 * (1.0 + x.abs()) {
-                return xn;
-            }
-            x = xn;
         }
-        x
     }
+}
+
+/// Work counters of the per-dimension inversions in [`Flow::forward_counted`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct InversionStats {
+    /// One-dimensional inversions (layers x 16).
+    pub inversions: usize,
+    /// Kernel-CDF evaluations over all inversions (one per Newton or bisection step).
+    pub evaluations: usize,
+    /// Largest number of evaluations of a single inversion.
+    pub max_evaluations: usize,
+    /// Newton steps rejected by the bracket and replaced by bisection.
+    pub bisections: usize,
 }
 
 /// The flow G_phi.
@@ -336,34 +409,68 @@ impl Flow {
 
     /// z = G_phi(w), by per-dimension inversion of the kernel layers.
     pub fn forward(&self, w: &[f64; D]) -> [f64; D] {
+        self.forward_counted(w).0
+    }
+
+    /// [`Flow::forward`] with the work counters of its inversions (for tests and profiling).
+    pub fn forward_counted(&self, w: &[f64; D]) -> ([f64; D], InversionStats) {
+        let mut ld = [[0.0; D]; MAX_FLOW_LAYERS];
+        self.forward_impl(w, &mut ld)
+    }
+
+    /// w -> z, recording log dy/dx of every kernel dimension at its solution.
+    fn forward_impl(
+        &self,
+        w: &[f64; D],
+        log_dydx: &mut [[f64; D]; MAX_FLOW_LAYERS],
+    ) -> ([f64; D], InversionStats) {
         let mut x = *w;
-        for (h, k) in self.layers.iter().rev() {
+        let mut st = InversionStats::default();
+        for (l, (h, k)) in self.layers.iter().enumerate().rev() {
             for d in 0..D {
-                x[d] = k.invert(d, x[d]);
+                let (xi, ld, evals, bis) = k.invert_counted(d, x[d]);
+                x[d] = xi;
+                log_dydx[l][d] = ld;
+                st.inversions += 1;
+                st.evaluations += evals;
+                st.max_evaluations = st.max_evaluations.max(evals);
+                st.bisections += bis;
             }
             h.apply_t(&mut x);
         }
-        x
+        (x, st)
     }
 
-    /// z = G_phi(w) and dz/dw (row-major 16x16: `jac[i][j] = dz_i/dw_j`).
+    /// z = G_phi(w) and dz/dw (row-major 16x16: `jac[i][j] = dz_i/dw_j`), from one pass: the
+    /// inversion yields the kernel derivatives at its solutions.
     pub fn forward_with_jacobian(&self, w: &[f64; D]) -> ([f64; D], [[f64; D]; D]) {
-        let z = self.forward(w);
-        (z, self.jacobian_at_z(&z))
+        let mut ld = [[0.0; D]; MAX_FLOW_LAYERS];
+        let (z, _) = self.forward_impl(w, &mut ld);
+        (z, self.jacobian_from_log_dydx(&ld))
     }
 
     /// dz/dw at the point z (inverse function theorem on the closed-form z -> w).
     pub fn jacobian_at_z(&self, z: &[f64; D]) -> [[f64; D]; D] {
         let t = self.inverse_trace(z);
+        self.jacobian_from_log_dydx(&t.log_dydx)
+    }
+
+    fn jacobian_from_log_dydx(&self, log_dydx: &[[f64; D]; MAX_FLOW_LAYERS]) -> [[f64; D]; D] {
         // dz/dw = Q1^T D1^-1 Q2^T D2^-1 ... ; build column by column: for e_j, apply
         // D_L^-1, Q_L^T, ..., D_1^-1, Q_1^T.
+        let mut inv_d = [[0.0; D]; MAX_FLOW_LAYERS];
+        for (l, row) in inv_d.iter_mut().enumerate().take(self.layers.len()) {
+            for d in 0..D {
+                row[d] = (-log_dydx[l][d]).exp();
+            }
+        }
         let mut jac = [[0.0; D]; D];
         for j in 0..D {
             let mut v = [0.0; D];
             v[j] = 1.0;
             for (l, (h, _)) in self.layers.iter().enumerate().rev() {
                 for d in 0..D {
-                    v[d] *= (-t.log_dydx[l][d]).exp();
+                    v[d] *= inv_d[l][d];
                 }
                 h.apply_t(&mut v);
             }

@@ -1,18 +1,116 @@
 //! Small dense row-major matrix products used by the decoder.
 //!
-//! Two backends compute the same products: [`Backend::Native`] (plain loops written so that the
-//! inner loop is a contiguous axpy the compiler vectorises; portable, bit-reproducible on every
-//! platform) and [`Backend::Faer`] (faer's matmul, sequential). The decoder uses `Native` by
-//! default: at the compact widths chosen here it is faster (see `benches/shape.rs`).
+//! Three backends compute the same products:
+//! * [`Backend::Simd`] (default): register-blocked row kernels on `pulp`'s safe, runtime-
+//!   dispatched SIMD (AVX-512 / AVX2+FMA / scalar). Every output element is one chain of
+//!   fused multiply-adds in the same order on every instruction set, so the results are
+//!   bit-identical across platforms (the scalar tail uses `f64::mul_add` too).
+//! * [`Backend::Native`]: plain loops whose inner loop is a contiguous axpy (SSE2 on the
+//!   baseline target; portable reference).
+//! * [`Backend::Faer`]: faer's matmul, sequential. Measured hazard: faer 0.24's x86 kernels
+//!   (`private-gemm-x86`, hand-written assembly) return with the AVX-512 upper register state
+//!   dirty (no `vzeroupper`), after which every SSE-encoded instruction, glibc's `exp`/`log`
+//!   included, pays AVX-SSE transition penalties: the flow's w -> z took 1.6-4.5 ms instead
+//!   of 0.1 ms after one decoder pass (`examples/flow_timing.rs native|faer`). The `Simd`
+//!   backend's dispatched functions are compiled by LLVM, which emits `vzeroupper` on return.
 
 /// Which matrix-product implementation the decoder uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Backend {
     /// Hand-written loops.
     Native,
-    /// faer `matmul` with `Par::Seq` (default).
-    #[default]
+    /// faer `matmul` with `Par::Seq` (leaves the AVX upper state dirty; see the module doc).
     Faer,
+    /// Runtime-dispatched SIMD row kernels (default).
+    #[default]
+    Simd,
+}
+
+/// The SIMD kernel as a `pulp` operation: `C[n x m] (+)= A[n x k] B[k x m]`.
+struct SimdGemm<'a> {
+    n: usize,
+    k: usize,
+    m: usize,
+    a: &'a [f64],
+    lda: usize,
+    b: &'a [f64],
+    ldb: usize,
+    c: &'a mut [f64],
+    ldc: usize,
+    accumulate: bool,
+}
+
+/// Vectors per register block of one output row.
+const NB: usize = 4;
+
+impl pulp::WithSimd for SimdGemm<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, simd: S) {
+        let SimdGemm {
+            n,
+            k,
+            m,
+            a,
+            lda,
+            b,
+            ldb,
+            c,
+            ldc,
+            accumulate,
+        } = self;
+        let lanes = S::F64_LANES;
+        let nv = m / lanes; // full vectors per row
+        let m_full = nv * lanes;
+        for r in 0..n {
+            let arow = &a[r * lda..r * lda + k];
+            let crow = &mut c[r * ldc..r * ldc + m];
+            let (c_head, c_tail) = S::as_mut_simd_f64s(&mut crow[..m]);
+            // Blocks of NB vectors held in registers over the whole k loop, then single
+            // vectors. No skipping of ReLU zeros: the branch mispredicts on about half of the
+            // entries and costs more than the fused multiply-adds it saves.
+            let mut v0 = 0;
+            while v0 + NB <= nv {
+                let mut acc = [simd.splat_f64s(0.0); NB];
+                if accumulate {
+                    acc.copy_from_slice(&c_head[v0..v0 + NB]);
+                }
+                for (i, &av) in arow.iter().enumerate() {
+                    let s = simd.splat_f64s(av);
+                    let o = i * ldb + v0 * lanes;
+                    let (bh, _) = S::as_simd_f64s(&b[o..o + NB * lanes]);
+                    for j in 0..NB {
+                        acc[j] = simd.mul_add_f64s(s, bh[j], acc[j]);
+                    }
+                }
+                c_head[v0..v0 + NB].copy_from_slice(&acc);
+                v0 += NB;
+            }
+            while v0 < nv {
+                let mut acc = if accumulate {
+                    c_head[v0]
+                } else {
+                    simd.splat_f64s(0.0)
+                };
+                for (i, &av) in arow.iter().enumerate() {
+                    let o = i * ldb + v0 * lanes;
+                    let (bh, _) = S::as_simd_f64s(&b[o..o + lanes]);
+                    acc = simd.mul_add_f64s(simd.splat_f64s(av), bh[0], acc);
+                }
+                c_head[v0] = acc;
+                v0 += 1;
+            }
+            for (t, cv) in c_tail.iter_mut().enumerate() {
+                let col = m_full + t;
+                let mut acc = if accumulate { *cv } else { 0.0 };
+                for (i, &av) in arow.iter().enumerate() {
+                    acc = av.mul_add(b[i * ldb + col], acc);
+                }
+                *cv = acc;
+            }
+        }
+    }
 }
 
 /// `C[n x m] (+)= A[n x k] * B[k x m]`, all row-major with the given row strides.
@@ -35,6 +133,28 @@ pub fn gemm(
         return;
     }
     match backend {
+        Backend::Simd => {
+            if k == 0 {
+                if !accumulate {
+                    for r in 0..n {
+                        c[r * ldc..r * ldc + m].fill(0.0);
+                    }
+                }
+                return;
+            }
+            pulp::Arch::new().dispatch(SimdGemm {
+                n,
+                k,
+                m,
+                a,
+                lda,
+                b,
+                ldb,
+                c,
+                ldc,
+                accumulate,
+            });
+        }
         Backend::Native => {
             for r in 0..n {
                 let crow = &mut c[r * ldc..r * ldc + m];
@@ -129,7 +249,7 @@ mod tests {
                 naive[r * m + j] = (0..k).map(|i| a[r * 6 + i] * b[i * 9 + j]).sum();
             }
         }
-        for be in [Backend::Native, Backend::Faer] {
+        for be in [Backend::Native, Backend::Faer, Backend::Simd] {
             let mut c = vec![1.0; n * m];
             gemm(be, n, k, m, &a, 6, &b, 9, &mut c, m, false);
             for (x, y) in c.iter().zip(&naive) {
@@ -145,7 +265,7 @@ mod tests {
         let bc: Vec<f64> = (0..k * m)
             .map(|i| ((i * 13 % 7) as f64) * 0.5 - 1.0)
             .collect();
-        for be in [Backend::Native, Backend::Faer] {
+        for be in [Backend::Native, Backend::Faer, Backend::Simd] {
             let mut c = vec![1.0; n * m];
             gemm(be, n, k, m, &ac, k, &bc, m, &mut c, m, false);
             for r in 0..n {

@@ -70,12 +70,15 @@ fn decoder_forward_matches_reference_and_backends_agree() {
     for (p, v) in pts.iter().zip(&s) {
         assert!((reference_sdf(&d, *p, &z) - v).abs() < 1e-13);
     }
-    let mut f = d.clone();
-    f.backend = Backend::Faer;
-    let sf = f.sdf(&pts, &z);
-    for (a, b) in s.iter().zip(&sf) {
-        assert!((a - b).abs() < 1e-12);
+    for be in [Backend::Faer, Backend::Simd] {
+        let mut f = d.clone();
+        f.backend = be;
+        let sf = f.sdf(&pts, &z);
+        for (a, b) in s.iter().zip(&sf) {
+            assert!((a - b).abs() < 1e-12, "{be:?}");
+        }
     }
+    let f = d.clone();
     assert_eq!(d.n_params(), f.n_params());
     let _ = INPUT_DIM;
 }
@@ -333,4 +336,43 @@ fn flow_nll_gradient_matches_finite_differences() {
         checked += 1;
     }
     assert!(checked > 100);
+}
+
+#[test]
+fn flow_inversion_round_trips_to_1e10_in_few_newton_steps() {
+    // The shipped model (narrow trained bandwidths) and the synthetic test flow.
+    let nf = nfslam_shape::ShapeModel::load(&nfslam_shape::ShapeModel::default_nf_path())
+        .expect("shipped NF weights");
+    let shipped = nf.flow.clone().expect("flow");
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    for f in [test_flow(), shipped] {
+        let mut total = nfslam_shape::flow::InversionStats::default();
+        for scale in [0.3, 1.0, 2.0, 4.0] {
+            for _ in 0..25 {
+                let w: [f64; CODE_DIM] = rand_vec(&mut rng, scale);
+                let (z, st) = f.forward_counted(&w);
+                let w2 = f.inverse(&z);
+                for k in 0..CODE_DIM {
+                    assert!(
+                        (w[k] - w2[k]).abs() < 1e-10 * (1.0 + w[k].abs()),
+                        "w {w:?} -> {w2:?}"
+                    );
+                }
+                // And z -> w -> z.
+                let z2 = f.forward(&w2);
+                for k in 0..CODE_DIM {
+                    assert!((z[k] - z2[k]).abs() < 1e-10 * (1.0 + z[k].abs()));
+                }
+                total.inversions += st.inversions;
+                total.evaluations += st.evaluations;
+                total.max_evaluations = total.max_evaluations.max(st.max_evaluations);
+                total.bisections += st.bisections;
+            }
+        }
+        let mean = total.evaluations as f64 / total.inversions as f64;
+        // Newton converges quadratically from the mean kernel quantile: a handful of CDF
+        // evaluations per dimension on average, never the iteration cap.
+        assert!(mean < 8.0, "{total:?}: {mean} evaluations per inversion");
+        assert!(total.max_evaluations < 40, "{total:?}");
+    }
 }
