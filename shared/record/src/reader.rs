@@ -5,6 +5,7 @@ use crate::gaps::{Gap, GapTracker};
 use crate::{FLATBUFFER, META_SCHEMA_VERSION, META_TOPIC_ID, RUN_METADATA, RunInfo};
 use nfslam_msgs::{HeaderView, TopicInfo, topic_by_name};
 use std::collections::BTreeMap;
+use std::io::{Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 
 /// One NF-SLAM message of a recording.
@@ -18,11 +19,13 @@ pub struct RecordedMessage {
     pub bytes: Vec<u8>,
 }
 
-/// An opened, checked recording. The file is read into memory whole (no mmap: the workspace
-/// forbids `unsafe`); messages are decompressed chunk by chunk as they are visited.
+/// An opened, checked recording. Only the summary section is held in memory; messages are
+/// streamed from the file and decompressed chunk by chunk as they are visited, so a recording of
+/// a long test drive costs one chunk of memory, not its size.
 pub struct Recording {
     path: PathBuf,
-    data: Vec<u8>,
+    /// File size in bytes.
+    len: u64,
     summary: mcap::Summary,
     run: Option<RunInfo>,
     /// NF-SLAM channels by MCAP channel id.
@@ -33,7 +36,7 @@ impl std::fmt::Debug for Recording {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Recording")
             .field("path", &self.path)
-            .field("bytes", &self.data.len())
+            .field("bytes", &self.len)
             .finish()
     }
 }
@@ -127,19 +130,86 @@ fn max_opt(a: Option<u64>, b: u64) -> Option<u64> {
     Some(a.map_or(b, |a| a.max(b)))
 }
 
+/// Reads into `buf` until it is full or the file ends; the number of bytes read.
+fn read_up_to(r: &mut impl Read, buf: &mut [u8]) -> std::io::Result<usize> {
+    let mut n = 0;
+    while n < buf.len() {
+        match r.read(&mut buf[n..]) {
+            Ok(0) => break,
+            Ok(k) => n += k,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(n)
+}
+
+/// The summary section, read from the end of the file with the mcap crate's sans-io reader.
+fn read_summary(file: &mut std::fs::File, len: u64) -> Result<Option<mcap::Summary>, String> {
+    use mcap::sans_io::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
+    let opts = SummaryReaderOptions::default().with_file_size(len);
+    let mut reader = SummaryReader::new_with_options(opts);
+    while let Some(event) = reader.next_event() {
+        match event.map_err(|e| e.to_string())? {
+            SummaryReadEvent::ReadRequest(n) => {
+                let got = read_up_to(file, reader.insert(n)).map_err(|e| e.to_string())?;
+                reader.notify_read(got);
+            }
+            SummaryReadEvent::SeekRequest(to) => {
+                let at = file.seek(to).map_err(|e| e.to_string())?;
+                reader.notify_seeked(at);
+            }
+        }
+    }
+    Ok(reader.finish())
+}
+
+/// One metadata record, read at the offset its index gives.
+fn read_metadata(
+    file: &mut std::fs::File,
+    len: u64,
+    idx: &mcap::records::MetadataIndex,
+) -> Result<mcap::records::Metadata, String> {
+    const PREFIX: u64 = 9; // opcode + u64 length
+    if idx.length < PREFIX || idx.offset.saturating_add(idx.length) > len {
+        return Err(format!(
+            "index points outside the file (offset {}, length {}, file {len} bytes)",
+            idx.offset, idx.length
+        ));
+    }
+    let mut buf = vec![0u8; idx.length as usize];
+    file.seek(SeekFrom::Start(idx.offset))
+        .and_then(|_| file.read_exact(&mut buf))
+        .map_err(|e| e.to_string())?;
+    match mcap::parse_record(buf[0], &buf[PREFIX as usize..]).map_err(|e| e.to_string())? {
+        mcap::records::Record::Metadata(m) => Ok(m),
+        other => Err(format!(
+            "not a metadata record (opcode {:#x})",
+            other.opcode()
+        )),
+    }
+}
+
 impl Recording {
     /// Reads and checks a recording: MCAP magic at both ends, footer, summary, run metadata,
     /// and every NF-SLAM channel against this build's registry (schema name and version).
     pub fn open(path: &Path) -> Result<Recording, RecordError> {
-        let data = std::fs::read(path).map_err(|source| RecordError::Io {
-            path: path.to_path_buf(),
-            op: "read recording",
-            source,
-        })?;
         let p = || path.to_path_buf();
-        let len = data.len();
-        if !data.starts_with(mcap::MAGIC) {
-            if len < mcap::MAGIC.len() && mcap::MAGIC.starts_with(&data) && len > 0 {
+        let io = |op: &'static str| {
+            move |source| RecordError::Io {
+                path: path.to_path_buf(),
+                op,
+                source,
+            }
+        };
+        let mut file = std::fs::File::open(path).map_err(io("open recording"))?;
+        let len64 = file.metadata().map_err(io("stat recording"))?.len();
+        let len = usize::try_from(len64).unwrap_or(usize::MAX);
+        let magic = mcap::MAGIC.len();
+        let mut head = vec![0u8; magic.min(len)];
+        file.read_exact(&mut head).map_err(io("read recording"))?;
+        if !head.starts_with(mcap::MAGIC) {
+            if len < magic && mcap::MAGIC.starts_with(&head) && len > 0 {
                 return Err(RecordError::Truncated {
                     path: p(),
                     len,
@@ -148,14 +218,18 @@ impl Recording {
             }
             return Err(RecordError::NotMcap { path: p(), len });
         }
-        if !data.ends_with(mcap::MAGIC) || len < 2 * mcap::MAGIC.len() + 29 {
+        let mut tail = vec![0u8; magic];
+        file.seek(SeekFrom::End(-(magic as i64)))
+            .and_then(|_| file.read_exact(&mut tail))
+            .map_err(io("read recording"))?;
+        if tail != mcap::MAGIC || len < 2 * magic + 29 {
             return Err(RecordError::Truncated {
                 path: p(),
                 len,
                 detail: "no footer and end magic".into(),
             });
         }
-        let summary = match mcap::Summary::read(&data) {
+        let summary = match read_summary(&mut file, len64) {
             Ok(Some(s)) => s,
             Ok(None) => {
                 return Err(RecordError::Corrupt {
@@ -175,10 +249,11 @@ impl Recording {
             if idx.name != RUN_METADATA {
                 continue;
             }
-            let m = mcap::read::metadata(&data, idx).map_err(|e| RecordError::Corrupt {
-                path: p(),
-                detail: format!("metadata record {RUN_METADATA}: {e}"),
-            })?;
+            let m =
+                read_metadata(&mut file, len64, idx).map_err(|detail| RecordError::Corrupt {
+                    path: p(),
+                    detail: format!("metadata record {RUN_METADATA}: {detail}"),
+                })?;
             let get = |k: &str| m.metadata.get(k).cloned().unwrap_or_default();
             run = Some(RunInfo {
                 source: get("source"),
@@ -230,7 +305,7 @@ impl Recording {
         }
         Ok(Recording {
             path: path.to_path_buf(),
-            data,
+            len: len64,
             summary,
             run,
             nfslam,
@@ -269,7 +344,14 @@ impl Recording {
             .map(|c| c.uncompressed_size as usize)
             .max()
             .unwrap_or(0);
-        let limit = self.data.len().max(max_chunk) + 1;
+        let file_len = usize::try_from(self.len).unwrap_or(usize::MAX);
+        let limit = file_len.max(max_chunk).saturating_add(1);
+        let file = std::fs::File::open(&self.path).map_err(|source| RecordError::Io {
+            path: self.path.clone(),
+            op: "open recording",
+            source,
+        })?;
+        let mut file = std::io::BufReader::with_capacity(1 << 20, file);
         let opts = LinearReaderOptions::default()
             .with_prevalidate_chunk_crcs(true)
             .with_validate_data_section_crc(true)
@@ -285,10 +367,16 @@ impl Recording {
         while let Some(event) = reader.next_event() {
             match event.map_err(|e| corrupt(n, &e))? {
                 LinearReadEvent::ReadRequest(want) => {
-                    let k = want.min(self.data.len() - pos);
-                    reader.insert(k).copy_from_slice(&self.data[pos..pos + k]);
-                    reader.notify_read(k);
-                    pos += k;
+                    let k = want.min(file_len - pos);
+                    let got = read_up_to(&mut file, reader.insert(k)).map_err(|source| {
+                        RecordError::Io {
+                            path: self.path.clone(),
+                            op: "read recording",
+                            source,
+                        }
+                    })?;
+                    reader.notify_read(got);
+                    pos += got;
                 }
                 LinearReadEvent::Record { data, opcode } => {
                     if opcode != mcap::records::op::MESSAGE {
@@ -459,7 +547,7 @@ impl Recording {
         compression.dedup();
         Ok(InspectSummary {
             file: self.path.display().to_string(),
-            file_bytes: self.data.len() as u64,
+            file_bytes: self.len,
             run: self.run.clone(),
             messages: total,
             nfslam_messages: topics.iter().map(|t| t.messages).sum(),
