@@ -51,6 +51,8 @@ pub struct ScoreMap {
     pub scores: Vec<u8>,
     /// Scores of the strict 8-neighbour maxima, row-major over the rectangle.
     pub peaks: Vec<u8>,
+    /// The `min_threshold` the map was computed for: exact for scores at or above it.
+    pub threshold: u8,
 }
 
 impl ScoreMap {
@@ -118,6 +120,33 @@ fn score_block(
     out: &mut [u8; BLOCK],
     s: &mut Scratch,
 ) {
+    // Rejection test: an arc of 9 holds two cyclically adjacent pixels of {0, 4, 8, 12}, all
+    // brighter (or all darker) than the centre by more than `t`. A block where no pixel passes
+    // has no score >= t: `out` keeps what it holds (zeros, or these pixels' scores where the
+    // last block of a row overlaps the previous one).
+    let (p0, p4, p8, p12) = (ring[0], ring[4], ring[8], ring[12]);
+    let mut any = 0u8;
+    for j in 0..BLOCK {
+        let (cj, a, b, e, f) = (c[j], p0[j], p4[j], p8[j], p12[j]);
+        let (ba, bb, be, bf) = (
+            a.saturating_sub(cj),
+            b.saturating_sub(cj),
+            e.saturating_sub(cj),
+            f.saturating_sub(cj),
+        );
+        let (da, db, de, df) = (
+            cj.saturating_sub(a),
+            cj.saturating_sub(b),
+            cj.saturating_sub(e),
+            cj.saturating_sub(f),
+        );
+        let bright = ba.min(bb).max(bb.min(be)).max(be.min(bf)).max(bf.min(ba));
+        let dark = da.min(db).max(db.min(de)).max(de.min(df)).max(df.min(da));
+        any |= (bright.max(dark) > t) as u8;
+    }
+    if any == 0 {
+        return;
+    }
     for k in 0..16 {
         let (r, o) = (ring[k], &mut s.d[k]);
         for j in 0..BLOCK {
@@ -220,6 +249,7 @@ pub fn score_map(
         h,
         scores,
         peaks,
+        threshold: t,
     }
 }
 
@@ -265,6 +295,61 @@ pub struct Corner {
     pub score: u8,
 }
 
+/// The valid area `[ax0, ax1) x [ay0, ay1)` of one cell and its threshold.
+#[derive(Clone, Copy)]
+struct CellScan {
+    ax0: usize,
+    ay0: usize,
+    ax1: usize,
+    ay1: usize,
+    t: u8,
+}
+
+impl CellScan {
+    /// Score of a neighbour as FAST on the cell sees it: 0 outside the cell, the map, or below
+    /// the threshold.
+    #[inline(always)]
+    fn neighbour(&self, map: &ScoreMap, x: usize, y: usize) -> u8 {
+        if x < self.ax0.max(map.x0)
+            || y < self.ay0.max(map.y0)
+            || x >= self.ax1.min(map.x0 + map.w)
+            || y >= self.ay1.min(map.y0 + map.h)
+        {
+            return 0;
+        }
+        let v = map.scores[(y - map.y0) * map.w + x - map.x0];
+        if v >= self.t { v } else { 0 }
+    }
+
+    /// Explicit suppression within the cell for pixels `xa..xb` of row `y` (border pixels:
+    /// neighbours outside count as 0).
+    #[inline(always)]
+    fn scan_border(&self, map: &ScoreMap, y: usize, xa: usize, xb: usize, out: &mut Vec<Corner>) {
+        let base = (y - map.y0) * map.w;
+        for x in xa..xb {
+            let v = map.scores[base + x - map.x0];
+            if v < self.t {
+                continue;
+            }
+            let keep = v > self.neighbour(map, x - 1, y - 1)
+                && v > self.neighbour(map, x, y - 1)
+                && v > self.neighbour(map, x + 1, y - 1)
+                && v > self.neighbour(map, x - 1, y)
+                && v > self.neighbour(map, x + 1, y)
+                && v > self.neighbour(map, x - 1, y + 1)
+                && v > self.neighbour(map, x, y + 1)
+                && v > self.neighbour(map, x + 1, y + 1);
+            if keep {
+                out.push(Corner {
+                    x: x as u32,
+                    y: y as u32,
+                    score: v,
+                });
+            }
+        }
+    }
+}
+
 /// What OpenCV's `FAST(img(rowRange(y0, y1), colRange(x0, x1)), kps, t, true)` returns, in image
 /// coordinates and in OpenCV's order (row-major): corners at threshold `t` in
 /// `[x0 + 3, x1 - 3) x [y0 + 3, y1 - 3)`, non-maximum suppressed within that sub-image.
@@ -289,51 +374,21 @@ pub fn detect_in_cell(
     if ax1 <= ax0 || ay1 <= ay0 {
         return;
     }
-    let s = |x: usize, y: usize| -> u8 {
-        if x < ax0 || x >= ax1 || y < ay0 || y >= ay1 {
-            return 0;
-        }
-        let v = map.get(x, y);
-        if v >= t { v } else { 0 }
-    };
     // Pixels the map does not cover have score 0: scan only the covered part.
     let (sx0, sy0) = (ax0.max(map.x0), ay0.max(map.y0));
     let (sx1, sy1) = (ax1.min(map.x0 + map.w), ay1.min(map.y0 + map.h));
     if sx1 <= sx0 || sy1 <= sy0 {
         return;
     }
-    // Explicit suppression within the cell (border pixels: neighbours outside count as 0).
+    let cell = CellScan {
+        ax0,
+        ay0,
+        ax1,
+        ay1,
+        t,
+    };
     let scan_border = |y: usize, xa: usize, xb: usize, out: &mut Vec<Corner>| {
-        let base = (y - map.y0) * map.w;
-        if xb <= xa
-            || map.scores[base + xa - map.x0..base + xb - map.x0]
-                .iter()
-                .fold(0u8, |m, &v| m.max(v))
-                < t
-        {
-            return;
-        }
-        for x in xa..xb {
-            let v = map.scores[base + x - map.x0];
-            if v < t {
-                continue;
-            }
-            let keep = v > s(x - 1, y - 1)
-                && v > s(x, y - 1)
-                && v > s(x + 1, y - 1)
-                && v > s(x - 1, y)
-                && v > s(x + 1, y)
-                && v > s(x - 1, y + 1)
-                && v > s(x, y + 1)
-                && v > s(x + 1, y + 1);
-            if keep {
-                out.push(Corner {
-                    x: x as u32,
-                    y: y as u32,
-                    score: v,
-                });
-            }
-        }
+        cell.scan_border(map, y, xa, xb, out)
     };
     // Interior pixels (all 8 neighbours inside the cell and the map): a neighbour below `t`
     // never beats `v >= t`, so suppression within the cell is the map's peak test.
@@ -401,6 +456,31 @@ mod tests {
     #[test]
     fn score_is_the_largest_corner_threshold() {
         let img = noise_image(64, 48, 7);
+        // A map at a higher threshold (blocks rejected by the pixels 0/4/8/12 test) is exact
+        // from its threshold up.
+        let map60 = score_map(&img, 0, 0, 64, 48, 60);
+        let mut rejected_blocks = 0;
+        for y in 3..45 {
+            for x in 3..61 {
+                let s = map60.get(x, y) as i32;
+                for t in [60, 70, 80, 100] {
+                    assert_eq!(
+                        naive_is_corner(&img, x, y, t),
+                        s >= t,
+                        "({x},{y}) t={t} s={s}"
+                    );
+                }
+                assert!(s == 0 || s >= 60);
+            }
+            rejected_blocks += map60.scores[y * 64..(y + 1) * 64]
+                .chunks(32)
+                .filter(|c| c.iter().all(|&v| v == 0))
+                .count();
+        }
+        assert!(
+            rejected_blocks > 0,
+            "the rejection test should fire on noise at 60"
+        );
         let map = score_map(&img, 0, 0, 64, 48, 5);
         let mut corners = 0;
         for y in 3..45 {

@@ -262,10 +262,12 @@ fn level_geometry(img: &GreyImage) -> Option<LevelGeometry> {
 /// FAST over the cells of a region as ORB-SLAM2's `ComputeKeyPointsOctTree` lays them out:
 /// `nCols = width / W` cells of `ceil(width / nCols)` pixels (plus 6 of overlap), the initial
 /// threshold first and the fallback where a cell is empty. `map` holds the scores over the
-/// region at a threshold `<= min_th` (scores do not depend on the threshold, so one map serves
-/// both thresholds and every cell).
+/// region, exact from `map.threshold <= ini_th` up (scores do not depend on the threshold, so
+/// one map serves every cell); where the fallback is below `map.threshold`, the cell's scores
+/// are recomputed at the fallback (textured images rarely need it).
 #[allow(clippy::too_many_arguments)]
 fn detect_cells(
+    img: &GreyImage,
     map: &ScoreMap,
     min_x: i32,
     min_y: i32,
@@ -309,7 +311,12 @@ fn detect_cells(
             let before = out.len();
             detect_in_cell(map, x0, y0, x1, y1, ini_th, &mut out);
             if out.len() == before && min_th < ini_th {
-                detect_in_cell(map, x0, y0, x1, y1, min_th, &mut out);
+                if min_th >= map.threshold {
+                    detect_in_cell(map, x0, y0, x1, y1, min_th, &mut out);
+                } else {
+                    let fallback = score_map(img, x0, y0, x1, y1, min_th);
+                    detect_in_cell(&fallback, x0, y0, x1, y1, min_th, &mut out);
+                }
             }
         }
     }
@@ -431,9 +438,10 @@ impl OrbExtractor {
     }
 
     /// FAST score maps of every level over its detection region (16 pixels inside the border),
-    /// valid at every threshold: what [`detect_with_maps`](Self::detect_with_maps) and
-    /// [`detect_rois_with_maps`](Self::detect_rois_with_maps) read. Levels too small for ORB
-    /// have an empty map.
+    /// exact for scores at or above the initial threshold `ini_th_fast`: what
+    /// [`detect_with_maps`](Self::detect_with_maps) and
+    /// [`detect_rois_with_maps`](Self::detect_rois_with_maps) read (they recompute where they
+    /// need lower thresholds). Levels too small for ORB have an empty map.
     pub fn score_maps(&self, pyr: &Pyramid) -> Vec<ScoreMap> {
         pyr.levels
             .iter()
@@ -444,9 +452,9 @@ impl OrbExtractor {
                     g.min_y as usize,
                     g.max_x as usize,
                     g.max_y as usize,
-                    1,
+                    self.config.min_th_fast.min(self.config.ini_th_fast),
                 ),
-                None => score_map(img, 0, 0, 0, 0, 1),
+                None => score_map(img, 0, 0, 0, 0, self.config.ini_th_fast),
             })
             .collect()
     }
@@ -470,6 +478,7 @@ impl OrbExtractor {
                 break;
             };
             let corners = detect_cells(
+                img,
                 &maps[level],
                 g.min_x,
                 g.min_y,
@@ -585,8 +594,26 @@ impl OrbExtractor {
             let per_level = features_per_level(*budget, self.config.scale_factor, rects.len());
             for (k, &(level, x0, y0, x1, y1)) in rects.iter().enumerate() {
                 let img = &pyr.levels[level];
+                // The level map serves if it is exact at the ROI thresholds; otherwise one map
+                // of the ROI rectangle at the lower of them.
+                let roi_th = self.config.roi_ini_th_fast.min(self.config.roi_min_th_fast);
+                let own;
+                let map = if roi_th >= maps[level].threshold {
+                    &maps[level]
+                } else {
+                    own = score_map(
+                        img,
+                        x0 as usize,
+                        y0 as usize,
+                        x1 as usize,
+                        y1 as usize,
+                        roi_th,
+                    );
+                    &own
+                };
                 let corners = detect_cells(
-                    &maps[level],
+                    img,
+                    map,
                     x0,
                     y0,
                     x1,
@@ -694,16 +721,17 @@ pub fn compute_descriptor(img: &GreyImage, kp: &KeyPoint) -> Descriptor {
     // 19 px inside the level (all of ORB-SLAM2's) need no bounds handling; others are clamped.
     let (px, py) = pattern_points();
     let mut idx = [0u32; 512];
-    if x >= 19 && y >= 19 && x + 19 < w && y + 19 < h && stride < 1 << 18 {
+    if x >= 19 && y >= 19 && x + 19 < w && y + 19 < h && stride < 1 << 17 {
         // Offsets in f32: the rounded rows and columns are small integers and
-        // |dy * stride + dx| < 19 * 2^18 < 2^24, so every step is exact.
+        // |dy * stride + dx| < 19 * 2^17 < 2^22, so every step is exact, and the final
+        // conversion reads the integer from the mantissa (no saturating cast, vectorises).
         const MAGIC: f32 = 12_582_912.0;
         let c = (y * stride + x) as i32;
         let st = stride as f32;
         for k in 0..512 {
             let dy = (px[k] * b + py[k] * a + MAGIC) - MAGIC;
             let dx = (px[k] * a - py[k] * b + MAGIC) - MAGIC;
-            idx[k] = (c + (dy * st + dx) as i32) as u32;
+            idx[k] = (c + cv_round_small(dy * st + dx)) as u32;
         }
     } else {
         for k in 0..512 {
