@@ -15,12 +15,16 @@ pub mod bench;
 pub mod cli;
 pub mod frame;
 pub mod graph;
+pub mod loop_closing;
 pub mod map;
 pub mod matcher;
+pub mod pose_graph;
 pub mod pose_opt;
+pub mod sim_eval;
 pub mod synthetic;
 pub mod tracker;
+pub mod vocab;
 
 pub use frame::{Descriptor, FrameObservation, Keypoint};
 pub use map::{KeyFrame, KfId, Map, MapChanges, MapPoint, PointId};
-pub use tracker::{FrameResult, TrackError, Tracker, TrackerParams, TrackingState};
+pub use tracker::{FrameResult, TrackError, Tracker, TrackerParams, TrackerStats, TrackingState};

@@ -118,6 +118,8 @@ pub struct Map {
     next_kf: KfId,
     next_point: PointId,
     changes: ChangeLog,
+    /// Erased keyframes: their spanning-tree parent then and `T_kf_parent` (for trajectories).
+    erased: BTreeMap<KfId, (KfId, Se3)>,
 }
 
 /// What changed in the map since the last [`Map::take_changes`] (sorted ids, deterministic).
@@ -182,6 +184,21 @@ impl Map {
                 self.changes.points.insert(p);
             }
             mp.pos = pos;
+        }
+    }
+
+    /// `T_cw` of a keyframe, also of an erased one (through the spanning-tree parents it had
+    /// when erased, as ORB-SLAM2 does for its trajectory output).
+    pub fn keyframe_pose_any(&self, kf: KfId) -> Option<Se3> {
+        let mut rel = Se3::identity();
+        let mut id = kf;
+        loop {
+            if let Some(k) = self.keyframes.get(&id) {
+                return Some(rel * k.t_cw);
+            }
+            let (par, r) = self.erased.get(&id)?;
+            rel *= r;
+            id = *par;
         }
     }
 
@@ -382,6 +399,12 @@ impl Map {
         let covis: Vec<KfId> = k.covisibility.keys().copied().collect();
         let parent = k.parent;
         let children: Vec<KfId> = k.children.iter().copied().collect();
+        if let Some(par) = parent
+            && let Some(pk) = self.keyframes.get(&par)
+        {
+            let rel = k.t_cw * pk.t_cw.inverse();
+            self.erased.insert(kf, (par, rel));
+        }
         for p in pts {
             self.erase_observation(p, kf);
         }

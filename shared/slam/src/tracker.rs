@@ -28,6 +28,7 @@ use crate::graph::{Factor, Robust, Values};
 use crate::map::{KeyFrame, KfId, Map, MapChanges, PointId};
 use crate::matcher::{Frame, ProjectionQuery, search_by_descriptor, search_by_projection};
 use crate::pose_opt::{PoseObservation, optimize_pose};
+use crate::vocab::{BowVector, KeyframeDatabase, Vocabulary};
 
 /// Tracker settings (ORB-SLAM2 KITTI defaults).
 #[derive(Clone, Copy, Debug)]
@@ -50,6 +51,19 @@ pub struct TrackerParams {
     /// triangulation (not yet here) far points only enter the map this way, hence a larger
     /// default.
     pub min_new_points: usize,
+    /// Whether loop closing runs after each keyframe.
+    pub loop_closing: bool,
+}
+
+/// Counters of a tracker run.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct TrackerStats {
+    /// Loops closed.
+    pub loops_closed: usize,
+    /// Successful relocalisations.
+    pub relocalisations: usize,
+    /// Frames lost.
+    pub lost_frames: usize,
 }
 
 impl TrackerParams {
@@ -64,6 +78,7 @@ impl TrackerParams {
             local_map_keyframes: 20,
             min_local_map_inliers: 30,
             min_new_points: 1000,
+            loop_closing: true,
         }
     }
 }
@@ -118,8 +133,11 @@ pub enum TrackError {
         octave: u8,
     },
     /// Bundle adjustment failed.
-    #[error("local BA: {0}")]
+    #[error("bundle adjustment: {0}")]
     Ba(#[from] SolveError),
+    /// The essential-graph optimisation of a loop closure failed.
+    #[error("loop closing: {0}")]
+    PoseGraph(crate::pose_graph::PoseGraphError),
 }
 
 /// The tracker and its map.
@@ -133,10 +151,19 @@ pub struct Tracker {
     state: TrackingState,
     last: Option<Frame>,
     velocity: Option<Se3>,
-    reference_kf: KfId,
+    pub(crate) reference_kf: KfId,
     last_kf_frame: u64,
     recent_points: Vec<PointId>,
     frames: u64,
+    /// Tracked frames: frame id, reference keyframe and `T_c_ref`.
+    history: Vec<(u64, KfId, Se3)>,
+    pub(crate) stats: TrackerStats,
+    pub(crate) vocabulary: Vocabulary,
+    pub(crate) database: KeyframeDatabase,
+    /// Bag-of-words vector and direct-index nodes of each keyframe.
+    pub(crate) bow: BTreeMap<KfId, (BowVector, Vec<u32>)>,
+    /// Loop candidate groups of the previous keyframe and their consistency.
+    pub(crate) consistent_groups: Vec<(BTreeSet<KfId>, u32)>,
 }
 
 fn check_input(obs: &FrameObservation) -> Result<(), TrackError> {
@@ -193,6 +220,32 @@ impl Tracker {
             last_kf_frame: 0,
             recent_points: Vec::new(),
             frames: 0,
+            history: Vec::new(),
+            stats: TrackerStats::default(),
+            vocabulary: Vocabulary::default_vocabulary(),
+            database: KeyframeDatabase::default(),
+            bow: BTreeMap::new(),
+            consistent_groups: Vec::new(),
+        }
+    }
+
+    /// Camera trajectory of every tracked frame, `(frame id, T_world_camera)`, with the
+    /// current keyframe poses (after local BA and loop correction): each frame is stored
+    /// relative to its reference keyframe, as ORB-SLAM2 writes its trajectory.
+    pub fn trajectory(&self) -> Vec<(u64, Se3)> {
+        self.history
+            .iter()
+            .filter_map(|(f, kf, t_cr)| {
+                let t_rw = self.map.keyframe_pose_any(*kf)?;
+                Some((*f, (t_cr * t_rw).inverse()))
+            })
+            .collect()
+    }
+
+    fn record(&mut self, frame_id: u64, t_cw: &Se3) {
+        if let Some(t_rw) = self.map.keyframe_pose_any(self.reference_kf) {
+            self.history
+                .push((frame_id, self.reference_kf, t_cw * t_rw.inverse()));
         }
     }
 
@@ -200,6 +253,11 @@ impl Tracker {
     /// removals, loop closures), sorted by id.
     pub fn take_changes(&mut self) -> MapChanges {
         self.map.take_changes()
+    }
+
+    /// Counters (loops closed, relocalisations, lost frames).
+    pub fn stats(&self) -> TrackerStats {
+        self.stats
     }
 
     /// Current state.
@@ -225,6 +283,7 @@ impl Tracker {
             }
             let frame = Frame::new(&cam, obs.keypoints.clone(), Se3::identity());
             let kf = self.insert_keyframe(&frame, obs, true);
+            self.add_to_database(kf);
             // The keyframe's points become the last frame's associations.
             let mut f = frame;
             f.points = self.map.keyframes[&kf].points.clone();
@@ -232,6 +291,7 @@ impl Tracker {
             self.state = TrackingState::Ok;
             self.reference_kf = kf;
             self.last_kf_frame = obs.frame_id;
+            self.record(obs.frame_id, &Se3::identity());
             return Ok(FrameResult {
                 frame_id: obs.frame_id,
                 state: self.state,
@@ -254,6 +314,11 @@ impl Tracker {
             frame.points.iter_mut().for_each(|p| *p = None);
             ok = self.track_reference_keyframe(&mut frame);
         }
+        if !ok {
+            frame.t_cw = last.t_cw;
+            frame.points.iter_mut().for_each(|p| *p = None);
+            ok = self.relocalise(&mut frame);
+        }
         let mut inliers = 0;
         if ok {
             inliers = self.track_local_map(&mut frame);
@@ -273,6 +338,10 @@ impl Tracker {
             if self.need_new_keyframe(&frame, inliers, obs.frame_id) {
                 let kf = self.insert_keyframe(&frame, obs, false);
                 self.local_mapping(kf)?;
+                self.add_to_database(kf);
+                if self.params.loop_closing {
+                    self.close_loops(kf)?;
+                }
                 frame.points = self.map.keyframes[&kf].points.clone();
                 frame.t_cw = self.map.keyframes[&kf].t_cw;
                 self.reference_kf = kf;
@@ -286,6 +355,7 @@ impl Tracker {
                 }
             }
             let pose = frame.t_cw.inverse();
+            self.record(obs.frame_id, &frame.t_cw);
             self.last = Some(frame);
             Ok(FrameResult {
                 frame_id: obs.frame_id,
@@ -296,6 +366,7 @@ impl Tracker {
             })
         } else {
             self.state = TrackingState::Lost;
+            self.stats.lost_frames += 1;
             self.velocity = None;
             // Keep the last good frame so that the next frame can try again from it.
             self.last = Some(last);
@@ -329,7 +400,7 @@ impl Tracker {
     }
 
     /// Pose optimisation; outliers are flagged in the frame. Returns the inlier count.
-    fn optimize_frame(&self, frame: &mut Frame, discard_outliers: bool) -> usize {
+    pub(crate) fn optimize_frame(&self, frame: &mut Frame, discard_outliers: bool) -> usize {
         let (obs, idx) = self.pose_observations(frame);
         let r = optimize_pose(&self.params.camera, &frame.t_cw, &obs, None);
         frame.t_cw = r.t_cw;
@@ -622,12 +693,15 @@ impl Tracker {
         let mut problem =
             LocalProblem::build(&self.map, &local, &self.pyramid, &self.params.camera);
         let report = bundle_adjust(&mut problem.graph, (5, 10))?;
+        self.apply_problem(&problem, &report.outliers);
+        Ok(())
+    }
+
+    /// Writes an optimised problem back: free poses, points, and outlier observations erased.
+    pub(crate) fn apply_problem(&mut self, problem: &LocalProblem, outliers: &[usize]) {
         // Outlier observations leave the map.
-        let mut erase: Vec<(PointId, KfId)> = report
-            .outliers
-            .iter()
-            .map(|&f| problem.factor_obs[f])
-            .collect();
+        let mut erase: Vec<(PointId, KfId)> =
+            outliers.iter().map(|&f| problem.factor_obs[f]).collect();
         erase.sort_unstable();
         for (i, &id) in problem.pose_ids.iter().enumerate() {
             if !problem.graph.fixed_poses[i] {
@@ -644,7 +718,6 @@ impl Tracker {
         for &id in &problem.point_ids {
             self.map.update_point(id, &self.pyramid);
         }
-        Ok(())
     }
 
     /// ORB-SLAM2 `KeyFrameCulling`: a covisible keyframe whose close points are 90 % seen by at
@@ -690,6 +763,7 @@ impl Tracker {
             }
             if total > 0 && redundant as f64 > 0.9 * total as f64 {
                 self.map.erase_keyframe(c);
+                self.remove_from_database(c);
             }
         }
     }
