@@ -134,34 +134,39 @@ fn kitti_sequence_is_recorded_exactly_once_and_replays_identically() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// The real KITTI pair as a one-frame sequence (lockstep: the rate with the no-loss guarantee).
+/// The real KITTI pair as a one-frame sequence, in every rate: a player that exits right
+/// after its only frame must not take the frame with it (it waits for the last frame's
+/// acknowledgement at end of data).
 #[test]
 fn real_kitti_pair_as_a_one_frame_sequence() {
     let dir = temp_dir("pair");
     let seq = dir.join("pair-seq");
     let frames = make_kitti_dir(&seq, 1);
-    let config = write_config(&dir, "pair", "lockstep", false);
-    let (json, all) = run_json(&config, &seq, &[]);
-    assert_eq!(json["ok"], true, "{all}");
-    let msgs = Recording::open(&dir.join("pair/run.mcap"))
-        .unwrap()
-        .messages()
-        .unwrap();
-    let stereo: Vec<_> = msgs
-        .iter()
-        .filter(|m| m.topic.id == TopicId::StereoFrame)
-        .collect();
-    assert_eq!(stereo.len(), 1);
-    let root = nfslam_msgs::root_as_stereo_frame(&stereo[0].bytes).unwrap();
-    assert_eq!(
-        nfslam_msgs::build::grey_image(&root.left()).unwrap(),
-        frames[0].0
-    );
-    let cam = nfslam_msgs::camera_from_calibration(root.calibration().unwrap());
-    assert!(
-        (cam.bf() - 386.1448).abs() < 1e-6,
-        "calibration travels with the frame"
-    );
+    for rate in ["lockstep", "max", "realtime", "max"] {
+        let config = write_config(&dir, "pair", rate, false);
+        let (json, all) = run_json(&config, &seq, &[]);
+        assert_eq!(json["ok"], true, "{rate}: {all}");
+        assert_eq!(json["frames_published"], 1, "{rate}: {all}");
+        let msgs = Recording::open(&dir.join("pair/run.mcap"))
+            .unwrap()
+            .messages()
+            .unwrap();
+        let stereo: Vec<_> = msgs
+            .iter()
+            .filter(|m| m.topic.id == TopicId::StereoFrame)
+            .collect();
+        assert_eq!(stereo.len(), 1, "{rate}: the one frame is recorded");
+        let root = nfslam_msgs::root_as_stereo_frame(&stereo[0].bytes).unwrap();
+        assert_eq!(
+            nfslam_msgs::build::grey_image(&root.left()).unwrap(),
+            frames[0].0
+        );
+        let cam = nfslam_msgs::camera_from_calibration(root.calibration().unwrap());
+        assert!(
+            (cam.bf() - 386.1448).abs() < 1e-6,
+            "calibration travels with the frame"
+        );
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 

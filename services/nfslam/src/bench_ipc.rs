@@ -27,6 +27,10 @@ pub struct IpcArgs {
     /// Frames sent before measuring.
     #[arg(long, default_value_t = 30)]
     pub warmup: usize,
+    /// Repeat the whole measurement this many times (the machine is noisy: the summary gives
+    /// the median over runs of each run's p50 and ratio).
+    #[arg(long, default_value_t = 1)]
+    pub repeat: usize,
     /// Print JSON instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -119,6 +123,38 @@ pub struct IpcReport {
     pub publish_p50_us: f64,
     /// The same with a second subscriber (e.g. the recorder) attached, µs.
     pub publish_with_recorder_p50_us: f64,
+    /// 1-minute load average when the run started (`/proc/loadavg`; the context of the figures).
+    pub load_average_1m: Option<f64>,
+}
+
+/// Several runs and their medians.
+#[derive(Debug, Serialize)]
+pub struct IpcSummary {
+    /// Each run.
+    pub runs: Vec<IpcReport>,
+    /// Median over runs of the bus p50 latency, µs.
+    pub bus_p50_us_median: f64,
+    /// Median over runs of the socket p50 latency, µs.
+    pub socket_p50_us_median: f64,
+    /// Median over runs of the same-run ratio socket p50 / bus p50.
+    pub latency_ratio_p50_median: f64,
+    /// Runs in which the bus p50 was under 20 µs and at least 10x below the socket's.
+    pub runs_meeting_target: usize,
+}
+
+fn load_average() -> Option<f64> {
+    std::fs::read_to_string("/proc/loadavg")
+        .ok()?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()
+}
+
+fn median_of(v: impl Iterator<Item = f64>) -> f64 {
+    let mut v: Vec<f64> = v.collect();
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
 }
 
 fn frame_images(k: usize) -> (GreyImage, GreyImage) {
@@ -369,6 +405,51 @@ pub fn run(args: IpcArgs) -> Result<()> {
     if args.frames < 10 {
         bail!("--frames must be at least 10");
     }
+    if args.repeat == 0 {
+        bail!("--repeat must be at least 1");
+    }
+    let mut runs = Vec::with_capacity(args.repeat);
+    for _ in 0..args.repeat {
+        let report = measure(&args)?;
+        if !args.json {
+            print_report(&report);
+        }
+        runs.push(report);
+    }
+    let summary = IpcSummary {
+        bus_p50_us_median: median_of(runs.iter().map(|r| r.bus.latency.p50_us)),
+        socket_p50_us_median: median_of(runs.iter().map(|r| r.socket.latency.p50_us)),
+        latency_ratio_p50_median: median_of(runs.iter().map(|r| r.latency_ratio_p50)),
+        runs_meeting_target: runs
+            .iter()
+            .filter(|r| r.bus.latency.p50_us < 20.0 && r.latency_ratio_p50 >= 10.0)
+            .count(),
+        runs,
+    };
+    if args.json {
+        if summary.runs.len() == 1 {
+            println!("{}", serde_json::to_string_pretty(&summary.runs[0])?);
+        } else {
+            println!("{}", serde_json::to_string_pretty(&summary)?);
+        }
+    } else if summary.runs.len() > 1 {
+        println!(
+            "over {} runs: bus p50 median {:.1} us, socket p50 median {:.1} us, ratio median {:.1}x; {} of {} runs meet p50 < 20 us and >= 10x",
+            summary.runs.len(),
+            summary.bus_p50_us_median,
+            summary.socket_p50_us_median,
+            summary.latency_ratio_p50_median,
+            summary.runs_meeting_target,
+            summary.runs.len()
+        );
+    }
+    Ok(())
+}
+
+/// One complete measurement (bus latency, with a recorder, polling reference, throughput, and
+/// the socket baseline), all in this run.
+fn measure(args: &IpcArgs) -> Result<IpcReport> {
+    let load_average_1m = load_average();
     let dir = std::env::temp_dir().join(format!("nfslam-bench-ipc-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
     let total = args.frames + args.warmup;
@@ -434,10 +515,16 @@ pub fn run(args: IpcArgs) -> Result<()> {
         bus_polling_reader_latency: latency(&ps[w..], &pr[w..]),
         publish_p50_us: median(&pub1[w..]),
         publish_with_recorder_p50_us: median(&pub2[w..]),
+        load_average_1m,
     };
-    if args.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
-    } else {
+    Ok(report)
+}
+
+fn print_report(report: &IpcReport) {
+    {
+        if let Some(l) = report.load_average_1m {
+            println!("load average (1 min) at start: {l:.2}");
+        }
         println!(
             "stereo frame message: {} bytes, {} frames per measurement",
             report.frame_bytes, report.frames
@@ -477,5 +564,4 @@ pub fn run(args: IpcArgs) -> Result<()> {
             report.publish_p50_us, report.publish_with_recorder_p50_us
         );
     }
-    Ok(())
 }

@@ -6,8 +6,8 @@ use crate::graph::{self, ServiceSpec};
 use anyhow::{Context, Result, bail};
 use nfslam_bus::runtime::Shutdown;
 use nfslam_bus::{Bus, Subscriber};
-use nfslam_msgs::TopicId;
 use nfslam_msgs::markers::HealthTopic;
+use nfslam_msgs::{ServiceState, TopicId};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
@@ -251,7 +251,33 @@ pub fn load_config(path: Option<&Path>) -> Result<(LaunchConfig, String)> {
             config.run.rate
         );
     }
+    check_lockstep_topic(&config, &origin)?;
     Ok((config, text))
+}
+
+/// The acknowledged topic must be one a service of the graph publishes, or the player would
+/// wait for acknowledgements that never come.
+fn check_lockstep_topic(config: &LaunchConfig, origin: &str) -> Result<()> {
+    let name = &config.run.lockstep_topic;
+    let Some(info) = nfslam_msgs::topic_by_name(name) else {
+        bail!("launch config {origin}: lockstep_topic {name:?} is not a topic");
+    };
+    let produced = config
+        .service
+        .iter()
+        .any(|s| graph::spec(&s.name).is_some_and(|spec| spec.outputs.contains(&info.id)));
+    if !produced {
+        bail!(
+            "launch config {origin}: lockstep_topic {name:?} is published by no service of the graph ({})",
+            config
+                .service
+                .iter()
+                .map(|s| s.name.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
+    Ok(())
 }
 
 struct Running {
@@ -366,6 +392,11 @@ pub fn run(args: RunArgs) -> Result<()> {
         }
         config.run.rate = r.clone();
     }
+    if config.run.rate == "lockstep" && !config.service.iter().any(|s| s.name == "recorder") {
+        bail!(
+            "rate lockstep needs the recorder in the graph (it acknowledges each frame); use --rate max or add [[service]] name = \"recorder\""
+        );
+    }
     let shutdown = Shutdown::install().context("installing signal handlers")?;
 
     // Stale shared memory of processes that died without cleaning up (e.g. kill -9).
@@ -387,7 +418,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         config.run.prefix.clone()
     };
     let (player_source, total_frames, source_desc) = source_args(&config, &run_dir)?;
-    let lockstep = config.run.rate == "lockstep";
+    let has_recorder = config.service.iter().any(|s| s.name == "recorder");
 
     let bus = Bus::new(&prefix, "launcher")?;
     let health = Subscriber::<HealthTopic>::with_defaults(&bus)?;
@@ -416,13 +447,20 @@ pub fn run(args: RunArgs) -> Result<()> {
                     "--delivery-timeout-s".into(),
                     config.run.delivery_timeout_s.to_string(),
                 ]);
+                if has_recorder {
+                    // Every rate: exit only once the last frame has gone through the graph.
+                    a.push("--end-ack".into());
+                }
+                // Stay until the launcher has read the end-of-data heartbeat (it then stops
+                // the graph), so that no reader misses the player's last messages.
+                a.extend(["--linger-s".into(), "30".into()]);
             }
             "recorder" => {
                 a.extend(["--out".into(), recording.display().to_string()]);
                 a.extend(["--source-desc".into(), source_desc.clone()]);
-                if lockstep {
-                    a.extend(["--lockstep-topic".into(), config.run.lockstep_topic.clone()]);
-                }
+                // Acknowledgements in every rate: lockstep paces on them, the other rates
+                // wait for the last one at end of data.
+                a.extend(["--lockstep-topic".into(), config.run.lockstep_topic.clone()]);
             }
             _ => {}
         }
@@ -540,6 +578,10 @@ pub fn run(args: RunArgs) -> Result<()> {
                 frames_published = root.published();
                 undelivered = root.dropped();
                 bar.set_position(frames_published);
+                if root.state() == ServiceState::Stopped && !draining {
+                    tracing::debug!("player reported end of data");
+                    draining = true;
+                }
             }
         }
         if shutdown.requested() && !draining {

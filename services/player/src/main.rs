@@ -61,6 +61,16 @@ struct Args {
     /// Lockstep: give up when an acknowledgement takes longer than this.
     #[arg(long, default_value_t = 60.0)]
     ack_timeout_s: f64,
+    /// In every rate, wait at end of data until the last frame is acknowledged on the ack
+    /// channel before exiting: a reader that has not yet connected to this process's
+    /// publishers would otherwise lose the last frames when the publishers disappear.
+    #[arg(long)]
+    end_ack: bool,
+    /// After the end-of-data heartbeat, stay (publishers alive) until SIGTERM or this many
+    /// seconds: the launcher stops the graph when it reads that heartbeat, and a reader that
+    /// has not yet mapped this process's memory still gets everything it was sent.
+    #[arg(long, default_value_t = 0.0)]
+    linger_s: f64,
 }
 
 fn main() {
@@ -79,6 +89,8 @@ struct Pacer {
     first_stamp_ns: Option<u64>,
     acks: Option<AckSubscriber>,
     ack_timeout: Duration,
+    /// Last frame id published (for the end-of-data acknowledgement).
+    last_frame: Option<u64>,
 }
 
 impl Pacer {
@@ -95,11 +107,33 @@ impl Pacer {
     }
 
     fn after(&mut self, frame_id: u64) -> Result<()> {
+        self.last_frame = Some(frame_id);
+        if self.rate != Rate::Lockstep {
+            return Ok(());
+        }
         if let Some(acks) = self.acks.as_mut()
             && !acks.wait_for(frame_id, self.ack_timeout)?
         {
             bail!(
                 "lockstep: frame {frame_id} was not acknowledged within {:.1} s (is the recorder alive?)",
+                self.ack_timeout.as_secs_f64()
+            );
+        }
+        Ok(())
+    }
+
+    /// End of data: waits until the last frame went through the graph (acknowledged by the
+    /// recorder), so that no reader loses it when this process and its publishers exit.
+    fn finish(&mut self, shutdown: &Shutdown) -> Result<()> {
+        let (Some(acks), Some(last)) = (self.acks.as_mut(), self.last_frame) else {
+            return Ok(());
+        };
+        if self.rate == Rate::Lockstep || shutdown.requested() {
+            return Ok(());
+        }
+        if !acks.wait_for(last, self.ack_timeout)? && !shutdown.requested() {
+            bail!(
+                "end of data: the last frame {last} was not acknowledged within {:.1} s (is the recorder alive?)",
                 self.ack_timeout.as_secs_f64()
             );
         }
@@ -112,9 +146,10 @@ fn run(args: Args) -> Result<()> {
     let bus = Bus::new(&args.prefix, "player")?;
     let mut heartbeat = Heartbeat::new(&bus, "player")?;
     heartbeat.beat(ServiceState::Starting, Counters::default(), "")?;
-    let acks = match args.rate {
-        Rate::Lockstep => Some(AckSubscriber::new(&bus, &args.ack_channel)?),
-        _ => None,
+    let acks = if args.rate == Rate::Lockstep || args.end_ack {
+        Some(AckSubscriber::new(&bus, &args.ack_channel)?)
+    } else {
+        None
     };
     let mut pacer = Pacer {
         rate: args.rate,
@@ -122,6 +157,7 @@ fn run(args: Args) -> Result<()> {
         first_stamp_ns: None,
         acks,
         ack_timeout: Duration::from_secs_f64(args.ack_timeout_s),
+        last_frame: None,
     };
     let wait = Duration::from_secs_f64(args.wait_timeout_s);
     let mut counters = Counters::default();
@@ -181,6 +217,9 @@ fn run(args: Args) -> Result<()> {
                 pacer.after(i as u64)?;
                 heartbeat.tick(ServiceState::Running, counters)?;
             }
+            // While the publisher is alive: readers that have not yet mapped its memory would
+            // lose the last frames if it disappeared now.
+            pacer.finish(&shutdown)?;
         }
         (None, Some(path)) => {
             mcap_source::play(&bus, path, &args, &mut pacer, &shutdown, &mut counters)?
@@ -189,6 +228,11 @@ fn run(args: Args) -> Result<()> {
     }
     heartbeat.beat(ServiceState::Stopped, counters, "end of data")?;
     tracing::info!("published {} frames", counters.published);
+    let linger = Instant::now();
+    while !shutdown.requested() && linger.elapsed().as_secs_f64() < args.linger_s {
+        // Not on the data path: a signal flag checked every 10 ms.
+        std::thread::sleep(Duration::from_millis(10));
+    }
     Ok(())
 }
 
@@ -329,6 +373,7 @@ mod mcap_source {
                 pacer.after(m.header.frame_id)?;
             }
         }
-        Ok(())
+        // Before the publishers drop (see the KITTI source).
+        pacer.finish(shutdown)
     }
 }
