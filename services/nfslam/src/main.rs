@@ -45,12 +45,16 @@ enum Command {
 enum TrainCommand {
     /// Train the NF-DeepSDF shape model (auto-decoder, then the flow) and the DeepSDF baseline.
     Shape(nfslam_shape::cli::TrainArgs),
+    /// Train the bag-of-words vocabulary (place recognition) from ORB descriptors of synthetic images.
+    Vocab(nfslam_slam::vocab::cli::Args),
 }
 
 #[derive(Subcommand)]
 enum EvalCommand {
     /// Trajectory accuracy: ATE (SE3/Sim3), RPE and the KITTI odometry metric.
     Traj(nfslam_eval::cli::Args),
+    /// The mapper end to end on a synthetic sequence: render, front-end, track, evaluate.
+    Sim(nfslam_slam::sim_eval::cli::Args),
 }
 
 #[derive(Subcommand)]
@@ -103,7 +107,9 @@ fn main() {
         Command::Inspect(a) => nfslam_record::cli::inspect(a),
         Command::Sim(a) => nfslam_sim::cli::run(a),
         Command::Train(TrainCommand::Shape(a)) => nfslam_shape::cli::run(a),
+        Command::Train(TrainCommand::Vocab(a)) => nfslam_slam::vocab::cli::run(a),
         Command::Eval(EvalCommand::Traj(a)) => nfslam_eval::cli::run(a),
+        Command::Eval(EvalCommand::Sim(a)) => nfslam_slam::sim_eval::cli::run(a),
         Command::Bench(BenchCommand::Ipc(a)) => bench_ipc::run(a),
         Command::Bench(BenchCommand::Frontend(a)) => nfslam_vision::cli::run(a),
         Command::Bench(BenchCommand::Slam(a)) => nfslam_slam::cli::run(a),
