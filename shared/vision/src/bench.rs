@@ -403,3 +403,181 @@ pub fn stage_timing(
         total_ms: med(&|s| s.0.total_ms + s.1.total_ms + s.2),
     })
 }
+
+/// Counts on the cars of one frame, by the ground-truth instance masks (a keypoint is on a
+/// car when the front-end tagged it with an instance id, i.e. it lies inside a mask).
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct MaskCounts {
+    /// Left keypoints on cars.
+    pub keypoints_on_cars: usize,
+    /// Of those, with a stereo match (triangulated).
+    pub stereo_on_cars: usize,
+    /// Of those, closer than 40 baselines (what ORB-SLAM2 triangulates directly as map points).
+    pub close_on_cars: usize,
+    /// Of the stereo ones, with a depth within 5 % of the true depth at the keypoint (only
+    /// when the true depth is known).
+    pub accurate_on_cars: usize,
+    /// All left keypoints.
+    pub keypoints: usize,
+    /// All stereo matches.
+    pub stereo: usize,
+}
+
+impl MaskCounts {
+    fn add(&mut self, o: &MaskCounts) {
+        self.keypoints_on_cars += o.keypoints_on_cars;
+        self.stereo_on_cars += o.stereo_on_cars;
+        self.close_on_cars += o.close_on_cars;
+        self.accurate_on_cars += o.accurate_on_cars;
+        self.keypoints += o.keypoints;
+        self.stereo += o.stereo;
+    }
+}
+
+/// Counts of `features` on the instance masks; `true_depth` (row-major, `camera.width` wide,
+/// metres) adds the accuracy count.
+pub fn mask_counts(
+    features: &StereoFeatures,
+    camera: &StereoCamera,
+    true_depth: Option<&[f32]>,
+) -> MaskCounts {
+    let close = (40.0 * camera.baseline) as f32;
+    let w = camera.width as usize;
+    let mut c = MaskCounts {
+        keypoints: features.features.len(),
+        stereo: features.stats.n_stereo,
+        ..Default::default()
+    };
+    for f in features.features.iter().filter(|f| f.instance_id != 0) {
+        c.keypoints_on_cars += 1;
+        if f.depth <= 0.0 {
+            continue;
+        }
+        c.stereo_on_cars += 1;
+        c.close_on_cars += (f.depth < close) as usize;
+        if let Some(z) = true_depth.and_then(|d| {
+            d.get(f.y.round() as usize * w + f.x.round() as usize)
+                .copied()
+        }) {
+            c.accurate_on_cars += ((f.depth - z).abs() <= 0.05 * z) as usize;
+        }
+    }
+    c
+}
+
+/// One synthetic stereo frame with its instance-mask detections (and true depth if known).
+pub struct MaskedFrame {
+    /// Left image.
+    pub left: GreyImage,
+    /// Right image.
+    pub right: GreyImage,
+    /// Detections from the instance masks of the left image.
+    pub detections: Vec<Detection>,
+    /// True depth of the left image (row-major), when known.
+    pub true_depth: Option<Vec<f32>>,
+}
+
+/// The densification gain summed over a sequence of frames.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct SequenceGain {
+    /// Frames measured.
+    pub frames: usize,
+    /// Frames with at least one car detection.
+    pub frames_with_cars: usize,
+    /// Car detections (masks) over all frames.
+    pub cars: usize,
+    /// Plain ORB-SLAM2 extraction, summed.
+    pub without: MaskCounts,
+    /// With ROI densification, summed.
+    pub with: MaskCounts,
+    /// `with / without` of the keypoints on cars.
+    pub keypoint_gain: f64,
+    /// `with / without` of the stereo matches on cars.
+    pub stereo_gain: f64,
+    /// `with / without` of the close points on cars.
+    pub close_gain: f64,
+    /// `with / without` of the accurately triangulated points on cars (0 without truth).
+    pub accurate_gain: f64,
+}
+
+/// Runs the front-end with and without densification on every frame and sums the counts on
+/// the cars' masks.
+pub fn sequence_densification_gain(
+    config: &FrontendConfig,
+    camera: StereoCamera,
+    frames: impl IntoIterator<Item = Result<MaskedFrame, crate::VisionError>>,
+    mut progress: impl FnMut(),
+) -> Result<SequenceGain, crate::VisionError> {
+    let mut on = config.clone();
+    on.densify = true;
+    let mut off = config.clone();
+    off.densify = false;
+    let mut fe_on = Frontend::new(on, camera)?;
+    let mut fe_off = Frontend::new(off, camera)?;
+    let mut g = SequenceGain::default();
+    for (i, frame) in frames.into_iter().enumerate() {
+        let f = frame?;
+        let cars = f
+            .detections
+            .iter()
+            .filter(|d| config.roi_classes.contains(&d.class_id))
+            .count();
+        g.frames += 1;
+        g.cars += cars;
+        g.frames_with_cars += (cars > 0) as usize;
+        let depth = f.true_depth.as_deref();
+        let a = fe_off.process(i as u64, &f.left, &f.right, &f.detections)?;
+        g.without.add(&mask_counts(&a, &camera, depth));
+        let b = fe_on.process(i as u64, &f.left, &f.right, &f.detections)?;
+        g.with.add(&mask_counts(&b, &camera, depth));
+        progress();
+    }
+    let ratio = |a: usize, b: usize| if b == 0 { 0.0 } else { a as f64 / b as f64 };
+    g.keypoint_gain = ratio(g.with.keypoints_on_cars, g.without.keypoints_on_cars);
+    g.stereo_gain = ratio(g.with.stereo_on_cars, g.without.stereo_on_cars);
+    g.close_gain = ratio(g.with.close_on_cars, g.without.close_on_cars);
+    g.accurate_gain = ratio(g.with.accurate_on_cars, g.without.accurate_on_cars);
+    Ok(g)
+}
+
+/// A sequence written by `nfslam sim` (`calib.txt`, `image_0/`, `image_1/`, `instance_0/`):
+/// its stereo camera and the paths of its first `max_frames` frames.
+pub fn sim_sequence(
+    dir: &Path,
+    max_frames: usize,
+) -> Result<(StereoCamera, Vec<[std::path::PathBuf; 3]>), crate::VisionError> {
+    let calib = nfslam_kitti::Calib::read(&dir.join("calib.txt")).map_err(crate::io::from_kitti)?;
+    let mut frames = Vec::new();
+    for i in 0..max_frames {
+        let name = format!("{i:06}.png");
+        let paths = [
+            dir.join("image_0").join(&name),
+            dir.join("image_1").join(&name),
+            dir.join("instance_0").join(&name),
+        ];
+        if !paths[0].exists() {
+            break;
+        }
+        frames.push(paths);
+    }
+    let first = frames.first().ok_or_else(|| crate::VisionError::Parse {
+        path: dir.join("image_0").display().to_string(),
+        line: 0,
+        msg: "no frames (000000.png missing)".into(),
+    })?;
+    let (w, h) = nfslam_kitti::png_size(&first[0]).map_err(crate::io::from_kitti)?;
+    let camera = calib.stereo_camera(w, h).map_err(crate::io::from_kitti)?;
+    Ok((camera, frames))
+}
+
+/// Reads one frame of [`sim_sequence`]: images and the detections of its instance masks.
+pub fn read_masked_frame(
+    paths: &[std::path::PathBuf; 3],
+) -> Result<MaskedFrame, crate::VisionError> {
+    Ok(MaskedFrame {
+        left: crate::io::read_grey_png(&paths[0])?,
+        right: crate::io::read_grey_png(&paths[1])?,
+        detections: crate::detection::read_mots_png(&paths[2])?,
+        true_depth: None,
+    })
+}

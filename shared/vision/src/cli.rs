@@ -6,7 +6,10 @@ use std::path::PathBuf;
 use clap::Args as ClapArgs;
 use nfslam_geometry::StereoCamera;
 
-use crate::bench::{SideStages, densification_gain, stage_timing, time_frontend, time_opencv};
+use crate::bench::{
+    SideStages, densification_gain, read_masked_frame, sequence_densification_gain, sim_sequence,
+    stage_timing, time_frontend, time_opencv,
+};
 use crate::frontend::FrontendConfig;
 
 /// Arguments of `nfslam bench frontend`.
@@ -30,16 +33,53 @@ pub struct Args {
     /// Print one JSON object instead of text.
     #[arg(long)]
     pub json: bool,
+    /// A sequence written by `nfslam sim` (e.g. `target/sim-small`): also measure the
+    /// densification gain on its cars, by their ground-truth instance masks.
+    #[arg(long)]
+    pub sim: Option<PathBuf>,
+    /// Frames of the `--sim` sequence to measure.
+    #[arg(long, default_value_t = 20)]
+    pub sim_frames: usize,
+    /// Only the `--sim` densification measurement (no timing, no real pair).
+    #[arg(long, requires = "sim")]
+    pub sim_only: bool,
 }
 
 /// Runs the benchmark.
 pub fn run(args: Args) -> anyhow::Result<()> {
+    let config = FrontendConfig::default();
+    let sim_gain = match &args.sim {
+        Some(dir) => {
+            let (camera, frames) = sim_sequence(dir, args.sim_frames)?;
+            let bar = indicatif::ProgressBar::new(frames.len() as u64);
+            if args.json {
+                bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+            }
+            let g = sequence_densification_gain(
+                &config,
+                camera,
+                frames.iter().map(read_masked_frame),
+                || bar.inc(1),
+            )?;
+            bar.finish_and_clear();
+            Some(g)
+        }
+        None => None,
+    };
+    if args.sim_only {
+        let g = sim_gain.expect("--sim-only requires --sim");
+        if args.json {
+            println!("{}", serde_json::to_string_pretty(&g)?);
+        } else {
+            print_sim_gain(&g);
+        }
+        return Ok(());
+    }
     let left_path = args.pair.join("left.png");
     let left = crate::io::read_grey_png(&left_path)?;
     let right = crate::io::read_grey_png(&args.pair.join("right.png"))?;
     let dets = crate::detection::read_box_json(&args.pair.join("cars.json"))?;
     let camera = StereoCamera::kitti_00();
-    let config = FrontendConfig::default();
     let n = args.iterations.max(1);
     let bar = indicatif::ProgressBar::new((n * 5) as u64);
     if args.json {
@@ -73,6 +113,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "extract_ratio_vs_opencv": ratio,
             "extract_cpu_ratio_vs_opencv": ratio_cpu,
             "densification": gain,
+            "densification_sim": sim_gain,
         });
         println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
@@ -127,6 +168,28 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             gain.without.close_in_boxes,
             gain.with.close_in_boxes
         );
+        if let Some(g) = &sim_gain {
+            print_sim_gain(g);
+        }
     }
     Ok(())
+}
+
+fn print_sim_gain(g: &crate::bench::SequenceGain) {
+    println!(
+        "synthetic ({} frames, {} with cars, {} car masks), on the cars' masks without -> with densification:",
+        g.frames, g.frames_with_cars, g.cars
+    );
+    println!(
+        "  keypoints {} -> {} (x{:.2}), stereo matches {} -> {} (x{:.2}), close points {} -> {} (x{:.2})",
+        g.without.keypoints_on_cars,
+        g.with.keypoints_on_cars,
+        g.keypoint_gain,
+        g.without.stereo_on_cars,
+        g.with.stereo_on_cars,
+        g.stereo_gain,
+        g.without.close_on_cars,
+        g.with.close_on_cars,
+        g.close_gain
+    );
 }

@@ -103,7 +103,8 @@ pub fn detections_from_instance_map(
     Ok(out)
 }
 
-/// Reads a KITTI-MOTS instance PNG (16-bit grey; 8-bit is accepted too).
+/// Reads a KITTI-MOTS instance PNG (16-bit grey, through `nfslam-kitti`); errors name the
+/// file.
 pub fn read_mots_png(path: &Path) -> Result<Vec<Detection>, VisionError> {
     let (w, h, ids) = crate::io::read_png_u16(path)?;
     detections_from_instance_map(w, h, &ids).map_err(|e| e.in_file(path))
@@ -375,6 +376,24 @@ mod png_tests {
         std::fs::write(dir.join("bad.png"), b"not a png").unwrap();
         let err = read_mots_png(&dir.join("bad.png")).unwrap_err().to_string();
         assert!(err.contains("bad.png"), "{err}");
+        // An 8-bit PNG is not an instance map: the error names the file and the format.
+        {
+            let f = std::fs::File::create(dir.join("grey8.png")).unwrap();
+            let mut enc = png::Encoder::new(std::io::BufWriter::new(f), w, h);
+            enc.set_color(png::ColorType::Grayscale);
+            enc.set_depth(png::BitDepth::Eight);
+            let mut wr = enc.write_header().unwrap();
+            wr.write_image_data(&[0u8; 18]).unwrap();
+        }
+        let err = read_mots_png(&dir.join("grey8.png"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("grey8.png") && err.contains("16-bit"), "{err}");
+        // A truncated file (header of the good one only).
+        let bytes = std::fs::read(&path).unwrap();
+        std::fs::write(dir.join("cut.png"), &bytes[..bytes.len() / 2]).unwrap();
+        let err = read_mots_png(&dir.join("cut.png")).unwrap_err().to_string();
+        assert!(err.contains("cut.png"), "{err}");
         let err = read_box_json(&dir.join("missing.json"))
             .unwrap_err()
             .to_string();
