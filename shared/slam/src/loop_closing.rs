@@ -656,7 +656,7 @@ impl Tracker {
     pub(crate) fn global_bundle_adjustment(&mut self) -> Result<(), TrackError> {
         let all: Vec<KfId> = self.map.keyframes.keys().copied().collect();
         let mut problem = LocalProblem::build(&self.map, &all, &self.pyramid, &self.params.camera);
-        let report = bundle_adjust(&mut problem.graph, (5, 5))?;
+        let report = bundle_adjust(&mut problem.graph, self.params.global_ba_iterations)?;
         self.apply_problem(&problem, &report.outliers);
         Ok(())
     }

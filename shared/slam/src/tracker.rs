@@ -53,6 +53,9 @@ pub struct TrackerParams {
     pub min_new_points: usize,
     /// Whether loop closing runs after each keyframe.
     pub loop_closing: bool,
+    /// LM iterations of the global BA after a loop closure (robust phase, after outlier
+    /// removal).
+    pub global_ba_iterations: (usize, usize),
 }
 
 /// Counters of a tracker run.
@@ -79,6 +82,7 @@ impl TrackerParams {
             min_local_map_inliers: 30,
             min_new_points: 1000,
             loop_closing: true,
+            global_ba_iterations: (10, 20),
         }
     }
 }
