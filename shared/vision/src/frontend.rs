@@ -8,7 +8,7 @@ use crate::VisionError;
 use crate::detection::{CLASS_CAR, Detection};
 use crate::orb::{Descriptor, OrbConfig, OrbExtractor, OrbFeatures, Roi};
 use crate::pyramid::Pyramid;
-use crate::stereo::{StereoMatches, compute_stereo_matches};
+use crate::stereo::{StereoMatches, compute_stereo_matches_threads};
 
 /// Front-end settings.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -336,7 +336,7 @@ impl Frontend {
                 extract_side(exr, right, &rois_r),
             )
         };
-        let matches = compute_stereo_matches(
+        let matches = compute_stereo_matches_threads(
             &l.features,
             &l.pyramid,
             &r.features,
@@ -344,6 +344,7 @@ impl Frontend {
             ex.scales(),
             self.camera.bf() as f32,
             self.camera.baseline as f32,
+            self.config.threads.min(2),
         );
         Ok(self.assemble(frame_id, &l, &r, &matches, detections, rois_l.len()))
     }

@@ -99,7 +99,9 @@ pub use frontend::{
 pub use orb::{Descriptor, KeyPoint, OrbConfig, OrbExtractor, OrbFeatures, Roi, hamming};
 pub use pyramid::Pyramid;
 pub use rle::{MaskError, RleMask};
-pub use stereo::{StereoMatches, StereoStats, compute_stereo_matches};
+pub use stereo::{
+    StereoMatches, StereoStats, compute_stereo_matches, compute_stereo_matches_threads,
+};
 
 /// Errors of this crate; file errors name the file.
 #[derive(Debug, thiserror::Error)]

@@ -68,10 +68,24 @@ pub fn compute_stereo_matches(
     bf: f32,
     baseline: f32,
 ) -> StereoMatches {
+    compute_stereo_matches_threads(left, left_pyr, right, right_pyr, scales, bf, baseline, 1)
+}
+
+/// [`compute_stereo_matches`] with the left keypoints split over `threads` scoped threads
+/// (contiguous ranges; each keypoint's match depends only on the right features, and the
+/// outlier test runs once over all of them, so the result does not depend on `threads`).
+#[allow(clippy::too_many_arguments)]
+pub fn compute_stereo_matches_threads(
+    left: &OrbFeatures,
+    left_pyr: &Pyramid,
+    right: &OrbFeatures,
+    right_pyr: &Pyramid,
+    scales: &[f32],
+    bf: f32,
+    baseline: f32,
+    threads: usize,
+) -> StereoMatches {
     let n = left.keypoints.len();
-    let mut u_right = vec![-1.0f32; n];
-    let mut depth = vec![-1.0f32; n];
-    let th_orb_dist = (TH_HIGH + TH_LOW) / 2;
     let n_rows = left_pyr.levels[0].height as usize;
 
     // Row table: flat lists per row (counting sort keeps right-keypoint order within a row).
@@ -102,152 +116,256 @@ pub fn compute_stereo_matches(
         }
     }
 
-    let min_z = baseline;
-    let min_d = 0.0f32;
-    let max_d = bf / min_z;
+    let ctx = Ctx {
+        left,
+        left_pyr,
+        right,
+        right_pyr,
+        scales,
+        bf,
+        baseline,
+        counts: &counts,
+        rows: &rows,
+    };
+    let threads = threads.clamp(1, 8).min(n.max(1));
+    let chunk = n.div_ceil(threads).max(1);
+    let parts: Vec<Part> = if threads == 1 {
+        vec![ctx.match_range(0, n)]
+    } else {
+        std::thread::scope(|s| {
+            let handles: Vec<_> = (1..threads)
+                .map(|t| {
+                    let ctx = &ctx;
+                    s.spawn(move || ctx.match_range((t * chunk).min(n), ((t + 1) * chunk).min(n)))
+                })
+                .collect();
+            let mut parts = vec![ctx.match_range(0, chunk.min(n))];
+            parts.extend(
+                handles
+                    .into_iter()
+                    .map(|h| h.join().expect("stereo matching thread panicked")),
+            );
+            parts
+        })
+    };
+    let mut u_right = Vec::with_capacity(n);
+    let mut depth = Vec::with_capacity(n);
     let mut dist_idx: Vec<(i32, usize)> = Vec::with_capacity(n);
     let mut stats = StereoStats::default();
-    const W: i32 = 5;
-    const L: i32 = 5;
-
-    for (il, kp_l) in left.keypoints.iter().enumerate() {
-        let level = kp_l.octave as i32;
-        let v_l = kp_l.y;
-        let u_l = kp_l.x;
-        let row = v_l as usize;
-        if row >= n_rows {
-            continue;
-        }
-        let cands = &rows[counts[row] as usize..counts[row + 1] as usize];
-        if cands.is_empty() {
-            continue;
-        }
-        let min_u = u_l - max_d;
-        let max_u = u_l - min_d;
-        if max_u < 0.0 {
-            continue;
-        }
-        let mut best_dist = TH_HIGH;
-        let mut best_idx = 0usize;
-        let d_l = &left.descriptors[il];
-        for &ir in cands {
-            let kp_r = &right.keypoints[ir as usize];
-            let o = kp_r.octave as i32;
-            if o < level - 1 || o > level + 1 {
-                continue;
-            }
-            let u_r = kp_r.x;
-            if u_r >= min_u && u_r <= max_u {
-                let dist = hamming(d_l, &right.descriptors[ir as usize]);
-                if dist < best_dist {
-                    best_dist = dist;
-                    best_idx = ir as usize;
-                }
-            }
-        }
-        if best_dist >= th_orb_dist {
-            continue;
-        }
-        stats.descriptor_matches += 1;
-        // Sub-pixel match by correlation at the left keypoint's level.
-        let u_r0 = right.keypoints[best_idx].x;
-        let inv = 1.0f32 / scales[kp_l.octave as usize];
-        let su_l = (kp_l.x * inv).round() as i32;
-        let sv_l = (kp_l.y * inv).round() as i32;
-        let su_r0 = (u_r0 * inv).round() as i32;
-        let img_l = &left_pyr.levels[kp_l.octave as usize];
-        let img_r = &right_pyr.levels[kp_l.octave as usize];
-        let (wl, hl) = (img_l.width as i32, img_l.height as i32);
-        let wr = img_r.width as i32;
-        // ORB-SLAM2's bound test (its `iniu = scaleduR0 + L - w`), plus the true window bounds:
-        // ORB-SLAM2 reads its padded border there; we skip instead (never happens for keypoints
-        // 19 px inside the level).
-        let iniu = su_r0 + L - W;
-        let endu = su_r0 + L + W + 1;
-        if iniu < 0 || endu >= wr {
-            stats.rejected_border += 1;
-            continue;
-        }
-        if su_r0 - L - W < 0
-            || su_r0 + L + W >= wr
-            || su_l - W < 0
-            || su_l + W >= wl
-            || sv_l - W < 0
-            || sv_l + W >= hl
-            || sv_l + W >= img_r.height as i32
-        {
-            stats.rejected_border += 1;
-            continue;
-        }
-        let sl = img_l.stride as i32;
-        let sr = img_r.stride as i32;
-        let cl = img_l.data[(sv_l * sl + su_l) as usize] as i32;
-        let mut dists = [0i32; (2 * L + 1) as usize];
-        let mut best_sad = i32::MAX;
-        let mut best_inc = 0i32;
-        for inc in -L..=L {
-            let ucr = su_r0 + inc;
-            let cr = img_r.data[(sv_l * sr + ucr) as usize] as i32;
-            let mut sad = 0i32;
-            for dy in -W..=W {
-                let rl = ((sv_l + dy) * sl + su_l - W) as usize;
-                let rr = ((sv_l + dy) * sr + ucr - W) as usize;
-                let pl = &img_l.data[rl..rl + (2 * W + 1) as usize];
-                let pr = &img_r.data[rr..rr + (2 * W + 1) as usize];
-                for (a, b) in pl.iter().zip(pr) {
-                    sad += ((*a as i32 - cl) - (*b as i32 - cr)).abs();
-                }
-            }
-            if sad < best_sad {
-                best_sad = sad;
-                best_inc = inc;
-            }
-            dists[(L + inc) as usize] = sad;
-        }
-        if best_inc == -L || best_inc == L {
-            stats.rejected_sad_edge += 1;
-            continue;
-        }
-        let d1 = dists[(L + best_inc - 1) as usize] as f32;
-        let d2 = dists[(L + best_inc) as usize] as f32;
-        let d3 = dists[(L + best_inc + 1) as usize] as f32;
-        let delta_r = (d1 - d3) / (2.0 * (d1 + d3 - 2.0 * d2));
-        if !delta_r.is_finite() || !(-1.0..=1.0).contains(&delta_r) {
-            stats.rejected_parabola += 1;
-            continue;
-        }
-        let mut best_u_r =
-            scales[kp_l.octave as usize] * (su_r0 as f32 + best_inc as f32 + delta_r);
-        let mut disparity = u_l - best_u_r;
-        if disparity >= min_d && disparity < max_d {
-            if disparity <= 0.0 {
-                disparity = 0.01;
-                best_u_r = u_l - 0.01;
-            }
-            depth[il] = bf / disparity;
-            u_right[il] = best_u_r;
-            dist_idx.push((best_sad, il));
-        } else {
-            stats.rejected_disparity += 1;
-        }
+    for p in parts {
+        u_right.extend_from_slice(&p.u_right);
+        depth.extend_from_slice(&p.depth);
+        dist_idx.extend_from_slice(&p.dist_idx);
+        stats.descriptor_matches += p.stats.descriptor_matches;
+        stats.rejected_border += p.stats.rejected_border;
+        stats.rejected_sad_edge += p.stats.rejected_sad_edge;
+        stats.rejected_parabola += p.stats.rejected_parabola;
+        stats.rejected_disparity += p.stats.rejected_disparity;
     }
-
-    if !dist_idx.is_empty() {
-        dist_idx.sort_unstable();
-        let median = dist_idx[dist_idx.len() / 2].0 as f32;
-        let th = 1.5f32 * 1.4f32 * median;
-        for &(d, il) in dist_idx.iter().rev() {
-            if (d as f32) < th {
-                break;
-            }
-            u_right[il] = -1.0;
-            depth[il] = -1.0;
-            stats.rejected_outlier += 1;
-        }
-    }
+    remove_outliers(&mut dist_idx, &mut u_right, &mut depth, &mut stats);
     StereoMatches {
         stats,
         u_right,
         depth,
+    }
+}
+
+/// What one range of left keypoints produces.
+struct Part {
+    u_right: Vec<f32>,
+    depth: Vec<f32>,
+    dist_idx: Vec<(i32, usize)>,
+    stats: StereoStats,
+}
+
+/// Shared inputs of the matching threads.
+struct Ctx<'a> {
+    left: &'a OrbFeatures,
+    left_pyr: &'a Pyramid,
+    right: &'a OrbFeatures,
+    right_pyr: &'a Pyramid,
+    scales: &'a [f32],
+    bf: f32,
+    baseline: f32,
+    counts: &'a [u32],
+    rows: &'a [u32],
+}
+
+/// Step 5: matches whose SAD is at least `1.5 * 1.4 * median` are removed.
+fn remove_outliers(
+    dist_idx: &mut [(i32, usize)],
+    u_right: &mut [f32],
+    depth: &mut [f32],
+    stats: &mut StereoStats,
+) {
+    if dist_idx.is_empty() {
+        return;
+    }
+    dist_idx.sort_unstable();
+    let median = dist_idx[dist_idx.len() / 2].0 as f32;
+    let th = 1.5f32 * 1.4f32 * median;
+    for &(d, il) in dist_idx.iter().rev() {
+        if (d as f32) < th {
+            break;
+        }
+        u_right[il] = -1.0;
+        depth[il] = -1.0;
+        stats.rejected_outlier += 1;
+    }
+}
+
+impl Ctx<'_> {
+    /// Steps 2-4 for the left keypoints `start..end`.
+    fn match_range(&self, start: usize, end: usize) -> Part {
+        let Ctx {
+            left,
+            left_pyr,
+            right,
+            right_pyr,
+            scales,
+            bf,
+            baseline,
+            counts,
+            rows,
+        } = *self;
+        let n_rows = left_pyr.levels[0].height as usize;
+        let th_orb_dist = (TH_HIGH + TH_LOW) / 2;
+        let mut u_right = vec![-1.0f32; end - start];
+        let mut depth = vec![-1.0f32; end - start];
+        let min_z = baseline;
+        let min_d = 0.0f32;
+        let max_d = bf / min_z;
+        let mut dist_idx: Vec<(i32, usize)> = Vec::new();
+        let mut stats = StereoStats::default();
+        const W: i32 = 5;
+        const L: i32 = 5;
+
+        for (il, kp_l) in left.keypoints.iter().enumerate().take(end).skip(start) {
+            let level = kp_l.octave as i32;
+            let v_l = kp_l.y;
+            let u_l = kp_l.x;
+            let row = v_l as usize;
+            if row >= n_rows {
+                continue;
+            }
+            let cands = &rows[counts[row] as usize..counts[row + 1] as usize];
+            if cands.is_empty() {
+                continue;
+            }
+            let min_u = u_l - max_d;
+            let max_u = u_l - min_d;
+            if max_u < 0.0 {
+                continue;
+            }
+            let mut best_dist = TH_HIGH;
+            let mut best_idx = 0usize;
+            let d_l = &left.descriptors[il];
+            for &ir in cands {
+                let kp_r = &right.keypoints[ir as usize];
+                let o = kp_r.octave as i32;
+                if o < level - 1 || o > level + 1 {
+                    continue;
+                }
+                let u_r = kp_r.x;
+                if u_r >= min_u && u_r <= max_u {
+                    let dist = hamming(d_l, &right.descriptors[ir as usize]);
+                    if dist < best_dist {
+                        best_dist = dist;
+                        best_idx = ir as usize;
+                    }
+                }
+            }
+            if best_dist >= th_orb_dist {
+                continue;
+            }
+            stats.descriptor_matches += 1;
+            // Sub-pixel match by correlation at the left keypoint's level.
+            let u_r0 = right.keypoints[best_idx].x;
+            let inv = 1.0f32 / scales[kp_l.octave as usize];
+            let su_l = (kp_l.x * inv).round() as i32;
+            let sv_l = (kp_l.y * inv).round() as i32;
+            let su_r0 = (u_r0 * inv).round() as i32;
+            let img_l = &left_pyr.levels[kp_l.octave as usize];
+            let img_r = &right_pyr.levels[kp_l.octave as usize];
+            let (wl, hl) = (img_l.width as i32, img_l.height as i32);
+            let wr = img_r.width as i32;
+            // ORB-SLAM2's bound test (its `iniu = scaleduR0 + L - w`), plus the true window bounds:
+            // ORB-SLAM2 reads its padded border there; we skip instead (never happens for keypoints
+            // 19 px inside the level).
+            let iniu = su_r0 + L - W;
+            let endu = su_r0 + L + W + 1;
+            if iniu < 0 || endu >= wr {
+                stats.rejected_border += 1;
+                continue;
+            }
+            if su_r0 - L - W < 0
+                || su_r0 + L + W >= wr
+                || su_l - W < 0
+                || su_l + W >= wl
+                || sv_l - W < 0
+                || sv_l + W >= hl
+                || sv_l + W >= img_r.height as i32
+            {
+                stats.rejected_border += 1;
+                continue;
+            }
+            let sl = img_l.stride as i32;
+            let sr = img_r.stride as i32;
+            let cl = img_l.data[(sv_l * sl + su_l) as usize] as i32;
+            let mut dists = [0i32; (2 * L + 1) as usize];
+            let mut best_sad = i32::MAX;
+            let mut best_inc = 0i32;
+            for inc in -L..=L {
+                let ucr = su_r0 + inc;
+                let cr = img_r.data[(sv_l * sr + ucr) as usize] as i32;
+                let mut sad = 0i32;
+                for dy in -W..=W {
+                    let rl = ((sv_l + dy) * sl + su_l - W) as usize;
+                    let rr = ((sv_l + dy) * sr + ucr - W) as usize;
+                    let pl = &img_l.data[rl..rl + (2 * W + 1) as usize];
+                    let pr = &img_r.data[rr..rr + (2 * W + 1) as usize];
+                    for (a, b) in pl.iter().zip(pr) {
+                        sad += ((*a as i32 - cl) - (*b as i32 - cr)).abs();
+                    }
+                }
+                if sad < best_sad {
+                    best_sad = sad;
+                    best_inc = inc;
+                }
+                dists[(L + inc) as usize] = sad;
+            }
+            if best_inc == -L || best_inc == L {
+                stats.rejected_sad_edge += 1;
+                continue;
+            }
+            let d1 = dists[(L + best_inc - 1) as usize] as f32;
+            let d2 = dists[(L + best_inc) as usize] as f32;
+            let d3 = dists[(L + best_inc + 1) as usize] as f32;
+            let delta_r = (d1 - d3) / (2.0 * (d1 + d3 - 2.0 * d2));
+            if !delta_r.is_finite() || !(-1.0..=1.0).contains(&delta_r) {
+                stats.rejected_parabola += 1;
+                continue;
+            }
+            let mut best_u_r =
+                scales[kp_l.octave as usize] * (su_r0 as f32 + best_inc as f32 + delta_r);
+            let mut disparity = u_l - best_u_r;
+            if disparity >= min_d && disparity < max_d {
+                if disparity <= 0.0 {
+                    disparity = 0.01;
+                    best_u_r = u_l - 0.01;
+                }
+                depth[il - start] = bf / disparity;
+                u_right[il - start] = best_u_r;
+                dist_idx.push((best_sad, il));
+            } else {
+                stats.rejected_disparity += 1;
+            }
+        }
+        Part {
+            u_right,
+            depth,
+            dist_idx,
+            stats,
+        }
     }
 }

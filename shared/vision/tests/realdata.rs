@@ -170,6 +170,28 @@ fn byte_identical_across_runs_and_thread_counts() {
     assert_eq!(a.digest(), c.digest());
     assert_eq!(a, c);
     assert_eq!(two.counters().frames, 2);
+    // Stereo matching split over 1, 2 and 3 threads (uneven ranges) gives the same matches.
+    let ex = two.extractor();
+    let (pl, pr) = (ex.pyramid(&l), ex.pyramid(&r));
+    let (fl, fr) = (ex.extract(&l), ex.extract(&r));
+    let m: Vec<_> = [1, 2, 3]
+        .iter()
+        .map(|&t| {
+            nfslam_vision::compute_stereo_matches_threads(
+                &fl,
+                &pl,
+                &fr,
+                &pr,
+                ex.scales(),
+                cam.bf() as f32,
+                cam.baseline as f32,
+                t,
+            )
+        })
+        .collect();
+    assert!(m[0].n_matched() > 500);
+    assert_eq!(m[0], m[1]);
+    assert_eq!(m[0], m[2]);
 }
 
 #[test]
