@@ -100,6 +100,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             n,
         )?)
     };
+    // The front-end's wall time on an idle 2-core machine, from CPU times (robust to load):
+    // the 1-thread work minus what the second core takes over (the lighter image side and
+    // half of the stereo matching).
+    let two_core_estimate_ms = timing.frontend_1thread_cpu_ms
+        - stages.left.total_ms.min(stages.right.total_ms)
+        - 0.5 * stages.stereo_ms;
     let ratio = opencv.as_ref().map(|o| timing.extract_ms / o.median_ms);
     let ratio_cpu = opencv
         .as_ref()
@@ -109,6 +115,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let v = serde_json::json!({
             "timing": timing,
             "stages": stages,
+            "frontend_two_core_estimate_ms": two_core_estimate_ms,
             "opencv": opencv,
             "extract_ratio_vs_opencv": ratio,
             "extract_cpu_ratio_vs_opencv": ratio_cpu,
@@ -138,6 +145,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             timing.frontend_1thread_cpu_ms,
             timing.frontend_plain_ms,
             timing.stereo_matches
+        );
+        println!(
+            "front-end per stereo frame, idle 2-core estimate from CPU times: {two_core_estimate_ms:.2} ms"
         );
         let row = |name: &str, f: &dyn Fn(&SideStages) -> f64| {
             println!(
