@@ -10,7 +10,7 @@
 
 use faer::Mat;
 use faer::linalg::solvers::Solve;
-use nalgebra::{Matrix3, Matrix6, Matrix6x3, SVector, Vector3, Vector6};
+use nalgebra::{Matrix3, Matrix6x3, Vector3, Vector6};
 use nfslam_geometry::lie::se3_left_update;
 
 use super::{Factor, Values, VarId};
@@ -240,6 +240,15 @@ impl Graph {
             }
             w_range[p] = (start, k);
         }
+        // Points without a free pose get the empty range at their place, so that the ranges
+        // of consecutive points are contiguous.
+        let mut at = 0;
+        for r in w_range.iter_mut() {
+            if r.0 == r.1 {
+                *r = (at, at);
+            }
+            at = r.1;
+        }
         let w_slot = slots
             .iter()
             .map(|s| {
@@ -273,6 +282,238 @@ impl Graph {
 
     pub(crate) fn assemble(&self, st: &Structure) -> Normal {
         let n = 6 * st.n_pose;
+        // Factors grouped by their free point (in factor order within a point), then the
+        // factors without a free point. Points are split into a fixed number of chunks, each
+        // accumulated on its own (pose blocks into a partial S); partials are summed in chunk
+        // order, so the bytes never depend on the thread count.
+        const CHUNKS: usize = 8;
+        let per = st.n_point.div_ceil(CHUNKS).max(1);
+        let chunk_of = |p: usize| (p / per).min(CHUNKS - 1);
+        let mut lists: Vec<Vec<usize>> = vec![Vec::new(); CHUNKS + 1];
+        for (fi, slots) in st.slots.iter().enumerate() {
+            if !self.active[fi] {
+                continue;
+            }
+            let pt = slots.iter().find_map(|x| match x {
+                Slot::Point(p) => Some(*p),
+                _ => None,
+            });
+            match pt {
+                Some(p) => lists[chunk_of(p)].push(fi),
+                None => lists[CHUNKS].push(fi),
+            }
+        }
+        let work = |c: usize| -> Normal {
+            let (p0, p1) = if c < CHUNKS {
+                ((c * per).min(st.n_point), ((c + 1) * per).min(st.n_point))
+            } else {
+                (0, 0)
+            };
+            let (w0, w1) = if p1 > p0 {
+                (st.w_range[p0].0, st.w_range[p1 - 1].1)
+            } else {
+                (0, 0)
+            };
+            let mut part = Normal {
+                s: vec![0.0; if lists[c].is_empty() { 0 } else { n * n }],
+                bc: vec![0.0; if lists[c].is_empty() { 0 } else { n }],
+                v: vec![Matrix3::zeros(); p1 - p0],
+                bp: vec![Vector3::zeros(); p1 - p0],
+                w: vec![Matrix6x3::zeros(); w1 - w0],
+            };
+            for &fi in &lists[c] {
+                self.accumulate(st, fi, n, p0, w0, &mut part);
+            }
+            part
+        };
+        let threads = std::thread::available_parallelism()
+            .map_or(1, |t| t.get())
+            .min(CHUNKS);
+        let parts: Vec<Normal> = if threads <= 1 || st.n_point < 256 {
+            (0..=CHUNKS).map(work).collect()
+        } else {
+            let mut out: Vec<Option<Normal>> = (0..=CHUNKS).map(|_| None).collect();
+            let results: Vec<Vec<(usize, Normal)>> = std::thread::scope(|sc| {
+                let handles: Vec<_> = (0..threads)
+                    .map(|t| {
+                        let work = &work;
+                        sc.spawn(move || {
+                            (t..=CHUNKS)
+                                .step_by(threads)
+                                .map(|c| (c, work(c)))
+                                .collect::<Vec<_>>()
+                        })
+                    })
+                    .collect();
+                handles
+                    .into_iter()
+                    .map(|h| h.join().expect("assembly worker panicked"))
+                    .collect()
+            });
+            for (c, r) in results.into_iter().flatten() {
+                out[c] = Some(r);
+            }
+            out.into_iter()
+                .map(|x| x.expect("every chunk ran"))
+                .collect()
+        };
+        let mut ne = Normal {
+            s: vec![0.0; n * n],
+            bc: vec![0.0; n],
+            v: Vec::with_capacity(st.n_point),
+            bp: Vec::with_capacity(st.n_point),
+            w: Vec::with_capacity(st.w_pose.len()),
+        };
+        for part in parts {
+            for (x, d) in ne.s.iter_mut().zip(&part.s) {
+                *x += d;
+            }
+            for (x, d) in ne.bc.iter_mut().zip(&part.bc) {
+                *x += d;
+            }
+            ne.v.extend(part.v);
+            ne.bp.extend(part.bp);
+            ne.w.extend(part.w);
+        }
+        ne
+    }
+
+    /// Adds factor `fi` to a chunk's normal equations (`p0`, `w0`: the chunk's first point and
+    /// W block). Products run over the residual's rows only and the blocks' real sizes.
+    fn accumulate(
+        &self,
+        st: &Structure,
+        fi: usize,
+        n: usize,
+        p0: usize,
+        w0: usize,
+        ne: &mut Normal,
+    ) {
+        let f = &self.factors[fi];
+        let Some(l) = f.linearize(&self.values) else {
+            return;
+        };
+        let (_, weight) = f.robust().apply(l.chi2());
+        let vars = f.variables();
+        let slots = &st.slots[fi];
+        let dim = l.dim;
+        let r = &l.residual;
+        let jac = &l.jacobians;
+        // Fast path: a free pose and a free point, at most 3 residual rows (stereo and mono
+        // reprojection), with fixed-size products. Rows beyond `dim` are zero.
+        if dim <= 3
+            && vars.len() == 2
+            && let (Slot::Pose(ca), Slot::Point(p)) = (slots[0], slots[1])
+        {
+            let jp = nalgebra::SMatrix::<f64, 3, 6>::from_fn(|k, c| jac[0][k][c]);
+            let jl = Matrix3::from_fn(|k, c| jac[1][k][c]);
+            let rv = Vector3::new(r[0], r[1], r[2]) * weight;
+            let jpt = jp.transpose();
+            let jlw = jl * weight;
+            let hpp = jpt * (jp * weight);
+            let w = jpt * jlw;
+            let v = jl.transpose() * jlw;
+            let gp = jpt * rv;
+            let gl = jl.transpose() * rv;
+            for i in 0..6 {
+                ne.bc[6 * ca + i] -= gp[i];
+                let row = (6 * ca + i) * n + 6 * ca;
+                for j in 0..6 {
+                    ne.s[row + j] += hpp[(i, j)];
+                }
+            }
+            ne.w[st.w_slot[fi][0] - w0] += w;
+            ne.v[p - p0] += v;
+            ne.bp[p - p0] -= gl;
+            return;
+        }
+        let width = |a: usize| match slots[a] {
+            Slot::Pose(_) => 6,
+            Slot::Point(_) => 3,
+            Slot::Fixed => 0,
+        };
+        // Weighted Jacobian rows.
+        let mut jw = [[[0.0f64; 6]; super::MAX_RESIDUAL]; super::MAX_VARS];
+        for a in 0..vars.len() {
+            for k in 0..dim {
+                for c in 0..width(a) {
+                    jw[a][k][c] = jac[a][k][c] * weight;
+                }
+            }
+        }
+        for a in 0..vars.len() {
+            let wa = width(a);
+            if wa == 0 {
+                continue;
+            }
+            // Gradient -J^T W r.
+            let mut g = [0.0f64; 6];
+            for c in 0..wa {
+                let mut x = 0.0;
+                for k in 0..dim {
+                    x += jw[a][k][c] * r[k];
+                }
+                g[c] = x;
+            }
+            match slots[a] {
+                Slot::Fixed => {}
+                Slot::Pose(ca) => {
+                    for i in 0..6 {
+                        ne.bc[6 * ca + i] -= g[i];
+                    }
+                    for b in 0..vars.len() {
+                        match slots[b] {
+                            Slot::Pose(cb) => {
+                                for i in 0..6 {
+                                    let row = (6 * ca + i) * n + 6 * cb;
+                                    for j in 0..6 {
+                                        let mut x = 0.0;
+                                        for k in 0..dim {
+                                            x += jac[a][k][i] * jw[b][k][j];
+                                        }
+                                        ne.s[row + j] += x;
+                                    }
+                                }
+                            }
+                            Slot::Point(_) => {
+                                let wk = st.w_slot[fi][a] - w0;
+                                let w = &mut ne.w[wk];
+                                for i in 0..6 {
+                                    for j in 0..3 {
+                                        let mut x = 0.0;
+                                        for k in 0..dim {
+                                            x += jac[a][k][i] * jw[b][k][j];
+                                        }
+                                        w[(i, j)] += x;
+                                    }
+                                }
+                            }
+                            Slot::Fixed => {}
+                        }
+                    }
+                }
+                Slot::Point(p) => {
+                    let p = p - p0;
+                    for i in 0..3 {
+                        ne.bp[p][i] -= g[i];
+                        for j in 0..3 {
+                            let mut x = 0.0;
+                            for k in 0..dim {
+                                x += jac[a][k][i] * jw[a][k][j];
+                            }
+                            ne.v[p][(i, j)] += x;
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// The previous single-threaded assembly with zero-padded 6x6 blocks (reference for tests
+    /// and the profile).
+    #[cfg(test)]
+    pub(crate) fn assemble_reference(&self, st: &Structure) -> Normal {
+        let n = 6 * st.n_pose;
         let mut ne = Normal {
             s: vec![0.0; n * n],
             bc: vec![0.0; n],
@@ -291,14 +532,19 @@ impl Graph {
             let vars = f.variables();
             let slots = &st.slots[fi];
             // Zero-padded 6x6 Jacobians and residual: fixed-size products are fast.
-            let r = SVector::<f64, 6>::from_fn(|i, _| if i < l.dim { l.residual[i] } else { 0.0 });
-            let mut jw: [Matrix6<f64>; super::MAX_VARS] = [Matrix6::zeros(); super::MAX_VARS];
-            let mut jt: [Matrix6<f64>; super::MAX_VARS] = [Matrix6::zeros(); super::MAX_VARS];
+            let r =
+                nalgebra::SVector::<f64, 6>::from_fn(
+                    |i, _| if i < l.dim { l.residual[i] } else { 0.0 },
+                );
+            let mut jw: [nalgebra::Matrix6<f64>; super::MAX_VARS] =
+                [nalgebra::Matrix6::zeros(); super::MAX_VARS];
+            let mut jt: [nalgebra::Matrix6<f64>; super::MAX_VARS] =
+                [nalgebra::Matrix6::zeros(); super::MAX_VARS];
             for a in 0..vars.len() {
                 if matches!(slots[a], Slot::Fixed) {
                     continue;
                 }
-                let ja = Matrix6::from_fn(|row, c| {
+                let ja = nalgebra::Matrix6::from_fn(|row, c| {
                     if row < l.dim {
                         l.jacobians[a][row][c]
                     } else {
@@ -582,6 +828,44 @@ fn cost_of(factors: &[Box<dyn Factor>], active: &[bool], values: &Values) -> f64
 mod profile {
     use super::*;
 
+    /// The chunked, threaded assembly equals the straightforward one up to rounding.
+    #[test]
+    fn chunked_assembly_equals_reference() {
+        let (_, g) = crate::synthetic::ba_problem(6, 1500, 600, 2);
+        let st = g.structure().unwrap();
+        let (a, b) = (g.assemble(&st), g.assemble_reference(&st));
+        let close = |x: f64, y: f64| (x - y).abs() <= 1e-9 * (1.0 + x.abs().max(y.abs()));
+        assert_eq!(a.s.len(), b.s.len());
+        // The reference fills the full block matrix; compare the upper block triangle.
+        let n = 6 * st.n_pose;
+        for i in 0..n {
+            for j in 0..n {
+                if i / 6 <= j / 6 {
+                    assert!(close(a.s[i * n + j], b.s[i * n + j]), "S {i} {j}");
+                }
+            }
+        }
+        assert!(a.bc.iter().zip(&b.bc).all(|(x, y)| close(*x, *y)));
+        assert_eq!(a.v.len(), b.v.len());
+        assert!(
+            a.v.iter()
+                .zip(&b.v)
+                .all(|(x, y)| (x - y).norm() <= 1e-9 * (1.0 + y.norm()))
+        );
+        assert!(
+            a.bp.iter()
+                .zip(&b.bp)
+                .all(|(x, y)| (x - y).norm() <= 1e-9 * (1.0 + y.norm()))
+        );
+        assert_eq!(a.w.len(), b.w.len());
+        assert!(
+            a.w.iter()
+                .zip(&b.w)
+                .all(|(x, y)| (x - y).norm() <= 1e-9 * (1.0 + y.norm()))
+        );
+        assert!(st.n_point > 256, "exercise the threaded path");
+    }
+
     /// Timing breakdown of one LM iteration on the realistic synthetic problem:
     /// `cargo test --release -p nfslam-slam --lib profile -- --ignored --nocapture`.
     #[test]
@@ -591,6 +875,26 @@ mod profile {
         let t = std::time::Instant::now();
         let st = g.structure().unwrap();
         let t_struct = t.elapsed();
+        let med = |f: &dyn Fn()| {
+            let mut v: Vec<f64> = (0..15)
+                .map(|_| {
+                    let t = std::time::Instant::now();
+                    f();
+                    t.elapsed().as_secs_f64() * 1e3
+                })
+                .collect();
+            v.sort_by(f64::total_cmp);
+            v[7]
+        };
+        let new = med(&|| {
+            std::hint::black_box(g.assemble(&st));
+        });
+        let old = med(&|| {
+            std::hint::black_box(g.assemble_reference(&st));
+        });
+        eprintln!(
+            "assemble median {new:.2} ms, previous (zero-padded 6x6, one thread) {old:.2} ms"
+        );
         let t = std::time::Instant::now();
         let ne = g.assemble(&st);
         let t_asm = t.elapsed();
