@@ -46,6 +46,15 @@ fn main() -> anyhow::Result<()> {
             d.backward(&mut ws, &ones, Some(&mut jx), Some(&mut jz), None);
         });
         println!("decoder forward + Jacobians, 1000 points: {a:.3} / {b:.3} ms");
+        // The same followed by G_phi: the difference is G_phi's cost after a decoder pass
+        // (inflated if the matrix kernels left the AVX upper state dirty).
+        let w1 = f.inverse(&nf.codes[0]);
+        let (c, d) = time(50, || {
+            d.forward(&pts, &nf.codes[0], &mut ws);
+            d.backward(&mut ws, &ones, Some(&mut jx), Some(&mut jz), None);
+            std::hint::black_box(f.forward_with_jacobian(&w1));
+        });
+        println!("  ... followed by G_phi with dz/dw: {c:.3} / {d:.3} ms");
     }
     let mesh = nfslam_shape::mesh::decoder_mesh(&nf, &nf.codes[3], 32);
     for n in [50, 1000] {

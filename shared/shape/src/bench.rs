@@ -39,6 +39,8 @@ pub struct BenchConfig {
     pub huber: Option<f64>,
     /// Worker threads over shapes (changes fit times under load, never the chamfers).
     pub threads: usize,
+    /// Run the Adam rows too (off: GN rows only, for quick parameter sweeps).
+    pub adam: bool,
 }
 
 impl Default for BenchConfig {
@@ -49,9 +51,10 @@ impl Default for BenchConfig {
             chamfer_samples: 5000,
             gn_iterations: 20,
             adam_iterations: 100,
-            prior_weight: 1e-4,
+            prior_weight: 1e-6,
             huber: Some(0.02),
             threads: 1,
+            adam: true,
         }
     }
 }
@@ -73,6 +76,8 @@ pub struct Row {
     pub median_iterations: f64,
     /// Fits whose mesh was empty.
     pub failures: usize,
+    /// Chamfer x 1000 of every shape (Test-split order), to see what drives mean and std.
+    pub per_shape: Vec<f64>,
 }
 
 /// One table (a case).
@@ -124,12 +129,17 @@ pub fn run_shapes_bench(
     cfg: &BenchConfig,
     mut progress: impl FnMut(usize, usize),
 ) -> BenchReport {
-    let methods: [(&str, &ShapeModel, bool); 4] = [
+    let all_methods: [(&str, &ShapeModel, bool); 4] = [
         ("NF-GN", nf, true),
         ("NF-Adam", nf, false),
         ("DeepSDF-GN", deepsdf, true),
         ("DeepSDF-Adam", deepsdf, false),
     ];
+    let methods: Vec<(&str, &ShapeModel, bool)> = all_methods
+        .into_iter()
+        .filter(|m| m.2 || cfg.adam)
+        .collect();
+    let nm = methods.len();
     let cases: [(&str, bool, f64); 6] = [
         ("complete", false, 0.0),
         ("complete, noise 1 %", false, 0.01),
@@ -277,13 +287,13 @@ pub fn run_shapes_bench(
         all
     });
     progress(seeds.len(), seeds.len());
-    let mut ch = vec![vec![Vec::new(); 4]; cases.len()];
-    let mut times = vec![vec![Vec::new(); 4]; cases.len()];
-    let mut iters = vec![vec![Vec::new(); 4]; cases.len()];
-    let mut fails = vec![vec![0usize; 4]; cases.len()];
+    let mut ch = vec![vec![Vec::new(); nm]; cases.len()];
+    let mut times = vec![vec![Vec::new(); nm]; cases.len()];
+    let mut iters = vec![vec![Vec::new(); nm]; cases.len()];
+    let mut fails = vec![vec![0usize; nm]; cases.len()];
     for (_, out) in &per_shape {
         for ci in 0..cases.len() {
-            for mi in 0..4 {
+            for mi in 0..nm {
                 let (c, t, it, f) = &out[ci][mi];
                 ch[ci][mi].push(*c);
                 times[ci][mi].extend_from_slice(t);
@@ -311,6 +321,7 @@ pub fn run_shapes_bench(
                         median_fit_ms: stats(&times[ci][mi]).0,
                         median_iterations: stats(&iters[ci][mi]).0,
                         failures: fails[ci][mi],
+                        per_shape: ch[ci][mi].clone(),
                     }
                 })
                 .collect(),

@@ -283,6 +283,12 @@ pub struct BenchArgs {
     /// Worker threads over shapes (chamfers are identical for any count; fit times are not).
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
+    /// Prior weight lambda of every fit.
+    #[arg(long, default_value_t = 1e-6)]
+    pub prior_weight: f64,
+    /// Gauss-Newton rows only (quick sweeps).
+    #[arg(long)]
+    pub gn_only: bool,
     /// Write Markdown and CSV here (`shapes.md`, `shapes.csv`).
     #[arg(long, default_value = "target/bench-shapes")]
     pub out: PathBuf,
@@ -305,6 +311,8 @@ pub fn run_bench(args: BenchArgs) -> anyhow::Result<()> {
         resolution: args.resolution,
         adam_iterations: args.adam_iterations,
         threads: args.threads,
+        prior_weight: args.prior_weight,
+        adam: !args.gn_only,
         ..Default::default()
     };
     let pb = bar(args.shapes as u64, "shapes");

@@ -424,10 +424,10 @@ impl Decoder {
                 }
             } else {
                 gemm(be, n, w, w, &ws.g_a, w, &lay.w, w, &mut ws.g_b, w, false);
+                // Unconditional select (vectorises; a conditional store mispredicts on about
+                // half of the ReLU units).
                 for (g, a) in ws.g_b[..n * w].iter_mut().zip(&a_in[..n * w]) {
-                    if *a <= 0.0 {
-                        *g = 0.0;
-                    }
+                    *g = if *a > 0.0 { *g } else { 0.0 };
                 }
             }
             std::mem::swap(&mut ws.g_a, &mut ws.g_b);
@@ -497,8 +497,6 @@ impl Decoder {
 
 fn relu(v: &mut [f64]) {
     for x in v {
-        if *x < 0.0 {
-            *x = 0.0;
-        }
+        *x = if *x > 0.0 { *x } else { 0.0 };
     }
 }

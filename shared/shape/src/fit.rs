@@ -116,7 +116,7 @@ impl Default for FitOptions {
         FitOptions {
             optimise_pose: false,
             max_iterations: 20,
-            prior_weight: 1e-4,
+            prior_weight: 1e-6,
             huber: Some(0.02),
             initial_damping: 1e-3,
             tolerance: 1e-4,

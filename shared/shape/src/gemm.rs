@@ -63,14 +63,50 @@ impl pulp::WithSimd for SimdGemm<'_> {
         let lanes = S::F64_LANES;
         let nv = m / lanes; // full vectors per row
         let m_full = nv * lanes;
+        let nblk = nv / NB;
+        // Row pairs first: blocks of NB vectors of two rows share each load of B (the kernel
+        // is load-bound otherwise). Every output element is still the same chain of fused
+        // multiply-adds, so pairing does not change any result.
+        let n_pair = if nblk > 0 { n / 2 * 2 } else { 0 };
+        let mut r = 0;
+        while r < n_pair {
+            let (c_lo, c_hi) = c.split_at_mut((r + 1) * ldc);
+            let (h0, _) = S::as_mut_simd_f64s(&mut c_lo[r * ldc..r * ldc + m]);
+            let (h1, _) = S::as_mut_simd_f64s(&mut c_hi[..m]);
+            let a0 = &a[r * lda..r * lda + k];
+            let a1 = &a[(r + 1) * lda..(r + 1) * lda + k];
+            for blk in 0..nblk {
+                let v0 = blk * NB;
+                let mut x0 = [simd.splat_f64s(0.0); NB];
+                let mut x1 = [simd.splat_f64s(0.0); NB];
+                if accumulate {
+                    x0.copy_from_slice(&h0[v0..v0 + NB]);
+                    x1.copy_from_slice(&h1[v0..v0 + NB]);
+                }
+                for i in 0..k {
+                    let s0 = simd.splat_f64s(a0[i]);
+                    let s1 = simd.splat_f64s(a1[i]);
+                    let o = i * ldb + v0 * lanes;
+                    let (bh, _) = S::as_simd_f64s(&b[o..o + NB * lanes]);
+                    for j in 0..NB {
+                        x0[j] = simd.mul_add_f64s(s0, bh[j], x0[j]);
+                        x1[j] = simd.mul_add_f64s(s1, bh[j], x1[j]);
+                    }
+                }
+                h0[v0..v0 + NB].copy_from_slice(&x0);
+                h1[v0..v0 + NB].copy_from_slice(&x1);
+            }
+            r += 2;
+        }
         for r in 0..n {
             let arow = &a[r * lda..r * lda + k];
             let crow = &mut c[r * ldc..r * ldc + m];
             let (c_head, c_tail) = S::as_mut_simd_f64s(&mut crow[..m]);
-            // Blocks of NB vectors held in registers over the whole k loop, then single
-            // vectors. No skipping of ReLU zeros: the branch mispredicts on about half of the
-            // entries and costs more than the fused multiply-adds it saves.
-            let mut v0 = 0;
+            // Blocks of NB vectors held in registers over the whole k loop (rows not done in
+            // pairs above), then single vectors. No skipping of ReLU zeros: the branch
+            // mispredicts on about half of the entries and costs more than the fused
+            // multiply-adds it saves.
+            let mut v0 = if r < n_pair { nblk * NB } else { 0 };
             while v0 + NB <= nv {
                 let mut acc = [simd.splat_f64s(0.0); NB];
                 if accumulate {

@@ -134,9 +134,12 @@ fn gauss_newton_converges_to_a_stationary_point_faster_than_adam() {
     let model = toy_model(ModelKind::Nf);
     let mut rng = ChaCha8Rng::seed_from_u64(2);
     let pts: Vec<[f64; 3]> = (0..200).map(|_| rv(&mut rng, 0.6)).collect();
+    // A prior strong enough for this random toy model to have a well-defined optimum within
+    // 30 iterations (the default is tuned for the trained models).
     let opts = FitOptions {
         max_iterations: 30,
         tolerance: 1e-10,
+        prior_weight: 1e-4,
         ..Default::default()
     };
     let mut f = Fitter::new(&model, 256);
