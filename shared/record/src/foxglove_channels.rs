@@ -1,7 +1,9 @@
 //! Foxglove channels derived from NF-SLAM messages, so a recording opens in Foxglove as it is.
 //!
-//! One function per source topic; later issues add theirs here (MapUpdate -> `/map/points`
-//! PointCloud, ObjectUpdate -> `/objects` SceneUpdate with boxes and meshes). Everything is
+//! One function per source topic: StereoFrame -> images, calibrations, stereo baseline;
+//! CameraPose -> `/tf` world -> camera and `/trajectory`; MapUpdate -> `/map/points` (the
+//! whole current point map, accumulated over updates) and `/map/keyframes`. Later issues add
+//! theirs here (ObjectUpdate -> `/objects` SceneUpdate with boxes and meshes). Everything is
 //! derived from message content only (no clock, no hash order), so derived channels are as
 //! deterministic as the NF-SLAM channels.
 //!
@@ -12,6 +14,7 @@
 use foxglove::Encode;
 use foxglove::messages as fg;
 use nfslam_msgs::{self as msgs, HeaderView, TopicId};
+use std::collections::BTreeMap;
 
 /// Left rectified image, `foxglove.RawImage` mono8.
 pub const LEFT_IMAGE: &str = "/camera/left/image";
@@ -29,6 +32,21 @@ pub const TF: &str = "/tf";
 pub const TRAJECTORY: &str = "/trajectory";
 /// Upper bound on the poses of one `/trajectory` message (bounds the file growth).
 pub const TRAJECTORY_MAX_POSES: usize = 1000;
+/// The current point map, `foxglove.PointCloud` in `world`, one message per MapUpdate:
+/// every point known after the update (new and moved points replace their old position,
+/// removed points leave), in id order, decimated to at most [`MAP_POINTS_MAX`] points by
+/// keeping every k-th. Fields: `x`, `y`, `z` (float32), `instance` (uint32, 0 = background),
+/// `observations` (uint32); 20 bytes per point.
+pub const MAP_POINTS: &str = "/map/points";
+/// Upper bound on the points of one `/map/points` message.
+pub const MAP_POINTS_MAX: usize = 50_000;
+/// Bytes per point of `/map/points`.
+pub const MAP_POINT_STRIDE: u32 = 20;
+/// Keyframe poses (`T_world_camera`), `foxglove.PosesInFrame` in `world`, in keyframe id
+/// order, after every MapUpdate that adds or moves a keyframe (MapUpdate carries new
+/// keyframes' poses as well, so KeyframeUpdate adds nothing here). MapUpdate v1 cannot
+/// remove a keyframe, so culled keyframes stay listed.
+pub const KEYFRAMES: &str = "/map/keyframes";
 
 /// Every derived channel, in the order a reader should list them.
 pub const CHANNELS: &[&str] = &[
@@ -38,6 +56,8 @@ pub const CHANNELS: &[&str] = &[
     RIGHT_CALIBRATION,
     TF,
     TRAJECTORY,
+    MAP_POINTS,
+    KEYFRAMES,
 ];
 
 /// Frame id of the world (KITTI: the first left camera).
@@ -60,12 +80,22 @@ pub struct DerivedMessage {
     pub data: Vec<u8>,
 }
 
+/// A map point as `/map/points` shows it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct CloudPoint {
+    position: [f32; 3],
+    instance: u32,
+    observations: u32,
+}
+
 /// Turns NF-SLAM messages into Foxglove messages; keeps the state some channels need
-/// (the trajectory so far).
+/// (the trajectory so far, the current point map and keyframe poses).
 #[derive(Debug)]
 pub struct FoxgloveDeriver {
     trajectory: Vec<fg::Pose>,
     images: bool,
+    map_points: BTreeMap<u64, CloudPoint>,
+    keyframes: BTreeMap<u64, msgs::Pose>,
 }
 
 impl Default for FoxgloveDeriver {
@@ -164,6 +194,8 @@ impl FoxgloveDeriver {
         Self {
             trajectory: Vec::new(),
             images,
+            map_points: BTreeMap::new(),
+            keyframes: BTreeMap::new(),
         }
     }
 
@@ -184,8 +216,12 @@ impl FoxgloveDeriver {
                 let m = flatbuffers_root::<msgs::CameraPose>(bytes)?;
                 self.camera_pose(&m, header, out)
             }
-            // Later issues: MapUpdate -> PointCloud, ObjectUpdate -> SceneUpdate (boxes,
-            // meshes), Detections -> ImageAnnotations. Add one function per topic below.
+            TopicId::MapUpdate => {
+                let m = flatbuffers_root::<msgs::MapUpdate>(bytes)?;
+                self.map_update(&m, header, out)
+            }
+            // Later issues: ObjectUpdate -> SceneUpdate (boxes, meshes), Detections ->
+            // ImageAnnotations. Add one function per topic below.
             _ => Ok(()),
         }
     }
@@ -277,6 +313,100 @@ impl FoxgloveDeriver {
             out,
         )
     }
+
+    /// MapUpdate: applies the changes to the accumulated map, then writes the whole current
+    /// point map (`/map/points`) and, when a keyframe was added or moved, the keyframe poses
+    /// (`/map/keyframes`).
+    pub fn map_update(
+        &mut self,
+        m: &msgs::MapUpdate<'_>,
+        header: &HeaderView,
+        out: &mut Vec<DerivedMessage>,
+    ) -> Result<(), String> {
+        let t = header.stamp_ns;
+        let mut keyframes_changed = false;
+        for k in m.keyframes().iter().flat_map(|v| v.iter()) {
+            let old = self.keyframes.insert(k.id(), *k.pose());
+            keyframes_changed |= old.as_ref() != Some(k.pose());
+        }
+        for p in m.points().iter().flat_map(|v| v.iter()) {
+            let q = p.position();
+            self.map_points.insert(
+                p.id(),
+                CloudPoint {
+                    position: [q.x() as f32, q.y() as f32, q.z() as f32],
+                    instance: p.instance(),
+                    observations: p.observations(),
+                },
+            );
+        }
+        for id in m.removed_points().iter().flat_map(|v| v.iter()) {
+            self.map_points.remove(&id);
+        }
+        encode(MAP_POINTS, &self.point_cloud(t), out)?;
+        if keyframes_changed {
+            encode(
+                KEYFRAMES,
+                &fg::PosesInFrame {
+                    timestamp: Some(timestamp(t)),
+                    frame_id: WORLD_FRAME.into(),
+                    poses: self.keyframes.values().map(fg_pose).collect(),
+                },
+                out,
+            )?;
+        }
+        Ok(())
+    }
+
+    /// Points currently in the map (before decimation).
+    pub fn map_point_count(&self) -> usize {
+        self.map_points.len()
+    }
+
+    fn point_cloud(&self, stamp_ns: u64) -> fg::PointCloud {
+        use fg::packed_element_field::NumericType;
+        let n = self.map_points.len();
+        let stride = n.div_ceil(MAP_POINTS_MAX).max(1);
+        let mut data = Vec::with_capacity(n.div_ceil(stride) * MAP_POINT_STRIDE as usize);
+        for p in self.map_points.values().step_by(stride) {
+            for c in p.position {
+                data.extend_from_slice(&c.to_le_bytes());
+            }
+            data.extend_from_slice(&p.instance.to_le_bytes());
+            data.extend_from_slice(&p.observations.to_le_bytes());
+        }
+        let field = |name: &str, offset: u32, ty: NumericType| fg::PackedElementField {
+            name: name.into(),
+            offset,
+            r#type: ty as i32,
+        };
+        fg::PointCloud {
+            timestamp: Some(timestamp(stamp_ns)),
+            frame_id: WORLD_FRAME.into(),
+            pose: Some(fg::Pose {
+                position: Some(fg::Vector3 {
+                    x: 0.0,
+                    y: 0.0,
+                    z: 0.0,
+                }),
+                orientation: Some(fg::Quaternion {
+                    x: 0.0,
+                    y: 0.0,
+                    z: 0.0,
+                    w: 1.0,
+                }),
+            }),
+            point_stride: MAP_POINT_STRIDE,
+            fields: vec![
+                field("x", 0, NumericType::Float32),
+                field("y", 4, NumericType::Float32),
+                field("z", 8, NumericType::Float32),
+                field("instance", 12, NumericType::Uint32),
+                field("observations", 16, NumericType::Uint32),
+            ],
+            data: foxglove::bytes::Bytes::from(data),
+        }
+    }
 }
 
 fn flatbuffers_root<'a, T>(bytes: &'a [u8]) -> Result<T::Inner, String>
@@ -310,6 +440,260 @@ mod tests {
         let u = (p[0] * x + p[1] * y + p[2] * z + p[3]) / (p[8] * x + p[9] * y + p[10] * z + p[11]);
         let u_left = cam.fx() * x / z + cam.cx();
         assert!((u_left - u - cam.fx() * cam.baseline() / z).abs() < 1e-9);
+    }
+
+    fn header_view(frame_id: u64) -> HeaderView {
+        HeaderView {
+            frame_id,
+            stamp_ns: 5_000_000_000 + frame_id * 100_000_000,
+            seq: frame_id,
+            producer: "mapper".into(),
+            inputs: vec![(TopicId::FrameFeatures, frame_id)],
+        }
+    }
+
+    fn map_update_bytes(
+        frame_id: u64,
+        keyframes: &[msgs::KeyframePose],
+        points: &[msgs::MapPoint],
+        removed: &[u64],
+    ) -> Vec<u8> {
+        let mut fbb = msgs::flatbuffers::FlatBufferBuilder::new();
+        let producer = fbb.create_string("mapper");
+        let h = msgs::Header::create(
+            &mut fbb,
+            &msgs::HeaderArgs {
+                frame_id,
+                stamp_ns: header_view(frame_id).stamp_ns,
+                seq: frame_id,
+                producer: Some(producer),
+                inputs: None,
+            },
+        );
+        let k = fbb.create_vector(keyframes);
+        let p = fbb.create_vector(points);
+        let r = fbb.create_vector(removed);
+        let root = msgs::MapUpdate::create(
+            &mut fbb,
+            &msgs::MapUpdateArgs {
+                header: Some(h),
+                keyframes: Some(k),
+                points: Some(p),
+                removed_points: Some(r),
+                loop_closed: false,
+            },
+        );
+        fbb.finish(root, None);
+        fbb.finished_data().to_vec()
+    }
+
+    fn point(id: u64, x: f64, instance: u32, observations: u32) -> msgs::MapPoint {
+        msgs::MapPoint::new(
+            id,
+            &msgs::Vec3::new(x, -0.5 * x, 2.0 + x),
+            instance,
+            observations,
+        )
+    }
+
+    /// Decodes a `/map/points` message into (x, y, z, instance, observations) per point,
+    /// reading the layout from the message's own field list.
+    fn decode_cloud(d: &DerivedMessage) -> Vec<([f32; 3], u32, u32)> {
+        assert_eq!(d.topic, MAP_POINTS);
+        assert_eq!(d.schema.name, "foxglove.PointCloud");
+        let c = fg::PointCloud::decode(&d.data[..]).unwrap();
+        assert_eq!(c.frame_id, WORLD_FRAME);
+        let off = |name: &str| {
+            c.fields
+                .iter()
+                .find(|f| f.name == name)
+                .unwrap_or_else(|| panic!("field {name}"))
+                .offset as usize
+        };
+        let stride = c.point_stride as usize;
+        assert_eq!(c.data.len() % stride, 0);
+        let f = |b: &[u8], o: usize| f32::from_le_bytes(b[o..o + 4].try_into().unwrap());
+        let u = |b: &[u8], o: usize| u32::from_le_bytes(b[o..o + 4].try_into().unwrap());
+        c.data
+            .chunks_exact(stride)
+            .map(|b| {
+                (
+                    [f(b, off("x")), f(b, off("y")), f(b, off("z"))],
+                    u(b, off("instance")),
+                    u(b, off("observations")),
+                )
+            })
+            .collect()
+    }
+
+    fn derive_map(
+        d: &mut FoxgloveDeriver,
+        frame: u64,
+        keyframes: &[msgs::KeyframePose],
+        points: &[msgs::MapPoint],
+        removed: &[u64],
+    ) -> Vec<DerivedMessage> {
+        let bytes = map_update_bytes(frame, keyframes, points, removed);
+        let mut out = Vec::new();
+        d.derive(TopicId::MapUpdate, &bytes, &header_view(frame), &mut out)
+            .unwrap();
+        out
+    }
+
+    #[test]
+    fn map_points_show_the_whole_current_map_across_updates() {
+        let mut d = FoxgloveDeriver::new();
+        // Independent bookkeeping of what the map holds.
+        let mut expect: BTreeMap<u64, msgs::MapPoint> = BTreeMap::new();
+        let updates: Vec<(Vec<msgs::MapPoint>, Vec<u64>)> = vec![
+            ((0..10).map(|i| point(i, i as f64, 0, 2)).collect(), vec![]),
+            // Points 2 and 3 move (and gain observations), 10..14 are new, 5 and 7 leave.
+            (
+                vec![point(2, 20.0, 0, 3), point(3, 30.0, 4, 5)]
+                    .into_iter()
+                    .chain((10..15).map(|i| point(i, i as f64, 7, 2)))
+                    .collect(),
+                vec![5, 7],
+            ),
+            (vec![], vec![0, 14]),
+        ];
+        for (k, (points, removed)) in updates.iter().enumerate() {
+            for p in points {
+                expect.insert(p.id(), *p);
+            }
+            for r in removed {
+                expect.remove(r);
+            }
+            let out = derive_map(&mut d, k as u64, &[], points, removed);
+            assert_eq!(out.len(), 1, "no keyframe changed: points only");
+            let t = fg::PointCloud::decode(&out[0].data[..]).unwrap().timestamp;
+            assert_eq!(t, Some(timestamp(header_view(k as u64).stamp_ns)));
+            let got = decode_cloud(&out[0]);
+            let want: Vec<([f32; 3], u32, u32)> = expect
+                .values()
+                .map(|p| {
+                    let q = p.position();
+                    (
+                        [q.x() as f32, q.y() as f32, q.z() as f32],
+                        p.instance(),
+                        p.observations(),
+                    )
+                })
+                .collect();
+            assert_eq!(got, want, "update {k}");
+            assert_eq!(d.map_point_count(), expect.len());
+        }
+        assert_eq!(d.map_point_count(), 10 + 5 - 2 - 2);
+    }
+
+    #[test]
+    fn huge_maps_are_decimated_deterministically() {
+        let n = 2 * MAP_POINTS_MAX as u64 + 7;
+        let points: Vec<msgs::MapPoint> = (0..n).map(|i| point(i, i as f64 * 1e-3, 1, 2)).collect();
+        let mut a = FoxgloveDeriver::new();
+        let mut b = FoxgloveDeriver::new();
+        let out_a = derive_map(&mut a, 0, &[], &points, &[]);
+        let out_b = derive_map(&mut b, 0, &[], &points, &[]);
+        assert_eq!(out_a[0].data, out_b[0].data, "same map, same bytes");
+        let got = decode_cloud(&out_a[0]);
+        assert!(got.len() <= MAP_POINTS_MAX, "{} points", got.len());
+        assert!(got.len() >= MAP_POINTS_MAX * 2 / 3, "{} points", got.len());
+        // Every third point by id (stride 3 for 2 MAX + 7 points).
+        for (k, p) in got.iter().enumerate() {
+            let x = (3 * k) as f64 * 1e-3;
+            assert_eq!(p.0, [x as f32, (-0.5 * x) as f32, (2.0 + x) as f32]);
+        }
+    }
+
+    #[test]
+    fn keyframe_poses_follow_map_updates() {
+        let mut d = FoxgloveDeriver::new();
+        let pose = |tz: f64| msgs::Pose::new(0.0, 0.0, 0.0, 1.0, 0.5, 0.0, tz);
+        let kf = |id: u64, tz: f64| msgs::KeyframePose::new(id, 10 * id, &pose(tz));
+        let out = derive_map(
+            &mut d,
+            0,
+            &[kf(0, 0.0), kf(1, 4.0)],
+            &[point(0, 1.0, 0, 2)],
+            &[],
+        );
+        let decode = |out: &[DerivedMessage]| {
+            let m = out
+                .iter()
+                .find(|m| m.topic == KEYFRAMES)
+                .expect("keyframes");
+            assert_eq!(m.schema.name, "foxglove.PosesInFrame");
+            let p = fg::PosesInFrame::decode(&m.data[..]).unwrap();
+            assert_eq!(p.frame_id, WORLD_FRAME);
+            p.poses
+                .iter()
+                .map(|q| q.position.unwrap().z)
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(decode(&out), vec![0.0, 4.0]);
+        // Local BA moves keyframe 1, keyframe 2 is new.
+        let out = derive_map(&mut d, 1, &[kf(1, 4.25), kf(2, 8.0)], &[], &[]);
+        assert_eq!(decode(&out), vec![0.0, 4.25, 8.0]);
+        // The same poses again: nothing new for /map/keyframes.
+        let out = derive_map(&mut d, 2, &[kf(2, 8.0)], &[], &[]);
+        assert!(out.iter().all(|m| m.topic != KEYFRAMES));
+    }
+
+    #[test]
+    fn camera_pose_gives_world_to_camera_transform_and_trajectory() {
+        let mut d = FoxgloveDeriver::new();
+        let mut last = Vec::new();
+        for k in 0..3u64 {
+            let mut fbb = msgs::flatbuffers::FlatBufferBuilder::new();
+            let producer = fbb.create_string("mapper");
+            let h = msgs::Header::create(
+                &mut fbb,
+                &msgs::HeaderArgs {
+                    frame_id: k,
+                    stamp_ns: header_view(k).stamp_ns,
+                    seq: k,
+                    producer: Some(producer),
+                    inputs: None,
+                },
+            );
+            // A quarter turn about y (yaw) and a translation.
+            let s = std::f64::consts::FRAC_1_SQRT_2;
+            let pose = msgs::Pose::new(0.0, s, 0.0, s, 1.0, 0.0, 2.0 * k as f64);
+            let root = msgs::CameraPose::create(
+                &mut fbb,
+                &msgs::CameraPoseArgs {
+                    header: Some(h),
+                    pose: Some(&pose),
+                    state: msgs::TrackingState::Ok,
+                    is_keyframe: false,
+                    tracked_points: 10,
+                },
+            );
+            fbb.finish(root, None);
+            let mut out = Vec::new();
+            d.derive(
+                TopicId::CameraPose,
+                fbb.finished_data(),
+                &header_view(k),
+                &mut out,
+            )
+            .unwrap();
+            let tf = out.iter().find(|m| m.topic == TF).unwrap();
+            let t = fg::FrameTransforms::decode(&tf.data[..]).unwrap();
+            let t = &t.transforms[0];
+            assert_eq!(
+                (t.parent_frame_id.as_str(), t.child_frame_id.as_str()),
+                (WORLD_FRAME, LEFT_FRAME)
+            );
+            let tr = t.translation.unwrap();
+            assert_eq!((tr.x, tr.y, tr.z), (1.0, 0.0, 2.0 * k as f64));
+            assert_eq!(t.rotation.unwrap().y, s);
+            last = out;
+        }
+        let traj = last.iter().find(|m| m.topic == TRAJECTORY).unwrap();
+        let p = fg::PosesInFrame::decode(&traj.data[..]).unwrap();
+        let z: Vec<f64> = p.poses.iter().map(|q| q.position.unwrap().z).collect();
+        assert_eq!(z, vec![0.0, 2.0, 4.0]);
     }
 
     fn encode_vec<M: Encode>(m: &M) -> Vec<u8> {

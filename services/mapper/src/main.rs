@@ -1,0 +1,137 @@
+//! `nfslam-mapper`: wires the bus to `nfslam-slam`. Reads FrameFeatures, tracks each frame
+//! and publishes, per frame and in this order: a KeyframeUpdate when the frame became a
+//! keyframe, a MapUpdate when the map changed (new keyframe, local BA, culling), and always
+//! a CameraPose (the lockstep topic: once it is recorded the whole frame is done). Every
+//! output's header names the FrameFeatures it was computed from and copies its frame id and
+//! stamp, so the outputs depend on the inputs only.
+//!
+//! A frame with unusable features (NaN, bad octave, descriptor size) is logged with its frame
+//! id, counted (`dropped` in the heartbeat) and reported as not tracked; an error that leaves
+//! the map unusable (failed local BA, no or changed calibration) ends the process with a
+//! message and exit status 1.
+
+mod convert;
+mod mapper;
+mod publish;
+
+use anyhow::{Context, Result};
+use clap::Parser;
+use nfslam_bus::runtime::{Counters, Heartbeat, Shutdown};
+use nfslam_bus::{Bus, MessageMeta, Publisher, RunWaiter, Subscriber};
+use nfslam_msgs::markers::{
+    CameraPoseTopic, FrameFeaturesTopic, KeyframeUpdateTopic, MapUpdateTopic,
+};
+use nfslam_msgs::{InputRef, ServiceState, TopicId};
+use std::time::Duration;
+
+/// The mapper process.
+#[derive(Parser, Debug)]
+#[command(version, about)]
+struct Args {
+    /// Run prefix shared by every process of the run.
+    #[arg(long)]
+    prefix: String,
+}
+
+fn main() {
+    nfslam_bus::runtime::init_logging();
+    if let Err(e) = run(Args::parse()) {
+        tracing::error!("mapper: {e:#}");
+        eprintln!("nfslam-mapper: error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+/// The mapper's publishers.
+struct Outputs {
+    poses: Publisher<CameraPoseTopic>,
+    keyframes: Publisher<KeyframeUpdateTopic>,
+    maps: Publisher<MapUpdateTopic>,
+}
+
+impl Outputs {
+    /// Publishes what one frame produced; returns the number of messages.
+    fn publish(&mut self, out: &mapper::Outputs, input: InputRef) -> Result<u64> {
+        let inputs = [input];
+        let meta = MessageMeta {
+            frame_id: out.frame_id,
+            stamp_ns: out.stamp_ns,
+            inputs: &inputs,
+        };
+        let mut n = 0;
+        if let Some(k) = &out.keyframe {
+            self.keyframes
+                .publish(&meta, |fbb, h| publish::keyframe_update(fbb, h, k))?;
+            n += 1;
+        }
+        if let Some(m) = &out.map {
+            self.maps
+                .publish(&meta, |fbb, h| publish::map_update(fbb, h, m))?;
+            n += 1;
+        }
+        self.poses
+            .publish(&meta, |fbb, h| publish::camera_pose(fbb, h, &out.pose))?;
+        Ok(n + 1)
+    }
+}
+
+fn run(args: Args) -> Result<()> {
+    let shutdown = Shutdown::install().context("installing signal handlers")?;
+    let bus = Bus::new(&args.prefix, "mapper")?;
+    let features = Subscriber::<FrameFeaturesTopic>::with_defaults(&bus)?;
+    let mut outputs = Outputs {
+        poses: Publisher::with_defaults(&bus, "mapper")?,
+        keyframes: Publisher::with_defaults(&bus, "mapper")?,
+        maps: Publisher::with_defaults(&bus, "mapper")?,
+    };
+    let waiter = RunWaiter::new(&bus)?;
+    let mut heartbeat = Heartbeat::new(&bus, "mapper")?;
+    let mut mapper = mapper::Mapper::new();
+    let mut counters = Counters::default();
+    heartbeat.beat(ServiceState::Running, counters, "")?;
+    loop {
+        let stopping = shutdown.requested();
+        while let Some((msg, header)) = features.try_recv()? {
+            let decoded = convert::decode(&msg.root(), &header);
+            // The features are copied out: return the sample before tracking.
+            drop(msg);
+            let out = match decoded
+                .map_err(mapper::FatalError::from)
+                .and_then(|d| mapper.process(d))
+            {
+                Ok(out) => out,
+                Err(e) => {
+                    let text = e.to_string();
+                    let _ = heartbeat.beat(ServiceState::Failed, counters, &text);
+                    return Err(e.into());
+                }
+            };
+            if let Some(why) = &out.frame_error {
+                tracing::warn!("frame not tracked: {why}");
+                counters.dropped += 1;
+            }
+            counters.processed += 1;
+            counters.published +=
+                outputs.publish(&out, InputRef::new(TopicId::FrameFeatures, header.seq))?;
+        }
+        heartbeat.tick(ServiceState::Running, counters)?;
+        if stopping {
+            break;
+        }
+        waiter.wait(Duration::from_millis(100))?;
+    }
+    heartbeat.beat(ServiceState::Stopped, counters, "")?;
+    let s = mapper.stats();
+    let (kfs, points) = mapper
+        .tracker()
+        .map_or((0, 0), |t| (t.map.keyframes.len(), t.map.points.len()));
+    tracing::info!(
+        "processed {} frames: {} tracked, {} lost, {} with unusable features; {} keyframes made, map holds {kfs} keyframes and {points} points",
+        s.frames,
+        s.tracked,
+        s.lost,
+        s.frame_errors,
+        s.keyframes
+    );
+    Ok(())
+}
