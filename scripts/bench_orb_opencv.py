@@ -2,7 +2,8 @@
 """Times OpenCV's ORB (one thread) on an image, for `nfslam bench frontend`.
 
 Prints one JSON object: {"median_ms", "median_cpu_ms" (thread CPU time), "n_keypoints",
-"opencv_version"}. Same settings as the
+"opencv_version", "samples_ms", "samples_cpu_ms"} (the samples let the caller pool them with
+runs interleaved with its own). Same settings as the
 Rust extractor's KITTI defaults: nfeatures, scale 1.2, 8 levels, FAST threshold 20.
 """
 import argparse
@@ -36,7 +37,8 @@ def main():
         times.append((time.perf_counter() - t) * 1e3)
         n = len(kps)
     print(json.dumps({"median_ms": statistics.median(times), "median_cpu_ms": statistics.median(cpu),
-                      "n_keypoints": n, "opencv_version": cv2.__version__}))
+                      "n_keypoints": n, "opencv_version": cv2.__version__,
+                      "samples_ms": times, "samples_cpu_ms": cpu}))
 
 
 if __name__ == "__main__":

@@ -242,6 +242,93 @@ pub struct OpencvTiming {
     pub n_keypoints: usize,
     /// OpenCV version.
     pub opencv_version: String,
+    /// Every wall-time sample, milliseconds.
+    #[serde(default)]
+    pub samples_ms: Vec<f64>,
+    /// Every thread-CPU-time sample, milliseconds.
+    #[serde(default)]
+    pub samples_cpu_ms: Vec<f64>,
+}
+
+/// Our extraction and OpenCV's timed in alternating rounds (so that a change of machine load
+/// during the run affects both alike), samples pooled over the rounds.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct ExtractionComparison {
+    /// Rounds (each: our iterations, then one OpenCV subprocess with as many).
+    pub rounds: usize,
+    /// Iterations per round and side.
+    pub iterations_per_round: usize,
+    /// Our median wall time, milliseconds.
+    pub ours_ms: f64,
+    /// Our median thread CPU time.
+    pub ours_cpu_ms: f64,
+    /// Our keypoints.
+    pub ours_keypoints: usize,
+    /// OpenCV's median wall time.
+    pub opencv_ms: f64,
+    /// OpenCV's median thread CPU time.
+    pub opencv_cpu_ms: f64,
+    /// OpenCV's keypoints.
+    pub opencv_keypoints: usize,
+    /// OpenCV version.
+    pub opencv_version: String,
+    /// `ours_ms / opencv_ms`.
+    pub ratio: f64,
+    /// `ours_cpu_ms / opencv_cpu_ms`.
+    pub ratio_cpu: f64,
+}
+
+/// Alternates `rounds` rounds of our extraction of `image` (one thread) and of OpenCV's ORB
+/// (`scripts/bench_orb_opencv.py`, same feature count).
+#[allow(clippy::too_many_arguments)]
+pub fn compare_extraction(
+    config: &FrontendConfig,
+    image: &GreyImage,
+    python: &str,
+    script: &Path,
+    image_path: &Path,
+    rounds: usize,
+    iterations_per_round: usize,
+    mut progress: impl FnMut(),
+) -> anyhow::Result<ExtractionComparison> {
+    let ex = OrbExtractor::new(config.orb.clone())?;
+    let (rounds, per) = (rounds.max(1), iterations_per_round.max(1));
+    let (mut ow, mut oc, mut cw, mut cc) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut nk, mut ck, mut version) = (0, 0, String::new());
+    for _ in 0..rounds {
+        for _ in 0..per {
+            let (wall, cpu, f) = time_once(|| ex.extract(image));
+            ow.push(wall);
+            oc.push(cpu);
+            nk = f.keypoints.len();
+        }
+        let cv = time_opencv(python, script, image_path, config.orb.n_features, per)?;
+        if cv.samples_ms.is_empty() {
+            cw.push(cv.median_ms);
+            cc.push(cv.median_cpu_ms);
+        } else {
+            cw.extend_from_slice(&cv.samples_ms);
+            cc.extend_from_slice(&cv.samples_cpu_ms);
+        }
+        ck = cv.n_keypoints;
+        version = cv.opencv_version;
+        progress();
+    }
+    let (ours_ms, ours_cpu_ms) = (median(&mut ow), median(&mut oc));
+    let (opencv_ms, opencv_cpu_ms) = (median(&mut cw), median(&mut cc));
+    Ok(ExtractionComparison {
+        rounds,
+        iterations_per_round: per,
+        ours_ms,
+        ours_cpu_ms,
+        ours_keypoints: nk,
+        opencv_ms,
+        opencv_cpu_ms,
+        opencv_keypoints: ck,
+        opencv_version: version,
+        ratio: ours_ms / opencv_ms,
+        ratio_cpu: ours_cpu_ms / opencv_cpu_ms,
+    })
 }
 
 /// Runs the OpenCV benchmark script as a subprocess.

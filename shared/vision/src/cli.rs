@@ -7,8 +7,8 @@ use clap::Args as ClapArgs;
 use nfslam_geometry::StereoCamera;
 
 use crate::bench::{
-    SideStages, densification_gain, read_masked_frame, sequence_densification_gain, sim_sequence,
-    stage_timing, time_frontend, time_opencv,
+    SideStages, compare_extraction, densification_gain, read_masked_frame,
+    sequence_densification_gain, sim_sequence, stage_timing, time_frontend,
 };
 use crate::frontend::FrontendConfig;
 
@@ -27,6 +27,10 @@ pub struct Args {
     /// Python interpreter with opencv-python-headless.
     #[arg(long, default_value = "python3")]
     pub python: String,
+    /// Rounds of the OpenCV comparison: ours and OpenCV's alternate, `iterations / rounds`
+    /// each per round, samples pooled (a change of load during the run hits both alike).
+    #[arg(long, default_value_t = 3)]
+    pub rounds: usize,
     /// Skip the OpenCV comparison.
     #[arg(long)]
     pub no_opencv: bool,
@@ -92,12 +96,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let opencv = if args.no_opencv {
         None
     } else {
-        Some(time_opencv(
+        Some(compare_extraction(
+            &config,
+            &left,
             &args.python,
             &args.opencv_script,
             &left_path,
-            config.orb.n_features,
-            n,
+            args.rounds,
+            n.div_ceil(args.rounds.max(1)),
+            || {},
         )?)
     };
     // The front-end's wall time on an idle 2-core machine, from CPU times (robust to load):
@@ -106,10 +113,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let two_core_estimate_ms = timing.frontend_1thread_cpu_ms
         - stages.left.total_ms.min(stages.right.total_ms)
         - 0.5 * stages.stereo_ms;
-    let ratio = opencv.as_ref().map(|o| timing.extract_ms / o.median_ms);
-    let ratio_cpu = opencv
-        .as_ref()
-        .map(|o| timing.extract_cpu_ms / o.median_cpu_ms);
+    let ratio = opencv.as_ref().map(|o| o.ratio);
+    let ratio_cpu = opencv.as_ref().map(|o| o.ratio_cpu);
     let gain = densification_gain(&config, camera, &left, &right, &dets)?;
     if args.json {
         let v = serde_json::json!({
@@ -130,8 +135,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
         if let (Some(o), Some(r), Some(rc)) = (&opencv, ratio, ratio_cpu) {
             println!(
-                "OpenCV {} ORB (1 thread):  {:.2} ms median wall, {:.2} ms CPU, {} keypoints; ratio ours/OpenCV {:.2} wall, {:.2} CPU",
-                o.opencv_version, o.median_ms, o.median_cpu_ms, o.n_keypoints, r, rc
+                "alternating with OpenCV ({} rounds of {}): ours {:.2} ms wall, {:.2} ms CPU, {} keypoints; OpenCV {} ORB (1 thread) {:.2} ms wall, {:.2} ms CPU, {} keypoints; ratio ours/OpenCV {:.2} wall, {:.2} CPU",
+                o.rounds,
+                o.iterations_per_round,
+                o.ours_ms,
+                o.ours_cpu_ms,
+                o.ours_keypoints,
+                o.opencv_version,
+                o.opencv_ms,
+                o.opencv_cpu_ms,
+                o.opencv_keypoints,
+                r,
+                rc
             );
         }
         println!(
