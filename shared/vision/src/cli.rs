@@ -107,12 +107,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             || {},
         )?)
     };
-    // The front-end's wall time on an idle 2-core machine, from CPU times (robust to load):
-    // the 1-thread work minus what the second core takes over (the lighter image side and
-    // half of the stereo matching).
-    let two_core_estimate_ms = timing.frontend_1thread_cpu_ms
-        - stages.left.total_ms.min(stages.right.total_ms)
-        - 0.5 * stages.stereo_ms;
+    // The front-end's wall time on an idle 2-core machine, from CPU times (robust to load),
+    // following `Frontend::process` on 2 threads: the left side alongside the right side's
+    // detection, then the right descriptors and the stereo matching split in halves, plus the
+    // serial rest (the 1-thread total minus the stages).
+    let (sl, sr) = (&stages.left, &stages.right);
+    let rest =
+        (timing.frontend_1thread_cpu_ms - sl.total_ms - sr.total_ms - stages.stereo_ms).max(0.0);
+    let two_core_estimate_ms = sl.total_ms.max(sr.total_ms - sr.descriptors_ms)
+        + 0.5 * sr.descriptors_ms
+        + 0.5 * stages.stereo_ms
+        + rest;
     let ratio = opencv.as_ref().map(|o| o.ratio);
     let ratio_cpu = opencv.as_ref().map(|o| o.ratio_cpu);
     let gain = densification_gain(&config, camera, &left, &right, &dets)?;

@@ -6,7 +6,7 @@ use nfslam_geometry::{GreyImage, StereoCamera};
 
 use crate::VisionError;
 use crate::detection::{CLASS_CAR, Detection};
-use crate::orb::{Descriptor, OrbConfig, OrbExtractor, OrbFeatures, Roi};
+use crate::orb::{Descriptor, OrbConfig, OrbExtractor, OrbFeatures, Roi, compute_descriptor};
 use crate::pyramid::Pyramid;
 use crate::stereo::{StereoMatches, compute_stereo_matches_threads};
 
@@ -157,6 +157,22 @@ pub struct SideOutput {
 
 /// Extracts one image: normal ORB, then ROI densification, descriptors for all.
 pub fn extract_side(extractor: &OrbExtractor, img: &GreyImage, rois: &[Roi]) -> SideOutput {
+    let (pyramid, kps, n_roi) = detect_side(extractor, img, rois);
+    let features = extractor.describe(&pyramid, kps);
+    SideOutput {
+        pyramid,
+        features,
+        n_roi,
+    }
+}
+
+/// [`extract_side`] without the descriptors: the pyramid, the keypoints (normal, then ROI) and
+/// how many came from ROIs.
+fn detect_side(
+    extractor: &OrbExtractor,
+    img: &GreyImage,
+    rois: &[Roi],
+) -> (Pyramid, Vec<crate::orb::KeyPoint>, usize) {
     let pyramid = extractor.pyramid(img);
     let maps = extractor.score_maps(&pyramid);
     let mut kps = extractor.detect_with_maps(&pyramid, &maps);
@@ -167,12 +183,49 @@ pub fn extract_side(extractor: &OrbExtractor, img: &GreyImage, rois: &[Roi]) -> 
     };
     let n_roi = roi_kps.len();
     kps.extend(roi_kps);
-    let features = extractor.describe(&pyramid, kps);
-    SideOutput {
-        pyramid,
-        features,
-        n_roi,
-    }
+    (pyramid, kps, n_roi)
+}
+
+/// Both sides on two threads. The right side (the larger budget) is the longer one, so its
+/// descriptors are split: the left thread, done with its side, computes the first half.
+/// Every descriptor is a pure function of its keypoint and level, so the split changes nothing.
+fn extract_two_threads(
+    ex: &OrbExtractor,
+    exr: &OrbExtractor,
+    left: &GreyImage,
+    right: &GreyImage,
+    rois_l: &[Roi],
+    rois_r: &[Roi],
+) -> (SideOutput, SideOutput) {
+    let (l, (pyramid, kps, n_roi)) = std::thread::scope(|s| {
+        let h = s.spawn(|| detect_side(exr, right, rois_r));
+        let l = extract_side(ex, left, rois_l);
+        (l, h.join().expect("right extraction thread panicked"))
+    });
+    let (a, b) = kps.split_at(kps.len() / 2);
+    let describe = |kps: &[crate::orb::KeyPoint]| -> Vec<Descriptor> {
+        kps.iter()
+            .map(|kp| compute_descriptor(&pyramid.blurred[kp.octave as usize], kp))
+            .collect()
+    };
+    let descriptors = std::thread::scope(|s| {
+        let h = s.spawn(|| describe(b));
+        let mut d = describe(a);
+        d.extend(h.join().expect("descriptor thread panicked"));
+        d
+    });
+    let features = OrbFeatures {
+        keypoints: kps,
+        descriptors,
+    };
+    (
+        l,
+        SideOutput {
+            pyramid,
+            features,
+            n_roi,
+        },
+    )
 }
 
 /// The front-end: `Frontend::new(config, camera)`, then `process` per stereo frame.
@@ -325,11 +378,7 @@ impl Frontend {
         let ex = &self.extractor;
         let exr = &self.right_extractor;
         let (l, r) = if self.config.threads >= 2 {
-            std::thread::scope(|s| {
-                let h = s.spawn(|| extract_side(exr, right, &rois_r));
-                let l = extract_side(ex, left, &rois_l);
-                (l, h.join().expect("right extraction thread panicked"))
-            })
+            extract_two_threads(ex, exr, left, right, &rois_l, &rois_r)
         } else {
             (
                 extract_side(ex, left, &rois_l),
