@@ -3,8 +3,9 @@
 //!
 //! Architecture invariant: a pure, deterministic library. No IPC, no iceoryx2, no wall clock in
 //! results; the `services/frontend` process wires it to the bus. The same inputs give the same
-//! output bytes for any thread count ([`Frontend`] extracts left and right on two scoped threads;
-//! each side is a pure function of its image and ROIs).
+//! output bytes for any thread count ([`Frontend`] extracts left and right on two scoped threads,
+//! then splits the right image's descriptors and the stereo matching between them; each side,
+//! each descriptor and each left keypoint's match is a pure function of its inputs).
 //!
 //! # Pipeline per stereo frame ([`Frontend::process`])
 //! 1. ORB on each image ([`OrbExtractor`], ORB-SLAM2's `ORBextractor` with KITTI settings:
