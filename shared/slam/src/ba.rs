@@ -5,6 +5,10 @@ use nfslam_geometry::{CHI2_MONO_95, CHI2_STEREO_95};
 
 use crate::graph::solver::{Graph, LmOptions, LmReport, SolveError};
 
+/// Early exit: a phase stops once an accepted step lowers the robust cost by less than this
+/// fraction (the remaining steps would move poses by far less than their uncertainty).
+pub const MIN_RELATIVE_DECREASE: f64 = 1e-4;
+
 /// What [`bundle_adjust`] did.
 #[derive(Clone, Debug, Default)]
 pub struct BaReport {
@@ -31,6 +35,7 @@ pub fn bundle_adjust(g: &mut Graph, iters: (usize, usize)) -> Result<BaReport, S
     }
     let first = g.optimize(&LmOptions {
         max_iterations: iters.0,
+        min_relative_decrease: MIN_RELATIVE_DECREASE,
         ..Default::default()
     })?;
     for i in 0..g.factors.len() {
@@ -52,6 +57,7 @@ pub fn bundle_adjust(g: &mut Graph, iters: (usize, usize)) -> Result<BaReport, S
     }
     let second = g.optimize(&LmOptions {
         max_iterations: iters.1,
+        min_relative_decrease: MIN_RELATIVE_DECREASE,
         ..Default::default()
     })?;
     Ok(BaReport {

@@ -176,3 +176,51 @@ fn map_changes_replicate_the_map_and_are_deterministic() {
     assert!(a.iter().filter(|c| !c.keyframes.is_empty()).count() >= 2);
     assert_eq!(a, b, "two runs report different changes");
 }
+
+/// A circle driven 1.5 times through a synthetic street with loop closing on (place
+/// recognition and geometric verification run on the revisit): two runs give identical poses
+/// and map changes, and the trajectory stays accurate. (The synthetic street makes too few
+/// keyframes on the revisit for the 3-keyframe consistency check, so closing itself is checked
+/// on the rendered `loop` sequence: `loop_preset_is_closed_and_lowers_the_ate_2x` in
+/// `tests/sim_eval.rs`, ignored by default.)
+#[test]
+fn circle_with_loop_closing_is_deterministic() {
+    use nfslam_slam::MapChanges;
+    let cam = StereoCamera::kitti_00();
+    let r = 25.0;
+    let n = (1.5 * std::f64::consts::TAU * r) as usize;
+    let gt: Vec<Se3> = (0..n)
+        .map(|i| {
+            let a = i as f64 / r;
+            Se3::from_parts(
+                nalgebra::Translation3::new(r * (1.0 - a.cos()), 0.0, r * a.sin()),
+                nalgebra::UnitQuaternion::from_axis_angle(&nalgebra::Vector3::y_axis(), a),
+            )
+        })
+        .collect();
+    let world = street_world(&gt, 60, 11);
+    let noise = ObservationNoise::default();
+    let obs: Vec<_> = gt
+        .iter()
+        .enumerate()
+        .map(|(i, p)| observe(&world, &cam, p, i as u64, &noise, 12))
+        .collect();
+    let run = || {
+        let mut t = Tracker::new(TrackerParams::new(cam));
+        let mut changes: Vec<MapChanges> = Vec::new();
+        for o in &obs {
+            let res = t.track(o).unwrap();
+            assert_eq!(res.state, TrackingState::Ok, "frame {}", o.frame_id);
+            changes.push(t.take_changes());
+        }
+        let est: Vec<Se3> = t.trajectory().into_iter().map(|x| x.1).collect();
+        (est, changes)
+    };
+    let (a, ca) = run();
+    let (b, cb) = run();
+    assert_eq!(a.len(), n);
+    assert_eq!(a, b, "poses differ between runs");
+    assert_eq!(ca, cb, "map changes differ between runs");
+    let e = ate(&a, &gt, false).unwrap();
+    assert!(e.rmse < 0.005 * e.path_length, "ATE {} m", e.rmse);
+}
