@@ -201,6 +201,20 @@ impl Fitter {
         opts: &FitOptions,
         with_hessian: bool,
     ) -> Linearisation {
+        let (code, jzl) = self.forward_pass(model, points, latent, pose);
+        self.linearise_after_forward(model, points.len(), latent, opts, with_hessian, code, jzl)
+    }
+
+    /// G_phi (with dz/dw) and the decoder forward pass at `(latent, pose)`; the workspace then
+    /// holds the activations [`Fitter::linearise_after_forward`] and
+    /// [`Fitter::cost_after_forward`] use.
+    fn forward_pass(
+        &mut self,
+        model: &ShapeModel,
+        points: &[[f64; 3]],
+        latent: &[f64; CODE_DIM],
+        pose: &Similarity,
+    ) -> ([f64; CODE_DIM], [[f64; CODE_DIM]; CODE_DIM]) {
         let n = points.len();
         assert!(n <= self.capacity(), "more points than the fitter capacity");
         let (code, jzl) = match &model.flow {
@@ -217,6 +231,47 @@ impl Fitter {
             *x = pose.apply(*p);
         }
         model.decoder.forward(&self.xs[..n], &code, &mut self.ws);
+        (code, jzl)
+    }
+
+    fn prior_lambda(model: &ShapeModel, opts: &FitOptions) -> f64 {
+        let prior_scale = match model.flow {
+            Some(_) => 1.0,
+            None => 1.0 / (model.config.code_sigma * model.config.code_sigma),
+        };
+        opts.prior_weight * prior_scale
+    }
+
+    /// The objective after [`Fitter::forward_pass`] (the same sums, in the same order, as
+    /// [`Fitter::linearise_after_forward`], so the two values are identical).
+    fn cost_after_forward(
+        &self,
+        model: &ShapeModel,
+        n: usize,
+        latent: &[f64; CODE_DIM],
+        opts: &FitOptions,
+    ) -> f64 {
+        let mut data_cost = 0.0;
+        for &r in &self.ws.sdf()[..n] {
+            data_cost += huber_weight(r, opts.huber).0;
+        }
+        let inv_n = 1.0 / n.max(1) as f64;
+        let lam = Self::prior_lambda(model, opts);
+        data_cost * inv_n + latent.iter().map(|v| v * v).sum::<f64>() * lam
+    }
+
+    /// Backward pass and accumulation after [`Fitter::forward_pass`].
+    #[allow(clippy::too_many_arguments)]
+    fn linearise_after_forward(
+        &mut self,
+        model: &ShapeModel,
+        n: usize,
+        latent: &[f64; CODE_DIM],
+        opts: &FitOptions,
+        with_hessian: bool,
+        code: [f64; CODE_DIM],
+        jzl: [[f64; CODE_DIM]; CODE_DIM],
+    ) -> Linearisation {
         model.decoder.backward(
             &mut self.ws,
             &self.ones[..n],
@@ -264,11 +319,7 @@ impl Fitter {
                 }
             }
         }
-        let prior_scale = match model.flow {
-            Some(_) => 1.0,
-            None => 1.0 / (model.config.code_sigma * model.config.code_sigma),
-        };
-        let lam = opts.prior_weight * prior_scale;
+        let lam = Self::prior_lambda(model, opts);
         let prior: f64 = latent.iter().map(|v| v * v).sum::<f64>() * lam;
         // Map: g_l = J^T g_z, H_ll = J^T H_zz J, H_lp = J^T H_zp, with J = dz/dlatent.
         let mut out = Linearisation {
@@ -354,9 +405,14 @@ impl Fitter {
             } else {
                 pose
             };
-            let new = self.linearise(model, points, &cand, &cand_pose, opts, true);
+            // Cost first; the backward pass and the Hessian only for an accepted step.
+            let (code, jzl) = self.forward_pass(model, points, &cand, &cand_pose);
+            let new_cost = self.cost_after_forward(model, points.len(), &cand, opts);
             iterations += 1;
-            if new.cost < lin.cost {
+            if new_cost < lin.cost {
+                let new =
+                    self.linearise_after_forward(model, points.len(), &cand, opts, true, code, jzl);
+                debug_assert_eq!(new.cost, new_cost);
                 let rel = (lin.cost - new.cost) / lin.cost.max(1e-300);
                 latent = cand;
                 pose = cand_pose;
