@@ -49,7 +49,7 @@ impl Default for LmOptions {
     fn default() -> Self {
         Self {
             max_iterations: 10,
-            tau: 1e-5,
+            tau: 1e-8,
             min_relative_decrease: 1e-6,
         }
     }
@@ -909,6 +909,15 @@ mod profile {
         let t = std::time::Instant::now();
         let r = g.optimize(&LmOptions::default()).unwrap();
         let t_opt = t.elapsed();
+        let (_, mut g2) = crate::synthetic::ba_problem(10, 8000, 2000, 1);
+        let t = std::time::Instant::now();
+        let ba = crate::ba::bundle_adjust(&mut g2, (5, 10)).unwrap();
+        eprintln!(
+            "bundle_adjust (5, 10): {:?}; phases {:?} / {:?}",
+            t.elapsed(),
+            ba.first,
+            ba.second
+        );
         eprintln!(
             "structure {t_struct:?} assemble {t_asm:?} solve {t_solve:?} apply+cost {t_cost:?} ({c:.1}); optimize {t_opt:?} {r:?}"
         );
