@@ -36,6 +36,17 @@ pub static SERVICES: &[ServiceSpec] = &[
         stage: 2,
     },
     ServiceSpec {
+        name: "mapper",
+        binary: "nfslam-mapper",
+        inputs: Some(&[TopicId::FrameFeatures]),
+        outputs: &[
+            TopicId::CameraPose,
+            TopicId::KeyframeUpdate,
+            TopicId::MapUpdate,
+        ],
+        stage: 4,
+    },
+    ServiceSpec {
         name: "recorder",
         binary: "nfslam-recorder",
         inputs: None,
