@@ -230,7 +230,13 @@ fn bad_features_are_reported_and_a_missing_calibration_is_fatal() {
     let mut publisher =
         nfslam_bus::Publisher::<FrameFeaturesTopic>::with_defaults(&bus, "frontend").unwrap();
     let poses = nfslam_bus::Subscriber::<CameraPoseTopic>::with_defaults(&bus).unwrap();
-    let mut child = std::process::Command::new(bin("nfslam-mapper"))
+    let mapper = bin("nfslam-mapper");
+    assert!(
+        mapper.is_file(),
+        "{} missing: build the binaries first (cargo build --workspace --bins)",
+        mapper.display()
+    );
+    let mut child = std::process::Command::new(&mapper)
         .args(["--prefix", &prefix])
         .env("RUST_LOG", "info")
         .stdout(std::process::Stdio::null())
