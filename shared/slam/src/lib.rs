@@ -1,5 +1,11 @@
 //! Stereo SLAM mapper library (ORB-SLAM2's role): factor graph and bundle adjustment,
-//! pose-only optimisation, map, ORB matching, tracking and local mapping.
+//! pose-only optimisation, map, ORB matching, tracking and local mapping, bag-of-words
+//! vocabulary, relocalisation and loop closing (essential graph on faer sparse Cholesky, then
+//! global BA), and the end-to-end evaluation on rendered sequences ([`sim_eval`]).
+//!
+//! The mapper service calls [`Tracker::track`] per frame and [`Tracker::take_changes`] to
+//! publish what moved. Commands for the CLI: [`cli`] (`nfslam bench slam`),
+//! [`sim_eval::cli`] (`nfslam eval sim`), [`vocab::cli`] (`nfslam train vocab`).
 //!
 //! Pure and deterministic: no IPC, no wall clock, no hash-order dependence; containers are
 //! `Vec` and `BTreeMap`.

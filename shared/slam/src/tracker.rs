@@ -9,9 +9,11 @@
 //! association, covisibility update, new stereo points, recent-point culling, local BA
 //! (Schur, fixed outer keyframes) and keyframe culling.
 //!
-//! Not yet here (documented in the crate report): relocalisation (needs the bag-of-words
-//! vocabulary), two-view triangulation of new points, point fusion between neighbours, loop
-//! closing.
+//! When tracking fails, relocalisation against the keyframe database runs
+//! ([`crate::loop_closing`]); after each keyframe the loop closer runs synchronously. The
+//! trajectory ([`Tracker::trajectory`]) stores every frame relative to its reference keyframe,
+//! so local BA and loop corrections reach all past frames. Not yet here: two-view
+//! triangulation of new points and point fusion between local neighbours.
 
 use std::collections::{BTreeMap, BTreeSet};
 
