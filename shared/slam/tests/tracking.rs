@@ -224,3 +224,30 @@ fn circle_with_loop_closing_is_deterministic() {
     let e = ate(&a, &gt, false).unwrap();
     assert!(e.rmse < 0.005 * e.path_length, "ATE {} m", e.rmse);
 }
+
+/// Kidnapped camera: after 150 tracked frames the camera jumps back to frame 10's place; motion
+/// model and reference keyframe fail there, relocalisation (bag-of-words candidates, 3D-3D
+/// RANSAC, pose optimisation) recovers the pose.
+#[test]
+fn kidnapped_camera_is_relocalised() {
+    let cam = StereoCamera::kitti_00();
+    let gt = kitti00(150);
+    let world = street_world(&gt, 80, 1);
+    let noise = ObservationNoise::default();
+    let mut t = Tracker::new(TrackerParams::new(cam));
+    for (i, p) in gt.iter().enumerate() {
+        let r = t
+            .track(&observe(&world, &cam, p, i as u64, &noise, 2))
+            .unwrap();
+        assert_eq!(r.state, TrackingState::Ok, "frame {i}");
+    }
+    assert_eq!(t.stats().relocalisations, 0);
+    let back = observe(&world, &cam, &gt[10], 150, &noise, 3);
+    let r = t.track(&back).unwrap();
+    assert_eq!(r.state, TrackingState::Ok);
+    assert_eq!(t.stats().relocalisations, 1);
+    // Compare in the tracker's frame: its world is the first camera, as is the ground truth's.
+    let est = r.pose_wc.unwrap();
+    let d = (est.translation.vector - gt[10].translation.vector).norm();
+    assert!(d < 0.3, "relocalised {d} m from the truth");
+}
