@@ -283,3 +283,52 @@ fn bad_features_are_reported_and_a_missing_calibration_is_fatal() {
         "the fatal error names the frame:\n{log}"
     );
 }
+
+/// The longer check (ignored: several minutes in the dev profile; run it with
+/// `cargo test -p nfslam-tests --test mapper -- --ignored` after building the binaries):
+/// the 300-frame `kitti-like` street, every frame tracked, ATE below 0.5 % of the path.
+#[test]
+#[ignore]
+fn kitti_like_sim_run_is_never_lost_and_accurate() {
+    let dir = temp_dir("mapper-kitti-like");
+    let text = std::fs::read_to_string(repo().join("deploy/default.toml")).unwrap();
+    assert!(text.contains("preset = \"small\""));
+    let config = dir.join("kitti-like.toml");
+    std::fs::write(
+        &config,
+        text.replace("preset = \"small\"", "preset = \"kitti-like\""),
+    )
+    .unwrap();
+    let json = run(&[
+        "run",
+        "--config",
+        config.to_str().unwrap(),
+        "--out-dir",
+        dir.to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(json["ok"], true, "{json}");
+    let msgs = Recording::open(&dir.join("default/run.mcap"))
+        .unwrap()
+        .messages()
+        .unwrap();
+    let poses = of_topic(&msgs, TopicId::CameraPose);
+    let gt = nfslam_kitti::read_poses(&dir.join("default/sim-kitti-like-1/poses.txt")).unwrap();
+    assert_eq!(poses.len(), gt.len(), "one camera pose per frame");
+    let est: Vec<nfslam_geometry::Se3> = poses
+        .iter()
+        .enumerate()
+        .map(|(i, m)| {
+            let root = nfslam_msgs::root_as_camera_pose(&m.bytes).unwrap();
+            assert_eq!(root.state(), nfslam_msgs::TrackingState::Ok, "frame {i}");
+            nfslam_msgs::se3_from_pose(root.pose().expect("tracked pose"))
+        })
+        .collect();
+    let (rmse, max, length) = trajectory_errors(&est, &gt);
+    eprintln!(
+        "{} frames: trajectory error RMSE {rmse:.3} m, max {max:.3} m over {length:.1} m",
+        est.len()
+    );
+    assert!(rmse < 0.005 * length, "RMSE {rmse:.3} m over {length:.1} m");
+    let _ = std::fs::remove_dir_all(&dir);
+}
