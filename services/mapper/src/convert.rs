@@ -192,7 +192,11 @@ pub(crate) mod tests {
             angle: 3.0 * i as f32,
             response: 0.5 + i as f32,
             descriptor,
-            u_right: if i.is_multiple_of(2) { 5.0 + i as f32 } else { -1.0 },
+            u_right: if i.is_multiple_of(2) {
+                5.0 + i as f32
+            } else {
+                -1.0
+            },
             depth: if i.is_multiple_of(2) { 12.0 } else { -1.0 },
             instance: (i % 3) as u32,
         }
