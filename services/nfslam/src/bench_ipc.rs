@@ -31,6 +31,11 @@ pub struct IpcArgs {
     /// the median over runs of each run's p50 and ratio).
     #[arg(long, default_value_t = 1)]
     pub repeat: usize,
+    /// Hold a CPU wake-up latency request (Linux PM QoS, microseconds; 0 = idle CPUs poll
+    /// instead of halting) during the measurement, as a latency-tuned deployment does (launch
+    /// config `cpu_latency_us`). Needs write access to /dev/cpu_dma_latency.
+    #[arg(long)]
+    pub cpu_latency_us: Option<u32>,
     /// Print JSON instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -125,6 +130,8 @@ pub struct IpcReport {
     pub publish_with_recorder_p50_us: f64,
     /// 1-minute load average when the run started (`/proc/loadavg`; the context of the figures).
     pub load_average_1m: Option<f64>,
+    /// The PM QoS CPU wake-up latency held during the run, if any (µs).
+    pub cpu_latency_us: Option<u32>,
 }
 
 /// Several runs and their medians.
@@ -408,6 +415,17 @@ pub fn run(args: IpcArgs) -> Result<()> {
     if args.repeat == 0 {
         bail!("--repeat must be at least 1");
     }
+    let _qos = match args.cpu_latency_us {
+        Some(us) => Some(
+            nfslam_bus::runtime::CpuLatencyRequest::hold(us).with_context(|| {
+                format!(
+                    "--cpu-latency-us {us}: cannot write {}",
+                    nfslam_bus::runtime::CpuLatencyRequest::DEVICE
+                )
+            })?,
+        ),
+        None => None,
+    };
     let mut runs = Vec::with_capacity(args.repeat);
     for _ in 0..args.repeat {
         let report = measure(&args)?;
@@ -516,6 +534,7 @@ fn measure(args: &IpcArgs) -> Result<IpcReport> {
         publish_p50_us: median(&pub1[w..]),
         publish_with_recorder_p50_us: median(&pub2[w..]),
         load_average_1m,
+        cpu_latency_us: args.cpu_latency_us,
     };
     Ok(report)
 }
@@ -524,6 +543,9 @@ fn print_report(report: &IpcReport) {
     {
         if let Some(l) = report.load_average_1m {
             println!("load average (1 min) at start: {l:.2}");
+        }
+        if let Some(us) = report.cpu_latency_us {
+            println!("PM QoS CPU wake-up latency held: {us} us");
         }
         println!(
             "stereo frame message: {} bytes, {} frames per measurement",

@@ -99,6 +99,12 @@ pub struct RunSection {
     /// Seconds a publisher waits for a reader with a full buffer before dropping its copy.
     #[serde(default = "ten")]
     pub delivery_timeout_s: f64,
+    /// Hold a CPU wake-up latency request (Linux PM QoS, µs) for the run: idle CPUs answer a
+    /// reader's wake-up within this bound (0: they poll instead of halting). Lowers the bus
+    /// latency several-fold on virtual machines and deep C-states at the cost of idle power;
+    /// needs write access to /dev/cpu_dma_latency (a warning, not an error, without it).
+    #[serde(default)]
+    pub cpu_latency_us: Option<u32>,
 }
 
 fn ten() -> f64 {
@@ -398,6 +404,21 @@ pub fn run(args: RunArgs) -> Result<()> {
         );
     }
     let shutdown = Shutdown::install().context("installing signal handlers")?;
+    let _qos = config.run.cpu_latency_us.and_then(|us| {
+        match nfslam_bus::runtime::CpuLatencyRequest::hold(us) {
+            Ok(q) => {
+                tracing::info!("holding a {us} us CPU wake-up latency request for the run");
+                Some(q)
+            }
+            Err(e) => {
+                tracing::warn!(
+                    "cpu_latency_us = {us}: cannot write {} ({e}); running with the default idle policy",
+                    nfslam_bus::runtime::CpuLatencyRequest::DEVICE
+                );
+                None
+            }
+        }
+    });
 
     // Stale shared memory of processes that died without cleaning up (e.g. kill -9).
     let (stale, failed) = nfslam_bus::cleanup_dead_nodes();

@@ -46,6 +46,33 @@ impl Shutdown {
     }
 }
 
+/// A CPU wake-up latency request (Linux PM QoS, `/dev/cpu_dma_latency`) held while this value
+/// lives: the kernel keeps idle CPUs out of sleep states slower to leave than `us`
+/// microseconds (0: the idle loop polls instead of halting). Readers still sleep on their
+/// events; what changes is how fast an idle CPU answers the wake-up, which on a virtual machine
+/// or a deep C-state is most of the cross-process latency. This is what latency-oriented
+/// deployments do (tuned's `latency-performance`); it costs idle power. The kernel drops the
+/// request when the process exits, however it exits.
+#[derive(Debug)]
+pub struct CpuLatencyRequest {
+    _file: std::fs::File,
+    /// The requested latency in microseconds.
+    pub us: u32,
+}
+
+impl CpuLatencyRequest {
+    /// Path of the PM QoS device.
+    pub const DEVICE: &'static str = "/dev/cpu_dma_latency";
+
+    /// Opens the device and requests `us` microseconds (needs write access, usually root).
+    pub fn hold(us: u32) -> std::io::Result<Self> {
+        use std::io::Write;
+        let mut file = std::fs::OpenOptions::new().write(true).open(Self::DEVICE)?;
+        file.write_all(&(us as i32).to_ne_bytes())?;
+        Ok(Self { _file: file, us })
+    }
+}
+
 /// Counters a service reports in its heartbeat.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Counters {
