@@ -78,8 +78,7 @@ pub struct MapOut {
     pub points: Vec<MapPoint>,
     /// Points removed from the map, ascending.
     pub removed_points: Vec<PointId>,
-    /// Keyframes removed from the map (culled), ascending. MapUpdate v1 has no field for
-    /// them yet: logged only.
+    /// Keyframes removed from the map (culled), ascending (MapUpdate v2 `removed_keyframes`).
     pub removed_keyframes: Vec<KfId>,
     /// Whether a loop closure moved the map.
     pub loop_closed: bool,
@@ -324,7 +323,7 @@ impl Mapper {
         let changes = self.published.update(map, &map_changes);
         if !changes.removed_keyframes.is_empty() {
             tracing::debug!(
-                "frame {frame}: keyframes culled {:?} (MapUpdate v1 cannot carry them)",
+                "frame {frame}: keyframes culled {:?}",
                 changes.removed_keyframes
             );
         }

@@ -59,6 +59,7 @@ pub fn map_update<'a, A: Allocator + 'a>(
     let keyframes = fbb.create_vector(&m.keyframes);
     let points = fbb.create_vector(&m.points);
     let removed = fbb.create_vector(&m.removed_points);
+    let removed_keyframes = fbb.create_vector(&m.removed_keyframes);
     MapUpdate::create(
         fbb,
         &MapUpdateArgs {
@@ -67,6 +68,7 @@ pub fn map_update<'a, A: Allocator + 'a>(
             points: Some(points),
             removed_points: Some(removed),
             loop_closed: m.loop_closed,
+            removed_keyframes: Some(removed_keyframes),
         },
     )
 }
@@ -149,6 +151,10 @@ mod tests {
         assert_eq!(
             mu.removed_points().unwrap().iter().collect::<Vec<_>>(),
             map.removed_points
+        );
+        assert_eq!(
+            mu.removed_keyframes().unwrap().iter().collect::<Vec<_>>(),
+            map.removed_keyframes
         );
         assert_eq!(mu.loop_closed(), map.loop_closed);
 

@@ -121,7 +121,7 @@ pub mod markers {
         FrameFeaturesTopic => FrameFeatures, FrameFeatures, "frame_features", "frame_features", v 1, 0xdbcf335182a1b1d5;
         CameraPoseTopic => CameraPose, CameraPose, "camera_pose", "camera_pose", v 1, 0xb6d0e8ea8df83678;
         KeyframeUpdateTopic => KeyframeUpdate, KeyframeUpdate, "keyframe_update", "keyframe_update", v 1, 0x3806c8b47bfa42dd;
-        MapUpdateTopic => MapUpdate, MapUpdate, "map_update", "map_update", v 1, 0x3402795a3fe401c0;
+        MapUpdateTopic => MapUpdate, MapUpdate, "map_update", "map_update", v 2, 0xe0ebf54b325d58b8;
         ShapeJobTopic => ShapeJob, ShapeJob, "shape_job", "shape_job", v 1, 0x48f3bedc8be84fca;
         ShapeResultTopic => ShapeResult, ShapeResult, "shape_result", "shape_result", v 1, 0x1d852f012f6d2ada;
         ObjectUpdateTopic => ObjectUpdate, ObjectUpdate, "object_update", "object_update", v 1, 0x1b929491d60b9f3d;

@@ -343,6 +343,9 @@ impl FoxgloveDeriver {
         for id in m.removed_points().iter().flat_map(|v| v.iter()) {
             self.map_points.remove(&id);
         }
+        for id in m.removed_keyframes().iter().flat_map(|v| v.iter()) {
+            keyframes_changed |= self.keyframes.remove(&id).is_some();
+        }
         encode(MAP_POINTS, &self.point_cloud(t), out)?;
         if keyframes_changed {
             encode(
@@ -457,6 +460,7 @@ mod tests {
         keyframes: &[msgs::KeyframePose],
         points: &[msgs::MapPoint],
         removed: &[u64],
+        removed_keyframes: &[u64],
     ) -> Vec<u8> {
         let mut fbb = msgs::flatbuffers::FlatBufferBuilder::new();
         let producer = fbb.create_string("mapper");
@@ -473,6 +477,7 @@ mod tests {
         let k = fbb.create_vector(keyframes);
         let p = fbb.create_vector(points);
         let r = fbb.create_vector(removed);
+        let rk = fbb.create_vector(removed_keyframes);
         let root = msgs::MapUpdate::create(
             &mut fbb,
             &msgs::MapUpdateArgs {
@@ -481,6 +486,7 @@ mod tests {
                 points: Some(p),
                 removed_points: Some(r),
                 loop_closed: false,
+                removed_keyframes: Some(rk),
             },
         );
         fbb.finish(root, None);
@@ -533,7 +539,7 @@ mod tests {
         points: &[msgs::MapPoint],
         removed: &[u64],
     ) -> Vec<DerivedMessage> {
-        let bytes = map_update_bytes(frame, keyframes, points, removed);
+        let bytes = map_update_bytes(frame, keyframes, points, removed, &[]);
         let mut out = Vec::new();
         d.derive(TopicId::MapUpdate, &bytes, &header_view(frame), &mut out)
             .unwrap();
@@ -637,6 +643,12 @@ mod tests {
         // The same poses again: nothing new for /map/keyframes.
         let out = derive_map(&mut d, 2, &[kf(2, 8.0)], &[], &[]);
         assert!(out.iter().all(|m| m.topic != KEYFRAMES));
+        // Keyframe 1 is culled (MapUpdate v2): it leaves the channel.
+        let bytes = map_update_bytes(3, &[], &[], &[], &[1]);
+        let mut out = Vec::new();
+        d.derive(TopicId::MapUpdate, &bytes, &header_view(3), &mut out)
+            .unwrap();
+        assert_eq!(decode(&out), vec![0.0, 8.0]);
     }
 
     #[test]

@@ -292,7 +292,13 @@ impl Recording {
                 .metadata
                 .get(META_SCHEMA_VERSION)
                 .ok_or_else(|| bad(format!("channel metadata lacks {META_SCHEMA_VERSION}")))?;
-            if recorded.parse::<u32>().ok() != Some(info.version) {
+            // A channel without messages holds nothing to misread: its version only matters
+            // when it carries data (a recording made before a topic's schema changed, in which
+            // the topic never published, stays readable).
+            let messages = summary.stats.as_ref().map_or(1, |s| {
+                s.channel_message_counts.get(&c.id).copied().unwrap_or(0)
+            });
+            if messages > 0 && recorded.parse::<u32>().ok() != Some(info.version) {
                 return Err(RecordError::SchemaVersion {
                     path: p(),
                     topic: info.name.into(),

@@ -25,6 +25,7 @@ impl<'a> MapUpdate<'a> {
   pub const VT_POINTS: ::flatbuffers::VOffsetT = 8;
   pub const VT_REMOVED_POINTS: ::flatbuffers::VOffsetT = 10;
   pub const VT_LOOP_CLOSED: ::flatbuffers::VOffsetT = 12;
+  pub const VT_REMOVED_KEYFRAMES: ::flatbuffers::VOffsetT = 14;
 
   #[inline]
   pub unsafe fn init_from_table(table: ::flatbuffers::Table<'a>) -> Self {
@@ -36,6 +37,7 @@ impl<'a> MapUpdate<'a> {
     args: &'args MapUpdateArgs<'args>
   ) -> ::flatbuffers::WIPOffset<MapUpdate<'bldr>> {
     let mut builder = MapUpdateBuilder::new(_fbb);
+    if let Some(x) = args.removed_keyframes { builder.add_removed_keyframes(x); }
     if let Some(x) = args.removed_points { builder.add_removed_points(x); }
     if let Some(x) = args.points { builder.add_points(x); }
     if let Some(x) = args.keyframes { builder.add_keyframes(x); }
@@ -80,6 +82,13 @@ impl<'a> MapUpdate<'a> {
     // which contains a valid value in this slot
     unsafe { self._tab.get::<bool>(MapUpdate::VT_LOOP_CLOSED, Some(false)).unwrap()}
   }
+  #[inline]
+  pub fn removed_keyframes(&self) -> Option<::flatbuffers::Vector<'a, u64>> {
+    // Safety:
+    // Created from valid Table for this object
+    // which contains a valid value in this slot
+    unsafe { self._tab.get::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'a, u64>>>(MapUpdate::VT_REMOVED_KEYFRAMES, None)}
+  }
 }
 
 impl ::flatbuffers::Verifiable for MapUpdate<'_> {
@@ -93,6 +102,7 @@ impl ::flatbuffers::Verifiable for MapUpdate<'_> {
      .visit_field::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'_, MapPoint>>>("points", Self::VT_POINTS, false)?
      .visit_field::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'_, u64>>>("removed_points", Self::VT_REMOVED_POINTS, false)?
      .visit_field::<bool>("loop_closed", Self::VT_LOOP_CLOSED, false)?
+     .visit_field::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'_, u64>>>("removed_keyframes", Self::VT_REMOVED_KEYFRAMES, false)?
      .finish();
     Ok(())
   }
@@ -103,6 +113,7 @@ pub struct MapUpdateArgs<'a> {
     pub points: Option<::flatbuffers::WIPOffset<::flatbuffers::Vector<'a, MapPoint>>>,
     pub removed_points: Option<::flatbuffers::WIPOffset<::flatbuffers::Vector<'a, u64>>>,
     pub loop_closed: bool,
+    pub removed_keyframes: Option<::flatbuffers::WIPOffset<::flatbuffers::Vector<'a, u64>>>,
 }
 impl<'a> Default for MapUpdateArgs<'a> {
   #[inline]
@@ -113,6 +124,7 @@ impl<'a> Default for MapUpdateArgs<'a> {
       points: None,
       removed_points: None,
       loop_closed: false,
+      removed_keyframes: None,
     }
   }
 }
@@ -143,6 +155,10 @@ impl<'a: 'b, 'b, A: ::flatbuffers::Allocator + 'a> MapUpdateBuilder<'a, 'b, A> {
     self.fbb_.push_slot::<bool>(MapUpdate::VT_LOOP_CLOSED, loop_closed, false);
   }
   #[inline]
+  pub fn add_removed_keyframes(&mut self, removed_keyframes: ::flatbuffers::WIPOffset<::flatbuffers::Vector<'b , u64>>) {
+    self.fbb_.push_slot_always::<::flatbuffers::WIPOffset<_>>(MapUpdate::VT_REMOVED_KEYFRAMES, removed_keyframes);
+  }
+  #[inline]
   pub fn new(_fbb: &'b mut ::flatbuffers::FlatBufferBuilder<'a, A>) -> MapUpdateBuilder<'a, 'b, A> {
     let start = _fbb.start_table();
     MapUpdateBuilder {
@@ -166,6 +182,7 @@ impl ::core::fmt::Debug for MapUpdate<'_> {
       ds.field("points", &self.points());
       ds.field("removed_points", &self.removed_points());
       ds.field("loop_closed", &self.loop_closed());
+      ds.field("removed_keyframes", &self.removed_keyframes());
       ds.finish()
   }
 }
