@@ -326,37 +326,7 @@ impl Graph {
             }
             part
         };
-        let threads = std::thread::available_parallelism()
-            .map_or(1, |t| t.get())
-            .min(CHUNKS);
-        let parts: Vec<Normal> = if threads <= 1 || st.n_point < 256 {
-            (0..=CHUNKS).map(work).collect()
-        } else {
-            let mut out: Vec<Option<Normal>> = (0..=CHUNKS).map(|_| None).collect();
-            let results: Vec<Vec<(usize, Normal)>> = std::thread::scope(|sc| {
-                let handles: Vec<_> = (0..threads)
-                    .map(|t| {
-                        let work = &work;
-                        sc.spawn(move || {
-                            (t..=CHUNKS)
-                                .step_by(threads)
-                                .map(|c| (c, work(c)))
-                                .collect::<Vec<_>>()
-                        })
-                    })
-                    .collect();
-                handles
-                    .into_iter()
-                    .map(|h| h.join().expect("assembly worker panicked"))
-                    .collect()
-            });
-            for (c, r) in results.into_iter().flatten() {
-                out[c] = Some(r);
-            }
-            out.into_iter()
-                .map(|x| x.expect("every chunk ran"))
-                .collect()
-        };
+        let parts: Vec<Normal> = run_chunks(CHUNKS + 1, st.n_point >= 256, work);
         let mut ne = Normal {
             s: vec![0.0; n * n],
             bc: vec![0.0; n],
@@ -638,40 +608,13 @@ impl Graph {
             }
             Some((s, bc, vinv))
         };
-        let threads = std::thread::available_parallelism()
-            .map_or(1, |t| t.get())
-            .min(CHUNKS);
-        let mut parts: Vec<Option<SchurPart>> = vec![None; CHUNKS];
-        if threads <= 1 || st.n_point < 256 {
-            for (c, slot) in parts.iter_mut().enumerate() {
-                *slot = Some(work(c)?);
-            }
-        } else {
-            let results: Vec<Vec<(usize, Option<_>)>> = std::thread::scope(|sc| {
-                let handles: Vec<_> = (0..threads)
-                    .map(|t| {
-                        let work = &work;
-                        sc.spawn(move || {
-                            (t..CHUNKS)
-                                .step_by(threads)
-                                .map(|c| (c, work(c)))
-                                .collect::<Vec<_>>()
-                        })
-                    })
-                    .collect();
-                handles
-                    .into_iter()
-                    .map(|h| h.join().expect("Schur worker panicked"))
-                    .collect()
-            });
-            for (c, r) in results.into_iter().flatten() {
-                parts[c] = Some(r?);
-            }
-        }
+        let parts: Vec<SchurPart> = run_chunks(CHUNKS, st.n_point >= 256, work)
+            .into_iter()
+            .collect::<Option<_>>()?;
         let mut s = ne.s.clone();
         let mut bc = ne.bc.clone();
         let mut vinv = Vec::with_capacity(st.n_point);
-        for part in parts.into_iter().flatten() {
+        for part in parts {
             let (ps, pb, pv) = part;
             for (x, d) in s.iter_mut().zip(&ps) {
                 *x -= d;
@@ -822,6 +765,42 @@ fn cost_of(factors: &[Box<dyn Factor>], active: &[bool], values: &Values) -> f64
         }
     }
     c
+}
+
+/// Runs `work(c)` for the chunks `0..n`, spread round-robin over the available cores when
+/// `parallel` (else inline), and returns the results in chunk order: sums over them are the same
+/// for every thread count.
+fn run_chunks<T: Send>(n: usize, parallel: bool, work: impl Fn(usize) -> T + Sync) -> Vec<T> {
+    let threads = std::thread::available_parallelism()
+        .map_or(1, |t| t.get())
+        .min(n);
+    if !parallel || threads <= 1 {
+        return (0..n).map(work).collect();
+    }
+    let mut out: Vec<Option<T>> = (0..n).map(|_| None).collect();
+    let results: Vec<Vec<(usize, T)>> = std::thread::scope(|sc| {
+        let handles: Vec<_> = (0..threads)
+            .map(|t| {
+                let work = &work;
+                sc.spawn(move || {
+                    (t..n)
+                        .step_by(threads)
+                        .map(|c| (c, work(c)))
+                        .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("solver chunk worker panicked"))
+            .collect()
+    });
+    for (c, r) in results.into_iter().flatten() {
+        out[c] = Some(r);
+    }
+    out.into_iter()
+        .map(|x| x.expect("every chunk ran"))
+        .collect()
 }
 
 #[cfg(test)]
