@@ -103,7 +103,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     println!("sequence {}", out.sequence.display());
     for r in std::iter::once(&out.run).chain(out.without_loop_closing.iter()) {
         println!(
-            "loop closing {}: frames {} lost {} keyframes {} points {} loops {} relocalisations {}; ATE {:.3} m over {:.1} m ({:.3} %), t_rel {} %, r_rel {} deg/100m, tracking median {:.1} ms",
+            "loop closing {}: frames {} lost {} keyframes {} points {} loops {} relocalisations {}; ATE {:.3} m over {:.1} m ({:.3} %), t_rel {} %, r_rel {} deg/100m, tracking median {:.1} ms, keyframe frames {} median {:.1} ms p90 {:.1} ms",
             if r.loop_closing { "on" } else { "off" },
             r.frames,
             r.lost_frames,
@@ -117,7 +117,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             r.t_rel_percent.map_or("-".into(), |v| format!("{v:.3}")),
             r.r_rel_deg_per_100m
                 .map_or("-".into(), |v| format!("{v:.4}")),
-            r.tracking_median_ms
+            r.tracking_median_ms,
+            r.keyframe_frames,
+            r.keyframe_median_ms,
+            r.keyframe_p90_ms
         );
     }
     Ok(())

@@ -136,6 +136,12 @@ pub struct RunReport {
     pub r_rel_deg_per_100m: Option<f64>,
     /// Median tracking time per frame, milliseconds (wall clock, for information only).
     pub tracking_median_ms: f64,
+    /// Frames that created a keyframe (local mapping and loop closing run in them).
+    pub keyframe_frames: usize,
+    /// Median time of the frames that created a keyframe, milliseconds (wall clock).
+    pub keyframe_median_ms: f64,
+    /// 90th percentile time of the frames that created a keyframe, milliseconds (wall clock).
+    pub keyframe_p90_ms: f64,
     /// Estimated trajectory (`T_world_camera` per frame; a lost frame repeats the previous).
     #[serde(skip)]
     pub estimate: Vec<Se3>,
@@ -154,10 +160,15 @@ pub fn run_tracker(
     let mut tracker = Tracker::new(params);
     let mut lost = 0;
     let mut times = Vec::with_capacity(obs.len());
+    let mut kf_times = Vec::new();
     for (i, o) in obs.iter().enumerate() {
         let t0 = std::time::Instant::now();
         let r = tracker.track(o)?;
-        times.push(t0.elapsed().as_secs_f64() * 1e3);
+        let ms = t0.elapsed().as_secs_f64() * 1e3;
+        times.push(ms);
+        if r.keyframe.is_some() {
+            kf_times.push(ms);
+        }
         if r.pose_wc.is_none() {
             lost += 1;
         }
@@ -181,6 +192,14 @@ pub fn run_tracker(
     let a = ate(&estimate[..n], &gt[..n], false)?;
     let k = kitti_odometry(&estimate[..n], &gt[..n]).ok();
     times.sort_by(f64::total_cmp);
+    kf_times.sort_by(f64::total_cmp);
+    let pct = |v: &[f64], q: f64| {
+        if v.is_empty() {
+            0.0
+        } else {
+            v[((v.len() - 1) as f64 * q).round() as usize]
+        }
+    };
     Ok(RunReport {
         loop_closing,
         frames: obs.len(),
@@ -195,6 +214,9 @@ pub fn run_tracker(
         t_rel_percent: k.as_ref().map(|k| k.t_rel_percent),
         r_rel_deg_per_100m: k.as_ref().map(|k| k.r_rel_deg_per_100m),
         tracking_median_ms: times.get(times.len() / 2).copied().unwrap_or(0.0),
+        keyframe_frames: kf_times.len(),
+        keyframe_median_ms: pct(&kf_times, 0.5),
+        keyframe_p90_ms: pct(&kf_times, 0.9),
         estimate,
     })
 }
