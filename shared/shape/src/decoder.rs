@@ -9,7 +9,7 @@
 //! a second pass gives the analytic ds/dx (3) and ds/dz (16) of every point, or the gradients of
 //! a training loss with respect to all weights.
 
-use crate::gemm::{Backend, gemm, gemm_tn_acc};
+use crate::gemm::{Backend, Epilogue, Init, gemm_fused, gemm_tn_acc};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -21,6 +21,9 @@ pub const INPUT_DIM: usize = 3 + CODE_DIM;
 pub const N_LAYERS: usize = 8;
 /// The layer whose input re-injects `[x, z]`.
 pub const SKIP_LAYER: usize = 4;
+/// Columns of the input-gradient blocks of the backward pass: `[ds/dz (16), ds/dx (3), 0 (5)]`,
+/// padded to whole SIMD vectors.
+const IN_PAD: usize = 24;
 
 /// One fully connected layer, `out = W in + b`.
 #[derive(Debug, Clone, PartialEq)]
@@ -35,6 +38,9 @@ pub struct Linear {
     pub b: Vec<f64>,
     /// Transposed weights (`n_in x n_out`), kept in sync by [`Decoder::refresh`].
     wt: Vec<f64>,
+    /// Layers 0 and 4 only: the weights of the `[x, z]` input as `n_out x IN_PAD`, columns
+    /// reordered to `[z, x, 0]` (the backward pass's input-gradient block).
+    w_in: Vec<f64>,
 }
 
 impl Linear {
@@ -45,12 +51,25 @@ impl Linear {
             w: vec![0.0; n_in * n_out],
             b: vec![0.0; n_out],
             wt: vec![0.0; n_in * n_out],
+            w_in: Vec::new(),
         }
     }
-    fn refresh(&mut self) {
+    fn refresh(&mut self, has_input: bool) {
         for j in 0..self.n_out {
             for i in 0..self.n_in {
                 self.wt[i * self.n_out + j] = self.w[j * self.n_in + i];
+            }
+        }
+        self.w_in.clear();
+        if has_input {
+            // The [x, z] input occupies the last INPUT_DIM columns of W.
+            let off = self.n_in - INPUT_DIM;
+            self.w_in.resize(self.n_out * IN_PAD, 0.0);
+            for j in 0..self.n_out {
+                let row = &self.w[j * self.n_in + off..(j + 1) * self.n_in];
+                self.w_in[j * IN_PAD..j * IN_PAD + CODE_DIM].copy_from_slice(&row[3..]);
+                self.w_in[j * IN_PAD + CODE_DIM..j * IN_PAD + CODE_DIM + 3]
+                    .copy_from_slice(&row[..3]);
             }
         }
     }
@@ -120,7 +139,9 @@ pub struct Workspace {
     out: Vec<f64>,
     g_a: Vec<f64>,
     g_b: Vec<f64>,
-    g_skip: Vec<f64>,
+    /// Input gradients `[ds/dz, ds/dx, 0]` (`capacity x IN_PAD`) through layer 4 and layer 0.
+    g_in4: Vec<f64>,
+    g_in0: Vec<f64>,
     c0: Vec<f64>,
     c4: Vec<f64>,
     z: [f64; CODE_DIM],
@@ -140,7 +161,8 @@ impl Workspace {
             out: vec![0.0; capacity],
             g_a: vec![0.0; capacity * width],
             g_b: vec![0.0; capacity * width],
-            g_skip: vec![0.0; capacity * (width + INPUT_DIM)],
+            g_in4: vec![0.0; capacity * IN_PAD],
+            g_in0: vec![0.0; capacity * IN_PAD],
             c0: vec![0.0; width],
             c4: vec![0.0; width],
             z: [0.0; CODE_DIM],
@@ -225,8 +247,8 @@ impl Decoder {
 
     /// Re-derives internal caches after the public weights were changed.
     pub fn refresh(&mut self) {
-        for l in &mut self.layers {
-            l.refresh();
+        for (i, l) in self.layers.iter_mut().enumerate() {
+            l.refresh(i == 0 || i == SKIP_LAYER);
         }
     }
 
@@ -269,42 +291,39 @@ impl Decoder {
             ws.c0[j] = c;
             ws.c4[j] = c4;
         }
-        // Layer 0: a0 = relu(c0 + x W0x^T).
-        {
-            let a0 = &mut ws.acts[0];
-            for r in 0..n {
-                a0[r * w..r * w + w].copy_from_slice(&ws.c0);
-            }
-            gemm(self.backend, n, 3, w, &ws.x, 3, &l0.wt, w, a0, w, true);
-            relu(&mut a0[..n * w]);
-        }
+        // Layer 0: a0 = relu(c0 + x W0x^T), bias and ReLU fused into the product.
+        let be = self.backend;
+        gemm_fused(
+            be,
+            n,
+            3,
+            w,
+            &ws.x,
+            3,
+            &l0.wt,
+            w,
+            &mut ws.acts[0],
+            w,
+            Init::Row(&ws.c0),
+            Epilogue::Relu,
+        );
         for l in 1..N_LAYERS - 1 {
             let (prev, rest) = ws.acts.split_at_mut(l);
             let a_in = &prev[l - 1];
             let a_out = &mut rest[0];
             let lay = &self.layers[l];
-            let bias = if l == SKIP_LAYER { &ws.c4 } else { &lay.b };
-            for r in 0..n {
-                a_out[r * w..r * w + w].copy_from_slice(bias);
-            }
-            gemm(self.backend, n, w, w, a_in, w, &lay.wt, w, a_out, w, true);
             if l == SKIP_LAYER {
-                // x part of the re-injected input: rows w..w+3 of W4^T.
-                gemm(
-                    self.backend,
-                    n,
-                    3,
-                    w,
-                    &ws.x,
-                    3,
-                    &lay.wt[w * w..],
-                    w,
-                    a_out,
-                    w,
-                    true,
-                );
+                // c4 + a3 W4a^T, then the x part of the re-injected input (rows w..w+3 of
+                // W4^T) and the ReLU.
+                let (i4, e4) = (Init::Row(&ws.c4), Epilogue::None);
+                gemm_fused(be, n, w, w, a_in, w, &lay.wt, w, a_out, w, i4, e4);
+                let (x, wx) = (&ws.x, &lay.wt[w * w..]);
+                let (ia, er) = (Init::Accumulate, Epilogue::Relu);
+                gemm_fused(be, n, 3, w, x, 3, wx, w, a_out, w, ia, er);
+            } else {
+                let (ib, er) = (Init::Row(&lay.b), Epilogue::Relu);
+                gemm_fused(be, n, w, w, a_in, w, &lay.wt, w, a_out, w, ib, er);
             }
-            relu(&mut a_out[..n * w]);
         }
         let l7 = &self.layers[N_LAYERS - 1];
         let a6 = &ws.acts[N_LAYERS - 2];
@@ -347,22 +366,14 @@ impl Decoder {
                         *d += g7 * a;
                     }
                 }
-                for j in 0..w {
-                    let a = a6[r * w + j];
-                    ws.g_a[r * w + j] = if a > 0.0 { g7 * l7.w[j] } else { 0.0 };
+                let g_row = &mut ws.g_a[r * w..r * w + w];
+                for ((g, a), wj) in g_row.iter_mut().zip(&a6[r * w..r * w + w]).zip(&l7.w) {
+                    let v = g7 * wj;
+                    *g = if *a > 0.0 { v } else { 0.0 };
                 }
             }
         }
-        if let Some(jx) = jac_x.as_deref_mut() {
-            for v in jx[..n].iter_mut() {
-                *v = [0.0; 3];
-            }
-        }
-        if let Some(jz) = jac_z.as_deref_mut() {
-            for v in jz[..n].iter_mut() {
-                *v = [0.0; CODE_DIM];
-            }
-        }
+        let want_jac = jac_x.is_some() || jac_z.is_some();
         // Layers 6 down to 1: g_a is dL/dpre_l; propagate to dL/dpre_{l-1}.
         for l in (1..N_LAYERS - 1).rev() {
             let lay = &self.layers[l];
@@ -391,44 +402,28 @@ impl Decoder {
                     }
                 }
             }
-            if l == SKIP_LAYER {
-                let ld = w + INPUT_DIM;
-                gemm(
-                    be,
-                    n,
-                    w,
-                    ld,
-                    &ws.g_a,
-                    w,
-                    &lay.w,
-                    ld,
-                    &mut ws.g_skip,
-                    ld,
-                    false,
+            // dL/dpre_{l-1} = mask(a_{l-1} > 0) * (g_a W_l), the mask fused into the product.
+            let mask = Epilogue::Mask(a_in, w);
+            gemm_fused(
+                be,
+                n,
+                w,
+                w,
+                &ws.g_a,
+                w,
+                &lay.w,
+                lay.n_in,
+                &mut ws.g_b,
+                w,
+                Init::Zero,
+                mask,
+            );
+            if l == SKIP_LAYER && want_jac {
+                // The re-injected input's gradient, [z, x, 0] columns.
+                let (gi, ie) = (&mut ws.g_in4, (Init::Zero, Epilogue::None));
+                gemm_fused(
+                    be, n, w, IN_PAD, &ws.g_a, w, &lay.w_in, IN_PAD, gi, IN_PAD, ie.0, ie.1,
                 );
-                for r in 0..n {
-                    let row = &ws.g_skip[r * ld..(r + 1) * ld];
-                    if let Some(jx) = jac_x.as_deref_mut() {
-                        for k in 0..3 {
-                            jx[r][k] += row[w + k];
-                        }
-                    }
-                    if let Some(jz) = jac_z.as_deref_mut() {
-                        for k in 0..CODE_DIM {
-                            jz[r][k] += row[w + 3 + k];
-                        }
-                    }
-                    for j in 0..w {
-                        ws.g_b[r * w + j] = if a_in[r * w + j] > 0.0 { row[j] } else { 0.0 };
-                    }
-                }
-            } else {
-                gemm(be, n, w, w, &ws.g_a, w, &lay.w, w, &mut ws.g_b, w, false);
-                // Unconditional select (vectorises; a conditional store mispredicts on about
-                // half of the ReLU units).
-                for (g, a) in ws.g_b[..n * w].iter_mut().zip(&a_in[..n * w]) {
-                    *g = if *a > 0.0 { *g } else { 0.0 };
-                }
             }
             std::mem::swap(&mut ws.g_a, &mut ws.g_b);
         }
@@ -453,30 +448,23 @@ impl Decoder {
                 }
             }
         }
-        if jac_x.is_some() || jac_z.is_some() {
-            gemm(
-                be,
-                n,
-                w,
-                INPUT_DIM,
-                &ws.g_a,
-                w,
-                &l0.w,
-                INPUT_DIM,
-                &mut ws.g_skip,
-                INPUT_DIM,
-                false,
+        if want_jac {
+            let (gi, ie) = (&mut ws.g_in0, (Init::Zero, Epilogue::None));
+            gemm_fused(
+                be, n, w, IN_PAD, &ws.g_a, w, &l0.w_in, IN_PAD, gi, IN_PAD, ie.0, ie.1,
             );
+            // Sum of the two paths (layer 4's first, as the chain rule is accumulated).
             for r in 0..n {
-                let row = &ws.g_skip[r * INPUT_DIM..(r + 1) * INPUT_DIM];
-                if let Some(jx) = jac_x.as_deref_mut() {
-                    for k in 0..3 {
-                        jx[r][k] += row[k];
-                    }
-                }
+                let g4 = &ws.g_in4[r * IN_PAD..(r + 1) * IN_PAD];
+                let g0 = &ws.g_in0[r * IN_PAD..(r + 1) * IN_PAD];
                 if let Some(jz) = jac_z.as_deref_mut() {
                     for k in 0..CODE_DIM {
-                        jz[r][k] += row[3 + k];
+                        jz[r][k] = g4[k] + g0[k];
+                    }
+                }
+                if let Some(jx) = jac_x.as_deref_mut() {
+                    for k in 0..3 {
+                        jx[r][k] = g4[CODE_DIM + k] + g0[CODE_DIM + k];
                     }
                 }
             }
@@ -492,11 +480,5 @@ impl Decoder {
             out.extend_from_slice(ws.sdf());
         }
         out
-    }
-}
-
-fn relu(v: &mut [f64]) {
-    for x in v {
-        *x = if *x > 0.0 { *x } else { 0.0 };
     }
 }

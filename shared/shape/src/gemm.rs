@@ -26,124 +26,210 @@ pub enum Backend {
     Simd,
 }
 
-/// The SIMD kernel as a `pulp` operation: `C[n x m] (+)= A[n x k] B[k x m]`.
-struct SimdGemm<'a> {
+/// How the accumulators of a product start.
+#[derive(Debug, Clone, Copy)]
+pub enum Init<'a> {
+    /// From zero: `C` is overwritten.
+    Zero,
+    /// From `C`: `C += A B`.
+    Accumulate,
+    /// From a row broadcast to every output row (`m` values): `C = 1 r^T + A B` (biases).
+    Row(&'a [f64]),
+}
+
+/// What happens to every output element before it is stored.
+#[derive(Debug, Clone, Copy)]
+pub enum Epilogue<'a> {
+    /// Stored as is.
+    None,
+    /// ReLU: `v if v > 0 else 0` (NaN gives 0).
+    Relu,
+    /// ReLU derivative mask `(M, ldm)`: `v if M[r][j] > 0 else 0`.
+    Mask(&'a [f64], usize),
+}
+
+/// Operands of one product (shared by the kernels below).
+#[derive(Clone, Copy)]
+struct Operands<'a> {
     n: usize,
     k: usize,
-    m: usize,
     a: &'a [f64],
     lda: usize,
     b: &'a [f64],
     ldb: usize,
-    c: &'a mut [f64],
     ldc: usize,
-    accumulate: bool,
+    init: Init<'a>,
+    epi: Epilogue<'a>,
+}
+
+/// The SIMD kernel as a `pulp` operation: `C[n x m] = init + A[n x k] B[k x m]`, then the
+/// epilogue.
+struct SimdGemm<'a> {
+    op: Operands<'a>,
+    m: usize,
+    c: &'a mut [f64],
 }
 
 /// Vectors per register block of one output row.
 const NB: usize = 4;
+
+/// The initial accumulators of output row `r`, columns `col..col + B * lanes`.
+#[inline(always)]
+fn init_block<S: pulp::Simd, const B: usize>(
+    simd: S,
+    op: &Operands,
+    c: &[f64],
+    r: usize,
+    col: usize,
+) -> [S::f64s; B] {
+    let lanes = S::F64_LANES;
+    let mut x = [simd.splat_f64s(0.0); B];
+    let src = match op.init {
+        Init::Zero => return x,
+        Init::Accumulate => &c[r * op.ldc + col..r * op.ldc + col + B * lanes],
+        Init::Row(row) => &row[col..col + B * lanes],
+    };
+    let (v, _) = S::as_simd_f64s(src);
+    x.copy_from_slice(&v[..B]);
+    x
+}
+
+/// Applies the epilogue to row `r`'s block and stores it.
+#[inline(always)]
+fn store_block<S: pulp::Simd, const B: usize>(
+    simd: S,
+    op: &Operands,
+    c: &mut [f64],
+    r: usize,
+    col: usize,
+    mut x: [S::f64s; B],
+) {
+    let lanes = S::F64_LANES;
+    let zero = simd.splat_f64s(0.0);
+    match op.epi {
+        Epilogue::None => {}
+        Epilogue::Relu => {
+            for v in x.iter_mut() {
+                *v = simd.select_f64s(simd.greater_than_f64s(*v, zero), *v, zero);
+            }
+        }
+        Epilogue::Mask(mm, ldm) => {
+            let (mv, _) = S::as_simd_f64s(&mm[r * ldm + col..r * ldm + col + B * lanes]);
+            for (v, m) in x.iter_mut().zip(mv) {
+                *v = simd.select_f64s(simd.greater_than_f64s(*m, zero), *v, zero);
+            }
+        }
+    }
+    let (out, _) = S::as_mut_simd_f64s(&mut c[r * op.ldc + col..r * op.ldc + col + B * lanes]);
+    out[..B].copy_from_slice(&x);
+}
+
+/// Columns `col..col + B * lanes` of every output row: rows in pairs share each load of B
+/// (the kernel is load-bound otherwise), then the odd row. Every output element is the same
+/// chain of fused multiply-adds (from its initial value, over `i = 0..k` in order) however the
+/// rows and columns are blocked.
+#[inline(always)]
+fn column_block<S: pulp::Simd, const B: usize>(simd: S, op: &Operands, c: &mut [f64], col: usize) {
+    let lanes = S::F64_LANES;
+    let (n, k) = (op.n, op.k);
+    let mut r = 0;
+    while r + 2 <= n {
+        let mut x0 = init_block::<S, B>(simd, op, c, r, col);
+        let mut x1 = init_block::<S, B>(simd, op, c, r + 1, col);
+        let a0 = &op.a[r * op.lda..r * op.lda + k];
+        let a1 = &op.a[(r + 1) * op.lda..(r + 1) * op.lda + k];
+        for i in 0..k {
+            let s0 = simd.splat_f64s(a0[i]);
+            let s1 = simd.splat_f64s(a1[i]);
+            let o = i * op.ldb + col;
+            let (bh, _) = S::as_simd_f64s(&op.b[o..o + B * lanes]);
+            for j in 0..B {
+                x0[j] = simd.mul_add_f64s(s0, bh[j], x0[j]);
+                x1[j] = simd.mul_add_f64s(s1, bh[j], x1[j]);
+            }
+        }
+        store_block::<S, B>(simd, op, c, r, col, x0);
+        store_block::<S, B>(simd, op, c, r + 1, col, x1);
+        r += 2;
+    }
+    if r < n {
+        let mut x0 = init_block::<S, B>(simd, op, c, r, col);
+        let a0 = &op.a[r * op.lda..r * op.lda + k];
+        for (i, &av) in a0.iter().enumerate() {
+            let s0 = simd.splat_f64s(av);
+            let o = i * op.ldb + col;
+            let (bh, _) = S::as_simd_f64s(&op.b[o..o + B * lanes]);
+            for j in 0..B {
+                x0[j] = simd.mul_add_f64s(s0, bh[j], x0[j]);
+            }
+        }
+        store_block::<S, B>(simd, op, c, r, col, x0);
+    }
+}
+
+/// The initial value of one output element (scalar paths).
+#[inline(always)]
+fn init_scalar(op: &Operands, c: &[f64], r: usize, col: usize) -> f64 {
+    match op.init {
+        Init::Zero => 0.0,
+        Init::Accumulate => c[r * op.ldc + col],
+        Init::Row(row) => row[col],
+    }
+}
+
+/// The epilogue of one output element (scalar paths).
+#[inline(always)]
+fn epilogue_scalar(op: &Operands, r: usize, col: usize, v: f64) -> f64 {
+    match op.epi {
+        Epilogue::None => v,
+        Epilogue::Relu => {
+            if v > 0.0 {
+                v
+            } else {
+                0.0
+            }
+        }
+        Epilogue::Mask(mm, ldm) => {
+            if mm[r * ldm + col] > 0.0 {
+                v
+            } else {
+                0.0
+            }
+        }
+    }
+}
 
 impl pulp::WithSimd for SimdGemm<'_> {
     type Output = ();
 
     #[inline(always)]
     fn with_simd<S: pulp::Simd>(self, simd: S) {
-        let SimdGemm {
-            n,
-            k,
-            m,
-            a,
-            lda,
-            b,
-            ldb,
-            c,
-            ldc,
-            accumulate,
-        } = self;
+        let SimdGemm { op, m, c } = self;
         let lanes = S::F64_LANES;
         let nv = m / lanes; // full vectors per row
         let m_full = nv * lanes;
-        let nblk = nv / NB;
-        // Row pairs first: blocks of NB vectors of two rows share each load of B (the kernel
-        // is load-bound otherwise). Every output element is still the same chain of fused
-        // multiply-adds, so pairing does not change any result.
-        let n_pair = if nblk > 0 { n / 2 * 2 } else { 0 };
-        let mut r = 0;
-        while r < n_pair {
-            let (c_lo, c_hi) = c.split_at_mut((r + 1) * ldc);
-            let (h0, _) = S::as_mut_simd_f64s(&mut c_lo[r * ldc..r * ldc + m]);
-            let (h1, _) = S::as_mut_simd_f64s(&mut c_hi[..m]);
-            let a0 = &a[r * lda..r * lda + k];
-            let a1 = &a[(r + 1) * lda..(r + 1) * lda + k];
-            for blk in 0..nblk {
-                let v0 = blk * NB;
-                let mut x0 = [simd.splat_f64s(0.0); NB];
-                let mut x1 = [simd.splat_f64s(0.0); NB];
-                if accumulate {
-                    x0.copy_from_slice(&h0[v0..v0 + NB]);
-                    x1.copy_from_slice(&h1[v0..v0 + NB]);
-                }
-                for i in 0..k {
-                    let s0 = simd.splat_f64s(a0[i]);
-                    let s1 = simd.splat_f64s(a1[i]);
-                    let o = i * ldb + v0 * lanes;
-                    let (bh, _) = S::as_simd_f64s(&b[o..o + NB * lanes]);
-                    for j in 0..NB {
-                        x0[j] = simd.mul_add_f64s(s0, bh[j], x0[j]);
-                        x1[j] = simd.mul_add_f64s(s1, bh[j], x1[j]);
-                    }
-                }
-                h0[v0..v0 + NB].copy_from_slice(&x0);
-                h1[v0..v0 + NB].copy_from_slice(&x1);
+        // Blocks of NB vectors held in registers over the whole k loop, then one block of
+        // the remaining 1-3 vectors. No skipping of ReLU zeros: the branch mispredicts on
+        // about half of the entries and costs more than the fused multiply-adds it saves.
+        let mut v0 = 0;
+        while v0 < nv {
+            let nb = (nv - v0).min(NB);
+            let col = v0 * lanes;
+            match nb {
+                4 => column_block::<S, 4>(simd, &op, c, col),
+                3 => column_block::<S, 3>(simd, &op, c, col),
+                2 => column_block::<S, 2>(simd, &op, c, col),
+                _ => column_block::<S, 1>(simd, &op, c, col),
             }
-            r += 2;
+            v0 += nb;
         }
-        for r in 0..n {
-            let arow = &a[r * lda..r * lda + k];
-            let crow = &mut c[r * ldc..r * ldc + m];
-            let (c_head, c_tail) = S::as_mut_simd_f64s(&mut crow[..m]);
-            // Blocks of NB vectors held in registers over the whole k loop (rows not done in
-            // pairs above), then single vectors. No skipping of ReLU zeros: the branch
-            // mispredicts on about half of the entries and costs more than the fused
-            // multiply-adds it saves.
-            let mut v0 = if r < n_pair { nblk * NB } else { 0 };
-            while v0 + NB <= nv {
-                let mut acc = [simd.splat_f64s(0.0); NB];
-                if accumulate {
-                    acc.copy_from_slice(&c_head[v0..v0 + NB]);
+        for r in 0..op.n {
+            for col in m_full..m {
+                let mut acc = init_scalar(&op, c, r, col);
+                for i in 0..op.k {
+                    acc = op.a[r * op.lda + i].mul_add(op.b[i * op.ldb + col], acc);
                 }
-                for (i, &av) in arow.iter().enumerate() {
-                    let s = simd.splat_f64s(av);
-                    let o = i * ldb + v0 * lanes;
-                    let (bh, _) = S::as_simd_f64s(&b[o..o + NB * lanes]);
-                    for j in 0..NB {
-                        acc[j] = simd.mul_add_f64s(s, bh[j], acc[j]);
-                    }
-                }
-                c_head[v0..v0 + NB].copy_from_slice(&acc);
-                v0 += NB;
-            }
-            while v0 < nv {
-                let mut acc = if accumulate {
-                    c_head[v0]
-                } else {
-                    simd.splat_f64s(0.0)
-                };
-                for (i, &av) in arow.iter().enumerate() {
-                    let o = i * ldb + v0 * lanes;
-                    let (bh, _) = S::as_simd_f64s(&b[o..o + lanes]);
-                    acc = simd.mul_add_f64s(simd.splat_f64s(av), bh[0], acc);
-                }
-                c_head[v0] = acc;
-                v0 += 1;
-            }
-            for (t, cv) in c_tail.iter_mut().enumerate() {
-                let col = m_full + t;
-                let mut acc = if accumulate { *cv } else { 0.0 };
-                for (i, &av) in arow.iter().enumerate() {
-                    acc = av.mul_add(b[i * ldb + col], acc);
-                }
-                *cv = acc;
+                c[r * op.ldc + col] = epilogue_scalar(&op, r, col, acc);
             }
         }
     }
@@ -165,77 +251,112 @@ pub fn gemm(
     ldc: usize,
     accumulate: bool,
 ) {
+    let init = if accumulate {
+        Init::Accumulate
+    } else {
+        Init::Zero
+    };
+    gemm_fused(
+        backend,
+        n,
+        k,
+        m,
+        a,
+        lda,
+        b,
+        ldb,
+        c,
+        ldc,
+        init,
+        Epilogue::None,
+    );
+}
+
+/// `C[n x m] = epilogue(init + A[n x k] * B[k x m])`, row-major with the given strides: one
+/// pass over `C` instead of a bias copy, the product and a ReLU (or mask) pass. On the `Simd`
+/// backend every element is one chain of fused multiply-adds from its initial value, so the
+/// result is bit-identical to the separate passes.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_fused(
+    backend: Backend,
+    n: usize,
+    k: usize,
+    m: usize,
+    a: &[f64],
+    lda: usize,
+    b: &[f64],
+    ldb: usize,
+    c: &mut [f64],
+    ldc: usize,
+    init: Init,
+    epi: Epilogue,
+) {
     if n == 0 || m == 0 {
         return;
     }
-    match backend {
-        Backend::Simd => {
-            if k == 0 {
-                if !accumulate {
-                    for r in 0..n {
-                        c[r * ldc..r * ldc + m].fill(0.0);
-                    }
-                }
-                return;
-            }
-            pulp::Arch::new().dispatch(SimdGemm {
-                n,
-                k,
-                m,
-                a,
-                lda,
-                b,
-                ldb,
-                c,
-                ldc,
-                accumulate,
-            });
+    let op = Operands {
+        n,
+        k,
+        a,
+        lda,
+        b,
+        ldb,
+        ldc,
+        init,
+        epi,
+    };
+    if backend == Backend::Simd {
+        pulp::Arch::new().dispatch(SimdGemm { op, m, c });
+        return;
+    }
+    // Reference backends: initial values, the accumulating product, then the epilogue.
+    for r in 0..n {
+        for col in 0..m {
+            c[r * ldc + col] = init_scalar(&op, c, r, col);
         }
-        Backend::Native => {
-            for r in 0..n {
-                let crow = &mut c[r * ldc..r * ldc + m];
-                if !accumulate {
-                    crow.fill(0.0);
-                }
-                let arow = &a[r * lda..r * lda + k];
-                for (i, &av) in arow.iter().enumerate() {
-                    if av == 0.0 {
-                        continue; // ReLU zeros are common
-                    }
-                    let brow = &b[i * ldb..i * ldb + m];
-                    for (cv, &bv) in crow.iter_mut().zip(brow) {
-                        *cv += av * bv;
+    }
+    if k > 0 {
+        match backend {
+            Backend::Faer => {
+                use faer::{Accum, MatMut, MatRef, Par};
+                let a =
+                    MatRef::from_row_major_slice_with_stride(&a[..(n - 1) * lda + k], n, k, lda);
+                let b =
+                    MatRef::from_row_major_slice_with_stride(&b[..(k - 1) * ldb + m], k, m, ldb);
+                // faer 0.24.4's `from_row_major_slice_with_stride_mut` builds a column-major
+                // view (row stride 1), so build the row-major view as a transposed
+                // column-major one.
+                let cm = MatMut::from_column_major_slice_with_stride_mut(
+                    &mut c[..(n - 1) * ldc + m],
+                    m,
+                    n,
+                    ldc,
+                )
+                .transpose_mut();
+                faer::linalg::matmul::matmul(cm, Accum::Add, a, b, 1.0, Par::Seq);
+            }
+            _ => {
+                for r in 0..n {
+                    let crow = &mut c[r * ldc..r * ldc + m];
+                    let arow = &a[r * lda..r * lda + k];
+                    for (i, &av) in arow.iter().enumerate() {
+                        if av == 0.0 {
+                            continue; // ReLU zeros are common
+                        }
+                        let brow = &b[i * ldb..i * ldb + m];
+                        for (cv, &bv) in crow.iter_mut().zip(brow) {
+                            *cv += av * bv;
+                        }
                     }
                 }
             }
         }
-        Backend::Faer => {
-            use faer::{Accum, MatMut, MatRef, Par};
-            if k == 0 {
-                if !accumulate {
-                    for r in 0..n {
-                        c[r * ldc..r * ldc + m].fill(0.0);
-                    }
-                }
-                return;
+    }
+    if !matches!(epi, Epilogue::None) {
+        for r in 0..n {
+            for col in 0..m {
+                c[r * ldc + col] = epilogue_scalar(&op, r, col, c[r * ldc + col]);
             }
-            let a = MatRef::from_row_major_slice_with_stride(&a[..(n - 1) * lda + k], n, k, lda);
-            let b = MatRef::from_row_major_slice_with_stride(&b[..(k - 1) * ldb + m], k, m, ldb);
-            // faer 0.24.4's `from_row_major_slice_with_stride_mut` builds a column-major view
-            // (row stride 1), so build the row-major view as a transposed column-major one.
-            let cm = MatMut::from_column_major_slice_with_stride_mut(
-                &mut c[..(n - 1) * ldc + m],
-                m,
-                n,
-                ldc,
-            )
-            .transpose_mut();
-            let acc = if accumulate {
-                Accum::Add
-            } else {
-                Accum::Replace
-            };
-            faer::linalg::matmul::matmul(cm, acc, a, b, 1.0, Par::Seq);
         }
     }
 }
@@ -319,6 +440,73 @@ mod tests {
             for i in 0..3 {
                 let want: f64 = 0.5 + (0..n).map(|r| a[r * 6 + j] * b2[r * 3 + i]).sum::<f64>();
                 assert!((c[j * 3 + i] - want).abs() < 1e-12);
+            }
+        }
+    }
+
+    #[test]
+    fn fused_products_match_separate_passes_on_every_backend() {
+        // Shapes of the decoder (widths 24 / 32, the padded 24-column input block, the
+        // 51-column skip layer) and odd ones (scalar tails, an odd row).
+        for &(n, k, m) in &[(7, 32, 32), (6, 32, 24), (5, 24, 51), (9, 3, 19), (4, 0, 8)] {
+            let lda = k + 2;
+            let ldb = m + 3;
+            let ldc = m + 1;
+            let a: Vec<f64> = (0..n * lda)
+                .map(|i| ((i * 37 % 23) as f64) * 0.125 - 1.3)
+                .collect();
+            let b: Vec<f64> = (0..k.max(1) * ldb)
+                .map(|i| ((i * 13 % 17) as f64) * 0.0625 - 0.5)
+                .collect();
+            let row: Vec<f64> = (0..m).map(|j| (j as f64) * 0.3 - 2.0).collect();
+            let mask: Vec<f64> = (0..n * ldc)
+                .map(|i| if i % 3 == 0 { -1.0 } else { 1.0 })
+                .collect();
+            let c0: Vec<f64> = (0..n * ldc).map(|i| (i % 5) as f64 - 2.0).collect();
+            for be in [Backend::Native, Backend::Faer, Backend::Simd] {
+                for init_kind in 0..3 {
+                    for epi_kind in 0..3 {
+                        let init = match init_kind {
+                            0 => Init::Zero,
+                            1 => Init::Accumulate,
+                            _ => Init::Row(&row),
+                        };
+                        let epi = match epi_kind {
+                            0 => Epilogue::None,
+                            1 => Epilogue::Relu,
+                            _ => Epilogue::Mask(&mask, ldc),
+                        };
+                        let mut c = c0.clone();
+                        gemm_fused(be, n, k, m, &a, lda, &b, ldb, &mut c, ldc, init, epi);
+                        for r in 0..n {
+                            for j in 0..m {
+                                let start = match init_kind {
+                                    0 => 0.0,
+                                    1 => c0[r * ldc + j],
+                                    _ => row[j],
+                                };
+                                let mut v = start
+                                    + (0..k).map(|i| a[r * lda + i] * b[i * ldb + j]).sum::<f64>();
+                                v = match epi_kind {
+                                    0 => v,
+                                    1 => v.max(0.0),
+                                    _ if mask[r * ldc + j] > 0.0 => v,
+                                    _ => 0.0,
+                                };
+                                let got = c[r * ldc + j];
+                                assert!(
+                                    (got - v).abs() < 1e-12,
+                                    "{be:?} {n}x{k}x{m} init {init_kind} epi {epi_kind}: {got} vs {v}"
+                                );
+                            }
+                            // Padding columns of C are untouched.
+                            assert_eq!(
+                                c[r * ldc + m..r * ldc + ldc],
+                                c0[r * ldc + m..r * ldc + ldc]
+                            );
+                        }
+                    }
+                }
             }
         }
     }
