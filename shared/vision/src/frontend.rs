@@ -6,7 +6,9 @@ use nfslam_geometry::{GreyImage, StereoCamera};
 
 use crate::VisionError;
 use crate::detection::{CLASS_CAR, Detection};
-use crate::orb::{Descriptor, OrbConfig, OrbExtractor, OrbFeatures, Roi, compute_descriptor};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use crate::orb::{LevelFeatures, OrbConfig, OrbExtractor, OrbFeatures, Roi, merge_roi_levels};
 use crate::pyramid::Pyramid;
 use crate::stereo::{StereoMatches, compute_stereo_matches_threads};
 
@@ -67,7 +69,7 @@ pub struct StereoFeature {
     /// Patch diameter at level 0.
     pub size: f32,
     /// 256-bit ORB descriptor.
-    pub descriptor: Descriptor,
+    pub descriptor: crate::orb::Descriptor,
     /// Right-image column, -1 when unmatched.
     pub u_right: f32,
     /// Depth in metres, -1 when unmatched.
@@ -155,40 +157,52 @@ pub struct SideOutput {
     pub n_roi: usize,
 }
 
-/// Extracts one image: normal ORB, then ROI densification, descriptors for all.
+/// Extracts one image: normal ORB, then ROI densification, descriptors for all (one thread).
 pub fn extract_side(extractor: &OrbExtractor, img: &GreyImage, rois: &[Roi]) -> SideOutput {
-    let (pyramid, kps, n_roi) = detect_side(extractor, img, rois);
-    let features = extractor.describe(&pyramid, kps);
+    let levels = Pyramid::build_levels(img, extractor.scales());
+    let plans = extractor.roi_plans(&levels, rois);
+    let outs = (0..levels.len())
+        .map(|level| extractor.extract_level(&levels, level, &plans))
+        .collect();
+    assemble_side(levels, plans.len(), outs)
+}
+
+/// One side from its per-level results: keypoints and descriptors of the normal extraction
+/// by level, then the ROI ones ROI by ROI (each ROI's levels ascending).
+fn assemble_side(levels: Vec<GreyImage>, n_plans: usize, outs: Vec<LevelFeatures>) -> SideOutput {
+    let n_normal: usize = outs.iter().map(|o| o.keypoints.len()).sum();
+    let mut keypoints = Vec::with_capacity(n_normal);
+    let mut descriptors = Vec::with_capacity(n_normal);
+    let mut blurred = Vec::with_capacity(outs.len());
+    let mut roi_k = Vec::with_capacity(outs.len());
+    let mut roi_d = Vec::with_capacity(outs.len());
+    for o in outs {
+        keypoints.extend_from_slice(&o.keypoints);
+        descriptors.extend_from_slice(&o.descriptors);
+        blurred.push(o.blurred);
+        roi_k.push(o.roi_keypoints);
+        roi_d.push(o.roi_descriptors);
+    }
+    let rk = merge_roi_levels(n_plans, roi_k.into_iter().map(|v| v.into_iter()));
+    let rd = merge_roi_levels(n_plans, roi_d.into_iter().map(|v| v.into_iter()));
+    let n_roi = rk.len();
+    keypoints.extend(rk);
+    descriptors.extend(rd);
     SideOutput {
-        pyramid,
-        features,
+        pyramid: Pyramid { levels, blurred },
+        features: OrbFeatures {
+            keypoints,
+            descriptors,
+        },
         n_roi,
     }
 }
 
-/// [`extract_side`] without the descriptors: the pyramid, the keypoints (normal, then ROI) and
-/// how many came from ROIs.
-fn detect_side(
-    extractor: &OrbExtractor,
-    img: &GreyImage,
-    rois: &[Roi],
-) -> (Pyramid, Vec<crate::orb::KeyPoint>, usize) {
-    let pyramid = extractor.pyramid(img);
-    let maps = extractor.score_maps(&pyramid);
-    let mut kps = extractor.detect_with_maps(&pyramid, &maps);
-    let roi_kps = if rois.is_empty() {
-        Vec::new()
-    } else {
-        extractor.detect_rois_with_maps(&pyramid, &maps, rois, &kps)
-    };
-    let n_roi = roi_kps.len();
-    kps.extend(roi_kps);
-    (pyramid, kps, n_roi)
-}
-
-/// Both sides on two threads. The right side (the larger budget) is the longer one, so its
-/// descriptors are split: the left thread, done with its side, computes the first half.
-/// Every descriptor is a pure function of its keypoint and level, so the split changes nothing.
+/// Both sides on two threads. First each thread builds one side's pyramid (the same work for
+/// both); then both threads pull (side, level) tasks from one fixed list, largest first
+/// (level 0 of the right side, of the left side, then level 1, ...), each task the whole
+/// per-level work of [`OrbExtractor::extract_level`]. Every task's result is a pure function of
+/// its inputs and lands in its own slot, so which thread runs it changes nothing.
 fn extract_two_threads(
     ex: &OrbExtractor,
     exr: &OrbExtractor,
@@ -197,34 +211,58 @@ fn extract_two_threads(
     rois_l: &[Roi],
     rois_r: &[Roi],
 ) -> (SideOutput, SideOutput) {
-    let (l, (pyramid, kps, n_roi)) = std::thread::scope(|s| {
-        let h = s.spawn(|| detect_side(exr, right, rois_r));
-        let l = extract_side(ex, left, rois_l);
-        (l, h.join().expect("right extraction thread panicked"))
-    });
-    let (a, b) = kps.split_at(kps.len() / 2);
-    let describe = |kps: &[crate::orb::KeyPoint]| -> Vec<Descriptor> {
-        kps.iter()
-            .map(|kp| compute_descriptor(&pyramid.blurred[kp.octave as usize], kp))
-            .collect()
+    let side_plan = |e: &OrbExtractor, img: &GreyImage, rois: &[Roi]| {
+        let levels = Pyramid::build_levels(img, e.scales());
+        let plans = e.roi_plans(&levels, rois);
+        (levels, plans)
     };
-    let descriptors = std::thread::scope(|s| {
-        let h = s.spawn(|| describe(b));
-        let mut d = describe(a);
-        d.extend(h.join().expect("descriptor thread panicked"));
+    let ((lv, lp), (rv, rp)) = std::thread::scope(|s| {
+        let h = s.spawn(|| side_plan(exr, right, rois_r));
+        let l = side_plan(ex, left, rois_l);
+        (l, h.join().expect("right pyramid thread panicked"))
+    });
+    let n = lv.len().max(rv.len());
+    let tasks: Vec<(usize, usize)> = (0..n)
+        .flat_map(|level| [(1, level), (0, level)])
+        .filter(|&(side, level)| level < if side == 0 { lv.len() } else { rv.len() })
+        .collect();
+    let next = AtomicUsize::new(0);
+    let work = || {
+        let mut done = Vec::new();
+        loop {
+            let i = next.fetch_add(1, Ordering::Relaxed);
+            let Some(&(side, level)) = tasks.get(i) else {
+                break;
+            };
+            let out = if side == 0 {
+                ex.extract_level(&lv, level, &lp)
+            } else {
+                exr.extract_level(&rv, level, &rp)
+            };
+            done.push((i, out));
+        }
+        done
+    };
+    let mut done = std::thread::scope(|s| {
+        let h = s.spawn(work);
+        let mut d = work();
+        d.extend(h.join().expect("extraction thread panicked"));
         d
     });
-    let features = OrbFeatures {
-        keypoints: kps,
-        descriptors,
-    };
+    done.sort_by_key(|(i, _)| *i);
+    let (mut outs_l, mut outs_r) = (Vec::new(), Vec::new());
+    for (i, out) in done {
+        // Tasks of one side appear in ascending level order in the list.
+        if tasks[i].0 == 0 {
+            outs_l.push(out);
+        } else {
+            outs_r.push(out);
+        }
+    }
+    let (npl, npr) = (lp.len(), rp.len());
     (
-        l,
-        SideOutput {
-            pyramid,
-            features,
-            n_roi,
-        },
+        assemble_side(lv, npl, outs_l),
+        assemble_side(rv, npr, outs_r),
     )
 }
 
@@ -453,5 +491,61 @@ impl Frontend {
             },
             features,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn per_level_extraction_equals_the_whole_pyramid_path() {
+        // A textured image with two ROIs (one overlapping the other, one partly outside).
+        let (w, h) = (400u32, 200u32);
+        let mut img = GreyImage::new(w, h);
+        let mut s = 5u64;
+        for y in 0..h {
+            for x in 0..w {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                let v = ((x / 7 + y / 5) % 2) * 90 + (s >> 59) as u32 * 6 + 40;
+                img.set(x, y, v as u8);
+            }
+        }
+        let ex = OrbExtractor::new(OrbConfig::kitti()).unwrap();
+        let rois = [
+            Roi {
+                x_min: 60.0,
+                y_min: 40.0,
+                x_max: 220.0,
+                y_max: 150.0,
+            },
+            Roi {
+                x_min: 180.0,
+                y_min: 20.0,
+                x_max: 460.0,
+                y_max: 120.0,
+            },
+        ];
+        let side = extract_side(&ex, &img, &rois);
+        // The whole-pyramid path: normal detection, then the ROIs, then descriptors.
+        let pyr = ex.pyramid(&img);
+        let maps = ex.score_maps(&pyr);
+        let mut kps = ex.detect_with_maps(&pyr, &maps);
+        let roi = ex.detect_rois_with_maps(&pyr, &maps, &rois, &kps);
+        assert!(roi.len() > 50, "ROIs should add keypoints: {}", roi.len());
+        let n_roi = roi.len();
+        kps.extend(roi);
+        let reference = ex.describe(&pyr, kps);
+        assert_eq!(side.features, reference);
+        assert_eq!(side.n_roi, n_roi);
+        for (a, b) in side.pyramid.blurred.iter().zip(&pyr.blurred) {
+            assert_eq!(a.data, b.data);
+        }
+        // Two threads (the per-level work list) give the same.
+        let (l, r) = extract_two_threads(&ex, &ex, &img, &img, &rois, &rois[..1]);
+        assert_eq!(l.features, reference);
+        assert_eq!(r.features, extract_side(&ex, &img, &rois[..1]).features);
     }
 }

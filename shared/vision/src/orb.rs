@@ -184,6 +184,54 @@ impl Roi {
     }
 }
 
+/// One ROI's rectangle on one pyramid level (level pixels, `[x0, x1) x [y0, y1)`) and the
+/// ROI's budget on that level.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct RoiRect {
+    /// Pyramid level.
+    pub level: usize,
+    /// Left column.
+    pub x0: i32,
+    /// Top row.
+    pub y0: i32,
+    /// Right column (exclusive).
+    pub x1: i32,
+    /// Bottom row (exclusive).
+    pub y1: i32,
+    /// Keypoints the quadtree keeps at most on this level.
+    pub budget: usize,
+}
+
+/// What [`OrbExtractor::extract_level`] produces for one level.
+#[derive(Clone, Debug)]
+pub struct LevelFeatures {
+    /// Normal keypoints of the level (quadtree order).
+    pub keypoints: Vec<KeyPoint>,
+    /// Their descriptors.
+    pub descriptors: Vec<Descriptor>,
+    /// ROI keypoints of the level, per ROI plan.
+    pub roi_keypoints: Vec<Vec<KeyPoint>>,
+    /// Their descriptors, per ROI plan.
+    pub roi_descriptors: Vec<Vec<Descriptor>>,
+    /// The blurred level (descriptors are sampled on it).
+    pub blurred: GreyImage,
+}
+
+/// Concatenates per-level, per-plan lists into ROI-major order (plan by plan, each plan's
+/// levels ascending): the order [`OrbExtractor::detect_rois`] returns.
+pub fn merge_roi_levels<T, I>(n_plans: usize, per_level: impl Iterator<Item = I>) -> Vec<T>
+where
+    I: Iterator<Item = Vec<T>>,
+{
+    let mut by_plan: Vec<Vec<Vec<T>>> = (0..n_plans).map(|_| Vec::new()).collect();
+    for level in per_level {
+        for (p, v) in level.enumerate() {
+            by_plan[p].push(v);
+        }
+    }
+    by_plan.into_iter().flatten().flatten().collect()
+}
+
 /// The ORB extractor with its precomputed tables.
 #[derive(Clone, Debug)]
 pub struct OrbExtractor {
@@ -543,9 +591,21 @@ impl OrbExtractor {
         rois: &[Roi],
         existing: &[KeyPoint],
     ) -> Vec<KeyPoint> {
-        let n_levels = pyr.levels.len();
-        // Per ROI: its budget and the usable levels (the ROI, clipped to the level's region,
-        // spans at least one cell).
+        let plans = self.roi_plans(&pyr.levels, rois);
+        let per_level: Vec<Vec<Vec<KeyPoint>>> = (0..pyr.levels.len())
+            .map(|level| {
+                let at_level = existing.iter().filter(|kp| kp.octave as usize == level);
+                self.roi_level(&pyr.levels[level], &maps[level], level, &plans, at_level)
+            })
+            .collect();
+        merge_roi_levels(plans.len(), per_level.into_iter().map(|v| v.into_iter()))
+    }
+
+    /// The ROI rectangles of every usable ROI, per ROI (in ROI order) and level (ascending):
+    /// the ROI clipped to each level's detection region where it spans at least 16 pixels,
+    /// with the ROI's budget (`roi_density_per_kpx` of its area, clamped) split over its levels
+    /// as the normal budget is over the pyramid. Depends on the level sizes only.
+    pub fn roi_plans(&self, levels: &[GreyImage], rois: &[Roi]) -> Vec<Vec<RoiRect>> {
         let mut plans = Vec::new();
         for roi in rois {
             let area = roi.area();
@@ -555,7 +615,7 @@ impl OrbExtractor {
             let budget = ((area / 1000.0 * self.config.roi_density_per_kpx).round() as usize)
                 .clamp(self.config.roi_min_features, self.config.roi_max_features);
             let mut rects = Vec::new();
-            for (level, img) in pyr.levels.iter().enumerate() {
+            for (level, img) in levels.iter().enumerate() {
                 let Some(g) = level_geometry(img) else {
                     break;
                 };
@@ -565,75 +625,176 @@ impl OrbExtractor {
                 let x1 = ((roi.x_max / s).ceil() as i32 + 1).min(g.max_x);
                 let y1 = ((roi.y_max / s).ceil() as i32 + 1).min(g.max_y);
                 if x1 - x0 >= 16 && y1 - y0 >= 16 {
-                    rects.push((level, x0, y0, x1, y1));
+                    rects.push(RoiRect {
+                        level,
+                        x0,
+                        y0,
+                        x1,
+                        y1,
+                        budget: 0,
+                    });
                 }
             }
             if !rects.is_empty() {
-                plans.push((budget, rects));
+                let per_level = features_per_level(budget, self.config.scale_factor, rects.len());
+                for (r, n) in rects.iter_mut().zip(per_level) {
+                    r.budget = n;
+                }
+                plans.push(rects);
             }
+        }
+        plans
+    }
+
+    /// ROI densification on one level: for each plan (in order) with a rectangle on `level`,
+    /// the new keypoints of that rectangle (empty where the plan has none). Duplicates of
+    /// `existing` (the level's normal keypoints) and of earlier plans' keypoints are dropped.
+    /// Levels are independent of each other, so they can run in any order or in parallel.
+    pub fn roi_level<'k>(
+        &self,
+        img: &GreyImage,
+        map: &ScoreMap,
+        level: usize,
+        plans: &[Vec<RoiRect>],
+        existing: impl Iterator<Item = &'k KeyPoint>,
+    ) -> Vec<Vec<KeyPoint>> {
+        let rects: Vec<Option<RoiRect>> = plans
+            .iter()
+            .map(|p| p.iter().find(|r| r.level == level).copied())
+            .collect();
+        let mut out: Vec<Vec<KeyPoint>> = vec![Vec::new(); plans.len()];
+        if rects.iter().all(Option::is_none) {
+            return out;
         }
         // Occupancy for duplicate suppression, over the bounding box of the level's ROI
         // rectangles (every queried corner lies inside one; marks outside cannot matter).
-        let mut taken: Vec<Occupancy> = (0..n_levels).map(|_| Occupancy::empty()).collect();
-        for (_, rects) in &plans {
-            for &(level, x0, y0, x1, y1) in rects {
-                taken[level].include(x0, y0, x1, y1);
-            }
+        let mut taken = Occupancy::empty();
+        for r in rects.iter().flatten() {
+            taken.include(r.x0, r.y0, r.x1, r.y1);
         }
-        for occ in &mut taken {
-            occ.allocate();
-        }
+        taken.allocate();
         let r = self.config.roi_duplicate_radius as i32;
         for kp in existing {
-            if (kp.octave as usize) < n_levels {
-                taken[kp.octave as usize].mark(kp.level_x as i32, kp.level_y as i32, r);
-            }
+            taken.mark(kp.level_x as i32, kp.level_y as i32, r);
         }
-        let mut out = Vec::new();
-        for (budget, rects) in &plans {
-            let per_level = features_per_level(*budget, self.config.scale_factor, rects.len());
-            for (k, &(level, x0, y0, x1, y1)) in rects.iter().enumerate() {
-                let img = &pyr.levels[level];
-                // The level map serves if it is exact at the ROI thresholds; otherwise one map
-                // of the ROI rectangle at the lower of them.
-                let roi_th = self.config.roi_ini_th_fast.min(self.config.roi_min_th_fast);
-                let own;
-                let map = if roi_th >= maps[level].threshold {
-                    &maps[level]
-                } else {
-                    own = score_map(
-                        img,
-                        x0 as usize,
-                        y0 as usize,
-                        x1 as usize,
-                        y1 as usize,
-                        roi_th,
-                    );
-                    &own
-                };
-                let corners = detect_cells(
+        // The level map serves if it is exact at the ROI thresholds; otherwise one map of the
+        // ROI rectangle at the lower of them.
+        let roi_th = self.config.roi_ini_th_fast.min(self.config.roi_min_th_fast);
+        for (slot, rect) in out.iter_mut().zip(&rects) {
+            let Some(&RoiRect {
+                x0,
+                y0,
+                x1,
+                y1,
+                budget,
+                ..
+            }) = rect.as_ref()
+            else {
+                continue;
+            };
+            let own;
+            let map = if roi_th >= map.threshold {
+                map
+            } else {
+                own = score_map(
                     img,
-                    map,
-                    x0,
-                    y0,
-                    x1,
-                    y1,
-                    self.config.roi_cell as f32,
-                    self.config.roi_ini_th_fast,
-                    self.config.roi_min_th_fast,
+                    x0 as usize,
+                    y0 as usize,
+                    x1 as usize,
+                    y1 as usize,
+                    roi_th,
                 );
-                let fresh: Vec<Corner> = corners
-                    .into_iter()
-                    .filter(|c| !taken[level].is_taken(c.x as i32, c.y as i32))
-                    .collect();
-                let kept = distribute_octree(&fresh, x0, x1, y0, y1, per_level[k]);
-                out.reserve(kept.len());
-                for c in kept {
-                    taken[level].mark(c.x as i32, c.y as i32, r);
-                    out.push(self.make_keypoint(img, level, c, true));
-                }
+                &own
+            };
+            let corners = detect_cells(
+                img,
+                map,
+                x0,
+                y0,
+                x1,
+                y1,
+                self.config.roi_cell as f32,
+                self.config.roi_ini_th_fast,
+                self.config.roi_min_th_fast,
+            );
+            let fresh: Vec<Corner> = corners
+                .into_iter()
+                .filter(|c| !taken.is_taken(c.x as i32, c.y as i32))
+                .collect();
+            let kept = distribute_octree(&fresh, x0, x1, y0, y1, budget);
+            slot.reserve(kept.len());
+            for c in kept {
+                taken.mark(c.x as i32, c.y as i32, r);
+                slot.push(self.make_keypoint(img, level, c, true));
             }
         }
+        out
+    }
+
+    /// Everything of one pyramid level: the FAST map, the normal keypoints (cells, quadtree,
+    /// orientation), the ROI keypoints of every plan on this level ([`roi_level`](Self::roi_level)),
+    /// the blurred level and the descriptors of all of them. `levels` is the whole pyramid
+    /// (a level past one too small for ORB has no keypoints, as in [`detect`](Self::detect)).
+    /// Levels are independent of each other: [`crate::frontend`] runs them on a work list.
+    pub fn extract_level(
+        &self,
+        levels: &[GreyImage],
+        level: usize,
+        plans: &[Vec<RoiRect>],
+    ) -> LevelFeatures {
+        let img = &levels[level];
+        let blurred = crate::pyramid::gaussian_blur_7x7(img);
+        let usable = levels[..=level].iter().all(|l| level_geometry(l).is_some());
+        let mut out = LevelFeatures {
+            keypoints: Vec::new(),
+            descriptors: Vec::new(),
+            roi_keypoints: vec![Vec::new(); plans.len()],
+            roi_descriptors: vec![Vec::new(); plans.len()],
+            blurred: GreyImage::new(0, 0),
+        };
+        if usable {
+            let g = level_geometry(img).expect("usable level");
+            let map = score_map(
+                img,
+                g.min_x as usize,
+                g.min_y as usize,
+                g.max_x as usize,
+                g.max_y as usize,
+                self.config.min_th_fast.min(self.config.ini_th_fast),
+            );
+            let corners = detect_cells(
+                img,
+                &map,
+                g.min_x,
+                g.min_y,
+                g.max_x,
+                g.max_y,
+                CELL,
+                self.config.ini_th_fast,
+                self.config.min_th_fast,
+            );
+            let kept = distribute_octree(
+                &corners,
+                g.min_x,
+                g.max_x,
+                g.min_y,
+                g.max_y,
+                self.features_per_level[level],
+            );
+            out.keypoints = kept
+                .iter()
+                .map(|&c| self.make_keypoint(img, level, c, false))
+                .collect();
+            out.roi_keypoints = self.roi_level(img, &map, level, plans, out.keypoints.iter());
+        }
+        let describe = |kps: &[KeyPoint]| -> Vec<Descriptor> {
+            kps.iter()
+                .map(|kp| compute_descriptor(&blurred, kp))
+                .collect()
+        };
+        out.descriptors = describe(&out.keypoints);
+        out.roi_descriptors = out.roi_keypoints.iter().map(|k| describe(k)).collect();
+        out.blurred = blurred;
         out
     }
 

@@ -56,34 +56,49 @@ pub fn resize_linear(src: &GreyImage, dw: u32, dh: u32) -> GreyImage {
         let c0 = cv_round((1.0 - frac) * ONE as f32).clamp(-32768, 32767);
         (s as usize, c0, ONE - c0)
     };
-    // Per destination column: the two source columns (the second clamped) and their weights.
-    let mut ix0 = vec![0u32; dwu];
-    let mut ix1 = vec![0u32; dwu];
-    let mut wx0 = vec![0i32; dwu];
-    let mut wx1 = vec![0i32; dwu];
+    // Per destination column: the first source column and the two weights (as f32, exact).
+    // The second column is the next one, except at the right edge where its weight is 0
+    // (`frac = 0` there), so each destination column reads one adjacent pair of pixels.
+    let mut ix = vec![0u32; dwu];
+    let mut wx0 = vec![0f32; dwu];
+    let mut wx1 = vec![0f32; dwu];
     for d in 0..dwu {
         let (sx, a0, a1) = coeffs(d, scale_x, sw);
-        ix0[d] = sx as u32;
-        ix1[d] = (sx + 1).min(sw - 1) as u32;
-        wx0[d] = a0;
-        wx1[d] = a1;
+        debug_assert!(sx + 1 < sw || a1 == 0);
+        ix[d] = sx as u32;
+        wx0[d] = a0 as f32;
+        wx1[d] = a1 as f32;
     }
+    // Columns whose pair lies inside the row (all but a few at the right edge).
+    let n_pair = ix.iter().take_while(|&&i| (i as usize) + 1 < sw).count();
     let stride = src.stride as usize;
     // Horizontal pass, stored as OpenCV's vertical SIMD pass consumes it: `(row value) >> 4`,
-    // which fits i16.
-    let hrow = |y: usize, out: &mut [i16]| {
+    // which fits 15 bits. First the pixel pairs are gathered (scalar loads), then the weighted
+    // sums run in f32 lanes: `p0 w0 + p1 w1 < 2^20` is exact, and `floor(v / 16)` is read from
+    // the mantissa of `v / 16 - 15/32 + 1.5 * 2^23` (`v / 16` has a fractional part of k/16, so
+    // the shifted value is never a rounding tie).
+    let mut pairs = vec![0u16; dwu];
+    let hrow = |y: usize, out: &mut [u16], pairs: &mut [u16]| {
         let row = &src.data[y * stride..y * stride + sw];
-        let out = &mut out[..dwu];
-        let (ix0, ix1, wx0, wx1) = (&ix0[..dwu], &ix1[..dwu], &wx0[..dwu], &wx1[..dwu]);
+        for (p, &i) in pairs[..n_pair].iter_mut().zip(&ix[..n_pair]) {
+            let i = i as usize;
+            *p = u16::from_le_bytes([row[i], row[i + 1]]);
+        }
+        for d in n_pair..dwu {
+            pairs[d] = row[ix[d] as usize] as u16;
+        }
+        const MAGIC: f32 = 12_582_912.0;
+        let (out, pairs, wx0, wx1) = (&mut out[..dwu], &pairs[..dwu], &wx0[..dwu], &wx1[..dwu]);
         for d in 0..dwu {
-            let p0 = row[ix0[d] as usize] as i32;
-            let p1 = row[ix1[d] as usize] as i32;
-            out[d] = ((p0 * wx0[d] + p1 * wx1[d]) >> 4) as i16;
+            let p0 = (pairs[d] & 0xff) as f32;
+            let p1 = (pairs[d] >> 8) as f32;
+            let v = (p0 * wx0[d] + p1 * wx1[d]) * 0.0625 - 15.0 / 32.0 + MAGIC;
+            out[d] = (v.to_bits() as i32 - MAGIC.to_bits() as i32) as u16;
         }
     };
     let mut dst = GreyImage::new(dw, dh);
-    let mut r0 = vec![0i16; dwu];
-    let mut r1 = vec![0i16; dwu];
+    let mut r0 = vec![0u16; dwu];
+    let mut r1 = vec![0u16; dwu];
     let mut rows_in: (usize, usize) = (usize::MAX, usize::MAX);
     for dy in 0..dhu {
         let (sy, b0, b1) = coeffs(dy, scale_y, sh);
@@ -92,23 +107,33 @@ pub fn resize_linear(src: &GreyImage, dw: u32, dh: u32) -> GreyImage {
             if rows_in.1 == sy {
                 std::mem::swap(&mut r0, &mut r1);
             } else {
-                hrow(sy, &mut r0);
+                hrow(sy, &mut r0, &mut pairs);
             }
-            hrow(sy1, &mut r1);
+            hrow(sy1, &mut r1, &mut pairs);
             rows_in = (sy, sy1);
         }
-        let (b0, b1) = (b0 as i16, b1 as i16);
+        let (b0, b1) = (b0 as u16, b1 as u16);
         let out = &mut dst.data[dy * dwu..(dy + 1) * dwu];
         // OpenCV's VResizeLinearVec_32s8u: mulhi(r0 >> 4, b0) + mulhi(r1 >> 4, b1), then
         // (x + 2) >> 2 (i16 arithmetic, pmulhw). The weights are in [0, 2048] and the rows in
-        // [0, 32640], so nothing wraps.
-        let mulhi = |a: i16, b: i16| ((a as i32 * b as i32) >> 16) as i16;
-        for ((o, &a), &b) in out.iter_mut().zip(&r0[..dwu]).zip(&r1[..dwu]) {
-            let v = mulhi(a, b0).wrapping_add(mulhi(b, b1)).wrapping_add(2) >> 2;
-            *o = v.clamp(0, 255) as u8;
-        }
+        // [0, 32640]: all non-negative, so the unsigned high product (pmulhuw) is the same and
+        // nothing wraps.
+        vertical_row(out, &r0, &r1, b0, b1);
     }
     dst
+}
+
+/// The vertical pass of [`resize_linear`] for one output row (its own function: inlined into
+/// the row loop it stayed scalar).
+#[inline(never)]
+fn vertical_row(out: &mut [u8], r0: &[u16], r1: &[u16], b0: u16, b1: u16) {
+    let n = out.len().min(r0.len()).min(r1.len());
+    let (out, r0, r1) = (&mut out[..n], &r0[..n], &r1[..n]);
+    for i in 0..n {
+        let x = ((r0[i] as u32 * b0 as u32) >> 16) as u16;
+        let y = ((r1[i] as u32 * b1 as u32) >> 16) as u16;
+        out[i] = (x.wrapping_add(y).wrapping_add(2) >> 2).min(255) as u8;
+    }
 }
 
 /// Fixed-point 7-tap Gaussian, sigma 2, weights summing to 256 (rounded from the normalised
@@ -356,6 +381,69 @@ mod tests {
             let expect = 2.0 * ((dx as f64 + 0.5) * s - 0.5);
             let got = r.get(dx, 4) as f64;
             assert!((got - expect).abs() <= 1.0, "dx {dx}: {got} vs {expect}");
+        }
+    }
+
+    /// OpenCV's `INTER_LINEAR` for 8-bit images written out in integers: 11-bit weights, the
+    /// horizontal sums `>> 4`, then the vertical pass's `mulhi` (`(a * b) >> 16`) and
+    /// `(x + 2) >> 2`, per pixel.
+    fn reference_resize(src: &GreyImage, dw: u32, dh: u32) -> GreyImage {
+        let (sw, sh) = (src.width as usize, src.height as usize);
+        let coeffs = |d: usize, scale: f64, n: usize| -> (usize, usize, i32, i32) {
+            let f = ((d as f64 + 0.5) * scale - 0.5) as f32;
+            let (mut s, mut frac) = (f.floor() as i64, f - f.floor());
+            if s < 0 {
+                (s, frac) = (0, 0.0);
+            }
+            if s as usize >= n - 1 {
+                (s, frac) = (n as i64 - 1, 0.0);
+            }
+            let c0 = ((1.0 - frac) * 2048.0).round_ties_even() as i32;
+            let s = s as usize;
+            (s, (s + 1).min(n - 1), c0, 2048 - c0)
+        };
+        let mut dst = GreyImage::new(dw, dh);
+        for dy in 0..dh as usize {
+            let (y0, y1, b0, b1) = coeffs(dy, sh as f64 / dh as f64, sh);
+            for dx in 0..dw as usize {
+                let (x0, x1, a0, a1) = coeffs(dx, sw as f64 / dw as f64, sw);
+                let h = |y: usize| {
+                    (src.get(x0 as u32, y as u32) as i32 * a0
+                        + src.get(x1 as u32, y as u32) as i32 * a1)
+                        >> 4
+                };
+                let v = (((h(y0) * b0) >> 16) + ((h(y1) * b1) >> 16) + 2) >> 2;
+                dst.set(dx as u32, dy as u32, v.clamp(0, 255) as u8);
+            }
+        }
+        dst
+    }
+
+    #[test]
+    fn resize_matches_the_integer_reference() {
+        let mut s = 99u64;
+        for &(w, h, dw, dh) in &[
+            (1241, 40, 1034, 33),
+            (97, 61, 81, 51),
+            (50, 30, 50, 30),
+            (20, 9, 37, 17),
+            (7, 5, 2, 2),
+        ] {
+            let mut img = GreyImage::new(w, h);
+            for y in 0..h {
+                for x in 0..w {
+                    s = s
+                        .wrapping_mul(6364136223846793005)
+                        .wrapping_add(1442695040888963407);
+                    img.set(x, y, (s >> 56) as u8);
+                }
+            }
+            let got = resize_linear(&img, dw, dh);
+            assert_eq!(
+                got.data,
+                reference_resize(&img, dw, dh).data,
+                "{w}x{h} -> {dw}x{dh}"
+            );
         }
     }
 

@@ -72,8 +72,9 @@ pub fn compute_stereo_matches(
 }
 
 /// [`compute_stereo_matches`] with the left keypoints split over `threads` scoped threads
-/// (contiguous ranges; each keypoint's match depends only on the right features, and the
-/// outlier test runs once over all of them, so the result does not depend on `threads`).
+/// (chunks of consecutive keypoints from a shared counter; each keypoint's match depends only
+/// on the right features, and the outlier test runs once over all of them, so the result does
+/// not depend on `threads` or on which thread ran which chunk).
 #[allow(clippy::too_many_arguments)]
 pub fn compute_stereo_matches_threads(
     left: &OrbFeatures,
@@ -128,25 +129,35 @@ pub fn compute_stereo_matches_threads(
         rows: &rows,
     };
     let threads = threads.clamp(1, 8).min(n.max(1));
-    let chunk = n.div_ceil(threads).max(1);
     let parts: Vec<Part> = if threads == 1 {
         vec![ctx.match_range(0, n)]
     } else {
-        std::thread::scope(|s| {
-            let handles: Vec<_> = (1..threads)
-                .map(|t| {
-                    let ctx = &ctx;
-                    s.spawn(move || ctx.match_range((t * chunk).min(n), ((t + 1) * chunk).min(n)))
-                })
-                .collect();
-            let mut parts = vec![ctx.match_range(0, chunk.min(n))];
-            parts.extend(
-                handles
-                    .into_iter()
-                    .map(|h| h.join().expect("stereo matching thread panicked")),
-            );
-            parts
-        })
+        // Fixed chunks of consecutive keypoints pulled from a counter (the cost per keypoint
+        // varies a lot, so contiguous halves balance badly); results sorted back by chunk.
+        const CHUNK: usize = 96;
+        let n_chunks = n.div_ceil(CHUNK);
+        let next = std::sync::atomic::AtomicUsize::new(0);
+        let work = || {
+            let mut done = Vec::new();
+            loop {
+                let c = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                if c >= n_chunks {
+                    break;
+                }
+                done.push((c, ctx.match_range(c * CHUNK, ((c + 1) * CHUNK).min(n))));
+            }
+            done
+        };
+        let mut done = std::thread::scope(|s| {
+            let handles: Vec<_> = (1..threads).map(|_| s.spawn(work)).collect();
+            let mut d = work();
+            for h in handles {
+                d.extend(h.join().expect("stereo matching thread panicked"));
+            }
+            d
+        });
+        done.sort_by_key(|(c, _)| *c);
+        done.into_iter().map(|(_, p)| p).collect()
     };
     let mut u_right = Vec::with_capacity(n);
     let mut depth = Vec::with_capacity(n);
