@@ -43,7 +43,9 @@ impl TopicOptions {
     pub fn for_topic(info: &TopicInfo) -> Self {
         let initial_message_bytes = match info.name {
             "stereo_frame" => 1 << 20,
-            "frame_features" | "map_update" | "shape_job" | "object_update" => 256 << 10,
+            "frame_features" => 1 << 20,
+            "map_update" => 1 << 20,
+            "shape_job" | "object_update" => 256 << 10,
             _ => 16 << 10,
         };
         Self {
@@ -51,7 +53,9 @@ impl TopicOptions {
             initial_message_bytes,
             delivery_timeout: Duration::from_secs(10),
             max_subscribers: 8,
-            max_publishers: 4,
+            // Every process of a run publishes heartbeats (services, shape workers,
+            // launcher tools); data topics have one producer, two during a handover.
+            max_publishers: if info.name == "health" { 32 } else { 4 },
         }
     }
 }

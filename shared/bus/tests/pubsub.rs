@@ -96,6 +96,44 @@ fn raw_republishing_is_byte_exact() {
     assert!(err.to_string().contains("stereo_frame"), "{err}");
 }
 
+/// A republished message larger than the publisher's initial buffer (its builder grows in
+/// shared memory) is still byte-exact.
+#[test]
+fn raw_republishing_grows_byte_exact() {
+    let p = prefix("rawgrow");
+    let bus = Bus::new(&p, "test").unwrap();
+    let info = StereoFrameTopic::INFO;
+    let opts = TopicOptions::for_topic(info);
+    let sub = RawSubscriber::new(&bus, info, &opts).unwrap();
+    let mut publ = Publisher::<StereoFrameTopic>::with_defaults(&bus, "player").unwrap();
+    let cam = StereoCamera::kitti_00();
+    let (l, r) = (image(640, 200, 5), image(640, 200, 6));
+    publ.publish(
+        &MessageMeta {
+            frame_id: 4,
+            ..Default::default()
+        },
+        |fbb, h| build::stereo_frame(fbb, h, &cam, &l, &r),
+    )
+    .unwrap();
+    let (first, _) = sub.recv_timeout(Duration::from_secs(5)).unwrap().unwrap();
+    let original = first.bytes().to_vec();
+    drop(first);
+    let small = TopicOptions {
+        initial_message_bytes: 16 << 10,
+        ..opts.clone()
+    };
+    assert!(original.len() > 8 * small.initial_message_bytes);
+    let mut raw = RawPublisher::new(&bus, info, &small).unwrap();
+    raw.publish(&original).unwrap();
+    let (again, header) = sub.recv_timeout(Duration::from_secs(5)).unwrap().unwrap();
+    assert_eq!(header.frame_id, 4);
+    assert!(
+        again.bytes() == original.as_slice(),
+        "republished bytes differ"
+    );
+}
+
 #[test]
 fn runs_with_different_prefixes_are_isolated() {
     let a = Bus::new(&prefix("iso-a"), "a").unwrap();
