@@ -264,8 +264,10 @@ fn a_killed_subscriber_is_survived_and_reported() {
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
-    // Kill it once it is reading (it beats after subscribing), a few frames into the run.
+    // Kill it once it is reading (it beats after subscribing) and the player publishes (it
+    // beats once it starts, after every reader is ready), a few frames into the run.
     wait_for_heartbeat(&prefix, "frontend", Duration::from_secs(30));
+    wait_for_heartbeat(&prefix, "player", Duration::from_secs(60));
     std::thread::sleep(Duration::from_millis(800));
     extra.kill().unwrap();
     extra.wait().unwrap();

@@ -1,6 +1,7 @@
 //! `nfslam-frontend`: wires the bus to `nfslam-vision`. Reads StereoFrame and Detections,
 //! matches them by frame id (a frame waits at most `--detections-wait-frames` newer frames
-//! for its detections, then is processed without densification and counted), and publishes
+//! for its detections, or `--detections-timeout-s` seconds, then is processed without
+//! densification and counted), and publishes
 //! one FrameFeatures per frame naming the inputs it consumed.
 
 use anyhow::{Context, Result};
@@ -13,7 +14,7 @@ use nfslam_msgs::{
 };
 use nfslam_vision::{Detection, Frontend, FrontendConfig, RleMask, StereoFeatures};
 use std::collections::{BTreeMap, VecDeque};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 /// The front-end process.
 #[derive(Parser, Debug)]
@@ -25,6 +26,12 @@ struct Args {
     /// Frames a stereo frame may wait for its detections when a detector publishes.
     #[arg(long, default_value_t = 2)]
     detections_wait_frames: u64,
+    /// Seconds a stereo frame may wait for its detections before it is processed without
+    /// them (a detector that died or stalls; in lockstep no newer frame arrives to end the
+    /// wait). Which frames went without is recorded (the consumed inputs), so replay stays
+    /// exact.
+    #[arg(long, default_value_t = 5.0)]
+    detections_timeout_s: f64,
     /// Worker threads for left/right extraction (results never depend on it).
     #[arg(long, default_value_t = 2)]
     threads: usize,
@@ -156,6 +163,10 @@ fn run(args: Args) -> Result<()> {
     let mut consumed: Vec<InputRef> = Vec::new();
     let mut counters = Counters::default();
     let mut newest = 0u64;
+    // Since when the oldest pending frame waits for its detections (a wall-clock bound on
+    // the wait only: it never enters the results except by what the frame was given).
+    let mut waiting_since: Option<(u64, Instant)> = None;
+    let timeout = Duration::from_secs_f64(args.detections_timeout_s.max(0.0));
     heartbeat.beat(ServiceState::Running, counters, "")?;
     loop {
         let stopping = shutdown.requested();
@@ -173,8 +184,24 @@ fn run(args: Args) -> Result<()> {
         while let Some(p) = pending.front() {
             let have = detections.contains_key(&p.frame_id);
             let waited_enough = newest.saturating_sub(p.frame_id) >= args.detections_wait_frames;
-            if detector && !have && !waited_enough && !stopping {
+            let since = match waiting_since {
+                Some((id, t)) if id == p.frame_id => t,
+                _ => {
+                    let now = Instant::now();
+                    waiting_since = Some((p.frame_id, now));
+                    now
+                }
+            };
+            let timed_out = since.elapsed() >= timeout;
+            if detector && !have && !waited_enough && !timed_out && !stopping {
                 break;
+            }
+            if detector && !have && timed_out {
+                tracing::warn!(
+                    "frame {}: no detections after {:.1} s; processing it without them",
+                    p.frame_id,
+                    timeout.as_secs_f64()
+                );
             }
             let p = pending.pop_front().expect("front exists");
             let (left, right) = (&p.left, &p.right);

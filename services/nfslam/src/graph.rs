@@ -29,6 +29,13 @@ pub static SERVICES: &[ServiceSpec] = &[
         stage: 0,
     },
     ServiceSpec {
+        name: "detector",
+        binary: "nfslam-detector",
+        inputs: Some(&[TopicId::StereoFrame]),
+        outputs: &[TopicId::Detections],
+        stage: 1,
+    },
+    ServiceSpec {
         name: "frontend",
         binary: "nfslam-frontend",
         inputs: Some(&[TopicId::StereoFrame, TopicId::Detections]),

@@ -33,6 +33,10 @@ pub struct ReplayArgs {
     /// Print the report as JSON.
     #[arg(long)]
     pub json: bool,
+    /// Extra arguments for the service after `--` (e.g. the detector's source:
+    /// `nfslam replay RUN.mcap --service detector -- --masks DIR`).
+    #[arg(last = true)]
+    pub service_args: Vec<String>,
 }
 
 /// The first difference found.
@@ -141,14 +145,32 @@ fn publishers(bus: &Bus, topics: &[&'static TopicInfo]) -> Result<BTreeMap<u8, R
     Ok(out)
 }
 
-fn wait_subscribed(pubs: &BTreeMap<u8, RawPublisher>, timeout: Duration, what: &str) -> Result<()> {
+fn wait_subscribed(
+    pubs: &BTreeMap<u8, RawPublisher>,
+    timeout: Duration,
+    what: &str,
+    child: &mut Child,
+    log: &std::path::Path,
+) -> Result<()> {
+    let start = std::time::Instant::now();
     for (id, p) in pubs {
-        if !p.wait_for_subscribers(1, timeout) {
-            let name = nfslam_msgs::topic_by_id(TopicId(*id)).map_or("?", |t| t.name);
-            bail!(
-                "{what} did not subscribe to {name} within {:.0} s",
-                timeout.as_secs_f64()
-            );
+        while !p.wait_for_subscribers(1, Duration::from_millis(50)) {
+            if let Some(status) = child.try_wait()? {
+                let text = std::fs::read_to_string(log).unwrap_or_default();
+                let lines: Vec<&str> = text.lines().collect();
+                bail!(
+                    "{what} exited ({status}) before subscribing; last log lines ({}):\n{}",
+                    log.display(),
+                    lines[lines.len().saturating_sub(5)..].join("\n")
+                );
+            }
+            if start.elapsed() >= timeout {
+                let name = nfslam_msgs::topic_by_id(TopicId(*id)).map_or("?", |t| t.name);
+                bail!(
+                    "{what} did not subscribe to {name} within {:.0} s",
+                    timeout.as_secs_f64()
+                );
+            }
         }
     }
     Ok(())
@@ -192,7 +214,7 @@ fn replay_recorder(
         &log,
     )?;
     let timeout = Duration::from_secs_f64(args.timeout_s);
-    wait_subscribed(&pubs, timeout, "the recorder")?;
+    wait_subscribed(&pubs, timeout, "the recorder", &mut child, &log)?;
     let bar = indicatif::ProgressBar::new(data.len() as u64);
     for m in &data {
         pubs.get_mut(&m.topic.id.0)
@@ -324,9 +346,11 @@ fn replay_service(
         );
     }
     let log = dir.join(format!("{}.log", spec.name));
-    let mut child = graph::spawn(spec, &["--prefix".into(), prefix.clone()], &log)?;
+    let mut service_args = vec!["--prefix".to_string(), prefix.clone()];
+    service_args.extend(args.service_args.iter().cloned());
+    let mut child = graph::spawn(spec, &service_args, &log)?;
     let timeout = Duration::from_secs_f64(args.timeout_s);
-    wait_subscribed(&pubs, timeout, spec.name)?;
+    wait_subscribed(&pubs, timeout, spec.name, &mut child, &log)?;
     let mut published = 0;
     let mut first = None;
     let mut compared = 0;

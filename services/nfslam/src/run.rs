@@ -142,6 +142,11 @@ pub struct SourceSection {
     /// Publish at most this many frames.
     #[serde(default)]
     pub frames: Option<usize>,
+    /// Detections for the detector service: a directory of instance PNGs (KITTI-MOTS
+    /// layout), a KITTI-MOTS txt file, or a directory of per-frame JSON box files. Default:
+    /// the sequence's `instance_0/` (the sim writes one).
+    #[serde(default)]
+    pub detections: Option<PathBuf>,
 }
 
 /// `[restart]`.
@@ -315,11 +320,20 @@ fn tail(path: &Path, lines: usize) -> String {
     all[all.len().saturating_sub(lines)..].join("\n")
 }
 
-/// Prepares the source and returns the player's source arguments and the frame count if known.
-fn source_args(
-    config: &LaunchConfig,
-    run_dir: &Path,
-) -> Result<(Vec<String>, Option<usize>, String)> {
+/// The prepared source of a run.
+struct PreparedSource {
+    /// The player's source arguments.
+    player_args: Vec<String>,
+    /// Frames to publish, if known.
+    frames: Option<usize>,
+    /// Human description (recorded in the MCAP metadata).
+    desc: String,
+    /// The KITTI-layout sequence directory (sim and kitti sources).
+    sequence_dir: Option<PathBuf>,
+}
+
+/// Prepares the source: generates the sim sequence if needed, and checks the directory.
+fn source_args(config: &LaunchConfig, run_dir: &Path) -> Result<PreparedSource> {
     let src = &config.source;
     let limit = |n: usize| src.frames.map_or(n, |f| f.min(n));
     match src.kind {
@@ -330,16 +344,17 @@ fn source_args(
                 .context("source kind kitti needs a path (--source-path DIR or [source] path)")?;
             let seq = nfslam_kitti::OdometrySequence::open(&dir)?;
             let n = limit(seq.len);
-            Ok((
-                vec![
+            Ok(PreparedSource {
+                player_args: vec![
                     "--kitti".into(),
                     dir.display().to_string(),
                     "--frames".into(),
                     n.to_string(),
                 ],
-                Some(n),
-                format!("kitti:{}", dir.display()),
-            ))
+                frames: Some(n),
+                desc: format!("kitti:{}", dir.display()),
+                sequence_dir: Some(dir),
+            })
         }
         SourceKind::Mcap => {
             let file = src
@@ -350,7 +365,12 @@ fn source_args(
             if let Some(f) = src.frames {
                 args.extend(["--frames".into(), f.to_string()]);
             }
-            Ok((args, src.frames, format!("mcap:{}", file.display())))
+            Ok(PreparedSource {
+                player_args: args,
+                frames: src.frames,
+                desc: format!("mcap:{}", file.display()),
+                sequence_dir: None,
+            })
         }
         SourceKind::Sim => {
             let preset = src.preset.clone().unwrap_or_else(|| "small".into());
@@ -359,18 +379,44 @@ fn source_args(
             crate::sim_source::generate(&dir, &preset, seed, src.frames)?;
             let seq = nfslam_kitti::OdometrySequence::open(&dir)?;
             let n = limit(seq.len);
-            Ok((
-                vec![
+            Ok(PreparedSource {
+                player_args: vec![
                     "--kitti".into(),
                     dir.display().to_string(),
                     "--frames".into(),
                     n.to_string(),
                 ],
-                Some(n),
-                format!("sim:{preset}:seed={seed}"),
-            ))
+                frames: Some(n),
+                desc: format!("sim:{preset}:seed={seed}"),
+                sequence_dir: Some(dir),
+            })
         }
     }
+}
+
+/// The detector's source arguments: `[source] detections`, else the sequence's `instance_0/`.
+fn detector_source(src: &SourceSection, sequence_dir: Option<&Path>) -> Result<Vec<String>> {
+    let path = match (&src.detections, sequence_dir) {
+        (Some(p), _) => p.clone(),
+        (None, Some(dir)) if dir.join("instance_0").is_dir() => dir.join("instance_0"),
+        (None, dir) => bail!(
+            "the detector service needs detections: set [source] detections (instance PNG directory, KITTI-MOTS txt or JSON box directory){}",
+            dir.map(|d| format!("; {} has no instance_0/", d.display()))
+                .unwrap_or_default()
+        ),
+    };
+    let flag = if path.is_file() {
+        "--mots-txt"
+    } else if path.is_dir() {
+        let has_json = std::fs::read_dir(&path)
+            .with_context(|| format!("cannot read detections directory {}", path.display()))?
+            .filter_map(|e| e.ok())
+            .any(|e| e.path().extension().is_some_and(|x| x == "json"));
+        if has_json { "--boxes" } else { "--masks" }
+    } else {
+        bail!("[source] detections {} does not exist", path.display());
+    };
+    Ok(vec![flag.into(), path.display().to_string()])
 }
 
 /// Runs the graph to completion.
@@ -397,6 +443,15 @@ pub fn run(args: RunArgs) -> Result<()> {
             bail!("--rate must be realtime, max or lockstep, not {r:?}");
         }
         config.run.rate = r.clone();
+    }
+    if config.source.kind == SourceKind::Mcap && config.service.iter().any(|s| s.name == "detector")
+    {
+        // The player republishes the recording's detections (if it has any): a second
+        // producer would change what the front-end sees.
+        tracing::info!(
+            "source mcap: the detector is not started (the recorded detections are replayed)"
+        );
+        config.service.retain(|s| s.name != "detector");
     }
     if config.run.rate == "lockstep" && !config.service.iter().any(|s| s.name == "recorder") {
         bail!(
@@ -438,7 +493,12 @@ pub fn run(args: RunArgs) -> Result<()> {
     } else {
         config.run.prefix.clone()
     };
-    let (player_source, total_frames, source_desc) = source_args(&config, &run_dir)?;
+    let PreparedSource {
+        player_args: player_source,
+        frames: total_frames,
+        desc: source_desc,
+        sequence_dir,
+    } = source_args(&config, &run_dir)?;
     let has_recorder = config.service.iter().any(|s| s.name == "recorder");
 
     let bus = Bus::new(&prefix, "launcher")?;
@@ -475,6 +535,12 @@ pub fn run(args: RunArgs) -> Result<()> {
                 // Stay until the launcher has read the end-of-data heartbeat (it then stops
                 // the graph), so that no reader misses the player's last messages.
                 a.extend(["--linger-s".into(), "30".into()]);
+            }
+            "detector" => {
+                let own = ["--masks", "--mots-txt", "--boxes"];
+                if !section.args.iter().any(|x| own.contains(&x.as_str())) {
+                    a.extend(detector_source(&config.source, sequence_dir.as_deref())?);
+                }
             }
             "recorder" => {
                 a.extend(["--out".into(), recording.display().to_string()]);

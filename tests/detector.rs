@@ -1,0 +1,181 @@
+//! The detector as a real process in the default graph: one Detections per frame whose boxes
+//! are the simulator's ground-truth mask boxes, keypoints tagged with instance ids in the
+//! front-end's output, and bad or missing mask files handled as documented.
+
+use nfslam_msgs::TopicId;
+use nfslam_record::Recording;
+use nfslam_tests::*;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+const FRAMES: usize = 4;
+
+/// `boxes_2d.txt` of the sim: frame -> sorted (object id, [x1, y1, x2, y2]).
+fn sim_boxes(dir: &Path) -> BTreeMap<u64, Vec<(u32, [f32; 4])>> {
+    let text = std::fs::read_to_string(dir.join("boxes_2d.txt")).unwrap();
+    let mut out: BTreeMap<u64, Vec<(u32, [f32; 4])>> = BTreeMap::new();
+    for line in text.lines().filter(|l| !l.trim().is_empty()) {
+        let v: Vec<f64> = line
+            .split_whitespace()
+            .map(|x| x.parse().unwrap())
+            .collect();
+        let b = [v[2] as f32, v[3] as f32, v[4] as f32, v[5] as f32];
+        out.entry(v[0] as u64).or_default().push((v[1] as u32, b));
+    }
+    for v in out.values_mut() {
+        v.sort_by_key(|e| e.0);
+    }
+    out
+}
+
+fn make_sim(dir: &Path) {
+    let out = nfslam(&[
+        "sim",
+        "--preset",
+        "small",
+        "--frames",
+        &FRAMES.to_string(),
+        "--seed",
+        "3",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", text(&out));
+}
+
+fn run_graph(seq: &Path, out_dir: &Path) -> (std::process::Output, serde_json::Value) {
+    let config = repo().join("deploy/default.toml");
+    let out = nfslam(&[
+        "run",
+        "--config",
+        config.to_str().unwrap(),
+        "--source",
+        "kitti",
+        "--source-path",
+        seq.to_str().unwrap(),
+        "--out-dir",
+        out_dir.to_str().unwrap(),
+        "--json",
+    ]);
+    let json = serde_json::from_slice(&out.stdout).unwrap_or(serde_json::Value::Null);
+    (out, json)
+}
+
+/// Every frame gets its detections, equal to the ground-truth boxes of the sim's masks, and
+/// the front-end tags keypoints on cars with their instance ids.
+#[test]
+fn detections_follow_the_sim_masks_and_reach_the_frontend() {
+    let dir = temp_dir("detector");
+    let seq = dir.join("seq");
+    make_sim(&seq);
+    let (out, json) = run_graph(&seq, &dir.join("runs"));
+    assert!(out.status.success(), "{}", text(&out));
+    assert_eq!(json["services"]["detector"], "ok", "{json}");
+    let msgs = Recording::open(&dir.join("runs/default/run.mcap"))
+        .unwrap()
+        .messages()
+        .unwrap();
+    let truth = sim_boxes(&seq);
+    let dets: Vec<_> = msgs
+        .iter()
+        .filter(|m| m.topic.id == TopicId::Detections)
+        .collect();
+    assert_eq!(dets.len(), FRAMES, "one Detections per frame");
+    let mut objects = 0;
+    for (i, m) in dets.iter().enumerate() {
+        let d = nfslam_msgs::flatbuffers::root::<nfslam_msgs::Detections>(&m.bytes).unwrap();
+        assert_eq!(d.header().frame_id(), i as u64);
+        assert_eq!((d.width(), d.height()), (1241, 376));
+        let mut got: Vec<(u32, [f32; 4])> = d
+            .instances()
+            .unwrap()
+            .iter()
+            .map(|inst| {
+                let b = inst.box_().unwrap();
+                assert!(inst.mask_rle().is_some_and(|r| !r.is_empty()));
+                (
+                    inst.track_id() % 1000,
+                    [b.x_min(), b.y_min(), b.x_max(), b.y_max()],
+                )
+            })
+            .collect();
+        got.sort_by_key(|e| e.0);
+        let want = truth.get(&(i as u64)).cloned().unwrap_or_default();
+        assert_eq!(got.len(), want.len(), "frame {i}: {got:?} vs {want:?}");
+        for ((gid, gb), (wid, wb)) in got.iter().zip(&want) {
+            assert_eq!(gid, wid, "frame {i}");
+            for k in 0..4 {
+                assert!(
+                    (gb[k] - wb[k]).abs() <= 1.0,
+                    "frame {i} object {gid}: {gb:?} vs {wb:?}"
+                );
+            }
+        }
+        objects += got.len();
+    }
+    assert!(objects >= FRAMES, "the street has cars in view ({objects})");
+    // The front-end used them: keypoints inside masks carry an instance id.
+    let tagged: usize = msgs
+        .iter()
+        .filter(|m| m.topic.id == TopicId::FrameFeatures)
+        .map(|m| {
+            let f = nfslam_msgs::flatbuffers::root::<nfslam_msgs::FrameFeatures>(&m.bytes).unwrap();
+            f.keypoints()
+                .unwrap()
+                .iter()
+                .filter(|k| k.instance() != 0)
+                .count()
+        })
+        .sum();
+    assert!(tagged > 100, "keypoints tagged with instances: {tagged}");
+    // Every frame was processed with its own detections (named among the consumed inputs).
+    for m in msgs.iter().filter(|m| m.topic.id == TopicId::FrameFeatures) {
+        let want = (TopicId::Detections, m.header.frame_id);
+        assert!(
+            m.header.inputs.contains(&want),
+            "frame {} went without its detections: {:?}",
+            m.header.frame_id,
+            m.header.inputs
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A corrupt mask PNG stops the run with an error naming the file; a missing one gives an
+/// empty Detections for that frame, counted, and the run goes on.
+#[test]
+fn corrupt_masks_fail_naming_the_file_and_missing_masks_are_empty() {
+    let dir = temp_dir("detector-bad");
+    let seq = dir.join("seq");
+    make_sim(&seq);
+    let bad = seq.join("instance_0/000002.png");
+    let good = std::fs::read(&bad).unwrap();
+    std::fs::write(&bad, &good[..good.len() / 3]).unwrap();
+    let (out, json) = run_graph(&seq, &dir.join("corrupt"));
+    assert!(!out.status.success(), "a corrupt mask was accepted: {json}");
+    let log = std::fs::read_to_string(dir.join("corrupt/default/logs/detector.log")).unwrap();
+    assert!(
+        log.contains("000002.png"),
+        "the error names the file:\n{log}"
+    );
+
+    std::fs::remove_file(&bad).unwrap();
+    let (out, json) = run_graph(&seq, &dir.join("missing"));
+    assert!(out.status.success(), "{}", text(&out));
+    assert_eq!(json["services"]["detector"], "ok", "{json}");
+    let msgs = Recording::open(&dir.join("missing/default/run.mcap"))
+        .unwrap()
+        .messages()
+        .unwrap();
+    let dets: Vec<_> = msgs
+        .iter()
+        .filter(|m| m.topic.id == TopicId::Detections)
+        .map(|m| nfslam_msgs::flatbuffers::root::<nfslam_msgs::Detections>(&m.bytes).unwrap())
+        .collect();
+    assert_eq!(dets.len(), FRAMES);
+    assert_eq!(dets[2].instances().map_or(0, |v| v.len()), 0);
+    assert!(dets[1].instances().is_some_and(|v| !v.is_empty()));
+    let log = std::fs::read_to_string(dir.join("missing/default/logs/detector.log")).unwrap();
+    assert!(log.contains("000002.png does not exist"), "{log}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
