@@ -69,38 +69,37 @@ impl ScoreMap {
 /// Pixels per block of the vectorised score computation.
 const BLOCK: usize = 32;
 
-/// For each lane, the largest over the 16 arcs of 9 contiguous circle pixels of the smallest
-/// value on the arc (sliding minima of widths 2, 4, 8, then 9), in `u8` lanes.
 /// Working arrays of [`score_block`], allocated once per map (not per block).
 struct Scratch {
-    d: [[u8; BLOCK]; 16],
     m2: [[u8; BLOCK]; 16],
     m4: [[u8; BLOCK]; 16],
 }
 
-/// For each lane, the largest over the 16 arcs of 9 contiguous circle pixels of the smallest
-/// value on the arc (sliding minima of widths 2, 4, 8, then 9), in `u8` lanes; `s.d` holds the
-/// 16 values.
+/// For each lane, over the 16 arcs of 9 contiguous circle pixels: with `MAX` false the largest
+/// arc minimum (sliding minima of widths 2, 4, 8, then 9), with `MAX` true the smallest arc
+/// maximum (the same with min and max exchanged), in `u8` lanes.
 #[inline(always)]
-fn best_arc_min(s: &mut Scratch) -> [u8; BLOCK] {
-    let Scratch { d, m2, m4 } = s;
+fn arc_extreme<const MAX: bool>(p: &[&[u8; BLOCK]; 16], s: &mut Scratch) -> [u8; BLOCK] {
+    let inner = |a: u8, b: u8| if MAX { a.max(b) } else { a.min(b) };
+    let outer = |a: u8, b: u8| if MAX { a.min(b) } else { a.max(b) };
+    let Scratch { m2, m4 } = s;
     for k in 0..16 {
-        let (a, b, o) = (&d[k], &d[(k + 1) & 15], &mut m2[k]);
+        let (a, b, o) = (p[k], p[(k + 1) & 15], &mut m2[k]);
         for j in 0..BLOCK {
-            o[j] = a[j].min(b[j]);
+            o[j] = inner(a[j], b[j]);
         }
     }
     for k in 0..16 {
         let (a, b, o) = (&m2[k], &m2[(k + 2) & 15], &mut m4[k]);
         for j in 0..BLOCK {
-            o[j] = a[j].min(b[j]);
+            o[j] = inner(a[j], b[j]);
         }
     }
-    let mut best = [0u8; BLOCK];
+    let mut best = [if MAX { 255 } else { 0 }; BLOCK];
     for k in 0..16 {
-        let (a, b, c) = (&m4[k], &m4[(k + 4) & 15], &d[(k + 8) & 15]);
+        let (a, b, c) = (&m4[k], &m4[(k + 4) & 15], p[(k + 8) & 15]);
         for j in 0..BLOCK {
-            best[j] = best[j].max(a[j].min(b[j]).min(c[j]));
+            best[j] = outer(best[j], inner(inner(a[j], b[j]), c[j]));
         }
     }
     best
@@ -111,7 +110,10 @@ fn best_arc_min(s: &mut Scratch) -> [u8; BLOCK] {
 /// With `d = centre - circle`, the score is `max(max over 9-arcs of min d, max over 9-arcs of
 /// min -d) - 1`. Where it is positive, it equals the same expression over the saturated
 /// differences `centre -| circle` and `circle -| centre` (a positive arc minimum is unchanged by
-/// saturation, a non-positive one becomes 0), so everything runs in `u8` lanes.
+/// saturation, a non-positive one becomes 0). Saturated subtraction is monotone, so the arc
+/// extremes can be taken over the raw circle pixels and the centre subtracted once:
+/// `max_a min_arc (p -| c) = (max_a min_arc p) -| c` and
+/// `max_a min_arc (c -| p) = c -| (min_a max_arc p)`. Everything runs in `u8` lanes.
 #[inline(always)]
 fn score_block(
     c: &[u8; BLOCK],
@@ -147,22 +149,12 @@ fn score_block(
     if any == 0 {
         return;
     }
-    for k in 0..16 {
-        let (r, o) = (ring[k], &mut s.d[k]);
-        for j in 0..BLOCK {
-            o[j] = c[j].saturating_sub(r[j]);
-        }
-    }
-    let bd = best_arc_min(s);
-    for k in 0..16 {
-        let (r, o) = (ring[k], &mut s.d[k]);
-        for j in 0..BLOCK {
-            o[j] = r[j].saturating_sub(c[j]);
-        }
-    }
-    let bb = best_arc_min(s);
+    let hi = arc_extreme::<false>(ring, s);
+    let lo = arc_extreme::<true>(ring, s);
     for j in 0..BLOCK {
-        let v = bd[j].max(bb[j]).saturating_sub(1);
+        let bright = hi[j].saturating_sub(c[j]);
+        let dark = c[j].saturating_sub(lo[j]);
+        let v = bright.max(dark).saturating_sub(1);
         out[j] = if v >= t { v } else { 0 };
     }
 }
@@ -198,7 +190,6 @@ pub fn score_map(
         let offs: [isize; 16] =
             std::array::from_fn(|k| CIRCLE[k].1 as isize * stride as isize + CIRCLE[k].0 as isize);
         let mut scratch = Scratch {
-            d: [[0; BLOCK]; 16],
             m2: [[0; BLOCK]; 16],
             m4: [[0; BLOCK]; 16],
         };

@@ -108,11 +108,23 @@ pub fn compute_stereo_matches_threads(
         counts[i + 1] += counts[i];
     }
     let mut fill = counts.clone();
-    let mut rows = vec![0u32; counts[n_rows] as usize];
+    let mut rows = vec![
+        Candidate {
+            x: 0.0,
+            index: 0,
+            octave: 0
+        };
+        counts[n_rows] as usize
+    ];
     for (ir, kp) in right.keypoints.iter().enumerate() {
         let (a, b) = row_span(kp.y, kp.octave);
+        let c = Candidate {
+            x: kp.x,
+            index: ir as u32,
+            octave: kp.octave as i32,
+        };
         for yi in a..=b {
-            rows[fill[yi as usize] as usize] = ir as u32;
+            rows[fill[yi as usize] as usize] = c;
             fill[yi as usize] += 1;
         }
     }
@@ -189,6 +201,17 @@ struct Part {
     stats: StereoStats,
 }
 
+/// A right keypoint as a row list holds it (what the candidate test reads, contiguous).
+#[derive(Clone, Copy)]
+struct Candidate {
+    /// Column at level 0.
+    x: f32,
+    /// Index in the right keypoints.
+    index: u32,
+    /// Octave.
+    octave: i32,
+}
+
 /// Shared inputs of the matching threads.
 struct Ctx<'a> {
     left: &'a OrbFeatures,
@@ -199,7 +222,7 @@ struct Ctx<'a> {
     bf: f32,
     baseline: f32,
     counts: &'a [u32],
-    rows: &'a [u32],
+    rows: &'a [Candidate],
 }
 
 /// Step 5: matches whose SAD is at least `1.5 * 1.4 * median` are removed.
@@ -225,6 +248,69 @@ fn remove_outliers(
     }
 }
 
+/// Half-width of the SAD window.
+const W: i32 = 5;
+/// Half-range of the SAD search.
+const L: i32 = 5;
+
+/// Step 3's SAD curve: for each shift `inc` in `-L..=L`, the SAD of the 11x11 left patch
+/// around `(su_l, sv_l)` minus its centre pixel and the right patch around `(su_r0 + inc, sv_l)`
+/// minus its centre; returns the curve, its minimum and the first shift attaining it. In 16-bit
+/// lanes (one row of 11 differences padded to 16 and masked; a sum is at most 11 * 11 * 510).
+/// The caller checks the windows lie inside both images.
+fn sad_curve(
+    img_l: &nfslam_geometry::GreyImage,
+    img_r: &nfslam_geometry::GreyImage,
+    su_l: i32,
+    sv_l: i32,
+    su_r0: i32,
+) -> ([i32; (2 * L + 1) as usize], i32, i32) {
+    const N: usize = (2 * W + 1) as usize;
+    const S: usize = (2 * L + 1) as usize;
+    let sl = img_l.stride as usize;
+    let sr = img_r.stride as usize;
+    let (su_l, sv_l, su_r0) = (su_l as usize, sv_l as usize, su_r0 as usize);
+    let cl = img_l.data[sv_l * sl + su_l] as i16;
+    // Left rows minus the left centre (lanes >= 11 zero), right rows over every shift's window.
+    let mut lrows = [[0i16; 16]; N];
+    let mut rrows = [[0i16; 32]; N];
+    for (dy, (lr, rr)) in lrows.iter_mut().zip(rrows.iter_mut()).enumerate() {
+        let y = sv_l + dy - W as usize;
+        let l0 = y * sl + su_l - W as usize;
+        for (o, &p) in lr.iter_mut().zip(&img_l.data[l0..l0 + N]) {
+            *o = p as i16 - cl;
+        }
+        let r0 = y * sr + su_r0 - (L + W) as usize;
+        for (o, &p) in rr.iter_mut().zip(&img_r.data[r0..r0 + N + S - 1]) {
+            *o = p as i16;
+        }
+    }
+    let mask: [i16; 16] = std::array::from_fn(|i| if i < N { -1 } else { 0 });
+    let mut dists = [0i32; S];
+    let mut best_sad = i32::MAX;
+    let mut best_inc = 0i32;
+    for (k, dist) in dists.iter_mut().enumerate() {
+        // Right centre pixel of this shift: row `W` of the window, column `k + W`.
+        let cr = rrows[W as usize][k + W as usize];
+        let mut acc = [0i16; 16];
+        for (lr, rr) in lrows.iter().zip(&rrows) {
+            let r: &[i16; 16] = rr[k..k + 16].try_into().expect("16 lanes");
+            for i in 0..16 {
+                let d = lr[i] - (r[i] - cr);
+                acc[i] += d.max(-d) & mask[i];
+            }
+        }
+        let sad: i32 = acc.iter().map(|&v| v as i32).sum();
+        *dist = sad;
+        let inc = k as i32 - L;
+        if sad < best_sad {
+            best_sad = sad;
+            best_inc = inc;
+        }
+    }
+    (dists, best_sad, best_inc)
+}
+
 impl Ctx<'_> {
     /// Steps 2-4 for the left keypoints `start..end`.
     fn match_range(&self, start: usize, end: usize) -> Part {
@@ -248,8 +334,6 @@ impl Ctx<'_> {
         let max_d = bf / min_z;
         let mut dist_idx: Vec<(i32, usize)> = Vec::new();
         let mut stats = StereoStats::default();
-        const W: i32 = 5;
-        const L: i32 = 5;
 
         for (il, kp_l) in left.keypoints.iter().enumerate().take(end).skip(start) {
             let level = kp_l.octave as i32;
@@ -271,18 +355,15 @@ impl Ctx<'_> {
             let mut best_dist = TH_HIGH;
             let mut best_idx = 0usize;
             let d_l = &left.descriptors[il];
-            for &ir in cands {
-                let kp_r = &right.keypoints[ir as usize];
-                let o = kp_r.octave as i32;
-                if o < level - 1 || o > level + 1 {
+            for c in cands {
+                if c.octave < level - 1 || c.octave > level + 1 {
                     continue;
                 }
-                let u_r = kp_r.x;
-                if u_r >= min_u && u_r <= max_u {
-                    let dist = hamming(d_l, &right.descriptors[ir as usize]);
+                if c.x >= min_u && c.x <= max_u {
+                    let dist = hamming(d_l, &right.descriptors[c.index as usize]);
                     if dist < best_dist {
                         best_dist = dist;
-                        best_idx = ir as usize;
+                        best_idx = c.index as usize;
                     }
                 }
             }
@@ -320,31 +401,7 @@ impl Ctx<'_> {
                 stats.rejected_border += 1;
                 continue;
             }
-            let sl = img_l.stride as i32;
-            let sr = img_r.stride as i32;
-            let cl = img_l.data[(sv_l * sl + su_l) as usize] as i32;
-            let mut dists = [0i32; (2 * L + 1) as usize];
-            let mut best_sad = i32::MAX;
-            let mut best_inc = 0i32;
-            for inc in -L..=L {
-                let ucr = su_r0 + inc;
-                let cr = img_r.data[(sv_l * sr + ucr) as usize] as i32;
-                let mut sad = 0i32;
-                for dy in -W..=W {
-                    let rl = ((sv_l + dy) * sl + su_l - W) as usize;
-                    let rr = ((sv_l + dy) * sr + ucr - W) as usize;
-                    let pl = &img_l.data[rl..rl + (2 * W + 1) as usize];
-                    let pr = &img_r.data[rr..rr + (2 * W + 1) as usize];
-                    for (a, b) in pl.iter().zip(pr) {
-                        sad += ((*a as i32 - cl) - (*b as i32 - cr)).abs();
-                    }
-                }
-                if sad < best_sad {
-                    best_sad = sad;
-                    best_inc = inc;
-                }
-                dists[(L + inc) as usize] = sad;
-            }
+            let (dists, best_sad, best_inc) = sad_curve(img_l, img_r, su_l, sv_l, su_r0);
             if best_inc == -L || best_inc == L {
                 stats.rejected_sad_edge += 1;
                 continue;
