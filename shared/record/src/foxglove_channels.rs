@@ -2,7 +2,8 @@
 //!
 //! One function per source topic: StereoFrame -> images, calibrations, stereo baseline;
 //! CameraPose -> `/tf` world -> camera and `/trajectory`; MapUpdate -> `/map/points` (the
-//! whole current point map, accumulated over updates) and `/map/keyframes`. Later issues add
+//! whole current point map, accumulated over updates) and `/map/keyframes`; Detections ->
+//! `/camera/left/detections` (box outlines and labels over the left image). Later issues add
 //! theirs here (ObjectUpdate -> `/objects` SceneUpdate with boxes and meshes). Everything is
 //! derived from message content only (no clock, no hash order), so derived channels are as
 //! deterministic as the NF-SLAM channels.
@@ -48,9 +49,14 @@ pub const MAP_POINT_STRIDE: u32 = 20;
 /// remove a keyframe, so culled keyframes stay listed.
 pub const KEYFRAMES: &str = "/map/keyframes";
 
+/// Detections of the left image, `foxglove.ImageAnnotations`: one line loop per box, coloured
+/// by track id, and a `class:track` label at its top-left corner.
+pub const LEFT_DETECTIONS: &str = "/camera/left/detections";
+
 /// Every derived channel, in the order a reader should list them.
 pub const CHANNELS: &[&str] = &[
     LEFT_IMAGE,
+    LEFT_DETECTIONS,
     RIGHT_IMAGE,
     LEFT_CALIBRATION,
     RIGHT_CALIBRATION,
@@ -183,6 +189,73 @@ fn raw_image(img: &msgs::Image<'_>, frame_id: &str, stamp_ns: u64) -> fg::RawIma
     }
 }
 
+/// A fixed, well-spread colour per track id (golden-ratio hue steps).
+fn track_colour(track: u32) -> fg::Color {
+    let h = (f64::from(track % 997) * 0.618_033_988_749_895).fract() * 6.0;
+    let x = 1.0 - (h % 2.0 - 1.0).abs();
+    let (r, g, b) = match h as u32 {
+        0 => (1.0, x, 0.0),
+        1 => (x, 1.0, 0.0),
+        2 => (0.0, 1.0, x),
+        3 => (0.0, x, 1.0),
+        4 => (x, 0.0, 1.0),
+        _ => (1.0, 0.0, x),
+    };
+    fg::Color { r, g, b, a: 1.0 }
+}
+
+/// Detections: a line loop around every box and a `class:track` label (pixel coordinates of
+/// the left image; Foxglove pairs it with `/camera/left/image` by timestamp).
+fn detections(m: &msgs::Detections<'_>, stamp_ns: u64) -> fg::ImageAnnotations {
+    let t = Some(timestamp(stamp_ns));
+    let mut points = Vec::new();
+    let mut texts = Vec::new();
+    for inst in m.instances().iter().flat_map(|v| v.iter()) {
+        let Some(b) = inst.box_() else { continue };
+        let (x0, y0, x1, y1) = (
+            f64::from(b.x_min()),
+            f64::from(b.y_min()),
+            f64::from(b.x_max()),
+            f64::from(b.y_max()),
+        );
+        let colour = track_colour(inst.track_id());
+        points.push(fg::PointsAnnotation {
+            timestamp: t,
+            r#type: fg::points_annotation::Type::LineLoop as i32,
+            points: [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]
+                .into_iter()
+                .map(|(x, y)| fg::Point2 { x, y })
+                .collect(),
+            outline_color: Some(colour),
+            outline_colors: Vec::new(),
+            fill_color: None,
+            thickness: 2.0,
+            metadata: Vec::new(),
+        });
+        texts.push(fg::TextAnnotation {
+            timestamp: t,
+            position: Some(fg::Point2 { x: x0, y: y0 }),
+            text: format!("{}:{}", inst.class_id(), inst.track_id()),
+            font_size: 12.0,
+            text_color: Some(fg::Color {
+                r: 0.0,
+                g: 0.0,
+                b: 0.0,
+                a: 1.0,
+            }),
+            background_color: Some(colour),
+            metadata: Vec::new(),
+        });
+    }
+    fg::ImageAnnotations {
+        timestamp: t,
+        circles: Vec::new(),
+        points,
+        texts,
+        metadata: Vec::new(),
+    }
+}
+
 impl FoxgloveDeriver {
     /// A deriver with no history, writing every channel.
     pub fn new() -> Self {
@@ -220,8 +293,12 @@ impl FoxgloveDeriver {
                 let m = flatbuffers_root::<msgs::MapUpdate>(bytes)?;
                 self.map_update(&m, header, out)
             }
-            // Later issues: ObjectUpdate -> SceneUpdate (boxes, meshes), Detections ->
-            // ImageAnnotations. Add one function per topic below.
+            TopicId::Detections => {
+                let m = flatbuffers_root::<msgs::Detections>(bytes)?;
+                encode(LEFT_DETECTIONS, &detections(&m, header.stamp_ns), out)
+            }
+            // Later issues: ObjectUpdate -> SceneUpdate (boxes, meshes). Add one function
+            // per topic below.
             _ => Ok(()),
         }
     }
@@ -443,6 +520,86 @@ mod tests {
         let u = (p[0] * x + p[1] * y + p[2] * z + p[3]) / (p[8] * x + p[9] * y + p[10] * z + p[11]);
         let u_left = cam.fx() * x / z + cam.cx();
         assert!((u_left - u - cam.fx() * cam.baseline() / z).abs() < 1e-9);
+    }
+
+    /// Detections become one closed outline per box, at the box's corners, with a label.
+    #[test]
+    fn detections_become_box_outlines_with_labels() {
+        let mut fbb = msgs::flatbuffers::FlatBufferBuilder::new();
+        let h = header_table(&mut fbb, 5);
+        let boxes = [
+            (10.0, 20.0, 110.0, 70.0, 1003u32),
+            (300.0, 5.0, 340.0, 45.0, 2001),
+        ];
+        let mut instances = Vec::new();
+        for (x0, y0, x1, y1, track) in boxes {
+            let b = msgs::Box2::new(x0, y0, x1, y1);
+            instances.push(msgs::Instance::create(
+                &mut fbb,
+                &msgs::InstanceArgs {
+                    class_id: (track / 1000) as u16,
+                    score: 1.0,
+                    box_: Some(&b),
+                    track_id: track,
+                    mask_rle: None,
+                },
+            ));
+        }
+        let instances = fbb.create_vector(&instances);
+        let root = msgs::Detections::create(
+            &mut fbb,
+            &msgs::DetectionsArgs {
+                header: Some(h),
+                width: 1241,
+                height: 376,
+                instances: Some(instances),
+            },
+        );
+        fbb.finish(root, None);
+        let mut out = Vec::new();
+        FoxgloveDeriver::new()
+            .derive(
+                TopicId::Detections,
+                fbb.finished_data(),
+                &header_view(5),
+                &mut out,
+            )
+            .unwrap();
+        assert_eq!(out.len(), 1);
+        assert_eq!(out[0].topic, LEFT_DETECTIONS);
+        let a = fg::ImageAnnotations::decode(&out[0].data[..]).unwrap();
+        assert_eq!(a.points.len(), 2);
+        assert_eq!(a.texts.len(), 2);
+        for (p, (x0, y0, x1, y1, track)) in a.points.iter().zip(boxes) {
+            assert_eq!(p.r#type, fg::points_annotation::Type::LineLoop as i32);
+            let corners: Vec<(f64, f64)> = p.points.iter().map(|q| (q.x, q.y)).collect();
+            let (x0, y0, x1, y1) = (x0 as f64, y0 as f64, x1 as f64, y1 as f64);
+            assert_eq!(corners, vec![(x0, y0), (x1, y0), (x1, y1), (x0, y1)]);
+            assert!(
+                a.texts
+                    .iter()
+                    .any(|t| t.text == format!("{}:{track}", track / 1000))
+            );
+        }
+        assert_ne!(a.points[0].outline_color, a.points[1].outline_color);
+    }
+
+    fn header_table<'a>(
+        fbb: &mut msgs::flatbuffers::FlatBufferBuilder<'a>,
+        frame_id: u64,
+    ) -> msgs::flatbuffers::WIPOffset<msgs::Header<'a>> {
+        let producer = fbb.create_string("detector");
+        let inputs = fbb.create_vector::<msgs::InputRef>(&[]);
+        msgs::Header::create(
+            fbb,
+            &msgs::HeaderArgs {
+                frame_id,
+                stamp_ns: 0,
+                seq: frame_id,
+                producer: Some(producer),
+                inputs: Some(inputs),
+            },
+        )
     }
 
     fn header_view(frame_id: u64) -> HeaderView {
