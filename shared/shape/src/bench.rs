@@ -41,6 +41,8 @@ pub struct BenchConfig {
     pub threads: usize,
     /// Run the Adam rows too (off: GN rows only, for quick parameter sweeps).
     pub adam: bool,
+    /// Gauss-Newton convergence tolerance ([`FitOptions::tolerance`]).
+    pub tolerance: f64,
 }
 
 impl Default for BenchConfig {
@@ -55,6 +57,7 @@ impl Default for BenchConfig {
             huber: Some(0.02),
             threads: 1,
             adam: true,
+            tolerance: FitOptions::default().tolerance,
         }
     }
 }
@@ -122,6 +125,84 @@ fn stats(v: &[f64]) -> (f64, f64, f64) {
     (med, mean, std)
 }
 
+/// The cases: name, partial (10 views x 50 points) or complete (1000 points), noise sigma as a
+/// fraction of the bounding-box diagonal.
+pub const CASES: [(&str, bool, f64); 6] = [
+    ("complete", false, 0.0),
+    ("complete, noise 1 %", false, 0.01),
+    ("complete, noise 2 %", false, 0.02),
+    ("partial", true, 0.0),
+    ("partial, noise 1 %", true, 0.01),
+    ("partial, noise 2 %", true, 0.02),
+];
+
+/// The inputs of one held-out shape, all in its normalized frame.
+#[derive(Debug, Clone)]
+pub struct ShapeInputs {
+    /// Dense ground-truth surface samples (the chamfer reference).
+    pub gt: Vec<[f64; 3]>,
+    /// Per case of [`CASES`], the point sets fitted (one for complete, one per view for
+    /// partial).
+    pub cases: Vec<Vec<Vec<[f64; 3]>>>,
+}
+
+/// The bench's deterministic inputs for the shape of `seed` (Test split seeds).
+pub fn shape_inputs(seed: u64, chamfer_samples: usize) -> ShapeInputs {
+    let v = Vehicle::new(VehicleParams::sample(seed));
+    let norm = v.normalization();
+    let gt: Vec<[f64; 3]> = v
+        .surface_points(chamfer_samples, seed ^ 0x67)
+        .iter()
+        .map(|p| norm.to_normalized(*p))
+        .collect();
+    let (lo, hi) = bounds(&gt);
+    let size = ((hi[0] - lo[0]).powi(2) + (hi[1] - lo[1]).powi(2) + (hi[2] - lo[2]).powi(2)).sqrt();
+    let complete: Vec<[f64; 3]> = v
+        .surface_points(1000, seed ^ 0xc0)
+        .iter()
+        .map(|p| norm.to_normalized(*p))
+        .collect();
+    let views: Vec<Vec<[f64; 3]>> = (0..10)
+        .map(|k| {
+            let a = 2.0 * std::f64::consts::PI * k as f64 / 10.0;
+            let el = 20f64.to_radians();
+            // Object frame: x forward, y down, z left; viewpoints above the ground (y < 0).
+            let dir = [a.cos() * el.cos(), -el.sin(), a.sin() * el.cos()];
+            v.partial_points(dir, 50, seed ^ (0x9a + k))
+                .iter()
+                .map(|p| norm.to_normalized(*p))
+                .collect()
+        })
+        .collect();
+    let cases = CASES
+        .iter()
+        .enumerate()
+        .map(|(ci, (_, partial, noise))| {
+            let sets: Vec<Vec<[f64; 3]>> = if *partial {
+                views.clone()
+            } else {
+                vec![complete.clone()]
+            };
+            let mut rng = ChaCha8Rng::seed_from_u64(seed ^ (ci as u64 * 7919));
+            let sg = noise * size;
+            sets.into_iter()
+                .map(|s| {
+                    s.into_iter()
+                        .map(|p| {
+                            [
+                                p[0] + sg * gauss(&mut rng),
+                                p[1] + sg * gauss(&mut rng),
+                                p[2] + sg * gauss(&mut rng),
+                            ]
+                        })
+                        .collect()
+                })
+                .collect()
+        })
+        .collect();
+    ShapeInputs { gt, cases }
+}
+
 /// Runs the bench with the NF and DeepSDF models; `progress(done, total)` after each shape.
 pub fn run_shapes_bench(
     nf: &ShapeModel,
@@ -140,75 +221,23 @@ pub fn run_shapes_bench(
         .filter(|m| m.2 || cfg.adam)
         .collect();
     let nm = methods.len();
-    let cases: [(&str, bool, f64); 6] = [
-        ("complete", false, 0.0),
-        ("complete, noise 1 %", false, 0.01),
-        ("complete, noise 2 %", false, 0.02),
-        ("partial", true, 0.0),
-        ("partial, noise 1 %", true, 0.01),
-        ("partial, noise 2 %", true, 0.02),
-    ];
+    let cases = CASES;
     let opts = FitOptions {
         max_iterations: cfg.gn_iterations,
         adam_iterations: cfg.adam_iterations,
         prior_weight: cfg.prior_weight,
         huber: cfg.huber,
+        tolerance: cfg.tolerance,
         ..Default::default()
     };
     let seeds = split_seeds(Split::Test, cfg.shapes);
     // Per shape: [case][method] -> (chamfer, fit times, iterations, failures).
     type ShapeOut = Vec<Vec<(f64, Vec<f64>, Vec<f64>, usize)>>;
     let eval_shape = |seed: u64, fitter_nf: &mut Fitter, fitter_ds: &mut Fitter| -> ShapeOut {
-        let v = Vehicle::new(VehicleParams::sample(seed));
-        let norm = v.normalization();
-        let gt: Vec<[f64; 3]> = v
-            .surface_points(cfg.chamfer_samples, seed ^ 0x67)
-            .iter()
-            .map(|p| norm.to_normalized(*p))
-            .collect();
-        let (lo, hi) = bounds(&gt);
-        let size =
-            ((hi[0] - lo[0]).powi(2) + (hi[1] - lo[1]).powi(2) + (hi[2] - lo[2]).powi(2)).sqrt();
-        let complete: Vec<[f64; 3]> = v
-            .surface_points(1000, seed ^ 0xc0)
-            .iter()
-            .map(|p| norm.to_normalized(*p))
-            .collect();
-        let views: Vec<Vec<[f64; 3]>> = (0..10)
-            .map(|k| {
-                let a = 2.0 * std::f64::consts::PI * k as f64 / 10.0;
-                let el = 20f64.to_radians();
-                // Object frame: x forward, y down, z left; viewpoints above the ground (y < 0).
-                let dir = [a.cos() * el.cos(), -el.sin(), a.sin() * el.cos()];
-                v.partial_points(dir, 50, seed ^ (0x9a + k))
-                    .iter()
-                    .map(|p| norm.to_normalized(*p))
-                    .collect()
-            })
-            .collect();
+        let inputs = shape_inputs(seed, cfg.chamfer_samples);
+        let gt = &inputs.gt;
         let mut out: ShapeOut = Vec::new();
-        for (ci, (_, partial, noise)) in cases.iter().enumerate() {
-            let sets: Vec<Vec<[f64; 3]>> = if *partial {
-                views.clone()
-            } else {
-                vec![complete.clone()]
-            };
-            let mut rng = ChaCha8Rng::seed_from_u64(seed ^ (ci as u64 * 7919));
-            let sets: Vec<Vec<[f64; 3]>> = sets
-                .into_iter()
-                .map(|s| {
-                    s.into_iter()
-                        .map(|p| {
-                            let sg = noise * size;
-                            [
-                                p[0] + sg * gauss(&mut rng),
-                                p[1] + sg * gauss(&mut rng),
-                                p[2] + sg * gauss(&mut rng),
-                            ]
-                        })
-                        .collect()
-                })
-                .collect();
+        for sets in &inputs.cases {
             let mut row = Vec::new();
             for (_, model, gn) in methods.iter() {
                 let fitter = if model.flow.is_some() {
@@ -220,7 +249,7 @@ pub fn run_shapes_bench(
                 let mut times = Vec::new();
                 let mut iters = Vec::new();
                 let mut fails = 0;
-                for pts in &sets {
+                for pts in sets {
                     if pts.is_empty() {
                         continue;
                     }
@@ -244,7 +273,7 @@ pub fn run_shapes_bench(
                         fails += 1;
                         s = vec![[0.0; 3]];
                     }
-                    per_view.push(chamfer_bidirectional(&s, &gt) * 1000.0);
+                    per_view.push(chamfer_bidirectional(&s, gt) * 1000.0);
                 }
                 let c = per_view.iter().sum::<f64>() / per_view.len().max(1) as f64;
                 row.push((c, times, iters, fails));

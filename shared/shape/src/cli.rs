@@ -286,6 +286,12 @@ pub struct BenchArgs {
     /// Prior weight lambda of every fit.
     #[arg(long, default_value_t = 1e-6)]
     pub prior_weight: f64,
+    /// Gauss-Newton convergence tolerance (relative decrease of the objective).
+    #[arg(long, default_value_t = crate::fit::FitOptions::default().tolerance)]
+    pub tolerance: f64,
+    /// Gauss-Newton evaluation cap per fit.
+    #[arg(long, default_value_t = crate::fit::FitOptions::default().max_iterations)]
+    pub gn_iterations: usize,
     /// Gauss-Newton rows only (quick sweeps).
     #[arg(long)]
     pub gn_only: bool,
@@ -313,6 +319,8 @@ pub fn run_bench(args: BenchArgs) -> anyhow::Result<()> {
         threads: args.threads,
         prior_weight: args.prior_weight,
         adam: !args.gn_only,
+        tolerance: args.tolerance,
+        gn_iterations: args.gn_iterations,
         ..Default::default()
     };
     let pb = bar(args.shapes as u64, "shapes");

@@ -13,6 +13,7 @@
 //! of points: the iteration loops allocate nothing.
 
 use crate::decoder::{CODE_DIM, Workspace};
+use crate::flow::MAX_FLOW_LAYERS;
 use crate::model::ShapeModel;
 
 /// Latent plus pose parameters.
@@ -103,7 +104,8 @@ pub struct FitOptions {
     pub huber: Option<f64>,
     /// Initial Levenberg-Marquardt damping (relative to the Hessian diagonal).
     pub initial_damping: f64,
-    /// Stop when the relative cost decrease of an accepted step is below this.
+    /// Stop when the relative decrease of the objective by an accepted step, or the one the
+    /// undamped Gauss-Newton model predicts, is below this.
     pub tolerance: f64,
     /// Adam learning rate (initial).
     pub adam_lr: f64,
@@ -119,7 +121,7 @@ impl Default for FitOptions {
             prior_weight: 1e-6,
             huber: Some(0.02),
             initial_damping: 1e-3,
-            tolerance: 1e-4,
+            tolerance: 3e-3,
             adam_lr: 0.02,
             adam_iterations: 200,
         }
@@ -143,6 +145,22 @@ pub struct FitResult {
     pub initial_cost: f64,
 }
 
+/// One objective evaluation of a Gauss-Newton fit (see [`Fitter::fit_gn_traced`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GnStep {
+    /// The objective at the evaluated point.
+    pub cost: f64,
+    /// Whether the point was accepted (always true for the initial point).
+    pub accepted: bool,
+    /// Levenberg-Marquardt damping of the step (0 for the initial point).
+    pub damping: f64,
+    /// Decrease of the objective the Gauss-Newton model predicted for the step.
+    pub predicted: f64,
+    /// Squared Newton decrement `g^T H^-1 g` at the step's origin (the undamped model's
+    /// predicted decrease; NaN for the initial point).
+    pub newton_decrement: f64,
+}
+
 /// Preallocated fitting state for one model and up to `capacity` points.
 #[derive(Debug, Clone)]
 pub struct Fitter {
@@ -151,6 +169,8 @@ pub struct Fitter {
     ones: Vec<f64>,
     jx: Vec<[f64; 3]>,
     jz: Vec<[f64; CODE_DIM]>,
+    /// log dy/dx of the flow's kernel layers at the last candidate (for its dz/dw).
+    flow_ld: [[f64; CODE_DIM]; MAX_FLOW_LAYERS],
 }
 
 /// Objective, gradient and Gauss-Newton Hessian at one parameter point.
@@ -183,6 +203,7 @@ impl Fitter {
             ones: vec![1.0; capacity],
             jx: vec![[0.0; 3]; capacity],
             jz: vec![[0.0; CODE_DIM]; capacity],
+            flow_ld: [[0.0; CODE_DIM]; MAX_FLOW_LAYERS],
         }
     }
 
@@ -232,6 +253,42 @@ impl Fitter {
         }
         model.decoder.forward(&self.xs[..n], &code, &mut self.ws);
         (code, jzl)
+    }
+
+    /// z = G_phi(latent) (recording what its Jacobian needs) and the decoder forward pass at
+    /// `(latent, pose)`, for a candidate whose cost decides whether the Jacobians are needed.
+    fn forward_pass_cost(
+        &mut self,
+        model: &ShapeModel,
+        points: &[[f64; 3]],
+        latent: &[f64; CODE_DIM],
+        pose: &Similarity,
+    ) -> [f64; CODE_DIM] {
+        let n = points.len();
+        assert!(n <= self.capacity(), "more points than the fitter capacity");
+        let code = match &model.flow {
+            Some(f) => f.forward_recording(latent, &mut self.flow_ld),
+            None => *latent,
+        };
+        for (x, p) in self.xs.iter_mut().zip(points) {
+            *x = pose.apply(*p);
+        }
+        model.decoder.forward(&self.xs[..n], &code, &mut self.ws);
+        code
+    }
+
+    /// dz/dlatent after [`Fitter::forward_pass_cost`] (the identity for the baseline).
+    fn flow_jacobian(&self, model: &ShapeModel) -> [[f64; CODE_DIM]; CODE_DIM] {
+        match &model.flow {
+            Some(f) => f.jacobian_from_log_dydx(&self.flow_ld),
+            None => {
+                let mut id = [[0.0; CODE_DIM]; CODE_DIM];
+                for (i, row) in id.iter_mut().enumerate() {
+                    row[i] = 1.0;
+                }
+                id
+            }
+        }
     }
 
     fn prior_lambda(model: &ShapeModel, opts: &FitOptions) -> f64 {
@@ -365,7 +422,7 @@ impl Fitter {
         out
     }
 
-    /// Levenberg-Marquardt damped Gauss-Newton from a warm start.
+    /// Levenberg-Marquardt damped Gauss-Newton from a warm start (see [`Fitter::fit_gn_traced`]).
     pub fn fit_gn(
         &mut self,
         model: &ShapeModel,
@@ -373,6 +430,29 @@ impl Fitter {
         init_latent: &[f64; CODE_DIM],
         init_pose: &Similarity,
         opts: &FitOptions,
+    ) -> FitResult {
+        self.fit_gn_traced(model, points, init_latent, init_pose, opts, &mut |_| {})
+    }
+
+    /// [`Fitter::fit_gn`], reporting every objective evaluation to `trace`.
+    ///
+    /// Levenberg-Marquardt with Marquardt's scaling (damping `mu diag(H)`; `mu *= 0.3` after
+    /// an accepted step, `mu *= 10` after a rejected one). A candidate is evaluated with the
+    /// forward pass only (and G_phi without its Jacobian); the backward pass, dz/dw and the
+    /// Hessian run for accepted steps only. Stops (i) before spending an evaluation when the
+    /// undamped Gauss-Newton step predicts a relative decrease below `tolerance` (the squared
+    /// Newton decrement `g^T H^-1 g` over E), (ii) after an accepted step that decreased E by
+    /// less than `tolerance` relatively, (iii) when the damping exceeds 1e8 or (iv) after
+    /// `max_iterations` evaluations. (Nielsen's gain-ratio damping update was tried: more
+    /// rejected steps on these piecewise-linear ReLU objectives.)
+    pub fn fit_gn_traced(
+        &mut self,
+        model: &ShapeModel,
+        points: &[[f64; 3]],
+        init_latent: &[f64; CODE_DIM],
+        init_pose: &Similarity,
+        opts: &FitOptions,
+        trace: &mut dyn FnMut(&GnStep),
     ) -> FitResult {
         let np = if opts.optimise_pose {
             N_PARAMS
@@ -383,9 +463,34 @@ impl Fitter {
         let mut pose = *init_pose;
         let mut lin = self.linearise(model, points, &latent, &pose, opts, true);
         let initial_cost = lin.cost;
+        trace(&GnStep {
+            cost: lin.cost,
+            accepted: true,
+            damping: 0.0,
+            predicted: 0.0,
+            newton_decrement: f64::NAN,
+        });
         let mut mu = opts.initial_damping;
         let mut iterations = 1;
+        // The squared Newton decrement of the current linearisation (NaN: not yet computed).
+        let mut decrement = f64::NAN;
         while iterations < opts.max_iterations {
+            if decrement.is_nan() {
+                // Undamped Gauss-Newton prediction (a tiny ridge keeps it defined).
+                let mut a = lin.hess;
+                let mut rhs = [0.0; N_PARAMS];
+                for i in 0..np {
+                    a[i][i] += 1e-12 * lin.hess[i][i] + 1e-15;
+                    rhs[i] = -lin.grad[i];
+                }
+                decrement = match cholesky_solve(&mut a, &mut rhs, np) {
+                    Some(d) => -(0..np).map(|i| lin.grad[i] * d[i]).sum::<f64>(),
+                    None => f64::INFINITY,
+                };
+                if decrement <= opts.tolerance * lin.cost {
+                    break;
+                }
+            }
             let mut a = lin.hess;
             let mut rhs = [0.0; N_PARAMS];
             for i in 0..np {
@@ -396,6 +501,12 @@ impl Fitter {
                 mu *= 10.0;
                 continue;
             };
+            // Predicted decrease of E = E0 + 2 g.d + d^T H d (grad and hess are halved).
+            let mut predicted = 0.0;
+            for i in 0..np {
+                let hd: f64 = (0..np).map(|j| lin.hess[i][j] * delta[j]).sum();
+                predicted -= 2.0 * lin.grad[i] * delta[i] + delta[i] * hd;
+            }
             let mut cand = latent;
             for i in 0..CODE_DIM {
                 cand[i] += delta[i];
@@ -406,10 +517,19 @@ impl Fitter {
                 pose
             };
             // Cost first; the backward pass and the Hessian only for an accepted step.
-            let (code, jzl) = self.forward_pass(model, points, &cand, &cand_pose);
+            let code = self.forward_pass_cost(model, points, &cand, &cand_pose);
             let new_cost = self.cost_after_forward(model, points.len(), &cand, opts);
             iterations += 1;
-            if new_cost < lin.cost {
+            let accepted = new_cost < lin.cost;
+            trace(&GnStep {
+                cost: new_cost,
+                accepted,
+                damping: mu,
+                predicted,
+                newton_decrement: decrement,
+            });
+            if accepted {
+                let jzl = self.flow_jacobian(model);
                 let new =
                     self.linearise_after_forward(model, points.len(), &cand, opts, true, code, jzl);
                 debug_assert_eq!(new.cost, new_cost);
@@ -417,13 +537,14 @@ impl Fitter {
                 latent = cand;
                 pose = cand_pose;
                 lin = new;
+                decrement = f64::NAN;
                 mu = (mu * 0.3).max(1e-9);
                 if rel < opts.tolerance {
                     break;
                 }
             } else {
                 mu *= 10.0;
-                if mu > 1e6 {
+                if mu > 1e8 {
                     break;
                 }
             }

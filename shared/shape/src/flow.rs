@@ -133,9 +133,43 @@ impl KernelLayer {
             log_dydx: self.log_density(d, x) - normal::log_pdf(y),
         }
     }
-    /// log C(x), log(1 - C(x)) and log C'(x) in one pass (one `exp` and one `ln_1p` per
-    /// kernel plus the three log-sum-exps); `inv_s[j] = 1 / s_j`.
+    /// log C(x), log(1 - C(x)) and log C'(x) in one pass; `inv_s[j] = 1 / s_j`.
+    ///
+    /// While every kernel is within `|t| < 600` of its centre (always, near fitted codes),
+    /// in linear space: per kernel one `exp` (`e = exp(-|t|)`, `q = 1 / (1 + e)`, the
+    /// sigmoid and its complement are `q` and `e q`, the density `e q^2 / s`, none of them
+    /// computed by a cancelling subtraction, so their sums have full relative precision down
+    /// to 1e-260), then three logs. Further out, where `exp(-|t|)` would underflow, in log
+    /// space (log-sum-exps).
     fn log_all(&self, d: usize, x: f64, inv_s: &[f64]) -> (f64, f64, f64) {
+        let k = self.k();
+        let mu = &self.mu[d];
+        let (mut sc, mut su, mut sd) = (0.0, 0.0, 0.0);
+        let mut linear = true;
+        for j in 0..k {
+            let t = (x - mu[j]) * inv_s[j];
+            if t.abs() >= 600.0 {
+                linear = false;
+                break;
+            }
+            let e = (-t.abs()).exp();
+            let q = 1.0 / (1.0 + e);
+            let eq = e * q;
+            let (c, u) = if t >= 0.0 { (q, eq) } else { (eq, q) };
+            sc += c;
+            su += u;
+            sd += eq * q * inv_s[j];
+        }
+        if linear {
+            let lk = (k as f64).ln();
+            return (sc.ln() - lk, su.ln() - lk, sd.ln() - lk);
+        }
+        self.log_all_log_space(d, x, inv_s)
+    }
+
+    /// [`KernelLayer::log_all`] in log space (one `exp` and one `ln_1p` per kernel plus the
+    /// three log-sum-exps).
+    fn log_all_log_space(&self, d: usize, x: f64, inv_s: &[f64]) -> (f64, f64, f64) {
         let k = self.k();
         let (mu, ls) = (&self.mu[d], &self.log_s[d]);
         let mut lo = [0.0f64; 64];
@@ -455,7 +489,19 @@ impl Flow {
         self.jacobian_from_log_dydx(&t.log_dydx)
     }
 
-    fn jacobian_from_log_dydx(&self, log_dydx: &[[f64; D]; MAX_FLOW_LAYERS]) -> [[f64; D]; D] {
+    /// z = G_phi(w), recording log dy/dx of every kernel dimension at its solution into
+    /// `log_dydx` (for [`Flow::jacobian_from_log_dydx`] later: a candidate's z without the cost
+    /// of its Jacobian).
+    pub fn forward_recording(
+        &self,
+        w: &[f64; D],
+        log_dydx: &mut [[f64; D]; MAX_FLOW_LAYERS],
+    ) -> [f64; D] {
+        self.forward_impl(w, log_dydx).0
+    }
+
+    /// dz/dw from the kernel derivatives recorded by [`Flow::forward_recording`].
+    pub fn jacobian_from_log_dydx(&self, log_dydx: &[[f64; D]; MAX_FLOW_LAYERS]) -> [[f64; D]; D] {
         // dz/dw = Q1^T D1^-1 Q2^T D2^-1 ... ; build column by column: for e_j, apply
         // D_L^-1, Q_L^T, ..., D_1^-1, Q_1^T.
         let mut inv_d = [[0.0; D]; MAX_FLOW_LAYERS];
@@ -634,5 +680,41 @@ impl FlowGrads {
             }
         }
         p
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn linear_space_kernel_sums_match_log_space() {
+        // Kernels of different widths and centres; points from the centre to far in both
+        // tails (t up to about 500, C down to e^-500) agree with the log-space evaluation.
+        let kl = KernelLayer {
+            mu: vec![vec![-1.5, -0.2, 0.1, 0.9, 2.0, 3.0]; D],
+            log_s: vec![vec![-2.0, -0.5, 0.0, 0.3, -1.0, 0.7]; D],
+        };
+        let inv_s: Vec<f64> = kl.log_s[0].iter().map(|l| (-l).exp()).collect();
+        let mut n = 0;
+        for i in -400..=400 {
+            let x = i as f64 * 0.1;
+            let a = kl.log_all(0, x, &inv_s);
+            let b = kl.log_all_log_space(0, x, &inv_s);
+            for (u, v) in [(a.0, b.0), (a.1, b.1), (a.2, b.2)] {
+                assert!(
+                    (u - v).abs() <= 1e-13 * (1.0 + v.abs()),
+                    "x {x}: {a:?} vs {b:?}"
+                );
+            }
+            n += 1;
+        }
+        assert_eq!(n, 801);
+        // Beyond the linear range the log-space path is used (finite far-tail values).
+        let far = kl.log_all(0, 5000.0, &inv_s);
+        assert!(
+            far.1.is_finite() && far.1 < -600.0 && far.0 <= 0.0,
+            "{far:?}"
+        );
     }
 }

@@ -24,5 +24,5 @@ pub mod fit;
 pub mod mesh;
 pub mod model;
 
-pub use fit::{FitOptions, FitResult, Fitter, Similarity};
+pub use fit::{FitOptions, FitResult, Fitter, GnStep, Similarity};
 pub use model::{ModelConfig, ModelKind, ShapeModel};

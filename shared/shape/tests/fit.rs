@@ -359,3 +359,63 @@ fn tiny_training_learns_resumes_bit_exactly_and_round_trips_to_disk() {
     let e = ShapeModel::load(&dir.join("m")).unwrap_err().to_string();
     assert!(e.contains("m.safetensors"), "{e}");
 }
+
+#[test]
+fn shipped_model_fits_converge_before_the_cap_and_the_trace_is_consistent() {
+    // 50 and 1000 points on the surface of a training shape (marching cubes of its code),
+    // fitted from w = 0 with the default options: the fit stops by its convergence test, not
+    // at the evaluation cap; running on to a 1e-7 tolerance and 60 evaluations lowers the
+    // objective by less than 1 % (the early stop is a converged fit, not a truncated one).
+    let nf = ShapeModel::load(&ShapeModel::default_nf_path()).expect("shipped NF weights");
+    let mesh = nfslam_shape::mesh::decoder_mesh(&nf, &nf.codes[7], 24);
+    let opts = FitOptions::default();
+    let mut f = Fitter::new(&nf, 1000);
+    for n in [50, 1000] {
+        let pts = mesh.sample_surface(n, 11);
+        let mut steps = Vec::new();
+        let r = f.fit_gn_traced(
+            &nf,
+            &pts,
+            &[0.0; CODE_DIM],
+            &Similarity::identity(),
+            &opts,
+            &mut |s| steps.push(*s),
+        );
+        assert!(r.iterations < opts.max_iterations, "{n} points: {r:?}");
+        assert!(r.cost < 0.8 * r.initial_cost, "{n} points: {r:?}");
+        // One trace entry per evaluation; accepted costs strictly decrease and end at the
+        // result's cost; rejected candidates cost more than the point they started from.
+        assert_eq!(steps.len(), r.iterations);
+        let mut best = f64::INFINITY;
+        for s in &steps {
+            if s.accepted {
+                assert!(s.cost < best);
+                best = s.cost;
+            } else {
+                assert!(s.cost >= best);
+            }
+        }
+        assert_eq!(best, r.cost);
+        let long = f.fit_gn(
+            &nf,
+            &pts,
+            &[0.0; CODE_DIM],
+            &Similarity::identity(),
+            &FitOptions {
+                tolerance: 1e-7,
+                max_iterations: 60,
+                ..opts
+            },
+        );
+        eprintln!(
+            "{n} points: {} evaluations, cost {:.4e} -> {:.4e}; long run {} evaluations, {:.4e}",
+            r.iterations, r.initial_cost, r.cost, long.iterations, long.cost
+        );
+        assert!(
+            long.cost > 0.99 * r.cost,
+            "{n} points: {} vs {}",
+            long.cost,
+            r.cost
+        );
+    }
+}
