@@ -141,8 +141,8 @@ fn detections_follow_the_sim_masks_and_reach_the_frontend() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// A corrupt mask PNG stops the run with an error naming the file; a missing one gives an
-/// empty Detections for that frame, counted, and the run goes on.
+/// A corrupt mask PNG stops the detector with an error naming the file (it is restarted and
+/// that frame goes without); a missing one gives an empty Detections for that frame, counted.
 #[test]
 fn corrupt_masks_fail_naming_the_file_and_missing_masks_are_empty() {
     let dir = temp_dir("detector-bad");
@@ -152,12 +152,37 @@ fn corrupt_masks_fail_naming_the_file_and_missing_masks_are_empty() {
     let good = std::fs::read(&bad).unwrap();
     std::fs::write(&bad, &good[..good.len() / 3]).unwrap();
     let (out, json) = run_graph(&seq, &dir.join("corrupt"));
-    assert!(!out.status.success(), "a corrupt mask was accepted: {json}");
+    // The detector stops on the bad file (restart policy on-failure: it comes back for the
+    // next frames), the launcher reports it with the error, and that frame goes without.
+    assert_eq!(
+        json["restarts"]["detector"], 1,
+        "a corrupt mask was accepted: {json}"
+    );
     let log = std::fs::read_to_string(dir.join("corrupt/default/logs/detector.log")).unwrap();
     assert!(
         log.contains("000002.png"),
         "the error names the file:\n{log}"
     );
+    assert!(
+        text(&out).contains("000002.png"),
+        "the launcher shows it:\n{}",
+        text(&out)
+    );
+    let msgs = Recording::open(&dir.join("corrupt/default/run.mcap"))
+        .unwrap()
+        .messages()
+        .unwrap();
+    let used: Vec<bool> = msgs
+        .iter()
+        .filter(|m| m.topic.id == TopicId::FrameFeatures)
+        .map(|m| {
+            m.header
+                .inputs
+                .iter()
+                .any(|(t, _)| *t == TopicId::Detections)
+        })
+        .collect();
+    assert_eq!(used, vec![true, true, false, true], "frame 2 went without");
 
     std::fs::remove_file(&bad).unwrap();
     let (out, json) = run_graph(&seq, &dir.join("missing"));
@@ -177,5 +202,155 @@ fn corrupt_masks_fail_naming_the_file_and_missing_masks_are_empty() {
     assert!(dets[1].instances().is_some_and(|v| !v.is_empty()));
     let log = std::fs::read_to_string(dir.join("missing/default/logs/detector.log")).unwrap();
     assert!(log.contains("000002.png does not exist"), "{log}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A detector killed mid-run (SIGKILL) is restarted by its policy and the run completes with
+/// every frame recorded; the restart shows in the recording as a new incarnation, not a gap.
+#[test]
+fn a_detector_killed_mid_run_is_restarted_and_the_run_completes() {
+    use std::process::{Command, Stdio};
+    use std::time::Duration;
+    let dir = temp_dir("detector-kill");
+    let seq = dir.join("seq");
+    let frames = 10;
+    let out = nfslam(&[
+        "sim",
+        "--preset",
+        "small",
+        "--frames",
+        &frames.to_string(),
+        "--seed",
+        "3",
+        "--out",
+        seq.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", text(&out));
+    let prefix = format!("nfslam-it-detkill-{}", std::process::id());
+    let config = repo().join("deploy/default.toml");
+    let run = Command::new(bin("nfslam"))
+        .args(["run", "--config", config.to_str().unwrap()])
+        .args(["--source", "kitti", "--source-path", seq.to_str().unwrap()])
+        .args(["--out-dir", dir.join("runs").to_str().unwrap()])
+        .args(["--prefix", &prefix, "--json"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    wait_for_heartbeat(&prefix, "player", Duration::from_secs(60));
+    std::thread::sleep(Duration::from_millis(500));
+    let killed = Command::new("pkill")
+        .args(["-KILL", "-f", &format!("nfslam-detector --prefix {prefix}")])
+        .status()
+        .unwrap();
+    assert!(killed.success(), "no detector process to kill");
+    let out = run.wait_with_output().unwrap();
+    assert!(out.status.success(), "the run must survive: {}", text(&out));
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(json["restarts"]["detector"], 1, "{json}");
+    let msgs = Recording::open(&dir.join("runs/default/run.mcap"))
+        .unwrap()
+        .messages()
+        .unwrap();
+    let count = |t: TopicId| msgs.iter().filter(|m| m.topic.id == t).count();
+    assert_eq!(count(TopicId::FrameFeatures), frames);
+    assert_eq!(count(TopicId::CameraPose), frames);
+    // A restart is not a loss: the new incarnation numbers its messages from 1 << 40.
+    let out = nfslam(&[
+        "inspect",
+        dir.join("runs/default/run.mcap").to_str().unwrap(),
+        "--json",
+    ]);
+    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(j["gaps"].as_array().map(Vec::len), Some(0), "{j}");
+    let restarts = j["restarts"].as_array().unwrap();
+    assert!(
+        restarts
+            .iter()
+            .any(|r| r["producer"] == "detector" && r["incarnation"] == 1),
+        "{j}"
+    );
+    let _ = nfslam_bus::cleanup_dead_nodes();
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A detector that stalls (SIGSTOP) does not stall a lockstep run: the front-end processes
+/// frames without detections after its bounded wait, takes them again once the detector is
+/// back (SIGCONT), and every frame is recorded.
+#[test]
+fn a_stalled_detector_does_not_stall_the_run() {
+    use std::process::{Command, Stdio};
+    use std::time::Duration;
+    let dir = temp_dir("detector-stall");
+    let seq = dir.join("seq");
+    let frames = 12;
+    let out = nfslam(&[
+        "sim",
+        "--preset",
+        "small",
+        "--frames",
+        &frames.to_string(),
+        "--seed",
+        "3",
+        "--out",
+        seq.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", text(&out));
+    let config = std::fs::read_to_string(repo().join("deploy/default.toml"))
+        .unwrap()
+        .replace(
+            "name = \"frontend\"\nrestart = \"on-failure\"",
+            "name = \"frontend\"\nrestart = \"on-failure\"\nargs = [\"--detections-timeout-s\", \"0.5\"]",
+        );
+    assert!(config.contains("--detections-timeout-s"));
+    let config_path = dir.join("stall.toml");
+    std::fs::write(&config_path, config).unwrap();
+    let prefix = format!("nfslam-it-detstall-{}", std::process::id());
+    let run = Command::new(bin("nfslam"))
+        .args(["run", "--config", config_path.to_str().unwrap()])
+        .args(["--source", "kitti", "--source-path", seq.to_str().unwrap()])
+        .args(["--out-dir", dir.join("runs").to_str().unwrap()])
+        .args(["--prefix", &prefix, "--json"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    wait_for_heartbeat(&prefix, "player", Duration::from_secs(60));
+    let pattern = format!("nfslam-detector --prefix {prefix}");
+    let signal = |sig: &str| {
+        Command::new("pkill")
+            .args([sig, "-f", &pattern])
+            .status()
+            .unwrap()
+            .success()
+    };
+    assert!(signal("-STOP"), "no detector process to stop");
+    std::thread::sleep(Duration::from_millis(2500));
+    assert!(signal("-CONT"));
+    let out = run.wait_with_output().unwrap();
+    assert!(out.status.success(), "the run must go on: {}", text(&out));
+    let msgs = Recording::open(&dir.join("runs/default/run.mcap"))
+        .unwrap()
+        .messages()
+        .unwrap();
+    let with: Vec<bool> = msgs
+        .iter()
+        .filter(|m| m.topic.id == TopicId::FrameFeatures)
+        .map(|m| {
+            m.header
+                .inputs
+                .iter()
+                .any(|(t, _)| *t == TopicId::Detections)
+        })
+        .collect();
+    assert_eq!(with.len(), frames);
+    assert!(
+        with.iter().any(|w| !w),
+        "some frames went without: {with:?}"
+    );
+    assert!(
+        with[frames - 1],
+        "detections are used again after the stall: {with:?}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -90,11 +90,14 @@ pub fn binary_path(spec: &ServiceSpec) -> anyhow::Result<std::path::PathBuf> {
 }
 
 /// Starts a service with its output appended to `log`, in its own process group: a terminal
-/// Ctrl-C reaches only the launcher, which then stops the graph in order.
+/// Ctrl-C reaches only the launcher, which then stops the graph in order. `incarnation` is 0
+/// for the first start and the restart count after that (`NFSLAM_INCARNATION`: the service's
+/// sequence numbers continue in a new range instead of repeating).
 pub fn spawn(
     spec: &ServiceSpec,
     args: &[String],
     log: &std::path::Path,
+    incarnation: u64,
 ) -> anyhow::Result<std::process::Child> {
     use anyhow::Context;
     let bin = binary_path(spec)?;
@@ -105,6 +108,7 @@ pub fn spawn(
         .with_context(|| format!("cannot open log {}", log.display()))?;
     let mut cmd = std::process::Command::new(&bin);
     cmd.args(args)
+        .env(nfslam_msgs::INCARNATION_ENV, incarnation.to_string())
         .stdin(std::process::Stdio::null())
         .stdout(file.try_clone()?)
         .stderr(file);

@@ -212,6 +212,7 @@ fn replay_recorder(
             out.display().to_string(),
         ],
         &log,
+        0,
     )?;
     let timeout = Duration::from_secs_f64(args.timeout_s);
     wait_subscribed(&pubs, timeout, "the recorder", &mut child, &log)?;
@@ -348,7 +349,7 @@ fn replay_service(
     let log = dir.join(format!("{}.log", spec.name));
     let mut service_args = vec!["--prefix".to_string(), prefix.clone()];
     service_args.extend(args.service_args.iter().cloned());
-    let mut child = graph::spawn(spec, &service_args, &log)?;
+    let mut child = graph::spawn(spec, &service_args, &log, 0)?;
     let timeout = Duration::from_secs_f64(args.timeout_s);
     wait_subscribed(&pubs, timeout, spec.name, &mut child, &log)?;
     let mut published = 0;

@@ -591,7 +591,7 @@ pub fn run(args: RunArgs) -> Result<()> {
             .iter_mut()
             .filter(|s| s.spec.stage == stage && s.spec.name != "player")
         {
-            s.child = Some(graph::spawn(s.spec, &s.args, &s.log)?);
+            s.child = Some(graph::spawn(s.spec, &s.args, &s.log, 0)?);
             tracing::debug!("started {} ({})", s.spec.name, s.args.join(" "));
         }
         let mut waiting: Vec<&str> = services
@@ -629,7 +629,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         }
     }
     for s in services.iter_mut().filter(|s| s.spec.name == "player") {
-        s.child = Some(graph::spawn(s.spec, &s.args, &s.log)?);
+        s.child = Some(graph::spawn(s.spec, &s.args, &s.log, 0)?);
         tracing::debug!("started {} ({})", s.spec.name, s.args.join(" "));
     }
     for s in services.iter_mut() {
@@ -720,15 +720,22 @@ pub fn run(args: RunArgs) -> Result<()> {
                         && s.restarts.len() < config.restart.max_restarts
                     {
                         tracing::warn!(
-                            "{} failed ({why}); restarting ({} of {} per {:.0} s)",
+                            "{} failed ({why}); restarting ({} of {} per {:.0} s); last log lines ({}):\n{}",
                             s.spec.name,
                             s.restarts.len() + 1,
                             config.restart.max_restarts,
-                            window.as_secs_f64()
+                            window.as_secs_f64(),
+                            s.log.display(),
+                            tail(&s.log, 3)
                         );
                         s.restarts.push_back(now);
                         s.total_restarts += 1;
-                        s.child = Some(graph::spawn(s.spec, &s.args, &s.log)?);
+                        s.child = Some(graph::spawn(
+                            s.spec,
+                            &s.args,
+                            &s.log,
+                            s.total_restarts as u64,
+                        )?);
                         s.last_beat = Instant::now();
                         any_running = true;
                     } else {

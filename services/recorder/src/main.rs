@@ -182,6 +182,7 @@ fn record(
     let started = Instant::now();
     let mut last_beat: Option<Instant> = None;
     let mut reported_gaps = 0usize;
+    let mut reported_restarts = 0usize;
     let mut state = ServiceState::Running;
     loop {
         let stopping = stop.load(Ordering::Relaxed);
@@ -211,6 +212,10 @@ fn record(
             tracing::error!(topic = %g.topic, producer = %g.producer, "sequence gap: {g}");
         }
         reported_gaps = writer.gaps().len();
+        for r in &writer.restarts()[reported_restarts..] {
+            tracing::warn!(topic = %r.topic, producer = %r.producer, "{r}");
+        }
+        reported_restarts = writer.restarts().len();
 
         if last_beat.is_none_or(|t| t.elapsed() >= Duration::from_secs(1)) || stopping {
             let published = health.next_seq();

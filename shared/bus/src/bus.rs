@@ -65,6 +65,7 @@ pub struct Bus {
     pub(crate) node: Node<Ipc>,
     prefix: String,
     schema_dir: PathBuf,
+    incarnation: u64,
 }
 
 impl std::fmt::Debug for Bus {
@@ -86,6 +87,17 @@ impl Bus {
             name: node_name.into(),
             reason: format!("{e:?}"),
         })?;
+        let incarnation = match std::env::var(nfslam_msgs::INCARNATION_ENV) {
+            Err(_) => 0,
+            Ok(v) => v
+                .parse::<u64>()
+                .ok()
+                .filter(|&k| k < 1 << (64 - nfslam_msgs::INCARNATION_SHIFT))
+                .ok_or_else(|| BusError::InvalidName {
+                    name: format!("{}={v}", nfslam_msgs::INCARNATION_ENV),
+                    reason: "the incarnation must be a small non-negative integer".into(),
+                })?,
+        };
         set_log_level_from_env_or(LogLevel::Error);
         let node = NodeBuilder::new()
             .name(&name)
@@ -97,7 +109,14 @@ impl Bus {
             node,
             prefix: prefix.to_string(),
             schema_dir,
+            incarnation,
         })
+    }
+
+    /// This process's incarnation in the run (0, or the restart count the launcher passed in
+    /// `NFSLAM_INCARNATION`); its publishers number messages from `incarnation << 40`.
+    pub fn incarnation(&self) -> u64 {
+        self.incarnation
     }
 
     /// The run prefix.

@@ -26,7 +26,8 @@ pub use convert::{calibration_from_camera, camera_from_calibration, pose_from_se
 pub use generated::nfslam::msgs::*;
 pub use topics::markers;
 pub use topics::{
-    HeaderView, TOPICS, Topic, TopicInfo, fingerprint, header_of, topic_by_id, topic_by_name,
+    HeaderView, INCARNATION_ENV, INCARNATION_SHIFT, TOPICS, Topic, TopicInfo, fingerprint,
+    header_of, incarnation_of, topic_by_id, topic_by_name,
 };
 
 /// Re-export of the FlatBuffers runtime the generated code was built for.

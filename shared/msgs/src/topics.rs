@@ -39,6 +39,21 @@ pub struct TopicInfo {
     pub header_of: fn(&[u8]) -> Result<HeaderView, InvalidFlatbuffer>,
 }
 
+/// Environment variable the launcher sets for a restarted service: its incarnation (1 for
+/// the first restart, ...). Unset means 0.
+pub const INCARNATION_ENV: &str = "NFSLAM_INCARNATION";
+
+/// A producer's sequence numbers carry its incarnation in the bits from here up: incarnation
+/// `k` numbers its messages of every topic from `k << INCARNATION_SHIFT`, so a restarted
+/// service neither repeats the sequence numbers of its previous life (inputs stay
+/// unambiguous) nor looks like lost messages to the recorder.
+pub const INCARNATION_SHIFT: u32 = 40;
+
+/// The incarnation a sequence number belongs to.
+pub fn incarnation_of(seq: u64) -> u64 {
+    seq >> INCARNATION_SHIFT
+}
+
 /// Owned copy of a message header.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct HeaderView {

@@ -117,5 +117,11 @@ pub fn render(s: &InspectSummary) -> String {
             let _ = writeln!(o, "  {g}");
         }
     }
+    if !s.restarts.is_empty() {
+        let _ = writeln!(o, "restarts  {}", s.restarts.len());
+        for r in &s.restarts {
+            let _ = writeln!(o, "  {r}");
+        }
+    }
     o
 }

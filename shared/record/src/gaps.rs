@@ -56,12 +56,42 @@ impl std::fmt::Display for Gap {
     }
 }
 
+/// A producer that came back in a later incarnation (restarted by the launcher): it numbers
+/// its messages from `incarnation << INCARNATION_SHIFT`, so this is not a loss.
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Restart {
+    /// Topic name.
+    pub topic: String,
+    /// Producer name.
+    pub producer: String,
+    /// The new incarnation (1 for the first restart).
+    pub incarnation: u64,
+    /// The sequence number the previous incarnation would have used next (its messages
+    /// before it died were all recorded).
+    pub previous_next_seq: u64,
+}
+
+impl std::fmt::Display for Restart {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "topic {} producer {}: restarted (incarnation {}) after seq {}",
+            self.topic,
+            self.producer,
+            self.incarnation,
+            self.previous_next_seq.wrapping_sub(1)
+        )
+    }
+}
+
 /// Tracks the next expected sequence number of every (topic, producer) and records gaps.
-/// Every producer is expected to start at 0.
+/// Every producer is expected to start at 0, or at the start of a later incarnation
+/// (`k << INCARNATION_SHIFT`, a restart: recorded apart, not a gap).
 #[derive(Clone, Debug, Default)]
 pub struct GapTracker {
     next: BTreeMap<(String, String), u64>,
     gaps: Vec<Gap>,
+    restarts: Vec<Restart>,
 }
 
 impl GapTracker {
@@ -75,7 +105,18 @@ impl GapTracker {
         let key = (topic.to_string(), producer.to_string());
         let expected = self.next.get(&key).copied().unwrap_or(0);
         self.next.insert(key, seq.wrapping_add(1));
-        if seq != expected {
+        let shift = nfslam_msgs::INCARNATION_SHIFT;
+        let new_life = nfslam_msgs::incarnation_of(seq) > nfslam_msgs::incarnation_of(expected)
+            && seq.trailing_zeros() >= shift;
+        if new_life {
+            self.restarts.push(Restart {
+                topic: topic.to_string(),
+                producer: producer.to_string(),
+                incarnation: nfslam_msgs::incarnation_of(seq),
+                previous_next_seq: expected,
+            });
+            false
+        } else if seq != expected {
             self.gaps.push(Gap {
                 topic: topic.to_string(),
                 producer: producer.to_string(),
@@ -93,6 +134,11 @@ impl GapTracker {
         &self.gaps
     }
 
+    /// The producer restarts seen so far, in the order they were seen.
+    pub fn restarts(&self) -> &[Restart] {
+        &self.restarts
+    }
+
     /// The (topic, producer) pairs seen, with the number of the next expected message.
     pub fn producers(&self) -> impl Iterator<Item = (&str, &str, u64)> {
         self.next
@@ -104,6 +150,33 @@ impl GapTracker {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_new_incarnation_is_a_restart_not_a_gap() {
+        let k1 = 1u64 << nfslam_msgs::INCARNATION_SHIFT;
+        let mut t = GapTracker::new();
+        for s in [0, 1, 2] {
+            assert!(!t.observe("a", "p", s));
+        }
+        assert!(!t.observe("a", "p", k1), "incarnation 1 starts at 1 << 40");
+        assert!(!t.observe("a", "p", k1 + 1));
+        assert!(
+            t.observe("a", "p", k1 + 3),
+            "a loss inside an incarnation is a gap"
+        );
+        assert!(
+            t.observe("a", "p", 5),
+            "going back to an older incarnation is a gap"
+        );
+        assert!(
+            t.observe("b", "p", k1 + 4),
+            "a new life must start at its base"
+        );
+        assert_eq!(t.gaps().len(), 3);
+        assert_eq!(t.restarts().len(), 1);
+        assert_eq!(t.restarts()[0].incarnation, 1);
+        assert_eq!(t.restarts()[0].previous_next_seq, 3);
+    }
 
     #[test]
     fn detects_missing_and_repeated_sequence_numbers() {

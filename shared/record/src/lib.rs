@@ -29,7 +29,7 @@ mod reader;
 mod writer;
 
 pub use error::RecordError;
-pub use gaps::{Gap, GapTracker};
+pub use gaps::{Gap, GapTracker, Restart};
 pub use reader::{ChannelSummary, InspectSummary, RecordedMessage, Recording, TopicSummary};
 pub use writer::{RecordingStats, RecordingWriter, WriterOptions};
 

@@ -121,6 +121,8 @@ pub struct InspectSummary {
     pub foxglove: Vec<ChannelSummary>,
     /// Sequence gaps per (topic, producer), recomputed from the recorded headers.
     pub gaps: Vec<Gap>,
+    /// Producers that were restarted during the run (a new incarnation, not a loss).
+    pub restarts: Vec<crate::gaps::Restart>,
 }
 
 fn min_opt(a: Option<u64>, b: u64) -> Option<u64> {
@@ -582,6 +584,7 @@ impl Recording {
             topics,
             foxglove: others.into_values().collect(),
             gaps: gaps.gaps().to_vec(),
+            restarts: gaps.restarts().to_vec(),
         })
     }
 }

@@ -252,6 +252,11 @@ impl RecordingWriter {
         self.gaps.gaps()
     }
 
+    /// Producer restarts (new incarnations) seen so far, in the order they were seen.
+    pub fn restarts(&self) -> &[crate::gaps::Restart] {
+        self.gaps.restarts()
+    }
+
     /// NF-SLAM messages written so far.
     pub fn messages(&self) -> u64 {
         self.messages
