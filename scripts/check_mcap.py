@@ -224,7 +224,7 @@ def check(path: str, allow_gaps: bool, expect: dict) -> dict:
                 foxglove[cid] = {"channel": ch.topic, "schema": schema.name if schema else "",
                                  "encoding": ch.message_encoding, "messages": 0, "bytes": 0}
 
-        counts, total, gaps = {}, 0, []
+        counts, total, gaps, restarts = {}, 0, [], []
         for _schema, channel, message in reader.iter_messages(log_time_order=False):
             total += 1
             cid = channel.id
@@ -244,7 +244,12 @@ def check(path: str, allow_gaps: bool, expect: dict) -> dict:
                     errors.append(f"{channel.topic}: seq {h['seq']}: log/publish time "
                                   f"{message.log_time}/{message.publish_time} != stamp {h['stamp_ns']}")
                 nxt = t["producers"].get(h["producer"], 0)
-                if h["seq"] != nxt:
+                # A restarted producer (incarnation k) numbers its messages from k << 40.
+                restart = (h["seq"] >> 40) > (nxt >> 40) and h["seq"] % (1 << 40) == 0
+                if restart:
+                    restarts.append({"topic": t["topic"], "producer": h["producer"],
+                                     "incarnation": h["seq"] >> 40})
+                elif h["seq"] != nxt:
                     gaps.append({"topic": t["topic"], "producer": h["producer"],
                                  "expected_seq": nxt, "got_seq": h["seq"]})
                 t["producers"][h["producer"]] = h["seq"] + 1
@@ -294,6 +299,7 @@ def check(path: str, allow_gaps: bool, expect: dict) -> dict:
         ]
         report["foxglove"] = list(foxglove.values())
         report["gaps"] = gaps
+        report["restarts"] = restarts
         report["ok"] = not errors
         return report
 
