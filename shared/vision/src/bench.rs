@@ -21,6 +21,18 @@ pub fn thread_cpu_ns() -> Option<u64> {
     Some(t.tv_sec() as u64 * 1_000_000_000 + t.tv_nsec() as u64)
 }
 
+/// Runs `f` and returns its result with the calling thread's CPU time in milliseconds (NaN where
+/// unavailable). Measurement only: nothing computed depends on it.
+pub fn cpu_ms<T>(f: impl FnOnce() -> T) -> (T, f64) {
+    let c0 = thread_cpu_ns();
+    let out = f();
+    let c = match (c0, thread_cpu_ns()) {
+        (Some(a), Some(b)) => (b - a) as f64 * 1e-6,
+        _ => f64::NAN,
+    };
+    (out, c)
+}
+
 /// Times `f` once: (wall ms, thread CPU ms or NaN).
 pub fn time_once<T>(f: impl FnOnce() -> T) -> (f64, f64, T) {
     let c0 = thread_cpu_ns();
@@ -147,6 +159,25 @@ pub struct FrontendTiming {
     pub frontend_plain_ms: f64,
     /// Stereo matches of the full front-end.
     pub stereo_matches: usize,
+    /// The 2-thread runs' schedule (thread CPU by phase), medians field by field.
+    pub schedule: crate::frontend::ScheduleProfile,
+}
+
+/// Field-by-field medians of schedule profiles.
+pub fn median_profile(v: &[crate::frontend::ScheduleProfile]) -> crate::frontend::ScheduleProfile {
+    let m = |f: &dyn Fn(&crate::frontend::ScheduleProfile) -> f64| {
+        let mut x: Vec<f64> = v.iter().map(f).collect();
+        median(&mut x)
+    };
+    crate::frontend::ScheduleProfile {
+        threads: v.first().map_or(0, |p| p.threads),
+        pyramid_cpu_ms: [m(&|p| p.pyramid_cpu_ms[0]), m(&|p| p.pyramid_cpu_ms[1])],
+        levels_cpu_ms: [m(&|p| p.levels_cpu_ms[0]), m(&|p| p.levels_cpu_ms[1])],
+        stereo_cpu_ms: [m(&|p| p.stereo_cpu_ms[0]), m(&|p| p.stereo_cpu_ms[1])],
+        serial_cpu_ms: m(&|p| p.serial_cpu_ms),
+        total_cpu_ms: m(&|p| p.total_cpu_ms),
+        critical_path_ms: m(&|p| p.critical_path_ms),
+    }
 }
 
 /// Times extraction, stereo matching and the whole front-end; `progress` is called once per
@@ -195,6 +226,7 @@ pub fn time_frontend(
         std::hint::black_box(m);
         progress();
     }
+    let mut profiles = Vec::new();
     let mut run =
         |threads: usize, densify: bool| -> Result<(f64, f64, usize), crate::VisionError> {
             let mut c = config.clone();
@@ -209,6 +241,9 @@ pub fn time_frontend(
                 ts.push(wall);
                 cs.push(cpu);
                 n = out?.stats.n_stereo;
+                if threads == 2 && densify {
+                    profiles.push(fe.last_profile());
+                }
                 progress();
             }
             Ok((median(&mut ts), median(&mut cs), n))
@@ -228,6 +263,7 @@ pub fn time_frontend(
         frontend_1thread_cpu_ms,
         frontend_plain_ms,
         stereo_matches,
+        schedule: median_profile(&profiles),
     })
 }
 

@@ -107,17 +107,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             || {},
         )?)
     };
-    // The front-end's wall time on an idle 2-core machine, from CPU times (robust to load),
-    // following `Frontend::process` on 2 threads: the left side alongside the right side's
-    // detection, then the right descriptors and the stereo matching split in halves, plus the
-    // serial rest (the 1-thread total minus the stages).
-    let (sl, sr) = (&stages.left, &stages.right);
-    let rest =
-        (timing.frontend_1thread_cpu_ms - sl.total_ms - sr.total_ms - stages.stereo_ms).max(0.0);
-    let two_core_estimate_ms = sl.total_ms.max(sr.total_ms - sr.descriptors_ms)
-        + 0.5 * sr.descriptors_ms
-        + 0.5 * stages.stereo_ms
-        + rest;
+    // The front-end's wall time on an idle 2-core machine, from thread CPU times (robust to
+    // load): per parallel phase of the 2-thread schedule the busier thread, plus the serial part.
+    let two_core_estimate_ms = timing.schedule.critical_path_ms;
     let ratio = opencv.as_ref().map(|o| o.ratio);
     let ratio_cpu = opencv.as_ref().map(|o| o.ratio_cpu);
     let gain = densification_gain(&config, camera, &left, &right, &dets)?;
@@ -166,8 +158,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             timing.frontend_plain_ms,
             timing.stereo_matches
         );
+        let sc = &timing.schedule;
         println!(
-            "front-end per stereo frame, idle 2-core estimate from CPU times: {two_core_estimate_ms:.2} ms"
+            "front-end per stereo frame, idle 2-core estimate from CPU times: {two_core_estimate_ms:.2} ms (2-thread schedule, ms CPU calling/helper thread: pyramids {:.2}/{:.2}, level tasks {:.2}/{:.2}, stereo {:.2}/{:.2}, serial {:.2}; total {:.2})",
+            sc.pyramid_cpu_ms[0],
+            sc.pyramid_cpu_ms[1],
+            sc.levels_cpu_ms[0],
+            sc.levels_cpu_ms[1],
+            sc.stereo_cpu_ms[0],
+            sc.stereo_cpu_ms[1],
+            sc.serial_cpu_ms,
+            sc.total_cpu_ms
         );
         let row = |name: &str, f: &dyn Fn(&SideStages) -> f64| {
             println!(

@@ -10,7 +10,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 use crate::orb::{LevelFeatures, OrbConfig, OrbExtractor, OrbFeatures, Roi, merge_roi_levels};
 use crate::pyramid::Pyramid;
-use crate::stereo::{StereoMatches, compute_stereo_matches_threads};
+use crate::stereo::StereoMatches;
 
 /// Front-end settings.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -198,72 +198,186 @@ fn assemble_side(levels: Vec<GreyImage>, n_plans: usize, outs: Vec<LevelFeatures
     }
 }
 
-/// Both sides on two threads. First each thread builds one side's pyramid (the same work for
-/// both); then both threads pull (side, level) tasks from one fixed list, largest first
-/// (level 0 of the right side, of the left side, then level 1, ...), each task the whole
-/// per-level work of [`OrbExtractor::extract_level`]. Every task's result is a pure function of
-/// its inputs and lands in its own slot, so which thread runs it changes nothing.
-fn extract_two_threads(
+/// What the helper thread of [`process_two_threads`] reports, with its thread CPU time (ms).
+enum FromHelper {
+    /// The right pyramid (and ROI plans) is published.
+    Pyramid(f64),
+    /// Its share of the (side, level) work list.
+    Levels(Vec<(usize, LevelFeatures)>, f64),
+    /// Its share of the stereo matching chunks.
+    Stereo(Vec<(usize, crate::stereo::Part)>, f64),
+}
+
+/// The whole frame on two threads: one helper thread for the frame, three phases.
+/// 1. Each thread builds one side's pyramid (the same work for both).
+/// 2. Both pull (side, level) tasks from one fixed list, largest first (level 0 of the right
+///    side, of the left side, then level 1, ...), each the whole per-level work of
+///    [`OrbExtractor::extract_level`].
+/// 3. The calling thread assembles both sides and the right row table; both pull chunks of
+///    left keypoints for stereo matching.
+///
+/// Every task's result is a pure function of its inputs and lands in its own slot (sorted by
+/// task index), so which thread runs which task changes nothing. The threads hand over through
+/// channels: if one of them panics the other's receive fails and it returns, and the scope
+/// propagates the panic (no wait can block forever).
+#[allow(clippy::too_many_arguments)]
+fn process_two_threads(
     ex: &OrbExtractor,
     exr: &OrbExtractor,
     left: &GreyImage,
     right: &GreyImage,
     rois_l: &[Roi],
     rois_r: &[Roi],
-) -> (SideOutput, SideOutput) {
-    let side_plan = |e: &OrbExtractor, img: &GreyImage, rois: &[Roi]| {
+    bf: f32,
+    baseline: f32,
+    prof: &mut ScheduleProfile,
+) -> (SideOutput, SideOutput, StereoMatches) {
+    use crate::bench::cpu_ms;
+    use std::sync::{OnceLock, mpsc};
+    type Plan = (Vec<GreyImage>, Vec<Vec<crate::orb::RoiRect>>);
+    let side_plan = |e: &OrbExtractor, img: &GreyImage, rois: &[Roi]| -> Plan {
         let levels = Pyramid::build_levels(img, e.scales());
         let plans = e.roi_plans(&levels, rois);
         (levels, plans)
     };
-    let ((lv, lp), (rv, rp)) = std::thread::scope(|s| {
-        let h = s.spawn(|| side_plan(exr, right, rois_r));
-        let l = side_plan(ex, left, rois_l);
-        (l, h.join().expect("right pyramid thread panicked"))
-    });
-    let n = lv.len().max(rv.len());
-    let tasks: Vec<(usize, usize)> = (0..n)
+    let left_plan: OnceLock<Plan> = OnceLock::new();
+    let right_plan: OnceLock<Plan> = OnceLock::new();
+    let sides: OnceLock<(SideOutput, SideOutput, crate::stereo::RowTable)> = OnceLock::new();
+    let n_levels = ex.scales().len().max(exr.scales().len());
+    let tasks: Vec<(usize, usize)> = (0..n_levels)
         .flat_map(|level| [(1, level), (0, level)])
-        .filter(|&(side, level)| level < if side == 0 { lv.len() } else { rv.len() })
+        .filter(|&(side, level)| level < if side == 0 { ex } else { exr }.scales().len())
         .collect();
-    let next = AtomicUsize::new(0);
+    let next_task = AtomicUsize::new(0);
+    let next_chunk = AtomicUsize::new(0);
     let work = || {
         let mut done = Vec::new();
         loop {
-            let i = next.fetch_add(1, Ordering::Relaxed);
+            let i = next_task.fetch_add(1, Ordering::Relaxed);
             let Some(&(side, level)) = tasks.get(i) else {
                 break;
             };
-            let out = if side == 0 {
-                ex.extract_level(&lv, level, &lp)
+            let (e, plan) = if side == 0 {
+                (ex, &left_plan)
             } else {
-                exr.extract_level(&rv, level, &rp)
+                (exr, &right_plan)
             };
-            done.push((i, out));
+            let (levels, plans) = plan.get().expect("pyramids are published before tasks");
+            done.push((i, e.extract_level(levels, level, plans)));
         }
         done
     };
-    let mut done = std::thread::scope(|s| {
-        let h = s.spawn(work);
-        let mut d = work();
-        d.extend(h.join().expect("extraction thread panicked"));
-        d
-    });
-    done.sort_by_key(|(i, _)| *i);
-    let (mut outs_l, mut outs_r) = (Vec::new(), Vec::new());
-    for (i, out) in done {
-        // Tasks of one side appear in ascending level order in the list.
-        if tasks[i].0 == 0 {
-            outs_l.push(out);
-        } else {
-            outs_r.push(out);
+    // The sides are assembled without their level images (they stay in the plans until the
+    // scope ends): stereo matching reads them from there.
+    let stereo = |(l, r, table): &(SideOutput, SideOutput, crate::stereo::RowTable)| {
+        let (Some((lv, _)), Some((rv, _))) = (left_plan.get(), right_plan.get()) else {
+            return Vec::new();
+        };
+        let ctx = crate::stereo::Ctx::new(
+            &l.features,
+            lv,
+            &r.features,
+            rv,
+            ex.scales(),
+            bf,
+            baseline,
+            table,
+        );
+        ctx.match_chunks(&next_chunk)
+    };
+    let matches = std::thread::scope(|s| {
+        let (to_main, from_helper) = mpsc::channel::<FromHelper>();
+        let (to_helper, from_main) = mpsc::channel::<()>();
+        let (work, stereo, sides, right_plan) = (&work, &stereo, &sides, &right_plan);
+        s.spawn(move || {
+            let (_, c) = cpu_ms(|| right_plan.set(side_plan(exr, right, rois_r)));
+            if to_main.send(FromHelper::Pyramid(c)).is_err() || from_main.recv().is_err() {
+                return;
+            }
+            let (done, c) = cpu_ms(work);
+            if to_main.send(FromHelper::Levels(done, c)).is_err() || from_main.recv().is_err() {
+                return;
+            }
+            if let Some(sd) = sides.get() {
+                let (parts, c) = cpu_ms(|| stereo(sd));
+                let _ = to_main.send(FromHelper::Stereo(parts, c));
+            }
+        });
+        let (_, c) = cpu_ms(|| left_plan.set(side_plan(ex, left, rois_l)));
+        prof.pyramid_cpu_ms[0] = c;
+        to_helper.send(()).ok()?;
+        let Ok(FromHelper::Pyramid(c)) = from_helper.recv() else {
+            return None;
+        };
+        prof.pyramid_cpu_ms[1] = c;
+        let (mut done, c) = cpu_ms(work);
+        prof.levels_cpu_ms[0] = c;
+        let Ok(FromHelper::Levels(d, c)) = from_helper.recv() else {
+            return None;
+        };
+        prof.levels_cpu_ms[1] = c;
+        done.extend(d);
+        done.sort_by_key(|(i, _)| *i);
+        let (mut outs_l, mut outs_r) = (Vec::new(), Vec::new());
+        for (i, out) in done {
+            // Tasks of one side appear in ascending level order in the list.
+            if tasks[i].0 == 0 {
+                outs_l.push(out);
+            } else {
+                outs_r.push(out);
+            }
         }
-    }
-    let (npl, npr) = (lp.len(), rp.len());
-    (
-        assemble_side(lv, npl, outs_l),
-        assemble_side(rv, npr, outs_r),
-    )
+        let (Some((lv, lp)), Some((_, rp))) = (left_plan.get(), right_plan.get()) else {
+            return None;
+        };
+        let l = assemble_side(Vec::new(), lp.len(), outs_l);
+        let r = assemble_side(Vec::new(), rp.len(), outs_r);
+        let table = crate::stereo::RowTable::build(&r.features, lv[0].height as usize, ex.scales());
+        let n = l.features.keypoints.len();
+        let sd = sides.get_or_init(|| (l, r, table));
+        to_helper.send(()).ok()?;
+        let (mut parts, c) = cpu_ms(|| stereo(sd));
+        prof.stereo_cpu_ms[0] = c;
+        let Ok(FromHelper::Stereo(p, c)) = from_helper.recv() else {
+            return None;
+        };
+        prof.stereo_cpu_ms[1] = c;
+        parts.extend(p);
+        parts.sort_by_key(|(c, _)| *c);
+        Some(crate::stereo::finish(
+            parts.into_iter().map(|(_, p)| p).collect(),
+            n,
+        ))
+    })
+    .expect("the front-end helper thread ended early");
+    let (mut l, mut r, _) = sides.into_inner().expect("sides are assembled");
+    l.pyramid.levels = left_plan.into_inner().expect("left pyramid").0;
+    r.pyramid.levels = right_plan.into_inner().expect("right pyramid").0;
+    (l, r, matches)
+}
+
+/// Thread CPU times (milliseconds) of the last processed frame by phase of the schedule:
+/// `[calling thread, helper thread]` for the parallel phases. Measurement only (the output
+/// never depends on it); on a loaded machine it shows the work each core did, where wall time
+/// also counts waiting for a core.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct ScheduleProfile {
+    /// Threads used.
+    pub threads: usize,
+    /// Pyramids (left on the calling thread, right on the helper).
+    pub pyramid_cpu_ms: [f64; 2],
+    /// The (side, level) work list.
+    pub levels_cpu_ms: [f64; 2],
+    /// Stereo matching chunks.
+    pub stereo_cpu_ms: [f64; 2],
+    /// Everything else, on the calling thread (side assembly, stereo row table and outlier
+    /// test, output assembly).
+    pub serial_cpu_ms: f64,
+    /// All CPU time of the frame.
+    pub total_cpu_ms: f64,
+    /// The frame's wall time on otherwise idle cores: per parallel phase the busier thread,
+    /// plus the serial part (thread start-up and join not included).
+    pub critical_path_ms: f64,
 }
 
 /// The front-end: `Frontend::new(config, camera)`, then `process` per stereo frame.
@@ -273,6 +387,7 @@ pub struct Frontend {
     extractor: OrbExtractor,
     right_extractor: OrbExtractor,
     counters: FrontendCounters,
+    profile: ScheduleProfile,
 }
 
 impl Frontend {
@@ -312,6 +427,7 @@ impl Frontend {
             extractor,
             right_extractor,
             counters: FrontendCounters::default(),
+            profile: ScheduleProfile::default(),
         })
     }
 
@@ -333,6 +449,11 @@ impl Frontend {
     /// Running counters.
     pub fn counters(&self) -> FrontendCounters {
         self.counters
+    }
+
+    /// Thread CPU times of the last processed frame by phase (measurement only).
+    pub fn last_profile(&self) -> ScheduleProfile {
+        self.profile
     }
 
     /// Sets the thread count (1 or 2 are meaningful); results do not depend on it.
@@ -412,28 +533,51 @@ impl Frontend {
             }
         }
         self.counters.frames += 1;
+        let c0 = crate::bench::thread_cpu_ns();
+        let mut prof = ScheduleProfile {
+            threads: self.config.threads.min(2),
+            ..ScheduleProfile::default()
+        };
         let (rois_l, rois_r) = self.rois(detections);
         let ex = &self.extractor;
         let exr = &self.right_extractor;
-        let (l, r) = if self.config.threads >= 2 {
-            extract_two_threads(ex, exr, left, right, &rois_l, &rois_r)
-        } else {
-            (
-                extract_side(ex, left, &rois_l),
-                extract_side(exr, right, &rois_r),
+        let (bf, baseline) = (self.camera.bf() as f32, self.camera.baseline as f32);
+        let (l, r, matches) = if self.config.threads >= 2 {
+            process_two_threads(
+                ex, exr, left, right, &rois_l, &rois_r, bf, baseline, &mut prof,
             )
+        } else {
+            let ((l, r), c) = crate::bench::cpu_ms(|| {
+                (
+                    extract_side(ex, left, &rois_l),
+                    extract_side(exr, right, &rois_r),
+                )
+            });
+            prof.levels_cpu_ms[0] = c;
+            let m = crate::stereo::stereo_matches_profiled(
+                &l.features,
+                &l.pyramid,
+                &r.features,
+                &r.pyramid,
+                ex.scales(),
+                bf,
+                baseline,
+                1,
+                &mut prof.stereo_cpu_ms,
+            );
+            (l, r, m)
         };
-        let matches = compute_stereo_matches_threads(
-            &l.features,
-            &l.pyramid,
-            &r.features,
-            &r.pyramid,
-            ex.scales(),
-            self.camera.bf() as f32,
-            self.camera.baseline as f32,
-            self.config.threads.min(2),
-        );
-        Ok(self.assemble(frame_id, &l, &r, &matches, detections, rois_l.len()))
+        let out = self.assemble(frame_id, &l, &r, &matches, detections, rois_l.len());
+        if let (Some(a), Some(b)) = (c0, crate::bench::thread_cpu_ns()) {
+            let main = (b - a) as f64 * 1e-6;
+            let phases = [prof.pyramid_cpu_ms, prof.levels_cpu_ms, prof.stereo_cpu_ms];
+            prof.serial_cpu_ms = (main - phases.iter().map(|p| p[0]).sum::<f64>()).max(0.0);
+            prof.total_cpu_ms = main + phases.iter().map(|p| p[1]).sum::<f64>();
+            prof.critical_path_ms =
+                prof.serial_cpu_ms + phases.iter().map(|p| p[0].max(p[1])).sum::<f64>();
+        }
+        self.profile = prof;
+        Ok(out)
     }
 
     fn assemble(
@@ -543,9 +687,43 @@ mod tests {
         for (a, b) in side.pyramid.blurred.iter().zip(&pyr.blurred) {
             assert_eq!(a.data, b.data);
         }
-        // Two threads (the per-level work list) give the same.
-        let (l, r) = extract_two_threads(&ex, &ex, &img, &img, &rois, &rois[..1]);
+        // Two threads (the per-level work list) give the same. The right image: the left one
+        // 6 pixels to the left (disparity 6), new noise.
+        let mut right = GreyImage::new(w, h);
+        for y in 0..h {
+            for x in 0..w {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                let v = (img.get((x + 6).min(w - 1), y) as u32 + (s >> 61) as u32).min(255);
+                right.set(x, y, v as u8);
+            }
+        }
+        let mut prof = ScheduleProfile::default();
+        let (l, r, m) = process_two_threads(
+            &ex,
+            &ex,
+            &img,
+            &right,
+            &rois,
+            &rois[..1],
+            300.0,
+            0.5,
+            &mut prof,
+        );
         assert_eq!(l.features, reference);
-        assert_eq!(r.features, extract_side(&ex, &img, &rois[..1]).features);
+        let r1 = extract_side(&ex, &right, &rois[..1]);
+        assert_eq!(r.features, r1.features);
+        let m1 = crate::stereo::compute_stereo_matches(
+            &side.features,
+            &side.pyramid,
+            &r1.features,
+            &r1.pyramid,
+            ex.scales(),
+            300.0,
+            0.5,
+        );
+        assert!(m1.n_matched() > 100, "{}", m1.n_matched());
+        assert_eq!(m, m1);
     }
 }

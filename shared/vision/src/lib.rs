@@ -95,7 +95,8 @@ pub use detection::{
     read_mots_png, read_mots_txt,
 };
 pub use frontend::{
-    FrameStats, Frontend, FrontendConfig, FrontendCounters, StereoFeature, StereoFeatures,
+    FrameStats, Frontend, FrontendConfig, FrontendCounters, ScheduleProfile, StereoFeature,
+    StereoFeatures,
 };
 pub use orb::{Descriptor, KeyPoint, OrbConfig, OrbExtractor, OrbFeatures, Roi, hamming};
 pub use pyramid::Pyramid;

@@ -14,6 +14,8 @@
 //!
 //! Unmatched keypoints have `u_right = depth = -1`.
 
+use nfslam_geometry::GreyImage;
+
 use crate::orb::{OrbFeatures, hamming};
 use crate::pyramid::Pyramid;
 
@@ -86,91 +88,123 @@ pub fn compute_stereo_matches_threads(
     baseline: f32,
     threads: usize,
 ) -> StereoMatches {
+    let mut cpu = [0.0; 2];
+    stereo_matches_profiled(
+        left, left_pyr, right, right_pyr, scales, bf, baseline, threads, &mut cpu,
+    )
+}
+
+/// [`compute_stereo_matches_threads`], also reporting the thread CPU time (ms, measurement
+/// only) of the parallel matching: `cpu[0]` the calling thread's, `cpu[1]` the largest helper's.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn stereo_matches_profiled(
+    left: &OrbFeatures,
+    left_pyr: &Pyramid,
+    right: &OrbFeatures,
+    right_pyr: &Pyramid,
+    scales: &[f32],
+    bf: f32,
+    baseline: f32,
+    threads: usize,
+    cpu: &mut [f64; 2],
+) -> StereoMatches {
     let n = left.keypoints.len();
-    let n_rows = left_pyr.levels[0].height as usize;
-
-    // Row table: flat lists per row (counting sort keeps right-keypoint order within a row).
-    let mut counts = vec![0u32; n_rows + 1];
-    let row_span = |y: f32, octave: u8| -> (i64, i64) {
-        let r = 2.0 * scales[octave as usize];
-        (
-            ((y - r).floor() as i64).max(0),
-            ((y + r).ceil() as i64).min(n_rows as i64 - 1),
-        )
-    };
-    for kp in &right.keypoints {
-        let (a, b) = row_span(kp.y, kp.octave);
-        for yi in a..=b {
-            counts[yi as usize + 1] += 1;
-        }
-    }
-    for i in 0..n_rows {
-        counts[i + 1] += counts[i];
-    }
-    let mut fill = counts.clone();
-    let mut rows = vec![
-        Candidate {
-            x: 0.0,
-            index: 0,
-            octave: 0
-        };
-        counts[n_rows] as usize
-    ];
-    for (ir, kp) in right.keypoints.iter().enumerate() {
-        let (a, b) = row_span(kp.y, kp.octave);
-        let c = Candidate {
-            x: kp.x,
-            index: ir as u32,
-            octave: kp.octave as i32,
-        };
-        for yi in a..=b {
-            rows[fill[yi as usize] as usize] = c;
-            fill[yi as usize] += 1;
-        }
-    }
-
+    let table = RowTable::build(right, left_pyr.levels[0].height as usize, scales);
     let ctx = Ctx {
         left,
-        left_pyr,
+        left_levels: &left_pyr.levels,
         right,
-        right_pyr,
+        right_levels: &right_pyr.levels,
         scales,
         bf,
         baseline,
-        counts: &counts,
-        rows: &rows,
+        counts: &table.counts,
+        rows: &table.rows,
     };
     let threads = threads.clamp(1, 8).min(n.max(1));
     let parts: Vec<Part> = if threads == 1 {
-        vec![ctx.match_range(0, n)]
+        let (p, c) = crate::bench::cpu_ms(|| ctx.match_range(0, n));
+        cpu[0] = c;
+        vec![p]
     } else {
-        // Fixed chunks of consecutive keypoints pulled from a counter (the cost per keypoint
-        // varies a lot, so contiguous halves balance badly); results sorted back by chunk.
-        const CHUNK: usize = 96;
-        let n_chunks = n.div_ceil(CHUNK);
         let next = std::sync::atomic::AtomicUsize::new(0);
-        let work = || {
-            let mut done = Vec::new();
-            loop {
-                let c = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                if c >= n_chunks {
-                    break;
-                }
-                done.push((c, ctx.match_range(c * CHUNK, ((c + 1) * CHUNK).min(n))));
-            }
-            done
-        };
         let mut done = std::thread::scope(|s| {
-            let handles: Vec<_> = (1..threads).map(|_| s.spawn(work)).collect();
-            let mut d = work();
+            let handles: Vec<_> = (1..threads)
+                .map(|_| s.spawn(|| crate::bench::cpu_ms(|| ctx.match_chunks(&next))))
+                .collect();
+            let (mut d, c) = crate::bench::cpu_ms(|| ctx.match_chunks(&next));
+            cpu[0] = c;
             for h in handles {
-                d.extend(h.join().expect("stereo matching thread panicked"));
+                let (part, c) = h.join().expect("stereo matching thread panicked");
+                cpu[1] = cpu[1].max(c);
+                d.extend(part);
             }
             d
         });
         done.sort_by_key(|(c, _)| *c);
         done.into_iter().map(|(_, p)| p).collect()
     };
+    finish(parts, n)
+}
+
+/// Right keypoints indexed by image row: a right keypoint of octave `o` at row `y` is listed
+/// in rows `floor(y - 2 s_o) ..= ceil(y + 2 s_o)` (counting sort: right-keypoint order within
+/// a row).
+pub(crate) struct RowTable {
+    counts: Vec<u32>,
+    rows: Vec<Candidate>,
+}
+
+impl RowTable {
+    /// The table of `right` for an image of `n_rows` rows.
+    pub(crate) fn build(right: &OrbFeatures, n_rows: usize, scales: &[f32]) -> Self {
+        let mut counts = vec![0u32; n_rows + 1];
+        let row_span = |y: f32, octave: u8| -> (i64, i64) {
+            let r = 2.0 * scales[octave as usize];
+            (
+                ((y - r).floor() as i64).max(0),
+                ((y + r).ceil() as i64).min(n_rows as i64 - 1),
+            )
+        };
+        for kp in &right.keypoints {
+            let (a, b) = row_span(kp.y, kp.octave);
+            for yi in a..=b {
+                counts[yi as usize + 1] += 1;
+            }
+        }
+        for i in 0..n_rows {
+            counts[i + 1] += counts[i];
+        }
+        let mut fill = counts.clone();
+        let mut rows = vec![
+            Candidate {
+                x: 0.0,
+                index: 0,
+                octave: 0
+            };
+            counts[n_rows] as usize
+        ];
+        for (ir, kp) in right.keypoints.iter().enumerate() {
+            let (a, b) = row_span(kp.y, kp.octave);
+            let c = Candidate {
+                x: kp.x,
+                index: ir as u32,
+                octave: kp.octave as i32,
+            };
+            for yi in a..=b {
+                rows[fill[yi as usize] as usize] = c;
+                fill[yi as usize] += 1;
+            }
+        }
+        Self { counts, rows }
+    }
+}
+
+/// Left keypoints per chunk of [`Ctx::match_chunks`].
+const CHUNK: usize = 96;
+
+/// Merges the parts of consecutive keypoint ranges (in order) and runs the outlier test.
+pub(crate) fn finish(parts: Vec<Part>, n: usize) -> StereoMatches {
     let mut u_right = Vec::with_capacity(n);
     let mut depth = Vec::with_capacity(n);
     let mut dist_idx: Vec<(i32, usize)> = Vec::with_capacity(n);
@@ -194,7 +228,7 @@ pub fn compute_stereo_matches_threads(
 }
 
 /// What one range of left keypoints produces.
-struct Part {
+pub(crate) struct Part {
     u_right: Vec<f32>,
     depth: Vec<f32>,
     dist_idx: Vec<(i32, usize)>,
@@ -203,7 +237,7 @@ struct Part {
 
 /// A right keypoint as a row list holds it (what the candidate test reads, contiguous).
 #[derive(Clone, Copy)]
-struct Candidate {
+pub(crate) struct Candidate {
     /// Column at level 0.
     x: f32,
     /// Index in the right keypoints.
@@ -213,16 +247,60 @@ struct Candidate {
 }
 
 /// Shared inputs of the matching threads.
-struct Ctx<'a> {
+pub(crate) struct Ctx<'a> {
     left: &'a OrbFeatures,
-    left_pyr: &'a Pyramid,
+    left_levels: &'a [GreyImage],
     right: &'a OrbFeatures,
-    right_pyr: &'a Pyramid,
+    right_levels: &'a [GreyImage],
     scales: &'a [f32],
     bf: f32,
     baseline: f32,
     counts: &'a [u32],
     rows: &'a [Candidate],
+}
+
+impl<'a> Ctx<'a> {
+    /// The matching inputs; `table` is [`RowTable::build`] of `right`.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn new(
+        left: &'a OrbFeatures,
+        left_levels: &'a [GreyImage],
+        right: &'a OrbFeatures,
+        right_levels: &'a [GreyImage],
+        scales: &'a [f32],
+        bf: f32,
+        baseline: f32,
+        table: &'a RowTable,
+    ) -> Self {
+        Self {
+            left,
+            left_levels,
+            right,
+            right_levels,
+            scales,
+            bf,
+            baseline,
+            counts: &table.counts,
+            rows: &table.rows,
+        }
+    }
+
+    /// Pulls chunks of [`CHUNK`] consecutive left keypoints from `next` until none is left;
+    /// returns (chunk index, part) pairs. Any number of threads may share `next`: sorted by
+    /// chunk, the parts of all of them cover the keypoints in order.
+    pub(crate) fn match_chunks(&self, next: &std::sync::atomic::AtomicUsize) -> Vec<(usize, Part)> {
+        let n = self.left.keypoints.len();
+        let n_chunks = n.div_ceil(CHUNK);
+        let mut done = Vec::new();
+        loop {
+            let c = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            if c >= n_chunks {
+                break;
+            }
+            done.push((c, self.match_range(c * CHUNK, ((c + 1) * CHUNK).min(n))));
+        }
+        done
+    }
 }
 
 /// Step 5: matches whose SAD is at least `1.5 * 1.4 * median` are removed.
@@ -316,16 +394,16 @@ impl Ctx<'_> {
     fn match_range(&self, start: usize, end: usize) -> Part {
         let Ctx {
             left,
-            left_pyr,
+            left_levels,
             right,
-            right_pyr,
+            right_levels,
             scales,
             bf,
             baseline,
             counts,
             rows,
         } = *self;
-        let n_rows = left_pyr.levels[0].height as usize;
+        let n_rows = left_levels[0].height as usize;
         let th_orb_dist = (TH_HIGH + TH_LOW) / 2;
         let mut u_right = vec![-1.0f32; end - start];
         let mut depth = vec![-1.0f32; end - start];
@@ -377,8 +455,8 @@ impl Ctx<'_> {
             let su_l = (kp_l.x * inv).round() as i32;
             let sv_l = (kp_l.y * inv).round() as i32;
             let su_r0 = (u_r0 * inv).round() as i32;
-            let img_l = &left_pyr.levels[kp_l.octave as usize];
-            let img_r = &right_pyr.levels[kp_l.octave as usize];
+            let img_l = &left_levels[kp_l.octave as usize];
+            let img_r = &right_levels[kp_l.octave as usize];
             let (wl, hl) = (img_l.width as i32, img_l.height as i32);
             let wr = img_r.width as i32;
             // ORB-SLAM2's bound test (its `iniu = scaleduR0 + L - w`), plus the true window bounds:
