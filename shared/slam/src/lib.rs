@@ -1,6 +1,7 @@
 //! Stereo SLAM mapper library (ORB-SLAM2's role): factor graph and bundle adjustment,
-//! pose-only optimisation, map, ORB matching, tracking and local mapping, bag-of-words
-//! vocabulary, relocalisation and loop closing (essential graph on faer sparse Cholesky, then
+//! pose-only optimisation, map, ORB matching, tracking and local mapping (stereo and two-view
+//! triangulated points, [`triangulate`]; fusion of duplicates and culling, [`fusion`]),
+//! bag-of-words vocabulary, relocalisation and loop closing (essential graph on faer sparse Cholesky, then
 //! global BA), and the end-to-end evaluation on rendered sequences ([`sim_eval`]).
 //!
 //! The mapper service calls [`Tracker::track`] per frame and [`Tracker::take_changes`] to
@@ -20,6 +21,7 @@ pub mod ba;
 pub mod bench;
 pub mod cli;
 pub mod frame;
+pub mod fusion;
 pub mod graph;
 pub mod loop_closing;
 pub mod map;
@@ -29,6 +31,7 @@ pub mod pose_opt;
 pub mod sim_eval;
 pub mod synthetic;
 pub mod tracker;
+pub mod triangulate;
 pub mod vocab;
 
 pub use frame::{Descriptor, FrameObservation, Keypoint};

@@ -377,28 +377,10 @@ impl Tracker {
         Some((t_cw, matches))
     }
 
-    /// Replaces point `old` by `new` in every keyframe that observes `old`.
+    /// Replaces point `old` by `new` in every keyframe that observes `old`
+    /// ([`crate::map::Map::replace_point`]).
     fn replace_point(&mut self, old: PointId, new: PointId) {
-        if old == new {
-            return;
-        }
-        let Some(mp) = self.map.points.get(&old) else {
-            return;
-        };
-        let obs: Vec<(KfId, usize)> = mp.observations.iter().map(|(&k, &i)| (k, i)).collect();
-        for (k, i) in obs {
-            let has = self
-                .map
-                .points
-                .get(&new)
-                .is_some_and(|n| n.observations.contains_key(&k));
-            if !has {
-                self.map.add_observation(new, k, i);
-            } else if let Some(kf) = self.map.keyframes.get_mut(&k) {
-                kf.points[i] = None;
-            }
-        }
-        self.map.erase_point(old);
+        self.map.replace_point(old, new, &self.pyramid);
     }
 
     /// ORB-SLAM2 `CorrectLoop`, SE3 version.

@@ -258,11 +258,31 @@ impl Map {
         id
     }
 
-    /// Adds an observation of point `p` by keypoint `idx` of keyframe `kf`.
+    /// Adds an observation of point `p` by keypoint `idx` of keyframe `kf`. Keeps the two
+    /// sides consistent: a previous observation of `p` in `kf` (another keypoint) and a
+    /// previous point of the keypoint lose that association.
     pub fn add_observation(&mut self, p: PointId, kf: KfId, idx: usize) {
-        if let Some(mp) = self.points.get_mut(&p) {
-            mp.observations.insert(kf, idx);
-            self.keyframes.get_mut(&kf).unwrap().points[idx] = Some(p);
+        let Some(mp) = self.points.get_mut(&p) else {
+            return;
+        };
+        let before = mp.observations.insert(kf, idx);
+        let k = self.keyframes.get_mut(&kf).unwrap();
+        if let Some(b) = before
+            && b != idx
+            && k.points[b] == Some(p)
+        {
+            k.points[b] = None;
+        }
+        let prev = k.points[idx].replace(p);
+        if let Some(q) = prev
+            && q != p
+            && let Some(mq) = self.points.get_mut(&q)
+            && mq.observations.get(&kf) == Some(&idx)
+        {
+            mq.observations.remove(&kf);
+            if mq.observations.is_empty() {
+                self.erase_point(q);
+            }
         }
     }
 
@@ -296,6 +316,74 @@ impl Map {
         }
     }
 
+    /// Replaces point `old` by `new` (ORB-SLAM2 `MapPoint::Replace`): every observation of
+    /// `old` moves to `new`, except in keyframes that already observe `new` (there the keypoint
+    /// loses its point); the visible/found counters add up, `old` is erased and `new`'s
+    /// normal, distances and descriptor are recomputed. Does nothing if either is missing or
+    /// they are the same point.
+    pub fn replace_point(&mut self, old: PointId, new: PointId, pyr: &ScalePyramid) {
+        if old == new || !self.points.contains_key(&new) {
+            return;
+        }
+        let Some(mp) = self.points.get(&old) else {
+            return;
+        };
+        let obs: Vec<(KfId, usize)> = mp.observations.iter().map(|(&k, &i)| (k, i)).collect();
+        let (visible, found) = (mp.visible, mp.found);
+        for (k, i) in obs {
+            if self.points[&new].observations.contains_key(&k) {
+                if let Some(kf) = self.keyframes.get_mut(&k)
+                    && kf.points[i] == Some(old)
+                {
+                    kf.points[i] = None;
+                }
+            } else {
+                self.add_observation(new, k, i);
+            }
+        }
+        let n = self.points.get_mut(&new).unwrap();
+        n.visible += visible;
+        n.found += found;
+        self.erase_point(old);
+        self.update_point(new, pyr);
+    }
+
+    /// Checks that observations and keyframe associations agree: every keypoint's point
+    /// exists and lists that keypoint, every observation names an existing keyframe whose
+    /// keypoint holds the point. Returns the first inconsistency found.
+    pub fn check_consistency(&self) -> Result<(), String> {
+        for (&kf, k) in &self.keyframes {
+            for (i, p) in k.points.iter().enumerate() {
+                let Some(p) = p else { continue };
+                match self.points.get(p) {
+                    None => return Err(format!("keyframe {kf} keypoint {i}: point {p} missing")),
+                    Some(mp) if mp.observations.get(&kf) != Some(&i) => {
+                        return Err(format!(
+                            "keyframe {kf} keypoint {i} holds point {p}, whose observation in \
+                             {kf} is {:?}",
+                            mp.observations.get(&kf)
+                        ));
+                    }
+                    Some(_) => {}
+                }
+            }
+        }
+        for (&p, mp) in &self.points {
+            for (&kf, &i) in &mp.observations {
+                let held = self
+                    .keyframes
+                    .get(&kf)
+                    .and_then(|k| k.points.get(i).copied());
+                if held != Some(Some(p)) {
+                    return Err(format!(
+                        "point {p} observed by keyframe {kf} keypoint {i}, which holds {held:?}"
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// Recomputes normal, distance bounds and representative descriptor of a point.
     pub fn update_point(&mut self, p: PointId, pyr: &ScalePyramid) {
         let Some(mp) = self.points.get(&p) else {
@@ -321,14 +409,22 @@ impl Map {
         let level = k.keypoints[idx].octave;
         let max_dist = dist * pyr.factor(level);
         let min_dist = max_dist / pyr.factors[ScalePyramid::LEVELS - 1];
-        // Distinctive descriptor: least median distance to the others.
+        // Distinctive descriptor: least median distance to the others (each pair once).
+        let n = descs.len();
+        let mut dist = vec![0u32; n * n];
+        for i in 0..n {
+            for j in i + 1..n {
+                let d = hamming(&descs[i], &descs[j]);
+                dist[i * n + j] = d;
+                dist[j * n + i] = d;
+            }
+        }
         let mut best = (u32::MAX, 0);
-        for (i, a) in descs.iter().enumerate() {
-            let mut d: Vec<u32> = descs.iter().map(|b| hamming(a, b)).collect();
-            d.sort_unstable();
-            let med = d[(d.len() - 1) / 2];
-            if med < best.0 {
-                best = (med, i);
+        for i in 0..n {
+            let row = &mut dist[i * n..(i + 1) * n];
+            let (_, med, _) = row.select_nth_unstable((n - 1) / 2);
+            if *med < best.0 {
+                best = (*med, i);
             }
         }
         let desc = descs[best.1];

@@ -81,6 +81,12 @@ fn same_input_gives_identical_output_and_a_consistent_map() {
     assert_eq!(a, b, "two runs differ");
     let map = &ta.map;
     assert!(map.keyframes.len() >= 2);
+    // Both directions of every association agree (fusion and culling keep them so), and
+    // fusion did merge duplicates (every keypoint of this synthetic street has stereo depth,
+    // so all get stereo points and two-view triangulation finds none to add here).
+    map.check_consistency().unwrap();
+    let st = ta.stats();
+    assert!(st.fused_points > 0, "{st:?}");
     let first = *map.keyframes.keys().next().unwrap();
     for (id, kf) in &map.keyframes {
         // Spanning tree: every keyframe but the first has a live parent that lists it.

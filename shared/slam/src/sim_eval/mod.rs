@@ -124,6 +124,8 @@ pub struct RunReport {
     pub loops_closed: usize,
     /// Relocalisations.
     pub relocalisations: usize,
+    /// The tracker's counters (also triangulated and fused points).
+    pub stats: crate::tracker::TrackerStats,
     /// Ground-truth path length, metres.
     pub path_length_m: f64,
     /// ATE RMSE after SE3 alignment, metres.
@@ -153,10 +155,21 @@ pub fn run_tracker(
     obs: &[FrameObservation],
     gt: &[Se3],
     loop_closing: bool,
-    mut progress: impl FnMut(usize, usize),
+    progress: impl FnMut(usize, usize),
 ) -> Result<RunReport, SimEvalError> {
     let mut params = TrackerParams::new(camera);
     params.loop_closing = loop_closing;
+    run_tracker_with(params, obs, gt, progress)
+}
+
+/// [`run_tracker`] with explicit tracker settings.
+pub fn run_tracker_with(
+    params: TrackerParams,
+    obs: &[FrameObservation],
+    gt: &[Se3],
+    mut progress: impl FnMut(usize, usize),
+) -> Result<RunReport, SimEvalError> {
+    let loop_closing = params.loop_closing;
     let mut tracker = Tracker::new(params);
     let mut lost = 0;
     let mut times = Vec::with_capacity(obs.len());
@@ -208,6 +221,7 @@ pub fn run_tracker(
         map_points: tracker.map.points.len(),
         loops_closed: tracker.stats().loops_closed,
         relocalisations: tracker.stats().relocalisations,
+        stats: tracker.stats(),
         path_length_m: a.path_length,
         ate_rmse_m: a.rmse,
         ate_percent_of_path: 100.0 * a.rmse / a.path_length.max(1e-12),
