@@ -1,6 +1,7 @@
 //! Runs the front-end on the real pair N times on one thread (for `perf record` / `perf stat`):
 //! `cargo run --release -p nfslam-vision --example profile -- [N] [PAIR_DIR]`; with
-//! `STAGE=fast|pyramid|blur|detect|describe|extract` only that stage of the left image runs.
+//! `STAGE=fast|pyramid|blur|detect|describe|extract` only that stage of the left image runs;
+//! `THREADS=2` runs the front-end on two threads.
 use nfslam_geometry::StereoCamera;
 use nfslam_vision::{Frontend, FrontendConfig, OrbExtractor, Pyramid, io, read_box_json};
 
@@ -42,8 +43,10 @@ fn main() -> anyhow::Result<()> {
         );
         return Ok(());
     }
+    // THREADS=2 runs the 2-thread schedule.
+    let threads = std::env::var("THREADS").map_or(Ok(1), |s| s.parse())?;
     let config = FrontendConfig {
-        threads: 1,
+        threads,
         ..FrontendConfig::default()
     };
     let mut fe = Frontend::new(config, StereoCamera::kitti_00())?;

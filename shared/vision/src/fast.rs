@@ -53,6 +53,22 @@ pub struct ScoreMap {
     pub peaks: Vec<u8>,
     /// The `min_threshold` the map was computed for: exact for scores at or above it.
     pub threshold: u8,
+    /// Rectangles `[x0, y0, x1, y1]` where the map is exact from `low_threshold` up.
+    pub low_rects: Vec<[usize; 4]>,
+    /// The threshold of `low_rects` (equal to `threshold` when there are none).
+    pub low_threshold: u8,
+}
+
+impl ScoreMap {
+    /// Whether the map is exact at threshold `t` over `[x0, x1) x [y0, y1)`.
+    pub fn exact_over(&self, t: u8, x0: usize, y0: usize, x1: usize, y1: usize) -> bool {
+        t >= self.threshold
+            || (t >= self.low_threshold
+                && self
+                    .low_rects
+                    .iter()
+                    .any(|r| r[0] <= x0 && r[1] <= y0 && r[2] >= x1 && r[3] >= y1))
+    }
 }
 
 impl ScoreMap {
@@ -169,6 +185,32 @@ pub fn score_map(
     y1: usize,
     min_threshold: u8,
 ) -> ScoreMap {
+    score_map_regions(img, x0, y0, x1, y1, min_threshold, &[], min_threshold)
+}
+
+/// [`score_map`] that is also exact from `low_threshold` up inside the rectangles `low`
+/// (`[x0, y0, x1, y1]`, e.g. the ROIs a lower FAST threshold will scan): one pass instead of a
+/// second map of each rectangle. Blocks of pixels that overlap a rectangle use the lower
+/// threshold; elsewhere scores below `min_threshold` may be exact or 0, which no detection at
+/// `min_threshold` or above can tell apart (a neighbour below the detection threshold never
+/// beats a corner above it).
+#[allow(clippy::too_many_arguments)]
+pub fn score_map_regions(
+    img: &GreyImage,
+    x0: usize,
+    y0: usize,
+    x1: usize,
+    y1: usize,
+    min_threshold: u8,
+    low: &[[usize; 4]],
+    low_threshold: u8,
+) -> ScoreMap {
+    let low_threshold = low_threshold.clamp(1, min_threshold.max(1));
+    let low: Vec<[usize; 4]> = if low_threshold < min_threshold.max(1) {
+        low.to_vec()
+    } else {
+        Vec::new()
+    };
     let width = img.width as usize;
     let height = img.height as usize;
     let x1 = x1.min(width);
@@ -193,7 +235,22 @@ pub fn score_map(
             m2: [[0; BLOCK]; 16],
             m4: [[0; BLOCK]; 16],
         };
+        let mut active: Vec<(usize, usize)> = Vec::with_capacity(low.len());
         for y in cy0..cy1 {
+            // Column ranges (relative to `cx0`) of the low-threshold rectangles on this row.
+            active.clear();
+            for r in &low {
+                if y >= r[1] && y < r[3] && r[2] > r[0] {
+                    active.push((r[0].saturating_sub(cx0), r[2].saturating_sub(cx0)));
+                }
+            }
+            let th = |i: usize| {
+                if active.iter().any(|&(a, b)| i < b && i + BLOCK > a) {
+                    low_threshold
+                } else {
+                    t
+                }
+            };
             let row0 = y * stride + cx0;
             let rings: [&[u8]; 16] = std::array::from_fn(|k| {
                 let start = (row0 as isize + offs[k]) as usize;
@@ -206,7 +263,7 @@ pub fn score_map(
                 let r: [&[u8; BLOCK]; 16] =
                     std::array::from_fn(|k| rings[k][i..i + BLOCK].try_into().expect("block"));
                 let out: &mut [u8; BLOCK] = out.try_into().expect("block");
-                score_block(c, &r, t, out, &mut scratch);
+                score_block(c, &r, th(i), out, &mut scratch);
             };
             if n >= BLOCK {
                 let mut i = 0;
@@ -227,7 +284,7 @@ pub fn score_map(
                 }
                 let rr: [&[u8; BLOCK]; 16] = std::array::from_fn(|k| &r[k]);
                 let mut out = [0u8; BLOCK];
-                score_block(&c, &rr, t, &mut out, &mut scratch);
+                score_block(&c, &rr, th(0), &mut out, &mut scratch);
                 row_out.copy_from_slice(&out[..n]);
             }
         }
@@ -241,6 +298,8 @@ pub fn score_map(
         scores,
         peaks,
         threshold: t,
+        low_rects: low,
+        low_threshold,
     }
 }
 
@@ -394,16 +453,27 @@ pub fn detect_in_cell(
         scan_border(y, sx0, lo, out);
         let base = (y - map.y0) * map.w;
         let seg = &map.peaks[base + lo - map.x0..base + hi - map.x0];
-        if seg.iter().fold(0u8, |m, &v| m.max(v)) >= t {
-            for (k, &v) in seg.iter().enumerate() {
-                if v >= t {
-                    out.push(Corner {
-                        x: (lo + k) as u32,
-                        y: y as u32,
-                        score: v,
-                    });
+        // Peaks are sparse: skip 8 zero bytes at a time.
+        let mut push = |k: usize, v: u8| {
+            if v >= t {
+                out.push(Corner {
+                    x: (lo + k) as u32,
+                    y: y as u32,
+                    score: v,
+                });
+            }
+        };
+        let mut chunks = seg.chunks_exact(8);
+        for (c, chunk) in chunks.by_ref().enumerate() {
+            if u64::from_le_bytes(chunk.try_into().expect("8 bytes")) != 0 {
+                for (k, &v) in chunk.iter().enumerate() {
+                    push(c * 8 + k, v);
                 }
             }
+        }
+        let tail = seg.len() - seg.len() % 8;
+        for (k, &v) in chunks.remainder().iter().enumerate() {
+            push(tail + k, v);
         }
         scan_border(y, hi, sx1, out);
     }
@@ -576,6 +646,44 @@ mod tests {
             total += got.len();
         }
         assert!(total > 40, "too few corners to be a test: {total}");
+    }
+
+    #[test]
+    fn low_threshold_regions_are_exact_from_their_threshold() {
+        let img = noise_image(120, 60, 3);
+        let low = [[10, 8, 50, 30], [70, 20, 77, 52]];
+        let map = score_map_regions(&img, 0, 0, 120, 60, 60, &low, 8);
+        let mut low_scores = 0;
+        for y in 3..57 {
+            for x in 3..117 {
+                let s = map.get(x, y) as i32;
+                let inside = low
+                    .iter()
+                    .any(|r| x >= r[0] && x < r[2] && y >= r[1] && y < r[3]);
+                let from = if inside { 8 } else { 60 };
+                for t in [8, 20, 40, 60, 80] {
+                    if t >= from {
+                        assert_eq!(naive_is_corner(&img, x, y, t), s >= t, "({x},{y}) t={t}");
+                    }
+                }
+                low_scores += (inside && s > 0 && s < 60) as usize;
+            }
+        }
+        assert!(
+            low_scores > 100,
+            "too few low scores to be a test: {low_scores}"
+        );
+        assert!(map.exact_over(8, 12, 10, 50, 30));
+        assert!(!map.exact_over(8, 12, 10, 51, 30));
+        assert!(map.exact_over(60, 0, 0, 120, 60));
+        // Cells read from it as from a map of the rectangle alone.
+        let own = score_map(&img, 10, 8, 50, 30, 8);
+        for t in [8, 12, 30] {
+            let (mut a, mut b) = (Vec::new(), Vec::new());
+            detect_in_cell(&map, 10, 8, 50, 30, t, &mut a);
+            detect_in_cell(&own, 10, 8, 50, 30, t, &mut b);
+            assert_eq!(a, b, "t {t}");
+        }
     }
 
     #[test]

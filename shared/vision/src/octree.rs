@@ -16,10 +16,18 @@ struct Node {
     ur: (i32, i32),
     bl: (i32, i32),
     br: (i32, i32),
-    keys: Vec<u32>,
+    /// The node's corners: `arena[keys.0..keys.1]` (indices into the corner list, in the
+    /// order ORB-SLAM2's `vKeys` holds them).
+    keys: (u32, u32),
     no_more: bool,
     prev: usize,
     next: usize,
+}
+
+impl Node {
+    fn n_keys(&self) -> usize {
+        (self.keys.1 - self.keys.0) as usize
+    }
 }
 
 const NIL: usize = usize::MAX;
@@ -89,8 +97,9 @@ impl NodeList {
     }
 }
 
-/// `ExtractorNode::DivideNode`.
-fn divide(node: &Node, pts: &[(i32, i32)]) -> [Node; 4] {
+/// `ExtractorNode::DivideNode`: the four children, their corners appended to `arena` child by
+/// child (each in the parent's order, as `push_back` into the children's `vKeys` leaves them).
+fn divide(node: &Node, pts: &[(i32, i32)], arena: &mut Vec<u32>) -> [Node; 4] {
     let half_x = ((node.ur.0 - node.ul.0) as f32 / 2.0).ceil() as i32;
     let half_y = ((node.br.1 - node.ul.1) as f32 / 2.0).ceil() as i32;
     let mk = |ul, ur, bl, br| Node {
@@ -98,7 +107,7 @@ fn divide(node: &Node, pts: &[(i32, i32)]) -> [Node; 4] {
         ur,
         bl,
         br,
-        keys: Vec::new(),
+        keys: (0, 0),
         no_more: false,
         prev: NIL,
         next: NIL,
@@ -114,19 +123,38 @@ fn divide(node: &Node, pts: &[(i32, i32)]) -> [Node; 4] {
     let n4 = mk(n3.ur, n2.br, n3.br, node.br);
     let mut out = [n1, n2, n3, n4];
     let (mx, my) = (out[0].ur.0, out[0].br.1);
-    for &k in &node.keys {
+    let child = |k: u32| {
         let (x, y) = pts[k as usize];
-        let c = if x < mx {
+        if x < mx {
             if y < my { 0 } else { 2 }
         } else if y < my {
             1
         } else {
             3
-        };
-        out[c].keys.push(k);
+        }
+    };
+    let (s, e) = (node.keys.0 as usize, node.keys.1 as usize);
+    let mut count = [0u32; 4];
+    for i in s..e {
+        count[child(arena[i])] += 1;
+    }
+    let base = arena.len() as u32;
+    let mut fill = [base; 4];
+    for c in 1..4 {
+        fill[c] = fill[c - 1] + count[c - 1];
+    }
+    for c in 0..4 {
+        out[c].keys = (fill[c], fill[c] + count[c]);
+    }
+    arena.resize(arena.len() + (e - s), 0);
+    for i in s..e {
+        let k = arena[i];
+        let c = child(k);
+        arena[fill[c] as usize] = k;
+        fill[c] += 1;
     }
     for n in &mut out {
-        if n.keys.len() == 1 {
+        if n.n_keys() == 1 {
             n.no_more = true;
         }
     }
@@ -166,20 +194,33 @@ pub fn distribute_octree(
             ur: (urx, 0),
             bl: (ulx, max_y - min_y),
             br: (urx, max_y - min_y),
-            keys: Vec::new(),
+            keys: (0, 0),
             no_more: false,
             prev: NIL,
             next: NIL,
         };
         ini_ids.push(list.push_back(node));
     }
+    // The initial nodes' corners, grouped node by node in corner order.
+    let ini_of = |x: i32| ((x as f32 / hx) as usize).min(n_ini as usize - 1);
+    let mut count = vec![0u32; n_ini as usize + 1];
+    for &(x, _) in &pts {
+        count[ini_of(x) + 1] += 1;
+    }
+    for i in 0..n_ini as usize {
+        count[i + 1] += count[i];
+        list.nodes[ini_ids[i]].keys = (count[i], count[i + 1]);
+    }
+    let mut arena = vec![0u32; pts.len()];
+    let mut fill = count.clone();
     for (k, &(x, _)) in pts.iter().enumerate() {
-        let idx = ((x as f32 / hx) as usize).min(n_ini as usize - 1);
-        list.nodes[ini_ids[idx]].keys.push(k as u32);
+        let i = ini_of(x);
+        arena[fill[i] as usize] = k as u32;
+        fill[i] += 1;
     }
     let mut it = list.head;
     while it != NIL {
-        let len = list.nodes[it].keys.len();
+        let len = list.nodes[it].n_keys();
         if len == 1 {
             list.nodes[it].no_more = true;
             it = list.nodes[it].next;
@@ -202,10 +243,10 @@ pub fn distribute_octree(
                 it = list.nodes[it].next;
                 continue;
             }
-            let children = divide(&list.nodes[it], &pts);
+            let children = divide(&list.nodes[it], &pts, &mut arena);
             for child in children {
-                if !child.keys.is_empty() {
-                    let size = child.keys.len();
+                if child.n_keys() > 0 {
+                    let size = child.n_keys();
                     let id = list.push_front(child);
                     if size > 1 {
                         n_to_expand += 1;
@@ -224,10 +265,10 @@ pub fn distribute_octree(
                 // (size, creation order): ties broken by creation order, not heap address.
                 prev_expand.sort();
                 for &(_, id) in prev_expand.iter().rev() {
-                    let children = divide(&list.nodes[id], &pts);
+                    let children = divide(&list.nodes[id], &pts, &mut arena);
                     for child in children {
-                        if !child.keys.is_empty() {
-                            let size = child.keys.len();
+                        if child.n_keys() > 0 {
+                            let size = child.n_keys();
                             let cid = list.push_front(child);
                             if size > 1 {
                                 to_expand.push((size, cid));
@@ -249,7 +290,8 @@ pub fn distribute_octree(
     let mut out = Vec::with_capacity(list.len);
     let mut it = list.head;
     while it != NIL {
-        let keys = &list.nodes[it].keys;
+        let (s, e) = list.nodes[it].keys;
+        let keys = &arena[s as usize..e as usize];
         let mut best = keys[0] as usize;
         for &k in &keys[1..] {
             if corners[k as usize].score > corners[best].score {

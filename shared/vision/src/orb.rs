@@ -11,7 +11,7 @@
 
 use nfslam_geometry::GreyImage;
 
-use crate::fast::{Corner, ScoreMap, detect_in_cell, score_map};
+use crate::fast::{Corner, ScoreMap, detect_in_cell, score_map, score_map_regions};
 use crate::octree::distribute_octree;
 use crate::pattern::BIT_PATTERN_31;
 use crate::pyramid::{Pyramid, cv_round, cv_round_small, scale_factors};
@@ -359,7 +359,7 @@ fn detect_cells(
             let before = out.len();
             detect_in_cell(map, x0, y0, x1, y1, ini_th, &mut out);
             if out.len() == before && min_th < ini_th {
-                if min_th >= map.threshold {
+                if map.exact_over(min_th, x0, y0, x1, y1) {
                     detect_in_cell(map, x0, y0, x1, y1, min_th, &mut out);
                 } else {
                     let fallback = score_map(img, x0, y0, x1, y1, min_th);
@@ -693,7 +693,8 @@ impl OrbExtractor {
                 continue;
             };
             let own;
-            let map = if roi_th >= map.threshold {
+            let map = if map.exact_over(roi_th, x0 as usize, y0 as usize, x1 as usize, y1 as usize)
+            {
                 map
             } else {
                 own = score_map(
@@ -754,13 +755,22 @@ impl OrbExtractor {
         };
         if usable {
             let g = level_geometry(img).expect("usable level");
-            let map = score_map(
+            // One map for the level and its ROI rectangles (exact down to the ROI threshold
+            // there), instead of a second map per rectangle.
+            let low: Vec<[usize; 4]> = plans
+                .iter()
+                .flat_map(|p| p.iter().filter(|r| r.level == level))
+                .map(|r| [r.x0 as usize, r.y0 as usize, r.x1 as usize, r.y1 as usize])
+                .collect();
+            let map = score_map_regions(
                 img,
                 g.min_x as usize,
                 g.min_y as usize,
                 g.max_x as usize,
                 g.max_y as usize,
                 self.config.min_th_fast.min(self.config.ini_th_fast),
+                &low,
+                self.config.roi_ini_th_fast.min(self.config.roi_min_th_fast),
             );
             let corners = detect_cells(
                 img,
