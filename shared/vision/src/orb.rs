@@ -239,6 +239,8 @@ pub struct OrbExtractor {
     scales: Vec<f32>,
     features_per_level: Vec<usize>,
     umax: [i32; (HALF_PATCH_SIZE + 1) as usize],
+    /// Orientation moment weights per circle row (see `moment_weights`).
+    weights: ([[i16; 32]; 16], [[i16; 32]; 16]),
 }
 
 /// ORB-SLAM2's `mnFeaturesPerLevel`: `n * (1 - 1/f) / (1 - (1/f)^levels)` at level 0, times
@@ -450,11 +452,22 @@ impl OrbExtractor {
             v0 += 1;
             v -= 1;
         }
+        let mut weights = ([[0i16; 32]; 16], [[0i16; 32]; 16]);
+        for v in 0..16 {
+            for k in 0..32 {
+                let u = k as i32 - 16;
+                if u.abs() <= umax[v] {
+                    weights.0[v][k] = u as i16;
+                    weights.1[v][k] = 1;
+                }
+            }
+        }
         Ok(Self {
             config,
             scales,
             features_per_level,
             umax,
+            weights,
         })
     }
 
@@ -810,6 +823,29 @@ impl OrbExtractor {
 
     /// Intensity-centroid orientation (`IC_Angle`) at a level pixel, degrees.
     fn ic_angle(&self, img: &GreyImage, x: i32, y: i32) -> f32 {
+        let stride = img.stride as usize;
+        let (xu, yu) = (x as usize, y as usize);
+        let hp = HALF_PATCH_SIZE as usize;
+        let d = &img.data;
+        // Fixed 32-pixel rows `x - 16 ..= x + 15` with per-row weights that are zero outside
+        // the circle (vectorises; integer sums, so the same moments as row by row).
+        if xu >= 16 && xu + 16 <= img.width as usize && yu >= hp && yu + hp < img.height as usize {
+            let (wu, wm) = self.moment_weights();
+            let row = |yy: usize| -> &[u8; 32] {
+                d[yy * stride + xu - 16..yy * stride + xu + 16]
+                    .try_into()
+                    .expect("32 pixels")
+            };
+            let zero = [0u8; 32];
+            let (mut m10, _) = row_moments(row(yu), &zero, &wu[0], &wm[0]);
+            let mut m01 = 0i32;
+            for v in 1..=hp {
+                let (m, v_sum) = row_moments(row(yu + v), row(yu - v), &wu[v], &wm[v]);
+                m10 += m;
+                m01 += v as i32 * v_sum;
+            }
+            return fast_atan2(m01 as f32, m10 as f32);
+        }
         // Column weights -15..=15; a row of half-width `dd` uses the middle `2 dd + 1`.
         const W: [i16; 31] = {
             let mut w = [0i16; 31];
@@ -820,10 +856,7 @@ impl OrbExtractor {
             }
             w
         };
-        let stride = img.stride as usize;
-        let (x, y) = (x as usize, y as usize);
-        let hp = HALF_PATCH_SIZE as usize;
-        let d = &img.data;
+        let (x, y) = (xu, yu);
         let row = |yy: usize, half: usize| &d[yy * stride + x - half..yy * stride + x + half + 1];
         let mut m10: i32 = row(y, hp)
             .iter()
@@ -839,13 +872,18 @@ impl OrbExtractor {
             let mut m = 0i32;
             for ((&plus, &minus), &wk) in up.iter().zip(dn).zip(w) {
                 v_sum += plus as i32 - minus as i32;
-                // |w| <= 15 and plus + minus <= 510: the product fits i16 (pmaddwd).
                 m += wk as i32 * (plus as i16 + minus as i16) as i32;
             }
             m10 += m;
             m01 += v as i32 * v_sum;
         }
         fast_atan2(m01 as f32, m10 as f32)
+    }
+
+    /// Per circle row `v` (0..=15) of the orientation patch, over the 32 columns `-16..=15`:
+    /// the column `u` inside the row's half-width `umax[v]` (else 0), and 1 inside (else 0).
+    fn moment_weights(&self) -> &([[i16; 32]; 16], [[i16; 32]; 16]) {
+        &self.weights
     }
 
     /// Steered rBRIEF descriptors on the blurred levels; returns keypoints and descriptors in
@@ -860,6 +898,20 @@ impl OrbExtractor {
             descriptors,
         }
     }
+}
+
+/// One pair of orientation rows `+v` and `-v` over 32 lanes: `sum (up + dn) wu` (the row's
+/// `m10` share) and `sum (up - dn) wm` (its `m01 / v`), in `pmaddwd` lanes; its own function:
+/// inlined into the row loop it did not vectorise.
+#[inline(never)]
+fn row_moments(up: &[u8; 32], dn: &[u8; 32], wu: &[i16; 32], wm: &[i16; 32]) -> (i32, i32) {
+    let (mut m, mut s) = (0i32, 0i32);
+    for k in 0..32 {
+        // up + dn <= 510 and |wu| <= 15: the product fits i16 lanes' pmaddwd.
+        m += (up[k] as i16 + dn[k] as i16) as i32 * wu[k] as i32;
+        s += (up[k] as i16 - dn[k] as i16) as i32 * wm[k] as i32;
+    }
+    (m, s)
 }
 
 /// The 512 pattern points as `f32` columns (x, y), point `2 i` and `2 i + 1` of test `i`.
@@ -952,6 +1004,47 @@ mod tests {
             e.umax,
             [15, 15, 15, 15, 14, 14, 14, 13, 13, 12, 11, 10, 9, 8, 6, 3]
         );
+    }
+
+    #[test]
+    fn orientation_moments_follow_the_circle_definition() {
+        let e = OrbExtractor::new(OrbConfig::kitti()).unwrap();
+        let (w, h) = (80u32, 60u32);
+        let mut img = GreyImage::new(w, h);
+        let mut s = 17u64;
+        for y in 0..h {
+            for x in 0..w {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                img.set(x, y, (s >> 56) as u8);
+            }
+        }
+        // Inside (32-lane rows), and 15 px from the left border (row by row).
+        for (x, y) in [
+            (20, 20),
+            (40, 30),
+            (16, 15),
+            (64, 44),
+            (15, 30),
+            (15, 15),
+            (64, 15),
+        ] {
+            let (mut m10, mut m01) = (0i32, 0i32);
+            for v in -15i32..=15 {
+                let r = e.umax[v.unsigned_abs() as usize];
+                for u in -r..=r {
+                    let p = img.get((x + u) as u32, (y + v) as u32) as i32;
+                    m10 += u * p;
+                    m01 += v * p;
+                }
+            }
+            assert_eq!(
+                e.ic_angle(&img, x, y),
+                fast_atan2(m01 as f32, m10 as f32),
+                "({x},{y})"
+            );
+        }
     }
 
     #[test]
