@@ -173,6 +173,7 @@ pub fn median_profile(v: &[crate::frontend::ScheduleProfile]) -> crate::frontend
         threads: v.first().map_or(0, |p| p.threads),
         pyramid_cpu_ms: [m(&|p| p.pyramid_cpu_ms[0]), m(&|p| p.pyramid_cpu_ms[1])],
         levels_cpu_ms: [m(&|p| p.levels_cpu_ms[0]), m(&|p| p.levels_cpu_ms[1])],
+        assembly_cpu_ms: [m(&|p| p.assembly_cpu_ms[0]), m(&|p| p.assembly_cpu_ms[1])],
         stereo_cpu_ms: [m(&|p| p.stereo_cpu_ms[0]), m(&|p| p.stereo_cpu_ms[1])],
         serial_cpu_ms: m(&|p| p.serial_cpu_ms),
         total_cpu_ms: m(&|p| p.total_cpu_ms),

@@ -160,11 +160,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
         let sc = &timing.schedule;
         println!(
-            "front-end per stereo frame, idle 2-core estimate from CPU times: {two_core_estimate_ms:.2} ms (2-thread schedule, ms CPU calling/helper thread: pyramids {:.2}/{:.2}, level tasks {:.2}/{:.2}, stereo {:.2}/{:.2}, serial {:.2}; total {:.2})",
+            "front-end per stereo frame, idle 2-core estimate from CPU times: {two_core_estimate_ms:.2} ms (2-thread schedule, ms CPU calling/helper thread: pyramids {:.2}/{:.2}, level tasks {:.2}/{:.2}, assembly {:.2}/{:.2}, stereo {:.2}/{:.2}, serial {:.2}; total {:.2})",
             sc.pyramid_cpu_ms[0],
             sc.pyramid_cpu_ms[1],
             sc.levels_cpu_ms[0],
             sc.levels_cpu_ms[1],
+            sc.assembly_cpu_ms[0],
+            sc.assembly_cpu_ms[1],
             sc.stereo_cpu_ms[0],
             sc.stereo_cpu_ms[1],
             sc.serial_cpu_ms,

@@ -202,10 +202,20 @@ fn assemble_side(levels: Vec<GreyImage>, n_plans: usize, outs: Vec<LevelFeatures
 enum FromHelper {
     /// The right pyramid (and ROI plans) is published.
     Pyramid(f64),
-    /// Its share of the (side, level) work list.
+    /// Its results of left-side tasks (it keeps the right-side ones).
     Levels(Vec<(usize, LevelFeatures)>, f64),
+    /// The right side and its row table are published.
+    Right(f64),
     /// Its share of the stereo matching chunks.
     Stereo(Vec<(usize, crate::stereo::Part)>, f64),
+}
+
+/// What the calling thread of [`process_two_threads`] hands the helper.
+enum ToHelper {
+    /// Go on with the next phase.
+    Go,
+    /// The calling thread's results of right-side tasks.
+    Right(Vec<(usize, LevelFeatures)>),
 }
 
 /// The whole frame on two threads: one helper thread for the frame, three phases.
@@ -213,8 +223,9 @@ enum FromHelper {
 /// 2. Both pull (side, level) tasks from one fixed list, largest first (level 0 of the right
 ///    side, of the left side, then level 1, ...), each the whole per-level work of
 ///    [`OrbExtractor::extract_level`].
-/// 3. The calling thread assembles both sides and the right row table; both pull chunks of
-///    left keypoints for stereo matching.
+/// 3. The calling thread assembles the left side, the helper the right side and its row table
+///    (each gets the other's results of its side's tasks); both pull chunks of left keypoints
+///    for stereo matching.
 ///
 /// Every task's result is a pure function of its inputs and lands in its own slot (sorted by
 /// task index), so which thread runs which task changes nothing. The threads hand over through
@@ -242,7 +253,8 @@ fn process_two_threads(
     };
     let left_plan: OnceLock<Plan> = OnceLock::new();
     let right_plan: OnceLock<Plan> = OnceLock::new();
-    let sides: OnceLock<(SideOutput, SideOutput, crate::stereo::RowTable)> = OnceLock::new();
+    let left_side: OnceLock<SideOutput> = OnceLock::new();
+    let right_side: OnceLock<(SideOutput, crate::stereo::RowTable)> = OnceLock::new();
     let n_levels = ex.scales().len().max(exr.scales().len());
     let tasks: Vec<(usize, usize)> = (0..n_levels)
         .flat_map(|level| [(1, level), (0, level)])
@@ -269,7 +281,7 @@ fn process_two_threads(
     };
     // The sides are assembled without their level images (they stay in the plans until the
     // scope ends): stereo matching reads them from there.
-    let stereo = |(l, r, table): &(SideOutput, SideOutput, crate::stereo::RowTable)| {
+    let stereo = |l: &SideOutput, (r, table): &(SideOutput, crate::stereo::RowTable)| {
         let (Some((lv, _)), Some((rv, _))) = (left_plan.get(), right_plan.get()) else {
             return Vec::new();
         };
@@ -287,56 +299,81 @@ fn process_two_threads(
     };
     let matches = std::thread::scope(|s| {
         let (to_main, from_helper) = mpsc::channel::<FromHelper>();
-        let (to_helper, from_main) = mpsc::channel::<()>();
-        let (work, stereo, sides, right_plan) = (&work, &stereo, &sides, &right_plan);
+        let (to_helper, from_main) = mpsc::channel::<ToHelper>();
+        let (work, stereo) = (&work, &stereo);
+        let (left_side, right_side, right_plan) = (&left_side, &right_side, &right_plan);
+        let tasks = &tasks;
         s.spawn(move || {
             let (_, c) = cpu_ms(|| right_plan.set(side_plan(exr, right, rois_r)));
-            if to_main.send(FromHelper::Pyramid(c)).is_err() || from_main.recv().is_err() {
+            if to_main.send(FromHelper::Pyramid(c)).is_err() {
                 return;
             }
+            let Ok(ToHelper::Go) = from_main.recv() else {
+                return;
+            };
             let (done, c) = cpu_ms(work);
-            if to_main.send(FromHelper::Levels(done, c)).is_err() || from_main.recv().is_err() {
+            let (mine, theirs): (Vec<_>, Vec<_>) =
+                done.into_iter().partition(|(i, _)| tasks[*i].0 == 1);
+            if to_main.send(FromHelper::Levels(theirs, c)).is_err() {
                 return;
             }
-            if let Some(sd) = sides.get() {
-                let (parts, c) = cpu_ms(|| stereo(sd));
+            let Ok(ToHelper::Right(more)) = from_main.recv() else {
+                return;
+            };
+            // The right side and its row table, while the calling thread assembles the left.
+            let (_, c) = cpu_ms(|| {
+                let Some((rv, rp)) = right_plan.get() else {
+                    return;
+                };
+                let r = assemble_side(Vec::new(), rp.len(), side_results(mine, more));
+                let table = crate::stereo::RowTable::build(
+                    &r.features,
+                    rv[0].height as usize,
+                    exr.scales(),
+                );
+                let _ = right_side.set((r, table));
+            });
+            if to_main.send(FromHelper::Right(c)).is_err() {
+                return;
+            }
+            let Ok(ToHelper::Go) = from_main.recv() else {
+                return;
+            };
+            if let (Some(l), Some(r)) = (left_side.get(), right_side.get()) {
+                let (parts, c) = cpu_ms(|| stereo(l, r));
                 let _ = to_main.send(FromHelper::Stereo(parts, c));
             }
         });
         let (_, c) = cpu_ms(|| left_plan.set(side_plan(ex, left, rois_l)));
         prof.pyramid_cpu_ms[0] = c;
-        to_helper.send(()).ok()?;
+        to_helper.send(ToHelper::Go).ok()?;
         let Ok(FromHelper::Pyramid(c)) = from_helper.recv() else {
             return None;
         };
         prof.pyramid_cpu_ms[1] = c;
-        let (mut done, c) = cpu_ms(work);
+        let (done, c) = cpu_ms(work);
         prof.levels_cpu_ms[0] = c;
-        let Ok(FromHelper::Levels(d, c)) = from_helper.recv() else {
+        let (mine, theirs): (Vec<_>, Vec<_>) =
+            done.into_iter().partition(|(i, _)| tasks[*i].0 == 0);
+        let Ok(FromHelper::Levels(more, c)) = from_helper.recv() else {
             return None;
         };
         prof.levels_cpu_ms[1] = c;
-        done.extend(d);
-        done.sort_by_key(|(i, _)| *i);
-        let (mut outs_l, mut outs_r) = (Vec::new(), Vec::new());
-        for (i, out) in done {
-            // Tasks of one side appear in ascending level order in the list.
-            if tasks[i].0 == 0 {
-                outs_l.push(out);
-            } else {
-                outs_r.push(out);
-            }
-        }
-        let (Some((lv, lp)), Some((_, rp))) = (left_plan.get(), right_plan.get()) else {
+        to_helper.send(ToHelper::Right(theirs)).ok()?;
+        let (l, c) = cpu_ms(|| {
+            let lp = left_plan.get().map_or(0, |(_, p)| p.len());
+            assemble_side(Vec::new(), lp, side_results(mine, more))
+        });
+        prof.assembly_cpu_ms[0] = c;
+        let n = l.features.keypoints.len();
+        let l = left_side.get_or_init(|| l);
+        let Ok(FromHelper::Right(c)) = from_helper.recv() else {
             return None;
         };
-        let l = assemble_side(Vec::new(), lp.len(), outs_l);
-        let r = assemble_side(Vec::new(), rp.len(), outs_r);
-        let table = crate::stereo::RowTable::build(&r.features, lv[0].height as usize, ex.scales());
-        let n = l.features.keypoints.len();
-        let sd = sides.get_or_init(|| (l, r, table));
-        to_helper.send(()).ok()?;
-        let (mut parts, c) = cpu_ms(|| stereo(sd));
+        prof.assembly_cpu_ms[1] = c;
+        to_helper.send(ToHelper::Go).ok()?;
+        let r = right_side.get()?;
+        let (mut parts, c) = cpu_ms(|| stereo(l, r));
         prof.stereo_cpu_ms[0] = c;
         let Ok(FromHelper::Stereo(p, c)) = from_helper.recv() else {
             return None;
@@ -350,10 +387,22 @@ fn process_two_threads(
         ))
     })
     .expect("the front-end helper thread ended early");
-    let (mut l, mut r, _) = sides.into_inner().expect("sides are assembled");
+    let mut l = left_side.into_inner().expect("left side is assembled");
+    let (mut r, _) = right_side.into_inner().expect("right side is assembled");
     l.pyramid.levels = left_plan.into_inner().expect("left pyramid").0;
     r.pyramid.levels = right_plan.into_inner().expect("right pyramid").0;
     (l, r, matches)
+}
+
+/// One side's level results in level order from the two threads' shares (tasks of one side
+/// appear in ascending level order in the task list).
+fn side_results(
+    a: Vec<(usize, LevelFeatures)>,
+    b: Vec<(usize, LevelFeatures)>,
+) -> Vec<LevelFeatures> {
+    let mut all: Vec<(usize, LevelFeatures)> = a.into_iter().chain(b).collect();
+    all.sort_by_key(|(i, _)| *i);
+    all.into_iter().map(|(_, o)| o).collect()
 }
 
 /// Thread CPU times (milliseconds) of the last processed frame by phase of the schedule:
@@ -368,10 +417,12 @@ pub struct ScheduleProfile {
     pub pyramid_cpu_ms: [f64; 2],
     /// The (side, level) work list.
     pub levels_cpu_ms: [f64; 2],
+    /// Assembly of the sides (left on the calling thread; right and its stereo row table on the
+    /// helper).
+    pub assembly_cpu_ms: [f64; 2],
     /// Stereo matching chunks.
     pub stereo_cpu_ms: [f64; 2],
-    /// Everything else, on the calling thread (side assembly, stereo row table and outlier
-    /// test, output assembly).
+    /// Everything else, on the calling thread (ROIs, stereo outlier test, output assembly).
     pub serial_cpu_ms: f64,
     /// All CPU time of the frame.
     pub total_cpu_ms: f64,
@@ -570,7 +621,12 @@ impl Frontend {
         let out = self.assemble(frame_id, &l, &r, &matches, detections, rois_l.len());
         if let (Some(a), Some(b)) = (c0, crate::bench::thread_cpu_ns()) {
             let main = (b - a) as f64 * 1e-6;
-            let phases = [prof.pyramid_cpu_ms, prof.levels_cpu_ms, prof.stereo_cpu_ms];
+            let phases = [
+                prof.pyramid_cpu_ms,
+                prof.levels_cpu_ms,
+                prof.assembly_cpu_ms,
+                prof.stereo_cpu_ms,
+            ];
             prof.serial_cpu_ms = (main - phases.iter().map(|p| p[0]).sum::<f64>()).max(0.0);
             prof.total_cpu_ms = main + phases.iter().map(|p| p[1]).sum::<f64>();
             prof.critical_path_ms =
