@@ -43,6 +43,8 @@ pub struct BenchConfig {
     pub adam: bool,
     /// Gauss-Newton convergence tolerance ([`FitOptions::tolerance`]).
     pub tolerance: f64,
+    /// MAP prior weight, every row ([`FitOptions::map_prior`]; on by default).
+    pub map_prior: bool,
 }
 
 impl Default for BenchConfig {
@@ -58,6 +60,7 @@ impl Default for BenchConfig {
             threads: 1,
             adam: true,
             tolerance: FitOptions::default().tolerance,
+            map_prior: true,
         }
     }
 }
@@ -101,6 +104,21 @@ pub struct BenchReport {
     pub config: BenchConfig,
     /// Tables.
     pub tables: Vec<Table>,
+    /// Fit times pooled over the cases of each point count (same run).
+    pub timing: Vec<Timing>,
+}
+
+/// Fit-time summary of one point count, pooled over its three cases (clean, 1 %, 2 %): every
+/// method's median wall time and evaluations per fit, measured in the same run.
+#[derive(Debug, Clone, Serialize)]
+pub struct Timing {
+    /// Points per fit (1000 complete, 50 partial).
+    pub points_per_fit: usize,
+    /// Fits pooled per method.
+    pub fits: usize,
+    /// Per method: name, median fit time (ms), median iterations (GN: objective
+    /// evaluations; Adam: steps), and the median time relative to DeepSDF-Adam's.
+    pub methods: Vec<(String, f64, f64, f64)>,
 }
 
 fn gauss(rng: &mut ChaCha8Rng) -> f64 {
@@ -228,6 +246,7 @@ pub fn run_shapes_bench(
         prior_weight: cfg.prior_weight,
         huber: cfg.huber,
         tolerance: cfg.tolerance,
+        map_prior: cfg.map_prior,
         ..Default::default()
     };
     let seeds = split_seeds(Split::Test, cfg.shapes);
@@ -356,9 +375,40 @@ pub fn run_shapes_bench(
                 .collect(),
         })
         .collect();
+    let timing = [1000usize, 50]
+        .iter()
+        .map(|&npts| {
+            let cis: Vec<usize> = (0..cases.len())
+                .filter(|&ci| (if cases[ci].1 { 50 } else { 1000 }) == npts)
+                .collect();
+            let pooled = |mi: usize, v: &Vec<Vec<Vec<f64>>>| -> Vec<f64> {
+                cis.iter()
+                    .flat_map(|&ci| v[ci][mi].iter().cloned())
+                    .collect()
+            };
+            let adam_ms = methods
+                .iter()
+                .position(|m| m.0 == "DeepSDF-Adam")
+                .map(|mi| stats(&pooled(mi, &times)).0);
+            Timing {
+                points_per_fit: npts,
+                fits: pooled(0, &times).len(),
+                methods: methods
+                    .iter()
+                    .enumerate()
+                    .map(|(mi, (m, _, _))| {
+                        let ms = stats(&pooled(mi, &times)).0;
+                        let ratio = adam_ms.map_or(f64::NAN, |a| ms / a);
+                        (m.to_string(), ms, stats(&pooled(mi, &iters)).0, ratio)
+                    })
+                    .collect(),
+            }
+        })
+        .collect();
     BenchReport {
         config: cfg.clone(),
         tables,
+        timing,
     }
 }
 
@@ -377,7 +427,19 @@ fn bounds(p: &[[f64; 3]]) -> ([f64; 3], [f64; 3]) {
 impl BenchReport {
     /// Markdown tables (chamfer x 1000; best median/mean/std of each table in bold).
     pub fn markdown(&self) -> String {
-        let mut s = String::new();
+        let mut s = String::from(
+            "\n**Fit time** (median per fit over the clean, 1 % and 2 % cases, one run)\n\n",
+        );
+        s += "| Points | Fits | Method | Median fit (ms) | Median iterations | vs DeepSDF-Adam |\n";
+        s += "|---|---|---|---|---|---|\n";
+        for t in &self.timing {
+            for (m, ms, it, ratio) in &t.methods {
+                s += &format!(
+                    "| {} | {} | {m} | {ms:.2} | {it:.0} | {ratio:.3} |\n",
+                    t.points_per_fit, t.fits
+                );
+            }
+        }
         for t in &self.tables {
             s += &format!(
                 "\n**{}** ({} points per fit, {} shapes)\n\n",

@@ -292,6 +292,10 @@ pub struct BenchArgs {
     /// Gauss-Newton evaluation cap per fit.
     #[arg(long, default_value_t = crate::fit::FitOptions::default().max_iterations)]
     pub gn_iterations: usize,
+    /// Keep --prior-weight fixed (the session-2 protocol) instead of the MAP weight lambda =
+    /// sigma_r^2 / N set after a first convergence with --prior-weight.
+    #[arg(long)]
+    pub fixed_prior: bool,
     /// Gauss-Newton rows only (quick sweeps).
     #[arg(long)]
     pub gn_only: bool,
@@ -321,6 +325,7 @@ pub fn run_bench(args: BenchArgs) -> anyhow::Result<()> {
         adam: !args.gn_only,
         tolerance: args.tolerance,
         gn_iterations: args.gn_iterations,
+        map_prior: !args.fixed_prior,
         ..Default::default()
     };
     let pb = bar(args.shapes as u64, "shapes");

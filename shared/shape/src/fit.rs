@@ -107,6 +107,11 @@ pub struct FitOptions {
     /// Stop when the relative decrease of the objective by an accepted step, or the one the
     /// undamped Gauss-Newton model predicts, is below this.
     pub tolerance: f64,
+    /// MAP prior weight: after converging with `prior_weight` (Gauss-Newton; Adam: at half
+    /// of its steps), set lambda = sigma_r^2 / N (the residual variance estimated by the data
+    /// term, over the number of points) and continue (to convergence); the MAP estimate for
+    /// Gaussian residuals and the model's prior. Off by default.
+    pub map_prior: bool,
     /// Adam learning rate (initial).
     pub adam_lr: f64,
     /// Adam iterations.
@@ -122,6 +127,7 @@ impl Default for FitOptions {
             huber: Some(0.02),
             initial_damping: 1e-3,
             tolerance: 3e-3,
+            map_prior: false,
             adam_lr: 0.02,
             adam_iterations: 200,
         }
@@ -451,9 +457,11 @@ impl Fitter {
         points: &[[f64; 3]],
         init_latent: &[f64; CODE_DIM],
         init_pose: &Similarity,
-        opts: &FitOptions,
+        opts_in: &FitOptions,
         trace: &mut dyn FnMut(&GnStep),
     ) -> FitResult {
+        let mut o = *opts_in;
+        let opts = &mut o;
         let np = if opts.optimise_pose {
             N_PARAMS
         } else {
@@ -461,7 +469,7 @@ impl Fitter {
         };
         let mut latent = *init_latent;
         let mut pose = *init_pose;
-        let mut lin = self.linearise(model, points, &latent, &pose, opts, true);
+        let mut lin = self.linearise(model, points, &latent, &pose, &*opts, true);
         let initial_cost = lin.cost;
         trace(&GnStep {
             cost: lin.cost,
@@ -474,80 +482,38 @@ impl Fitter {
         let mut iterations = 1;
         // The squared Newton decrement of the current linearisation (NaN: not yet computed).
         let mut decrement = f64::NAN;
-        while iterations < opts.max_iterations {
-            if decrement.is_nan() {
-                // Undamped Gauss-Newton prediction (a tiny ridge keeps it defined).
-                let mut a = lin.hess;
-                let mut rhs = [0.0; N_PARAMS];
-                for i in 0..np {
-                    a[i][i] += 1e-12 * lin.hess[i][i] + 1e-15;
-                    rhs[i] = -lin.grad[i];
-                }
-                decrement = match cholesky_solve(&mut a, &mut rhs, np) {
-                    Some(d) => -(0..np).map(|i| lin.grad[i] * d[i]).sum::<f64>(),
-                    None => f64::INFINITY,
-                };
-                if decrement <= opts.tolerance * lin.cost {
-                    break;
-                }
+        let mut phase = 0;
+        loop {
+            let converged = self.gn_phase(
+                model,
+                points,
+                opts,
+                np,
+                &mut latent,
+                &mut pose,
+                &mut lin,
+                &mut mu,
+                &mut iterations,
+                &mut decrement,
+                trace,
+            );
+            if !(converged && opts.map_prior && phase == 0) {
+                break;
             }
-            let mut a = lin.hess;
-            let mut rhs = [0.0; N_PARAMS];
-            for i in 0..np {
-                a[i][i] += mu * (lin.hess[i][i] + 1e-9);
-                rhs[i] = -lin.grad[i];
+            // MAP prior weight: lambda = sigma_r^2 / N with the residual variance estimated
+            // by the converged data term; the linearisation is re-weighted analytically.
+            phase = 1;
+            let lam0 = Self::prior_lambda(model, opts);
+            let prior_norm: f64 = latent.iter().map(|v| v * v).sum();
+            let data = lin.cost - lam0 * prior_norm;
+            opts.prior_weight = (data / points.len().max(1) as f64).max(1e-12);
+            let dl = Self::prior_lambda(model, opts) - lam0;
+            lin.cost += dl * prior_norm;
+            for a in 0..CODE_DIM {
+                lin.grad[a] += dl * latent[a];
+                lin.hess[a][a] += dl;
             }
-            let Some(delta) = cholesky_solve(&mut a, &mut rhs, np) else {
-                mu *= 10.0;
-                continue;
-            };
-            // Predicted decrease of E = E0 + 2 g.d + d^T H d (grad and hess are halved).
-            let mut predicted = 0.0;
-            for i in 0..np {
-                let hd: f64 = (0..np).map(|j| lin.hess[i][j] * delta[j]).sum();
-                predicted -= 2.0 * lin.grad[i] * delta[i] + delta[i] * hd;
-            }
-            let mut cand = latent;
-            for i in 0..CODE_DIM {
-                cand[i] += delta[i];
-            }
-            let cand_pose = if opts.optimise_pose {
-                pose.retract(&delta[CODE_DIM..])
-            } else {
-                pose
-            };
-            // Cost first; the backward pass and the Hessian only for an accepted step.
-            let code = self.forward_pass_cost(model, points, &cand, &cand_pose);
-            let new_cost = self.cost_after_forward(model, points.len(), &cand, opts);
-            iterations += 1;
-            let accepted = new_cost < lin.cost;
-            trace(&GnStep {
-                cost: new_cost,
-                accepted,
-                damping: mu,
-                predicted,
-                newton_decrement: decrement,
-            });
-            if accepted {
-                let jzl = self.flow_jacobian(model);
-                let new =
-                    self.linearise_after_forward(model, points.len(), &cand, opts, true, code, jzl);
-                debug_assert_eq!(new.cost, new_cost);
-                let rel = (lin.cost - new.cost) / lin.cost.max(1e-300);
-                latent = cand;
-                pose = cand_pose;
-                lin = new;
-                decrement = f64::NAN;
-                mu = (mu * 0.3).max(1e-9);
-                if rel < opts.tolerance {
-                    break;
-                }
-            } else {
-                mu *= 10.0;
-                if mu > 1e8 {
-                    break;
-                }
-            }
+            decrement = f64::NAN;
         }
         FitResult {
             latent,
@@ -559,6 +525,101 @@ impl Fitter {
         }
     }
 
+    /// Levenberg-Marquardt iterations of [`Fitter::fit_gn_traced`] until a stop; true if it
+    /// stopped by convergence (not by the evaluation cap or the damping limit).
+    #[allow(clippy::too_many_arguments)]
+    fn gn_phase(
+        &mut self,
+        model: &ShapeModel,
+        points: &[[f64; 3]],
+        opts: &FitOptions,
+        np: usize,
+        latent: &mut [f64; CODE_DIM],
+        pose: &mut Similarity,
+        lin: &mut Linearisation,
+        mu: &mut f64,
+        iterations: &mut usize,
+        decrement: &mut f64,
+        trace: &mut dyn FnMut(&GnStep),
+    ) -> bool {
+        while *iterations < opts.max_iterations {
+            if decrement.is_nan() {
+                // Undamped Gauss-Newton prediction (a tiny ridge keeps it defined).
+                let mut a = lin.hess;
+                let mut rhs = [0.0; N_PARAMS];
+                for i in 0..np {
+                    a[i][i] += 1e-12 * lin.hess[i][i] + 1e-15;
+                    rhs[i] = -lin.grad[i];
+                }
+                *decrement = match cholesky_solve(&mut a, &mut rhs, np) {
+                    Some(d) => -(0..np).map(|i| lin.grad[i] * d[i]).sum::<f64>(),
+                    None => f64::INFINITY,
+                };
+                if *decrement <= opts.tolerance * lin.cost {
+                    return true;
+                }
+            }
+            let mut a = lin.hess;
+            let mut rhs = [0.0; N_PARAMS];
+            for i in 0..np {
+                a[i][i] += *mu * (lin.hess[i][i] + 1e-9);
+                rhs[i] = -lin.grad[i];
+            }
+            let Some(delta) = cholesky_solve(&mut a, &mut rhs, np) else {
+                *mu *= 10.0;
+                continue;
+            };
+            // Predicted decrease of E = E0 + 2 g.d + d^T H d (grad and hess are halved).
+            let mut predicted = 0.0;
+            for i in 0..np {
+                let hd: f64 = (0..np).map(|j| lin.hess[i][j] * delta[j]).sum();
+                predicted -= 2.0 * lin.grad[i] * delta[i] + delta[i] * hd;
+            }
+            let mut cand = *latent;
+            for i in 0..CODE_DIM {
+                cand[i] += delta[i];
+            }
+            let cand_pose = if opts.optimise_pose {
+                pose.retract(&delta[CODE_DIM..])
+            } else {
+                *pose
+            };
+            // Cost first; the backward pass and the Hessian only for an accepted step.
+            let code = self.forward_pass_cost(model, points, &cand, &cand_pose);
+            let new_cost = self.cost_after_forward(model, points.len(), &cand, opts);
+            *iterations += 1;
+            let accepted = new_cost < lin.cost;
+            trace(&GnStep {
+                cost: new_cost,
+                accepted,
+                damping: *mu,
+                predicted,
+                newton_decrement: *decrement,
+            });
+            if accepted {
+                let jzl = self.flow_jacobian(model);
+                let new =
+                    self.linearise_after_forward(model, points.len(), &cand, opts, true, code, jzl);
+                debug_assert_eq!(new.cost, new_cost);
+                let rel = (lin.cost - new.cost) / lin.cost.max(1e-300);
+                *latent = cand;
+                *pose = cand_pose;
+                *lin = new;
+                *decrement = f64::NAN;
+                *mu = (*mu * 0.3).max(1e-9);
+                if rel < opts.tolerance {
+                    return true;
+                }
+            } else {
+                *mu *= 10.0;
+                if *mu > 1e8 {
+                    return false;
+                }
+            }
+        }
+        false
+    }
+
     /// Adam on the same objective (learning rate halved at 50 % and 75 % of the iterations).
     pub fn fit_adam(
         &mut self,
@@ -566,8 +627,10 @@ impl Fitter {
         points: &[[f64; 3]],
         init_latent: &[f64; CODE_DIM],
         init_pose: &Similarity,
-        opts: &FitOptions,
+        opts_in: &FitOptions,
     ) -> FitResult {
+        let mut o = *opts_in;
+        let opts = &mut o;
         let np = if opts.optimise_pose {
             N_PARAMS
         } else {
@@ -581,9 +644,21 @@ impl Fitter {
         let mut initial_cost = f64::NAN;
         let mut last = None;
         for it in 0..opts.adam_iterations {
-            let lin = self.linearise(model, points, &latent, &pose, opts, false);
+            let mut lin = self.linearise(model, points, &latent, &pose, &*opts, false);
             if it == 0 {
                 initial_cost = lin.cost;
+            }
+            if opts.map_prior && it == opts.adam_iterations / 2 {
+                // MAP prior weight from the data term at mid-run (see `FitOptions::map_prior`).
+                let lam0 = Self::prior_lambda(model, opts);
+                let prior_norm: f64 = latent.iter().map(|v| v * v).sum();
+                let data = lin.cost - lam0 * prior_norm;
+                opts.prior_weight = (data / points.len().max(1) as f64).max(1e-12);
+                let dl = Self::prior_lambda(model, opts) - lam0;
+                lin.cost += dl * prior_norm;
+                for a in 0..CODE_DIM {
+                    lin.grad[a] += dl * latent[a];
+                }
             }
             let frac = it as f64 / opts.adam_iterations.max(1) as f64;
             let lr = opts.adam_lr
@@ -612,7 +687,7 @@ impl Fitter {
             }
             last = Some(lin);
         }
-        let fin = self.linearise(model, points, &latent, &pose, opts, false);
+        let fin = self.linearise(model, points, &latent, &pose, &*opts, false);
         let _ = last;
         FitResult {
             latent,

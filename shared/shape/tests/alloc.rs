@@ -1,6 +1,7 @@
 //! The fitting loops allocate nothing: a counting global allocator observes whole Gauss-Newton
-//! and Adam fits (NF and DeepSDF, with and without pose) on a pre-sized [`Fitter`] after one
-//! warm-up fit. One test only in this binary, so no other test allocates concurrently.
+//! and Adam fits (NF and DeepSDF, with and without pose, fixed and MAP prior weight) on a
+//! pre-sized [`Fitter`] after one warm-up fit. One test only in this binary, so no other test
+//! allocates concurrently.
 
 use nfslam_shape::{FitOptions, Fitter, ShapeModel, Similarity};
 use stats_alloc::{INSTRUMENTED_SYSTEM, Region, StatsAlloc};
@@ -22,9 +23,10 @@ fn gauss_newton_and_adam_fits_do_not_allocate() {
     };
     for model in [&nf, &ds] {
         let mut fitter = Fitter::new(model, 300);
-        for optimise_pose in [false, true] {
+        for (optimise_pose, map_prior) in [(false, false), (true, false), (false, true)] {
             let opts = FitOptions {
                 optimise_pose,
+                map_prior,
                 max_iterations: 8,
                 adam_iterations: 20,
                 ..FitOptions::default()
@@ -38,7 +40,7 @@ fn gauss_newton_and_adam_fits_do_not_allocate() {
             assert_eq!(
                 (change.allocations, change.reallocations),
                 (0, 0),
-                "pose {optimise_pose}: {change:?}"
+                "pose {optimise_pose} map prior {map_prior}: {change:?}"
             );
             // The fits did real work (several iterations, a lower cost), and repeat exactly.
             assert!(gn.iterations >= 3 && gn.cost < gn.initial_cost, "{gn:?}");

@@ -419,3 +419,80 @@ fn shipped_model_fits_converge_before_the_cap_and_the_trace_is_consistent() {
         );
     }
 }
+
+#[test]
+fn map_prior_fit_moves_towards_the_stationary_point_of_the_map_objective() {
+    // 50 noisy surface points: the MAP weight (data term over N) is well above the fixed
+    // default, and the `map_prior` fit is much nearer a stationary point of the objective
+    // with that weight than the fixed-weight fit (the ReLU decoder is piecewise linear, so
+    // Gauss-Newton stalls short of an exact zero gradient), with a smaller latent.
+    let nf = ShapeModel::load(&ShapeModel::default_nf_path()).expect("shipped NF weights");
+    let mesh = nfslam_shape::mesh::decoder_mesh(&nf, &nf.codes[4], 24);
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let pts: Vec<[f64; 3]> = mesh
+        .sample_surface(50, 2)
+        .into_iter()
+        .map(|p| {
+            let e: [f64; 3] = rv(&mut rng, 0.03);
+            [p[0] + e[0], p[1] + e[1], p[2] + e[2]]
+        })
+        .collect();
+    let id = Similarity::identity();
+    let opts = FitOptions {
+        map_prior: true,
+        tolerance: 1e-6,
+        max_iterations: 60,
+        huber: None,
+        ..FitOptions::default()
+    };
+    let mut f = Fitter::new(&nf, 64);
+    let r = f.fit_gn(&nf, &pts, &[0.0; CODE_DIM], &id, &opts);
+    let fixed = f.fit_gn(
+        &nf,
+        &pts,
+        &[0.0; CODE_DIM],
+        &id,
+        &FitOptions {
+            map_prior: false,
+            ..opts
+        },
+    );
+    let data = |w: &[f64; CODE_DIM], f: &mut Fitter| {
+        let o = FitOptions {
+            prior_weight: 0.0,
+            ..opts
+        };
+        f.linearise(&nf, &pts, w, &id, &o, false).cost
+    };
+    let lam = data(&r.latent, &mut f) / pts.len() as f64;
+    assert!(
+        lam > 3.0 * opts.prior_weight,
+        "MAP weight {lam} vs the default {}",
+        opts.prior_weight
+    );
+    let o = FitOptions {
+        prior_weight: lam,
+        ..opts
+    };
+    let g = |w: &[f64; CODE_DIM], f: &mut Fitter| {
+        let l = f.linearise(&nf, &pts, w, &id, &o, false);
+        l.grad[..CODE_DIM].iter().map(|v| v * v).sum::<f64>().sqrt()
+    };
+    let (g_map, g_fixed, g0) = (
+        g(&r.latent, &mut f),
+        g(&fixed.latent, &mut f),
+        g(&[0.0; CODE_DIM], &mut f),
+    );
+    eprintln!(
+        "lambda {lam:.3e}; gradient norms: start {g0:.3e}, MAP fit {g_map:.3e}, fixed-weight fit {g_fixed:.3e}"
+    );
+    assert!(g_map < 0.5 * g0, "gradient {g0} -> {g_map}");
+    assert!(
+        g_map < 0.5 * g_fixed,
+        "MAP {g_map} vs fixed-weight fit {g_fixed}"
+    );
+    assert!(
+        r.latent.iter().map(|v| v * v).sum::<f64>()
+            < fixed.latent.iter().map(|v| v * v).sum::<f64>()
+    );
+}
