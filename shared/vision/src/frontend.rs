@@ -308,7 +308,7 @@ fn process_two_threads(
             if to_main.send(FromHelper::Pyramid(c)).is_err() {
                 return;
             }
-            let Ok(ToHelper::Go) = from_main.recv() else {
+            let Ok(ToHelper::Go) = recv_soon(&from_main) else {
                 return;
             };
             let (done, c) = cpu_ms(work);
@@ -317,7 +317,7 @@ fn process_two_threads(
             if to_main.send(FromHelper::Levels(theirs, c)).is_err() {
                 return;
             }
-            let Ok(ToHelper::Right(more)) = from_main.recv() else {
+            let Ok(ToHelper::Right(more)) = recv_soon(&from_main) else {
                 return;
             };
             // The right side and its row table, while the calling thread assembles the left.
@@ -336,7 +336,7 @@ fn process_two_threads(
             if to_main.send(FromHelper::Right(c)).is_err() {
                 return;
             }
-            let Ok(ToHelper::Go) = from_main.recv() else {
+            let Ok(ToHelper::Go) = recv_soon(&from_main) else {
                 return;
             };
             if let (Some(l), Some(r)) = (left_side.get(), right_side.get()) {
@@ -347,7 +347,7 @@ fn process_two_threads(
         let (_, c) = cpu_ms(|| left_plan.set(side_plan(ex, left, rois_l)));
         prof.pyramid_cpu_ms[0] = c;
         to_helper.send(ToHelper::Go).ok()?;
-        let Ok(FromHelper::Pyramid(c)) = from_helper.recv() else {
+        let Ok(FromHelper::Pyramid(c)) = recv_soon(&from_helper) else {
             return None;
         };
         prof.pyramid_cpu_ms[1] = c;
@@ -355,7 +355,7 @@ fn process_two_threads(
         prof.levels_cpu_ms[0] = c;
         let (mine, theirs): (Vec<_>, Vec<_>) =
             done.into_iter().partition(|(i, _)| tasks[*i].0 == 0);
-        let Ok(FromHelper::Levels(more, c)) = from_helper.recv() else {
+        let Ok(FromHelper::Levels(more, c)) = recv_soon(&from_helper) else {
             return None;
         };
         prof.levels_cpu_ms[1] = c;
@@ -367,7 +367,7 @@ fn process_two_threads(
         prof.assembly_cpu_ms[0] = c;
         let n = l.features.keypoints.len();
         let l = left_side.get_or_init(|| l);
-        let Ok(FromHelper::Right(c)) = from_helper.recv() else {
+        let Ok(FromHelper::Right(c)) = recv_soon(&from_helper) else {
             return None;
         };
         prof.assembly_cpu_ms[1] = c;
@@ -375,7 +375,7 @@ fn process_two_threads(
         let r = right_side.get()?;
         let (mut parts, c) = cpu_ms(|| stereo(l, r));
         prof.stereo_cpu_ms[0] = c;
-        let Ok(FromHelper::Stereo(p, c)) = from_helper.recv() else {
+        let Ok(FromHelper::Stereo(p, c)) = recv_soon(&from_helper) else {
             return None;
         };
         prof.stereo_cpu_ms[1] = c;
@@ -392,6 +392,22 @@ fn process_two_threads(
     l.pyramid.levels = left_plan.into_inner().expect("left pyramid").0;
     r.pyramid.levels = right_plan.into_inner().expect("right pyramid").0;
     (l, r, matches)
+}
+
+/// Receives from `rx`, polling a few thousand times before blocking: the hand-overs inside a
+/// frame are short, and a blocked thread waits for the scheduler to wake it (tens of
+/// microseconds on a VM, more on a loaded machine) while the other one takes all the work.
+fn recv_soon<T>(rx: &std::sync::mpsc::Receiver<T>) -> Result<T, std::sync::mpsc::RecvError> {
+    for _ in 0..4096 {
+        match rx.try_recv() {
+            Ok(v) => return Ok(v),
+            Err(std::sync::mpsc::TryRecvError::Empty) => std::hint::spin_loop(),
+            Err(std::sync::mpsc::TryRecvError::Disconnected) => {
+                return Err(std::sync::mpsc::RecvError);
+            }
+        }
+    }
+    rx.recv()
 }
 
 /// One side's level results in level order from the two threads' shares (tasks of one side
