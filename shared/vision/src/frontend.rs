@@ -198,39 +198,62 @@ fn assemble_side(levels: Vec<GreyImage>, n_plans: usize, outs: Vec<LevelFeatures
     }
 }
 
-/// What the helper thread of [`process_two_threads`] reports, with its thread CPU time (ms).
-enum FromHelper {
-    /// The right pyramid (and ROI plans) is published.
-    Pyramid(f64),
-    /// Its results of left-side tasks (it keeps the right-side ones).
-    Levels(Vec<(usize, LevelFeatures)>, f64),
-    /// The right side and its row table are published.
-    Right(f64),
-    /// Its share of the stereo matching chunks.
-    Stereo(Vec<(usize, crate::stereo::Part)>, f64),
+/// One entry of the fixed task list of [`process_two_threads`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Task {
+    /// The pyramid and ROI plans of a side (0 left, 1 right).
+    Pyramid(usize),
+    /// All the work of one level of a side ([`OrbExtractor::extract_level`]).
+    Level(usize, usize),
+    /// A side's keypoints in output order (the right side also its stereo row table).
+    Assemble(usize),
 }
 
-/// What the calling thread of [`process_two_threads`] hands the helper.
-enum ToHelper {
-    /// Go on with the next phase.
-    Go,
-    /// The calling thread's results of right-side tasks.
-    Right(Vec<(usize, LevelFeatures)>),
+/// Sets the flag when the thread holding it unwinds, so that the other one stops waiting.
+struct AbortOnPanic<'a>(&'a std::sync::atomic::AtomicBool);
+
+impl Drop for AbortOnPanic<'_> {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            self.0.store(true, Ordering::Release);
+        }
+    }
 }
 
-/// The whole frame on two threads: one helper thread for the frame, three phases.
-/// 1. Each thread builds one side's pyramid (the same work for both).
-/// 2. Both pull (side, level) tasks from one fixed list, largest first (level 0 of the right
-///    side, of the left side, then level 1, ...), each the whole per-level work of
-///    [`OrbExtractor::extract_level`].
-/// 3. The calling thread assembles the left side, the helper the right side and its row table
-///    (each gets the other's results of its side's tasks); both pull chunks of left keypoints
-///    for stereo matching.
+/// Waits until `ready` gives a value (another thread is computing it), polling, then
+/// yielding; `None` when the other thread panicked.
+fn wait_for<T>(
+    abort: &std::sync::atomic::AtomicBool,
+    mut ready: impl FnMut() -> Option<T>,
+) -> Option<T> {
+    let mut polls = 0u32;
+    loop {
+        if let Some(v) = ready() {
+            return Some(v);
+        }
+        if abort.load(Ordering::Acquire) {
+            return None;
+        }
+        if polls < 4096 {
+            polls += 1;
+            std::hint::spin_loop();
+        } else {
+            std::thread::yield_now();
+        }
+    }
+}
+
+/// The whole frame on two threads as one fixed task list pulled through a shared counter:
+/// both pyramids, then the (side, level) tasks largest first (level 0 of the right side, of
+/// the left side, level 1, ...), then the assembly of each side; then both threads pull chunks
+/// of left keypoints for stereo matching. A task waits only for the tasks it needs that the
+/// other thread is still running, and a thread that arrives late (on a loaded machine it may
+/// not get a core for milliseconds) finds the work done or takes it over, so two threads are
+/// never slower than one for long.
 ///
-/// Every task's result is a pure function of its inputs and lands in its own slot (sorted by
-/// task index), so which thread runs which task changes nothing. The threads hand over through
-/// channels: if one of them panics the other's receive fails and it returns, and the scope
-/// propagates the panic (no wait can block forever).
+/// Every task's result is a pure function of its inputs and lands in its own slot, read back
+/// in task order, so which thread runs which task changes nothing. A panicking thread sets an
+/// abort flag that ends the other's waits; the scope then propagates the panic.
 #[allow(clippy::too_many_arguments)]
 fn process_two_threads(
     ex: &OrbExtractor,
@@ -244,47 +267,97 @@ fn process_two_threads(
     prof: &mut ScheduleProfile,
 ) -> (SideOutput, SideOutput, StereoMatches) {
     use crate::bench::cpu_ms;
-    use std::sync::{OnceLock, mpsc};
+    use std::sync::atomic::AtomicBool;
+    use std::sync::{Mutex, OnceLock};
     type Plan = (Vec<GreyImage>, Vec<Vec<crate::orb::RoiRect>>);
-    let side_plan = |e: &OrbExtractor, img: &GreyImage, rois: &[Roi]| -> Plan {
-        let levels = Pyramid::build_levels(img, e.scales());
-        let plans = e.roi_plans(&levels, rois);
-        (levels, plans)
+    let extractors = [ex, exr];
+    let images = [left, right];
+    let rois = [rois_l, rois_r];
+    let n_levels = [ex.scales().len(), exr.scales().len()];
+    let mut tasks = vec![Task::Pyramid(0), Task::Pyramid(1)];
+    for level in 0..n_levels[0].max(n_levels[1]) {
+        for side in [1, 0] {
+            if level < n_levels[side] {
+                tasks.push(Task::Level(side, level));
+            }
+        }
+    }
+    tasks.push(Task::Assemble(0));
+    tasks.push(Task::Assemble(1));
+    let level_slot = |side: usize, level: usize| {
+        tasks
+            .iter()
+            .position(|&t| t == Task::Level(side, level))
+            .expect("level task")
     };
-    let left_plan: OnceLock<Plan> = OnceLock::new();
-    let right_plan: OnceLock<Plan> = OnceLock::new();
+    let plans: [OnceLock<Plan>; 2] = [OnceLock::new(), OnceLock::new()];
+    // A level task's result, and whether it is there (the assembly moves results out).
+    let results: Vec<Mutex<Option<LevelFeatures>>> =
+        tasks.iter().map(|_| Mutex::new(None)).collect();
+    let done: Vec<AtomicBool> = tasks.iter().map(|_| AtomicBool::new(false)).collect();
     let left_side: OnceLock<SideOutput> = OnceLock::new();
     let right_side: OnceLock<(SideOutput, crate::stereo::RowTable)> = OnceLock::new();
-    let n_levels = ex.scales().len().max(exr.scales().len());
-    let tasks: Vec<(usize, usize)> = (0..n_levels)
-        .flat_map(|level| [(1, level), (0, level)])
-        .filter(|&(side, level)| level < if side == 0 { ex } else { exr }.scales().len())
-        .collect();
+    let abort = AtomicBool::new(false);
     let next_task = AtomicUsize::new(0);
     let next_chunk = AtomicUsize::new(0);
-    let work = || {
-        let mut done = Vec::new();
+    let chunks_done = AtomicUsize::new(0);
+    let parts: Mutex<Vec<(usize, crate::stereo::Part)>> = Mutex::new(Vec::new());
+    // Per thread: CPU of [pyramids, levels, assembly, stereo] (waits not included).
+    let worker = || -> Option<[f64; 4]> {
+        let _guard = AbortOnPanic(&abort);
+        let mut cpu = [0.0; 4];
         loop {
             let i = next_task.fetch_add(1, Ordering::Relaxed);
-            let Some(&(side, level)) = tasks.get(i) else {
+            let Some(&task) = tasks.get(i) else {
                 break;
             };
-            let (e, plan) = if side == 0 {
-                (ex, &left_plan)
-            } else {
-                (exr, &right_plan)
-            };
-            let (levels, plans) = plan.get().expect("pyramids are published before tasks");
-            done.push((i, e.extract_level(levels, level, plans)));
+            match task {
+                Task::Pyramid(side) => {
+                    let e = extractors[side];
+                    let (plan, c) = cpu_ms(|| {
+                        let levels = Pyramid::build_levels(images[side], e.scales());
+                        let p = e.roi_plans(&levels, rois[side]);
+                        (levels, p)
+                    });
+                    cpu[0] += c;
+                    let _ = plans[side].set(plan);
+                }
+                Task::Level(side, level) => {
+                    let (levels, p) = wait_for(&abort, || plans[side].get())?;
+                    let (out, c) = cpu_ms(|| extractors[side].extract_level(levels, level, p));
+                    cpu[1] += c;
+                    *results[i].lock().expect("slot") = Some(out);
+                    done[i].store(true, Ordering::Release);
+                }
+                Task::Assemble(side) => {
+                    let mut outs = Vec::with_capacity(n_levels[side]);
+                    for level in 0..n_levels[side] {
+                        let k = level_slot(side, level);
+                        wait_for(&abort, || done[k].load(Ordering::Acquire).then_some(()))?;
+                        outs.push(results[k].lock().expect("slot").take()?);
+                    }
+                    let (levels, p) = wait_for(&abort, || plans[side].get())?;
+                    let (_, c) = cpu_ms(|| {
+                        let out = assemble_side(Vec::new(), p.len(), outs);
+                        if side == 0 {
+                            let _ = left_side.set(out);
+                        } else {
+                            let table = crate::stereo::RowTable::build(
+                                &out.features,
+                                levels[0].height as usize,
+                                ex.scales(),
+                            );
+                            let _ = right_side.set((out, table));
+                        }
+                    });
+                    cpu[2] += c;
+                }
+            }
         }
-        done
-    };
-    // The sides are assembled without their level images (they stay in the plans until the
-    // scope ends): stereo matching reads them from there.
-    let stereo = |l: &SideOutput, (r, table): &(SideOutput, crate::stereo::RowTable)| {
-        let (Some((lv, _)), Some((rv, _))) = (left_plan.get(), right_plan.get()) else {
-            return Vec::new();
-        };
+        let l = wait_for(&abort, || left_side.get())?;
+        let (r, table) = wait_for(&abort, || right_side.get())?;
+        let (lv, _) = plans[0].get()?;
+        let (rv, _) = plans[1].get()?;
         let ctx = crate::stereo::Ctx::new(
             &l.features,
             lv,
@@ -295,130 +368,44 @@ fn process_two_threads(
             baseline,
             table,
         );
-        ctx.match_chunks(&next_chunk)
+        let (mine, c) = cpu_ms(|| ctx.match_chunks(&next_chunk));
+        cpu[3] += c;
+        let n = mine.len();
+        parts.lock().expect("parts").extend(mine);
+        chunks_done.fetch_add(n, Ordering::Release);
+        Some(cpu)
     };
-    let matches = std::thread::scope(|s| {
-        let (to_main, from_helper) = mpsc::channel::<FromHelper>();
-        let (to_helper, from_main) = mpsc::channel::<ToHelper>();
-        let (work, stereo) = (&work, &stereo);
-        let (left_side, right_side, right_plan) = (&left_side, &right_side, &right_plan);
-        let tasks = &tasks;
-        s.spawn(move || {
-            let (_, c) = cpu_ms(|| right_plan.set(side_plan(exr, right, rois_r)));
-            if to_main.send(FromHelper::Pyramid(c)).is_err() {
-                return;
-            }
-            let Ok(ToHelper::Go) = recv_soon(&from_main) else {
-                return;
-            };
-            let (done, c) = cpu_ms(work);
-            let (mine, theirs): (Vec<_>, Vec<_>) =
-                done.into_iter().partition(|(i, _)| tasks[*i].0 == 1);
-            if to_main.send(FromHelper::Levels(theirs, c)).is_err() {
-                return;
-            }
-            let Ok(ToHelper::Right(more)) = recv_soon(&from_main) else {
-                return;
-            };
-            // The right side and its row table, while the calling thread assembles the left.
-            let (_, c) = cpu_ms(|| {
-                let Some((rv, rp)) = right_plan.get() else {
-                    return;
-                };
-                let r = assemble_side(Vec::new(), rp.len(), side_results(mine, more));
-                let table = crate::stereo::RowTable::build(
-                    &r.features,
-                    rv[0].height as usize,
-                    exr.scales(),
-                );
-                let _ = right_side.set((r, table));
-            });
-            if to_main.send(FromHelper::Right(c)).is_err() {
-                return;
-            }
-            let Ok(ToHelper::Go) = recv_soon(&from_main) else {
-                return;
-            };
-            if let (Some(l), Some(r)) = (left_side.get(), right_side.get()) {
-                let (parts, c) = cpu_ms(|| stereo(l, r));
-                let _ = to_main.send(FromHelper::Stereo(parts, c));
-            }
+    let (main, helper) = std::thread::scope(|s| {
+        let h = s.spawn(worker);
+        let main = worker();
+        // The other thread may still be matching its last chunk.
+        let n_chunks = left_side.get().map_or(0, |l| {
+            l.features.keypoints.len().div_ceil(crate::stereo::CHUNK)
         });
-        let (_, c) = cpu_ms(|| left_plan.set(side_plan(ex, left, rois_l)));
-        prof.pyramid_cpu_ms[0] = c;
-        to_helper.send(ToHelper::Go).ok()?;
-        let Ok(FromHelper::Pyramid(c)) = recv_soon(&from_helper) else {
-            return None;
-        };
-        prof.pyramid_cpu_ms[1] = c;
-        let (done, c) = cpu_ms(work);
-        prof.levels_cpu_ms[0] = c;
-        let (mine, theirs): (Vec<_>, Vec<_>) =
-            done.into_iter().partition(|(i, _)| tasks[*i].0 == 0);
-        let Ok(FromHelper::Levels(more, c)) = recv_soon(&from_helper) else {
-            return None;
-        };
-        prof.levels_cpu_ms[1] = c;
-        to_helper.send(ToHelper::Right(theirs)).ok()?;
-        let (l, c) = cpu_ms(|| {
-            let lp = left_plan.get().map_or(0, |(_, p)| p.len());
-            assemble_side(Vec::new(), lp, side_results(mine, more))
+        let all = main.and_then(|_| {
+            wait_for(&abort, || {
+                (chunks_done.load(Ordering::Acquire) >= n_chunks).then_some(())
+            })
         });
-        prof.assembly_cpu_ms[0] = c;
-        let n = l.features.keypoints.len();
-        let l = left_side.get_or_init(|| l);
-        let Ok(FromHelper::Right(c)) = recv_soon(&from_helper) else {
-            return None;
-        };
-        prof.assembly_cpu_ms[1] = c;
-        to_helper.send(ToHelper::Go).ok()?;
-        let r = right_side.get()?;
-        let (mut parts, c) = cpu_ms(|| stereo(l, r));
-        prof.stereo_cpu_ms[0] = c;
-        let Ok(FromHelper::Stereo(p, c)) = recv_soon(&from_helper) else {
-            return None;
-        };
-        prof.stereo_cpu_ms[1] = c;
-        parts.extend(p);
-        parts.sort_by_key(|(c, _)| *c);
-        Some(crate::stereo::finish(
-            parts.into_iter().map(|(_, p)| p).collect(),
-            n,
-        ))
-    })
-    .expect("the front-end helper thread ended early");
+        let helper = h.join().expect("front-end helper thread panicked");
+        (all.and(main), helper)
+    });
+    let main = main.expect("the front-end helper thread ended early");
+    let helper = helper.unwrap_or_default();
+    prof.pyramid_cpu_ms = [main[0], helper[0]];
+    prof.levels_cpu_ms = [main[1], helper[1]];
+    prof.assembly_cpu_ms = [main[2], helper[2]];
+    prof.stereo_cpu_ms = [main[3], helper[3]];
+    let mut parts = parts.into_inner().expect("parts");
+    parts.sort_by_key(|(c, _)| *c);
     let mut l = left_side.into_inner().expect("left side is assembled");
     let (mut r, _) = right_side.into_inner().expect("right side is assembled");
-    l.pyramid.levels = left_plan.into_inner().expect("left pyramid").0;
-    r.pyramid.levels = right_plan.into_inner().expect("right pyramid").0;
+    let n = l.features.keypoints.len();
+    let matches = crate::stereo::finish(parts.into_iter().map(|(_, p)| p).collect(), n);
+    let [pl, pr] = plans;
+    l.pyramid.levels = pl.into_inner().expect("left pyramid").0;
+    r.pyramid.levels = pr.into_inner().expect("right pyramid").0;
     (l, r, matches)
-}
-
-/// Receives from `rx`, polling a few thousand times before blocking: the hand-overs inside a
-/// frame are short, and a blocked thread waits for the scheduler to wake it (tens of
-/// microseconds on a VM, more on a loaded machine) while the other one takes all the work.
-fn recv_soon<T>(rx: &std::sync::mpsc::Receiver<T>) -> Result<T, std::sync::mpsc::RecvError> {
-    for _ in 0..4096 {
-        match rx.try_recv() {
-            Ok(v) => return Ok(v),
-            Err(std::sync::mpsc::TryRecvError::Empty) => std::hint::spin_loop(),
-            Err(std::sync::mpsc::TryRecvError::Disconnected) => {
-                return Err(std::sync::mpsc::RecvError);
-            }
-        }
-    }
-    rx.recv()
-}
-
-/// One side's level results in level order from the two threads' shares (tasks of one side
-/// appear in ascending level order in the task list).
-fn side_results(
-    a: Vec<(usize, LevelFeatures)>,
-    b: Vec<(usize, LevelFeatures)>,
-) -> Vec<LevelFeatures> {
-    let mut all: Vec<(usize, LevelFeatures)> = a.into_iter().chain(b).collect();
-    all.sort_by_key(|(i, _)| *i);
-    all.into_iter().map(|(_, o)| o).collect()
 }
 
 /// Thread CPU times (milliseconds) of the last processed frame by phase of the schedule:
@@ -429,12 +416,11 @@ fn side_results(
 pub struct ScheduleProfile {
     /// Threads used.
     pub threads: usize,
-    /// Pyramids (left on the calling thread, right on the helper).
+    /// Pyramid tasks.
     pub pyramid_cpu_ms: [f64; 2],
-    /// The (side, level) work list.
+    /// (side, level) tasks.
     pub levels_cpu_ms: [f64; 2],
-    /// Assembly of the sides (left on the calling thread; right and its stereo row table on the
-    /// helper).
+    /// Assembly tasks of the sides (the right one with its stereo row table).
     pub assembly_cpu_ms: [f64; 2],
     /// Stereo matching chunks.
     pub stereo_cpu_ms: [f64; 2],
@@ -442,8 +428,9 @@ pub struct ScheduleProfile {
     pub serial_cpu_ms: f64,
     /// All CPU time of the frame.
     pub total_cpu_ms: f64,
-    /// The frame's wall time on otherwise idle cores: per parallel phase the busier thread,
-    /// plus the serial part (thread start-up and join not included).
+    /// The frame's wall time on otherwise idle cores if the task list keeps both threads busy:
+    /// the busier thread's task CPU plus the serial part (waits for the other thread, thread
+    /// start-up and join not included).
     pub critical_path_ms: f64,
 }
 
@@ -645,8 +632,8 @@ impl Frontend {
             ];
             prof.serial_cpu_ms = (main - phases.iter().map(|p| p[0]).sum::<f64>()).max(0.0);
             prof.total_cpu_ms = main + phases.iter().map(|p| p[1]).sum::<f64>();
-            prof.critical_path_ms =
-                prof.serial_cpu_ms + phases.iter().map(|p| p[0].max(p[1])).sum::<f64>();
+            let per_thread = |t: usize| phases.iter().map(|p| p[t]).sum::<f64>();
+            prof.critical_path_ms = prof.serial_cpu_ms + per_thread(0).max(per_thread(1));
         }
         self.profile = prof;
         Ok(out)

@@ -201,7 +201,7 @@ impl RowTable {
 }
 
 /// Left keypoints per chunk of [`Ctx::match_chunks`].
-const CHUNK: usize = 96;
+pub(crate) const CHUNK: usize = 96;
 
 /// Merges the parts of consecutive keypoint ranges (in order) and runs the outlier test.
 pub(crate) fn finish(parts: Vec<Part>, n: usize) -> StereoMatches {
