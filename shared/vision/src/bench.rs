@@ -227,31 +227,37 @@ pub fn time_frontend(
         std::hint::black_box(m);
         progress();
     }
+    // The three configurations alternate frame by frame, so that a change of machine load
+    // during the run hits them alike.
+    let variants = [(2usize, true), (1, true), (2, false)];
+    let mut fes = Vec::new();
+    for &(threads, densify) in &variants {
+        let mut c = config.clone();
+        c.threads = threads;
+        c.densify = densify;
+        fes.push(Frontend::new(c, camera)?);
+    }
+    let mut walls = vec![Vec::new(); variants.len()];
+    let mut cpus = vec![Vec::new(); variants.len()];
     let mut profiles = Vec::new();
-    let mut run =
-        |threads: usize, densify: bool| -> Result<(f64, f64, usize), crate::VisionError> {
-            let mut c = config.clone();
-            c.threads = threads;
-            c.densify = densify;
-            let mut fe = Frontend::new(c, camera)?;
-            let mut ts = Vec::new();
-            let mut cs = Vec::new();
-            let mut n = 0;
-            for i in 0..iterations {
-                let (wall, cpu, out) = time_once(|| fe.process(i as u64, left, right, detections));
-                ts.push(wall);
-                cs.push(cpu);
-                n = out?.stats.n_stereo;
-                if threads == 2 && densify {
-                    profiles.push(fe.last_profile());
-                }
-                progress();
+    let mut stereo_matches = 0;
+    for i in 0..iterations {
+        for (k, fe) in fes.iter_mut().enumerate() {
+            let (wall, cpu, out) = time_once(|| fe.process(i as u64, left, right, detections));
+            walls[k].push(wall);
+            cpus[k].push(cpu);
+            let n = out?.stats.n_stereo;
+            if k == 0 {
+                stereo_matches = n;
+                profiles.push(fe.last_profile());
             }
-            Ok((median(&mut ts), median(&mut cs), n))
-        };
-    let (frontend_ms, _, stereo_matches) = run(2, true)?;
-    let (frontend_1thread_ms, frontend_1thread_cpu_ms, _) = run(1, true)?;
-    let (frontend_plain_ms, _, _) = run(2, false)?;
+            progress();
+        }
+    }
+    let frontend_ms = median(&mut walls[0]);
+    let frontend_1thread_ms = median(&mut walls[1]);
+    let frontend_1thread_cpu_ms = median(&mut cpus[1]);
+    let frontend_plain_ms = median(&mut walls[2]);
     Ok(FrontendTiming {
         iterations,
         extract_ms: median(&mut t_ext),

@@ -221,7 +221,7 @@ impl Drop for AbortOnPanic<'_> {
 }
 
 /// Waits until `ready` gives a value (another thread is computing it), polling, then
-/// yielding; `None` when the other thread panicked.
+/// sleeping briefly; `None` when the other thread panicked.
 fn wait_for<T>(
     abort: &std::sync::atomic::AtomicBool,
     mut ready: impl FnMut() -> Option<T>,
@@ -238,7 +238,9 @@ fn wait_for<T>(
             polls += 1;
             std::hint::spin_loop();
         } else {
-            std::thread::yield_now();
+            // Give the core away (the other thread may be waiting for one): a short sleep,
+            // not a busy yield. Timing only; nothing computed depends on it.
+            std::thread::sleep(std::time::Duration::from_micros(20));
         }
     }
 }
