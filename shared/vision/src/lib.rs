@@ -3,9 +3,10 @@
 //!
 //! Architecture invariant: a pure, deterministic library. No IPC, no iceoryx2, no wall clock in
 //! results; the `services/frontend` process wires it to the bus. The same inputs give the same
-//! output bytes for any thread count ([`Frontend`] extracts left and right on two scoped threads,
-//! then splits the right image's descriptors and the stereo matching between them; each side,
-//! each descriptor and each left keypoint's match is a pure function of its inputs).
+//! output bytes for any thread count ([`Frontend`] on two threads pulls one fixed task list
+//! through a shared counter: both pyramids, one task per (image, pyramid level) with all of
+//! that level's work, the assembly of each image's keypoints, then chunks of stereo matching;
+//! every task is a pure function of its inputs and its result is read back in task order).
 //!
 //! # Pipeline per stereo frame ([`Frontend::process`])
 //! 1. ORB on each image ([`OrbExtractor`], ORB-SLAM2's `ORBextractor` with KITTI settings:
