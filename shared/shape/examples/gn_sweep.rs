@@ -1,5 +1,6 @@
 //! Gauss-Newton fits on the bench's inputs without meshing (fast, for tuning the solver):
-//! `cargo run --release -p nfslam-shape --example gn_sweep -- [shapes] [trace-case]`.
+//! `cargo run --release -p nfslam-shape --example gn_sweep -- [shapes] [trace-case]`
+//! (environment: `TOL`, `MAXIT`, `MAP=1` for the MAP prior weight).
 //! Per case and model: median evaluations, median and max fit time, fits that stopped at the
 //! evaluation cap, mean final cost; with a case index, the trace of every fit of that case.
 use nfslam_shape::bench::{CASES, shape_inputs};
@@ -26,6 +27,7 @@ fn main() -> anyhow::Result<()> {
             .ok()
             .and_then(|v| v.parse().ok())
             .unwrap_or(20),
+        map_prior: std::env::var("MAP").is_ok_and(|v| v == "1"),
         ..FitOptions::default()
     };
     let inputs: Vec<_> = split_seeds(Split::Test, shapes)

@@ -107,10 +107,12 @@ pub struct FitOptions {
     /// Stop when the relative decrease of the objective by an accepted step, or the one the
     /// undamped Gauss-Newton model predicts, is below this.
     pub tolerance: f64,
-    /// MAP prior weight: after converging with `prior_weight` (Gauss-Newton; Adam: at half
-    /// of its steps), set lambda = sigma_r^2 / N (the residual variance estimated by the data
-    /// term, over the number of points) and continue (to convergence); the MAP estimate for
-    /// Gaussian residuals and the model's prior. Off by default.
+    /// MAP prior weight lambda = sigma_r^2 / N, the residual variance estimated by the data
+    /// term over the number of points (the MAP estimate for Gaussian residuals and the model's
+    /// prior). Gauss-Newton: converge loosely (10 x `tolerance`) with `prior_weight`, then
+    /// re-estimate lambda after every accepted step until convergence (no extra evaluations:
+    /// the prior terms are re-weighted analytically). Adam: lambda set once, at half of its
+    /// steps. Off by default.
     pub map_prior: bool,
     /// Adam learning rate (initial).
     pub adam_lr: f64,
@@ -154,7 +156,8 @@ pub struct FitResult {
 /// One objective evaluation of a Gauss-Newton fit (see [`Fitter::fit_gn_traced`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GnStep {
-    /// The objective at the evaluated point.
+    /// The objective at the evaluated point (with `map_prior`, of the prior weight in force
+    /// at that step: the objective changes when the weight is re-estimated).
     pub cost: f64,
     /// Whether the point was accepted (always true for the initial point).
     pub accepted: bool,
@@ -483,6 +486,10 @@ impl Fitter {
         // The squared Newton decrement of the current linearisation (NaN: not yet computed).
         let mut decrement = f64::NAN;
         let mut phase = 0;
+        let tol0 = opts.tolerance;
+        if opts.map_prior {
+            opts.tolerance *= 10.0;
+        }
         loop {
             let converged = self.gn_phase(
                 model,
@@ -496,23 +503,17 @@ impl Fitter {
                 &mut iterations,
                 &mut decrement,
                 trace,
+                phase == 1,
             );
             if !(converged && opts.map_prior && phase == 0) {
                 break;
             }
             // MAP prior weight: lambda = sigma_r^2 / N with the residual variance estimated
-            // by the converged data term; the linearisation is re-weighted analytically.
+            // by the data term; the linearisation is re-weighted analytically, and again after
+            // every accepted step of phase 1 (`gn_phase`'s `reweight_each`).
             phase = 1;
-            let lam0 = Self::prior_lambda(model, opts);
-            let prior_norm: f64 = latent.iter().map(|v| v * v).sum();
-            let data = lin.cost - lam0 * prior_norm;
-            opts.prior_weight = (data / points.len().max(1) as f64).max(1e-12);
-            let dl = Self::prior_lambda(model, opts) - lam0;
-            lin.cost += dl * prior_norm;
-            for a in 0..CODE_DIM {
-                lin.grad[a] += dl * latent[a];
-                lin.hess[a][a] += dl;
-            }
+            opts.tolerance = tol0;
+            Self::map_reweight(model, points.len(), opts, &latent, &mut lin);
             decrement = f64::NAN;
         }
         FitResult {
@@ -525,6 +526,27 @@ impl Fitter {
         }
     }
 
+    /// Sets `opts.prior_weight` to the MAP weight (data term of `lin` over `n`) and re-weights
+    /// the linearisation's prior terms (cost, gradient, Hessian) analytically.
+    fn map_reweight(
+        model: &ShapeModel,
+        n: usize,
+        opts: &mut FitOptions,
+        latent: &[f64; CODE_DIM],
+        lin: &mut Linearisation,
+    ) {
+        let lam0 = Self::prior_lambda(model, opts);
+        let prior_norm: f64 = latent.iter().map(|v| v * v).sum();
+        let data = lin.cost - lam0 * prior_norm;
+        opts.prior_weight = (data / n.max(1) as f64).max(1e-12);
+        let dl = Self::prior_lambda(model, opts) - lam0;
+        lin.cost += dl * prior_norm;
+        for a in 0..CODE_DIM {
+            lin.grad[a] += dl * latent[a];
+            lin.hess[a][a] += dl;
+        }
+    }
+
     /// Levenberg-Marquardt iterations of [`Fitter::fit_gn_traced`] until a stop; true if it
     /// stopped by convergence (not by the evaluation cap or the damping limit).
     #[allow(clippy::too_many_arguments)]
@@ -532,7 +554,7 @@ impl Fitter {
         &mut self,
         model: &ShapeModel,
         points: &[[f64; 3]],
-        opts: &FitOptions,
+        opts: &mut FitOptions,
         np: usize,
         latent: &mut [f64; CODE_DIM],
         pose: &mut Similarity,
@@ -541,6 +563,7 @@ impl Fitter {
         iterations: &mut usize,
         decrement: &mut f64,
         trace: &mut dyn FnMut(&GnStep),
+        reweight_each: bool,
     ) -> bool {
         while *iterations < opts.max_iterations {
             if decrement.is_nan() {
@@ -607,6 +630,9 @@ impl Fitter {
                 *lin = new;
                 *decrement = f64::NAN;
                 *mu = (*mu * 0.3).max(1e-9);
+                if reweight_each {
+                    Self::map_reweight(model, points.len(), opts, latent, lin);
+                }
                 if rel < opts.tolerance {
                     return true;
                 }
