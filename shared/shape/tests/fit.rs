@@ -417,6 +417,13 @@ fn shipped_model_fits_converge_before_the_cap_and_the_trace_is_consistent() {
             long.cost,
             r.cost
         );
+        // The MAP prior weight also converges before the cap.
+        let map = FitOptions {
+            map_prior: true,
+            ..opts
+        };
+        let m = f.fit_gn(&nf, &pts, &[0.0; CODE_DIM], &Similarity::identity(), &map);
+        assert!(m.iterations < opts.max_iterations, "{n} points, MAP: {m:?}");
     }
 }
 
