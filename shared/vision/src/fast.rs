@@ -82,8 +82,9 @@ impl ScoreMap {
     }
 }
 
-/// Pixels per block of the vectorised score computation.
-const BLOCK: usize = 32;
+/// Pixels per block of the vectorised score computation (one SSE2 register of `u8` lanes; 16
+/// measured about 20 % faster than 32 on the real pair: finer rejection, scratch in L1).
+const BLOCK: usize = 16;
 
 /// Working arrays of [`score_block`], allocated once per map (not per block).
 struct Scratch {
