@@ -253,7 +253,7 @@ pub fn cull_recent_points(
 
 #[cfg(test)]
 mod tests {
-    use std::collections::{BTreeMap, BTreeSet};
+    use std::collections::BTreeSet;
 
     use nalgebra::{Point3, Translation3, UnitQuaternion, Vector3};
     use nfslam_geometry::Se3;
@@ -281,18 +281,8 @@ mod tests {
     }
 
     fn keyframe(cam: &StereoCamera, t_cw: Se3, kps: Vec<Keypoint>) -> KeyFrame {
-        KeyFrame {
-            id: 0,
-            frame_id: 0,
-            stamp_ns: 0,
-            t_cw,
-            points: vec![None; kps.len()],
-            grid: Grid::new(cam, &kps),
-            keypoints: kps,
-            covisibility: BTreeMap::new(),
-            parent: None,
-            children: BTreeSet::new(),
-        }
+        let grid = Grid::new(cam, &kps);
+        KeyFrame::new(0, 0, t_cw, kps, grid)
     }
 
     /// Three keyframes 0.5 m apart along the optical axis seeing the same `n` landmarks

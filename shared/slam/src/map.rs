@@ -76,6 +76,29 @@ pub struct KeyFrame {
 }
 
 impl KeyFrame {
+    /// A keyframe with no map points, covisibility or spanning-tree links yet (its id is
+    /// assigned by [`Map::add_keyframe`]).
+    pub fn new(
+        frame_id: u64,
+        stamp_ns: u64,
+        t_cw: Se3,
+        keypoints: Vec<Keypoint>,
+        grid: Grid,
+    ) -> Self {
+        Self {
+            id: 0,
+            frame_id,
+            stamp_ns,
+            t_cw,
+            points: vec![None; keypoints.len()],
+            keypoints,
+            covisibility: BTreeMap::new(),
+            parent: None,
+            children: BTreeSet::new(),
+            grid,
+        }
+    }
+
     /// `T_world_camera`.
     pub fn pose_wc(&self) -> Se3 {
         self.t_cw.inverse()

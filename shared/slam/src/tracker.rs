@@ -622,19 +622,13 @@ impl Tracker {
     /// them at initialisation, otherwise the closest unassociated ones (at least 100, then all
     /// closer than `th_depth`).
     fn insert_keyframe(&mut self, frame: &Frame, obs: &FrameObservation, initial: bool) -> KfId {
-        let n = frame.keypoints.len();
-        let kf = self.map.add_keyframe(KeyFrame {
-            id: 0,
-            frame_id: obs.frame_id,
-            stamp_ns: obs.stamp_ns,
-            t_cw: frame.t_cw,
-            keypoints: frame.keypoints.clone(),
-            points: vec![None; n],
-            covisibility: BTreeMap::new(),
-            parent: None,
-            children: BTreeSet::new(),
-            grid: frame.grid.clone(),
-        });
+        let kf = self.map.add_keyframe(KeyFrame::new(
+            obs.frame_id,
+            obs.stamp_ns,
+            frame.t_cw,
+            frame.keypoints.clone(),
+            frame.grid.clone(),
+        ));
         let t_wc = frame.t_cw.inverse();
         let cam = self.params.camera;
         let mut by_depth: Vec<(f32, usize)> = frame

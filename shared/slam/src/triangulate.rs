@@ -352,7 +352,6 @@ pub fn create_new_points(
 
 #[cfg(test)]
 mod tests {
-    use std::collections::{BTreeMap, BTreeSet};
 
     use nalgebra::{Point3, Translation3, UnitQuaternion};
     use rand::{RngExt, SeedableRng};
@@ -377,18 +376,8 @@ mod tests {
     }
 
     fn keyframe(cam: &StereoCamera, t_cw: Se3, kps: Vec<Keypoint>) -> KeyFrame {
-        KeyFrame {
-            id: 0,
-            frame_id: 0,
-            stamp_ns: 0,
-            t_cw,
-            points: vec![None; kps.len()],
-            grid: Grid::new(cam, &kps),
-            keypoints: kps,
-            covisibility: BTreeMap::new(),
-            parent: None,
-            children: BTreeSet::new(),
-        }
+        let grid = Grid::new(cam, &kps);
+        KeyFrame::new(0, 0, t_cw, kps, grid)
     }
 
     struct Scene {
