@@ -62,35 +62,47 @@ fn stereo_frames_arrive_intact_and_in_order() {
     assert!(sub.try_recv().unwrap().is_none());
 }
 
-#[test]
-fn raw_republishing_is_byte_exact() {
-    let p = prefix("raw");
-    let bus = Bus::new(&p, "test").unwrap();
-    let info = StereoFrameTopic::INFO;
-    let opts = TopicOptions::for_topic(info);
-    let sub = RawSubscriber::new(&bus, info, &opts).unwrap();
-    let mut publ = Publisher::<StereoFrameTopic>::with_defaults(&bus, "player").unwrap();
+/// Publishes one stereo frame with the typed publisher and returns its bytes as received.
+fn recorded_stereo_frame(bus: &Bus, sub: &RawSubscriber, frame_id: u64, seed: u8) -> Vec<u8> {
+    let mut publ = Publisher::<StereoFrameTopic>::with_defaults(bus, "player").unwrap();
     let cam = StereoCamera::kitti_00();
-    let (l, r) = (image(640, 200, 1), image(640, 200, 2));
+    let (l, r) = (image(640, 200, seed), image(640, 200, seed + 1));
     publ.publish(
         &MessageMeta {
-            frame_id: 3,
+            frame_id,
             ..Default::default()
         },
         |fbb, h| build::stereo_frame(fbb, h, &cam, &l, &r),
     )
     .unwrap();
     let (first, _) = sub.recv_timeout(Duration::from_secs(5)).unwrap().unwrap();
-    let original = first.bytes().to_vec();
-    drop(first);
-    let mut raw = RawPublisher::new(&bus, info, &opts).unwrap();
-    raw.publish(&original).unwrap();
+    first.bytes().to_vec()
+}
+
+/// Republishes `original` with `opts` and checks the subscriber gets exactly those bytes.
+fn republish_exact(
+    bus: &Bus,
+    sub: &RawSubscriber,
+    opts: &TopicOptions,
+    original: &[u8],
+    frame_id: u64,
+) -> RawPublisher {
+    let mut raw = RawPublisher::new(bus, StereoFrameTopic::INFO, opts).unwrap();
+    raw.publish(original).unwrap();
     let (again, header) = sub.recv_timeout(Duration::from_secs(5)).unwrap().unwrap();
-    assert_eq!(header.frame_id, 3);
-    assert!(
-        again.bytes() == original.as_slice(),
-        "republished bytes differ"
-    );
+    assert_eq!(header.frame_id, frame_id);
+    assert!(again.bytes() == original, "republished bytes differ");
+    raw
+}
+
+#[test]
+fn raw_republishing_is_byte_exact() {
+    let p = prefix("raw");
+    let bus = Bus::new(&p, "test").unwrap();
+    let opts = TopicOptions::for_topic(StereoFrameTopic::INFO);
+    let sub = RawSubscriber::new(&bus, StereoFrameTopic::INFO, &opts).unwrap();
+    let original = recorded_stereo_frame(&bus, &sub, 3, 1);
+    let mut raw = republish_exact(&bus, &sub, &opts, &original, 3);
     // Garbage is refused with an error naming the topic.
     let err = raw.publish(&[1, 2, 3, 4, 5, 6, 7, 8]).unwrap_err();
     assert!(err.to_string().contains("stereo_frame"), "{err}");
@@ -102,36 +114,15 @@ fn raw_republishing_is_byte_exact() {
 fn raw_republishing_grows_byte_exact() {
     let p = prefix("rawgrow");
     let bus = Bus::new(&p, "test").unwrap();
-    let info = StereoFrameTopic::INFO;
-    let opts = TopicOptions::for_topic(info);
-    let sub = RawSubscriber::new(&bus, info, &opts).unwrap();
-    let mut publ = Publisher::<StereoFrameTopic>::with_defaults(&bus, "player").unwrap();
-    let cam = StereoCamera::kitti_00();
-    let (l, r) = (image(640, 200, 5), image(640, 200, 6));
-    publ.publish(
-        &MessageMeta {
-            frame_id: 4,
-            ..Default::default()
-        },
-        |fbb, h| build::stereo_frame(fbb, h, &cam, &l, &r),
-    )
-    .unwrap();
-    let (first, _) = sub.recv_timeout(Duration::from_secs(5)).unwrap().unwrap();
-    let original = first.bytes().to_vec();
-    drop(first);
+    let opts = TopicOptions::for_topic(StereoFrameTopic::INFO);
+    let sub = RawSubscriber::new(&bus, StereoFrameTopic::INFO, &opts).unwrap();
+    let original = recorded_stereo_frame(&bus, &sub, 4, 5);
     let small = TopicOptions {
         initial_message_bytes: 16 << 10,
-        ..opts.clone()
+        ..opts
     };
     assert!(original.len() > 8 * small.initial_message_bytes);
-    let mut raw = RawPublisher::new(&bus, info, &small).unwrap();
-    raw.publish(&original).unwrap();
-    let (again, header) = sub.recv_timeout(Duration::from_secs(5)).unwrap().unwrap();
-    assert_eq!(header.frame_id, 4);
-    assert!(
-        again.bytes() == original.as_slice(),
-        "republished bytes differ"
-    );
+    republish_exact(&bus, &sub, &small, &original, 4);
 }
 
 #[test]
