@@ -28,19 +28,54 @@ fn sim_boxes(dir: &Path) -> BTreeMap<u64, Vec<(u32, [f32; 4])>> {
     out
 }
 
-fn make_sim(dir: &Path) {
+fn make_sim(dir: &Path, frames: usize) {
     let out = nfslam(&[
         "sim",
         "--preset",
         "small",
         "--frames",
-        &FRAMES.to_string(),
+        &frames.to_string(),
         "--seed",
         "3",
         "--out",
         dir.to_str().unwrap(),
     ]);
     assert!(out.status.success(), "{}", text(&out));
+}
+
+/// Starts `nfslam run` with `config` on the sequence, in the background, with a known prefix.
+fn spawn_run(config: &Path, seq: &Path, out_dir: &Path, prefix: &str) -> std::process::Child {
+    std::process::Command::new(bin("nfslam"))
+        .args(["run", "--config", config.to_str().unwrap()])
+        .args(["--source", "kitti", "--source-path", seq.to_str().unwrap()])
+        .args(["--out-dir", out_dir.to_str().unwrap()])
+        .args(["--prefix", prefix, "--json"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+/// Sends `sig` (e.g. `-KILL`) to the detector of the run `prefix`; false if none was found.
+fn signal_detector(prefix: &str, sig: &str) -> bool {
+    std::process::Command::new("pkill")
+        .args([sig, "-f", &format!("nfslam-detector --prefix {prefix}")])
+        .status()
+        .unwrap()
+        .success()
+}
+
+/// Per recorded FrameFeatures: whether the front-end consumed a Detections for it.
+fn used_detections(msgs: &[nfslam_record::RecordedMessage]) -> Vec<bool> {
+    msgs.iter()
+        .filter(|m| m.topic.id == TopicId::FrameFeatures)
+        .map(|m| {
+            m.header
+                .inputs
+                .iter()
+                .any(|(t, _)| *t == TopicId::Detections)
+        })
+        .collect()
 }
 
 fn run_graph(seq: &Path, out_dir: &Path) -> (std::process::Output, serde_json::Value) {
@@ -67,7 +102,7 @@ fn run_graph(seq: &Path, out_dir: &Path) -> (std::process::Output, serde_json::V
 fn detections_follow_the_sim_masks_and_reach_the_frontend() {
     let dir = temp_dir("detector");
     let seq = dir.join("seq");
-    make_sim(&seq);
+    make_sim(&seq, FRAMES);
     let (out, json) = run_graph(&seq, &dir.join("runs"));
     assert!(out.status.success(), "{}", text(&out));
     assert_eq!(json["services"]["detector"], "ok", "{json}");
@@ -147,7 +182,7 @@ fn detections_follow_the_sim_masks_and_reach_the_frontend() {
 fn corrupt_masks_fail_naming_the_file_and_missing_masks_are_empty() {
     let dir = temp_dir("detector-bad");
     let seq = dir.join("seq");
-    make_sim(&seq);
+    make_sim(&seq, FRAMES);
     let bad = seq.join("instance_0/000002.png");
     let good = std::fs::read(&bad).unwrap();
     std::fs::write(&bad, &good[..good.len() / 3]).unwrap();
@@ -172,16 +207,7 @@ fn corrupt_masks_fail_naming_the_file_and_missing_masks_are_empty() {
         .unwrap()
         .messages()
         .unwrap();
-    let used: Vec<bool> = msgs
-        .iter()
-        .filter(|m| m.topic.id == TopicId::FrameFeatures)
-        .map(|m| {
-            m.header
-                .inputs
-                .iter()
-                .any(|(t, _)| *t == TopicId::Detections)
-        })
-        .collect();
+    let used: Vec<bool> = used_detections(&msgs);
     assert_eq!(used, vec![true, true, false, true], "frame 2 went without");
 
     std::fs::remove_file(&bad).unwrap();
@@ -209,41 +235,20 @@ fn corrupt_masks_fail_naming_the_file_and_missing_masks_are_empty() {
 /// every frame recorded; the restart shows in the recording as a new incarnation, not a gap.
 #[test]
 fn a_detector_killed_mid_run_is_restarted_and_the_run_completes() {
-    use std::process::{Command, Stdio};
     use std::time::Duration;
     let dir = temp_dir("detector-kill");
     let seq = dir.join("seq");
     let frames = 10;
-    let out = nfslam(&[
-        "sim",
-        "--preset",
-        "small",
-        "--frames",
-        &frames.to_string(),
-        "--seed",
-        "3",
-        "--out",
-        seq.to_str().unwrap(),
-    ]);
-    assert!(out.status.success(), "{}", text(&out));
+    make_sim(&seq, frames);
     let prefix = format!("nfslam-it-detkill-{}", std::process::id());
     let config = repo().join("deploy/default.toml");
-    let run = Command::new(bin("nfslam"))
-        .args(["run", "--config", config.to_str().unwrap()])
-        .args(["--source", "kitti", "--source-path", seq.to_str().unwrap()])
-        .args(["--out-dir", dir.join("runs").to_str().unwrap()])
-        .args(["--prefix", &prefix, "--json"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let run = spawn_run(&config, &seq, &dir.join("runs"), &prefix);
     wait_for_heartbeat(&prefix, "player", Duration::from_secs(60));
     std::thread::sleep(Duration::from_millis(500));
-    let killed = Command::new("pkill")
-        .args(["-KILL", "-f", &format!("nfslam-detector --prefix {prefix}")])
-        .status()
-        .unwrap();
-    assert!(killed.success(), "no detector process to kill");
+    assert!(
+        signal_detector(&prefix, "-KILL"),
+        "no detector process to kill"
+    );
     let out = run.wait_with_output().unwrap();
     assert!(out.status.success(), "the run must survive: {}", text(&out));
     let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
@@ -279,23 +284,11 @@ fn a_detector_killed_mid_run_is_restarted_and_the_run_completes() {
 /// back (SIGCONT), and every frame is recorded.
 #[test]
 fn a_stalled_detector_does_not_stall_the_run() {
-    use std::process::{Command, Stdio};
     use std::time::Duration;
     let dir = temp_dir("detector-stall");
     let seq = dir.join("seq");
     let frames = 12;
-    let out = nfslam(&[
-        "sim",
-        "--preset",
-        "small",
-        "--frames",
-        &frames.to_string(),
-        "--seed",
-        "3",
-        "--out",
-        seq.to_str().unwrap(),
-    ]);
-    assert!(out.status.success(), "{}", text(&out));
+    make_sim(&seq, frames);
     let config = std::fs::read_to_string(repo().join("deploy/default.toml"))
         .unwrap()
         .replace(
@@ -306,43 +299,21 @@ fn a_stalled_detector_does_not_stall_the_run() {
     let config_path = dir.join("stall.toml");
     std::fs::write(&config_path, config).unwrap();
     let prefix = format!("nfslam-it-detstall-{}", std::process::id());
-    let run = Command::new(bin("nfslam"))
-        .args(["run", "--config", config_path.to_str().unwrap()])
-        .args(["--source", "kitti", "--source-path", seq.to_str().unwrap()])
-        .args(["--out-dir", dir.join("runs").to_str().unwrap()])
-        .args(["--prefix", &prefix, "--json"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let run = spawn_run(&config_path, &seq, &dir.join("runs"), &prefix);
     wait_for_heartbeat(&prefix, "player", Duration::from_secs(60));
-    let pattern = format!("nfslam-detector --prefix {prefix}");
-    let signal = |sig: &str| {
-        Command::new("pkill")
-            .args([sig, "-f", &pattern])
-            .status()
-            .unwrap()
-            .success()
-    };
-    assert!(signal("-STOP"), "no detector process to stop");
+    assert!(
+        signal_detector(&prefix, "-STOP"),
+        "no detector process to stop"
+    );
     std::thread::sleep(Duration::from_millis(2500));
-    assert!(signal("-CONT"));
+    assert!(signal_detector(&prefix, "-CONT"));
     let out = run.wait_with_output().unwrap();
     assert!(out.status.success(), "the run must go on: {}", text(&out));
     let msgs = Recording::open(&dir.join("runs/default/run.mcap"))
         .unwrap()
         .messages()
         .unwrap();
-    let with: Vec<bool> = msgs
-        .iter()
-        .filter(|m| m.topic.id == TopicId::FrameFeatures)
-        .map(|m| {
-            m.header
-                .inputs
-                .iter()
-                .any(|(t, _)| *t == TopicId::Detections)
-        })
-        .collect();
+    let with: Vec<bool> = used_detections(&msgs);
     assert_eq!(with.len(), frames);
     assert!(
         with.iter().any(|w| !w),
