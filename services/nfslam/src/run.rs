@@ -335,26 +335,14 @@ struct PreparedSource {
 /// Prepares the source: generates the sim sequence if needed, and checks the directory.
 fn source_args(config: &LaunchConfig, run_dir: &Path) -> Result<PreparedSource> {
     let src = &config.source;
-    let limit = |n: usize| src.frames.map_or(n, |f| f.min(n));
     match src.kind {
         SourceKind::Kitti => {
             let dir = src
                 .path
                 .clone()
                 .context("source kind kitti needs a path (--source-path DIR or [source] path)")?;
-            let seq = nfslam_kitti::OdometrySequence::open(&dir)?;
-            let n = limit(seq.len);
-            Ok(PreparedSource {
-                player_args: vec![
-                    "--kitti".into(),
-                    dir.display().to_string(),
-                    "--frames".into(),
-                    n.to_string(),
-                ],
-                frames: Some(n),
-                desc: format!("kitti:{}", dir.display()),
-                sequence_dir: Some(dir),
-            })
+            let desc = format!("kitti:{}", dir.display());
+            kitti_layout(dir, src.frames, desc)
         }
         SourceKind::Mcap => {
             let file = src
@@ -377,21 +365,26 @@ fn source_args(config: &LaunchConfig, run_dir: &Path) -> Result<PreparedSource> 
             let seed = src.seed.unwrap_or(1);
             let dir = run_dir.join(format!("sim-{preset}-{seed}"));
             crate::sim_source::generate(&dir, &preset, seed, src.frames)?;
-            let seq = nfslam_kitti::OdometrySequence::open(&dir)?;
-            let n = limit(seq.len);
-            Ok(PreparedSource {
-                player_args: vec![
-                    "--kitti".into(),
-                    dir.display().to_string(),
-                    "--frames".into(),
-                    n.to_string(),
-                ],
-                frames: Some(n),
-                desc: format!("sim:{preset}:seed={seed}"),
-                sequence_dir: Some(dir),
-            })
+            kitti_layout(dir, src.frames, format!("sim:{preset}:seed={seed}"))
         }
     }
+}
+
+/// A KITTI-layout sequence directory played by the player, at most `frames` of it.
+fn kitti_layout(dir: PathBuf, frames: Option<usize>, desc: String) -> Result<PreparedSource> {
+    let seq = nfslam_kitti::OdometrySequence::open(&dir)?;
+    let n = frames.map_or(seq.len, |f| f.min(seq.len));
+    Ok(PreparedSource {
+        player_args: vec![
+            "--kitti".into(),
+            dir.display().to_string(),
+            "--frames".into(),
+            n.to_string(),
+        ],
+        frames: Some(n),
+        desc,
+        sequence_dir: Some(dir),
+    })
 }
 
 /// The detector's source arguments: `[source] detections`, else the sequence's `instance_0/`.
