@@ -117,6 +117,13 @@ pub fn spawn(
         .with_context(|| format!("cannot start {}", bin.display()))
 }
 
+/// The last `lines` lines of a service log (empty if it cannot be read).
+pub fn log_tail(path: &std::path::Path, lines: usize) -> String {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let all: Vec<&str> = text.lines().collect();
+    all[all.len().saturating_sub(lines)..].join("\n")
+}
+
 /// Asks a service to drain and exit (SIGTERM).
 pub fn terminate(child: &std::process::Child) {
     let pid = nix::unistd::Pid::from_raw(child.id() as i32);

@@ -156,12 +156,10 @@ fn wait_subscribed(
     for (id, p) in pubs {
         while !p.wait_for_subscribers(1, Duration::from_millis(50)) {
             if let Some(status) = child.try_wait()? {
-                let text = std::fs::read_to_string(log).unwrap_or_default();
-                let lines: Vec<&str> = text.lines().collect();
                 bail!(
                     "{what} exited ({status}) before subscribing; last log lines ({}):\n{}",
                     log.display(),
-                    lines[lines.len().saturating_sub(5)..].join("\n")
+                    graph::log_tail(log, 5)
                 );
             }
             if start.elapsed() >= timeout {

@@ -314,12 +314,6 @@ fn describe(status: &ExitStatus) -> String {
     }
 }
 
-fn tail(path: &Path, lines: usize) -> String {
-    let text = std::fs::read_to_string(path).unwrap_or_default();
-    let all: Vec<&str> = text.lines().collect();
-    all[all.len().saturating_sub(lines)..].join("\n")
-}
-
 /// The prepared source of a run.
 struct PreparedSource {
     /// The player's source arguments.
@@ -605,7 +599,7 @@ pub fn run(args: RunArgs) -> Result<()> {
                         s.spec.name,
                         describe(&st),
                         s.log.display(),
-                        tail(&s.log, 12)
+                        graph::log_tail(&s.log, 12)
                     );
                 }
             }
@@ -719,7 +713,7 @@ pub fn run(args: RunArgs) -> Result<()> {
                             config.restart.max_restarts,
                             window.as_secs_f64(),
                             s.log.display(),
-                            tail(&s.log, 3)
+                            graph::log_tail(&s.log, 3)
                         );
                         s.restarts.push_back(now);
                         s.total_restarts += 1;
@@ -736,7 +730,7 @@ pub fn run(args: RunArgs) -> Result<()> {
                             "{} failed ({why}); last log lines ({}):\n{}",
                             s.spec.name,
                             s.log.display(),
-                            tail(&s.log, 12)
+                            graph::log_tail(&s.log, 12)
                         );
                         tracing::error!("{msg}");
                         failure.get_or_insert(msg);
