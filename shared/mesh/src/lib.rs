@@ -7,10 +7,13 @@
 //!   positive outside), coarse-to-fine, watertight for closed level sets.
 //! * [`chamfer_bidirectional`] / [`chamfer_unidirectional`]: the paper's chamfer distance
 //!   (mean squared nearest-neighbour distances) on a k-d tree.
+//! * [`SurfaceDistance`]: exact point-to-surface distances (closest point on the triangles, a
+//!   bounding-volume hierarchy), for chamfer distances of points that lie on a surface.
 //!
 //! Architecture invariant: pure and deterministic, no I/O beyond the explicit file functions.
 
 mod chamfer;
+mod distance;
 mod error;
 mod inside;
 pub mod io;
@@ -18,6 +21,7 @@ mod marching;
 mod sample;
 
 pub use chamfer::{chamfer_bidirectional, chamfer_unidirectional, nearest_sq_distances};
+pub use distance::{SurfaceDistance, closest_point_on_triangle};
 pub use error::MeshError;
 pub use marching::{MarchingStats, marching_cubes, marching_cubes_with_stats};
 
