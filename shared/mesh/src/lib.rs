@@ -9,6 +9,10 @@
 //!   (mean squared nearest-neighbour distances) on a k-d tree.
 //! * [`SurfaceDistance`]: exact point-to-surface distances (closest point on the triangles, a
 //!   bounding-volume hierarchy), for chamfer distances of points that lie on a surface.
+//! * Car CAD meshes as users bring them: [`orient`] (up, length and front axes and the metric
+//!   scale found automatically), [`overrides`] (corrections for the meshes it gets wrong),
+//!   [`prep`] ([`prep::load_oriented_car`], the one loader for training, benchmarks and the
+//!   synthetic world).
 //!
 //! Architecture invariant: pure and deterministic, no I/O beyond the explicit file functions.
 
@@ -18,6 +22,9 @@ mod error;
 mod inside;
 pub mod io;
 mod marching;
+pub mod orient;
+pub mod overrides;
+pub mod prep;
 mod sample;
 
 pub use chamfer::{chamfer_bidirectional, chamfer_unidirectional, nearest_sq_distances};
