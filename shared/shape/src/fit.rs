@@ -15,81 +15,10 @@
 use crate::decoder::{CODE_DIM, Workspace};
 use crate::flow::MAX_FLOW_LAYERS;
 use crate::model::ShapeModel;
+pub use crate::pose::Similarity;
 
 /// Latent plus pose parameters.
 pub const N_PARAMS: usize = CODE_DIM + 7;
-
-/// A similarity transform `x = s R p + t`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Similarity {
-    /// Scale s > 0.
-    pub scale: f64,
-    /// Rotation R (row-major).
-    pub rotation: [[f64; 3]; 3],
-    /// Translation t.
-    pub translation: [f64; 3],
-}
-
-impl Default for Similarity {
-    fn default() -> Self {
-        Similarity::identity()
-    }
-}
-
-fn so3_exp(w: [f64; 3]) -> [[f64; 3]; 3] {
-    let th2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2];
-    let th = th2.sqrt();
-    let (a, b) = if th < 1e-8 {
-        (1.0 - th2 / 6.0, 0.5 - th2 / 24.0)
-    } else {
-        (th.sin() / th, (1.0 - th.cos()) / th2)
-    };
-    let k = [[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]];
-    let mut r = [[0.0; 3]; 3];
-    for i in 0..3 {
-        for j in 0..3 {
-            let kk: f64 = (0..3).map(|m| k[i][m] * k[m][j]).sum();
-            r[i][j] = if i == j { 1.0 } else { 0.0 } + a * k[i][j] + b * kk;
-        }
-    }
-    r
-}
-
-impl Similarity {
-    /// The identity.
-    pub fn identity() -> Similarity {
-        Similarity {
-            scale: 1.0,
-            rotation: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
-            translation: [0.0; 3],
-        }
-    }
-    /// `s R p + t`.
-    pub fn apply(&self, p: [f64; 3]) -> [f64; 3] {
-        let r = &self.rotation;
-        let mut x = [0.0; 3];
-        for i in 0..3 {
-            x[i] = self.scale * (r[i][0] * p[0] + r[i][1] * p[1] + r[i][2] * p[2])
-                + self.translation[i];
-        }
-        x
-    }
-    /// Left increment by `delta = (dt, dw, ds)`.
-    pub fn retract(&self, delta: &[f64]) -> Similarity {
-        let e = so3_exp([delta[3], delta[4], delta[5]]);
-        let es = delta[6].exp();
-        let mut out = *self;
-        out.scale = es * self.scale;
-        for i in 0..3 {
-            for j in 0..3 {
-                out.rotation[i][j] = (0..3).map(|m| e[i][m] * self.rotation[m][j]).sum();
-            }
-            out.translation[i] =
-                es * (0..3).map(|m| e[i][m] * self.translation[m]).sum::<f64>() + delta[i];
-        }
-        out
-    }
-}
 
 /// Fitting options.
 #[derive(Debug, Clone, Copy, PartialEq)]
