@@ -55,6 +55,8 @@ enum EvalCommand {
     Traj(nfslam_eval::cli::Args),
     /// The mapper end to end on a synthetic sequence: render, front-end, track, evaluate.
     Sim(nfslam_slam::sim_eval::cli::Args),
+    /// Objects of a recording against ground truth: 3D IoU, chamfer distances, pose errors, counts.
+    Objects(nfslam_harness::cli::ObjectsArgs),
 }
 
 #[derive(Subcommand)]
@@ -110,6 +112,7 @@ fn main() {
         Command::Train(TrainCommand::Vocab(a)) => nfslam_slam::vocab::cli::run(a),
         Command::Eval(EvalCommand::Traj(a)) => nfslam_eval::cli::run(a),
         Command::Eval(EvalCommand::Sim(a)) => nfslam_slam::sim_eval::cli::run(a),
+        Command::Eval(EvalCommand::Objects(a)) => nfslam_harness::cli::run_objects(a),
         Command::Bench(BenchCommand::Ipc(a)) => bench_ipc::run(a),
         Command::Bench(BenchCommand::Frontend(a)) => nfslam_vision::cli::run(a),
         Command::Bench(BenchCommand::Slam(a)) => nfslam_slam::cli::run(a),

@@ -1,0 +1,19 @@
+//! End-to-end harnesses of NF-SLAM, above the algorithm crates (they read recordings and
+//! ground truth, generate sequences and spawn runs; the metrics themselves are the pure
+//! functions of `nfslam_eval::objects`).
+//!
+//! - [`truth`]: ground-truth vehicles of a KITTI-layout directory (tracking labels, velodyne,
+//!   poses; the sim's exact poses and meshes).
+//! - [`estimates`]: the object map, keyframes and camera poses of a recording.
+//! - [`evaluate`]: `nfslam eval objects` (matching, 3D IoU, chamfer distances, pose errors,
+//!   counts).
+//! - [`cli`]: the command-line entry points.
+
+pub mod cli;
+pub mod estimates;
+pub mod evaluate;
+pub mod truth;
+
+pub use estimates::{EstObject, Estimates};
+pub use evaluate::{EvalOptions, FrameMode, ObjectsReport, evaluate};
+pub use truth::{GroundTruth, GtObject, RangeFilter, Source, TruthOptions};
