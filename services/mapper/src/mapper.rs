@@ -61,9 +61,11 @@ pub struct KeyframeOut {
     pub id: KfId,
     /// Frame it was made from.
     pub frame_id: u64,
-    /// `T_world_camera` after local mapping.
+    /// `T_world_camera` as tracked (local mapping, which runs beside tracking, moves it
+    /// later: MapUpdate).
     pub pose_wc: Se3,
-    /// Covisible keyframes, most shared points first (ties by id).
+    /// Covisible keyframes when made (from its tracked and stereo points), most shared
+    /// points first (ties by id).
     pub covisible: Vec<KfId>,
     /// Map points it observes, ascending.
     pub point_ids: Vec<PointId>,

@@ -24,6 +24,11 @@ pub struct BenchConfig {
     pub seed: u64,
     /// Local BA repetitions.
     pub ba_repeats: usize,
+    /// Frames after which local mapping is applied (0: synchronous).
+    pub mapping_delay: u64,
+    /// Frames per second fed to the tracker (a camera's rate; 0: back to back). With local
+    /// mapping on its thread the rate matters: the thread has `mapping_delay` frame periods.
+    pub rate_hz: f64,
 }
 
 /// Timing statistics in milliseconds.
@@ -33,6 +38,8 @@ pub struct Timing {
     pub median_ms: f64,
     /// 90th percentile.
     pub p90_ms: f64,
+    /// 99th percentile.
+    pub p99_ms: f64,
     /// Largest.
     pub max_ms: f64,
     /// Samples.
@@ -53,6 +60,7 @@ impl Timing {
         Self {
             median_ms: at(0.5),
             p90_ms: at(0.9),
+            p99_ms: at(0.99),
             max_ms: at(1.0),
             count: n,
         }
@@ -74,8 +82,15 @@ pub struct BenchReport {
     pub map_points: usize,
     /// `Tracker::track` on frames that made no keyframe.
     pub tracking: Timing,
-    /// `Tracker::track` on keyframe frames (includes the synchronous local mapping).
+    /// `Tracker::track` on keyframe frames (includes local mapping when it is synchronous).
     pub tracking_with_local_mapping: Timing,
+    /// `Tracker::track` on every frame after the first (keyframe frames and frames that
+    /// take a local-mapping result, waiting for it if needed, included).
+    pub tracking_all: Timing,
+    /// Frames after which local mapping was applied.
+    pub mapping_delay: u64,
+    /// Frames per second fed (0: back to back).
+    pub rate_hz: f64,
     /// Local BA (build + 5 + 10 LM iterations) over the last keyframe and its 9 best covisible.
     pub local_ba: Timing,
     /// Local BA problem size: (free + fixed poses, points, observations).
@@ -95,14 +110,24 @@ pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(usize, usize)) -> BenchRe
     let cam = StereoCamera::kitti_00();
     let world = street_world(&cfg.trajectory, cfg.points_per_metre, cfg.seed);
     let noise = ObservationNoise::default();
-    let mut tracker = Tracker::new(TrackerParams::new(cam));
-    let (mut t_plain, mut t_kf) = (Vec::new(), Vec::new());
+    let mut params = TrackerParams::new(cam);
+    params.mapping_delay = cfg.mapping_delay;
+    let mut tracker = Tracker::new(params);
+    let (mut t_plain, mut t_kf, mut t_all) = (Vec::new(), Vec::new(), Vec::new());
+    let start = Instant::now();
     let mut estimate = Vec::with_capacity(cfg.trajectory.len());
     let mut lost = 0;
     let mut features = 0usize;
     for (i, pose) in cfg.trajectory.iter().enumerate() {
         let obs = observe(&world, &cam, pose, i as u64, &noise, cfg.seed + 1);
         features += obs.keypoints.len();
+        if cfg.rate_hz > 0.0 {
+            // Frame i arrives at i / rate, as from a camera.
+            let due = start + std::time::Duration::from_secs_f64(i as f64 / cfg.rate_hz);
+            if let Some(d) = due.checked_duration_since(Instant::now()) {
+                std::thread::sleep(d);
+            }
+        }
         let t0 = Instant::now();
         let r = tracker.track(&obs);
         let ms = t0.elapsed().as_secs_f64() * 1e3;
@@ -115,6 +140,7 @@ pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(usize, usize)) -> BenchRe
             }
         };
         if i > 0 {
+            t_all.push(ms);
             if r.keyframe.is_some() {
                 t_kf.push(ms);
             } else {
@@ -130,6 +156,7 @@ pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(usize, usize)) -> BenchRe
         }
         progress(i + 1, cfg.trajectory.len());
     }
+    let _ = tracker.finish();
     // Local BA on the final map, repeated on fresh copies.
     let last = *tracker.map.keyframes.keys().next_back().unwrap_or(&0);
     let mut t_ba = Vec::new();
@@ -165,6 +192,9 @@ pub fn run(cfg: &BenchConfig, mut progress: impl FnMut(usize, usize)) -> BenchRe
         map_points: tracker.map.points.len(),
         tracking: Timing::of(t_plain),
         tracking_with_local_mapping: Timing::of(t_kf),
+        tracking_all: Timing::of(t_all),
+        mapping_delay: cfg.mapping_delay,
+        rate_hz: cfg.rate_hz,
         local_ba: Timing::of(t_ba),
         local_ba_size: size,
         estimate,

@@ -26,6 +26,13 @@ pub struct Args {
     /// Local BA repetitions.
     #[arg(long, default_value_t = 20)]
     pub ba_repeats: usize,
+    /// Frames after which local mapping is applied (0: synchronous, inside the keyframe's
+    /// frame).
+    #[arg(long, default_value_t = 3)]
+    pub mapping_delay: u64,
+    /// Frames per second fed to the tracker, as a camera would (0: back to back).
+    #[arg(long, default_value_t = 10.0)]
+    pub rate_hz: f64,
     /// Write the estimated trajectory (KITTI format) here.
     #[arg(long)]
     pub output: Option<PathBuf>,
@@ -75,6 +82,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         points_per_metre: args.points_per_metre,
         seed: args.seed,
         ba_repeats: args.ba_repeats,
+        mapping_delay: args.mapping_delay,
+        rate_hz: args.rate_hz,
     };
     let report = run_bench(&cfg, |i, _| bar.set_position(i as u64));
     bar.finish_and_clear();
@@ -103,6 +112,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     println!(
         "frames {} lost {} features/frame {:.0} keyframes {} points {}",
         b.frames, b.lost, b.mean_features, b.keyframes, b.map_points
+    );
+    println!(
+        "mapping delay {} frames at {} Hz: tracking every frame median {:.2} ms, p99 {:.2} ms, max {:.2} ms",
+        b.mapping_delay,
+        b.rate_hz,
+        b.tracking_all.median_ms,
+        b.tracking_all.p99_ms,
+        b.tracking_all.max_ms
     );
     println!(
         "tracking median {:.2} ms (p90 {:.2}); keyframe frames median {:.2} ms; local BA median {:.2} ms (poses, points, observations {:?})",

@@ -438,9 +438,9 @@ mod tests {
         // The first duplicate's keypoint in keyframe 2 gets an unrelated descriptor (all
         // observations of a point disagree with it); the second is moved 1 m sideways.
         let i = s.map.points[&a.1].observations[&2];
-        s.map.keyframes.get_mut(&2).unwrap().keypoints[i].descriptor = [0x55; 32];
+        s.map.keyframe_mut(2).unwrap().keypoints[i].descriptor = [0x55; 32];
         s.map.update_point(a.1, &pyr);
-        let mut far = s.map.points[&b.0].clone();
+        let mut far = (*s.map.points[&b.0]).clone();
         far.pos.x += 1.0;
         s.map.set_point_pos(b.0, far.pos);
         s.map.set_point_pos(b.1, far.pos);
@@ -458,13 +458,13 @@ mod tests {
         let k0 = &s.map.keyframes[&0];
         let mut kp = k0.keypoints[0];
         kp.x += 300.0;
-        let kf = s.map.keyframes.get_mut(&0).unwrap();
+        let kf = s.map.keyframe_mut(0).unwrap();
         kf.keypoints.push(kp);
         kf.points.push(None);
         let once = s.map.add_point(Vector3::new(3.0, 0.0, 20.0), 0, 50, &pyr);
         // A well observed point found in only 1 of 5 predicted frames.
         let rare = s.map.keyframes[&0].points[1].unwrap();
-        s.map.points.get_mut(&rare).unwrap().visible = 5;
+        s.map.point_mut(rare).unwrap().visible = 5;
         let good = s.map.keyframes[&0].points[2].unwrap();
         let recent = vec![once, rare, good];
         // One keyframe later the single observation is still allowed.

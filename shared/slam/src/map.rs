@@ -1,6 +1,7 @@
 //! The map: keyframes, map points, covisibility graph and spanning tree, in ordered containers.
 
 use std::collections::{BTreeMap, BTreeSet};
+use std::sync::Arc;
 
 use nalgebra::Vector3;
 use nfslam_geometry::Se3;
@@ -132,12 +133,16 @@ impl KeyFrame {
 }
 
 /// Keyframes and map points.
+///
+/// Entries are shared (`Arc`) and copied on write, so that [`Map::snapshot`] costs one pointer
+/// per entry: local mapping works on a snapshot while tracking reads the map
+/// ([`crate::tracker`]), and only the entries it changes are copied.
 #[derive(Clone, Debug, Default)]
 pub struct Map {
-    /// Keyframes by id.
-    pub keyframes: BTreeMap<KfId, KeyFrame>,
-    /// Map points by id.
-    pub points: BTreeMap<PointId, MapPoint>,
+    /// Keyframes by id (read through `Arc`; change them with [`Map::keyframe_mut`]).
+    pub keyframes: BTreeMap<KfId, Arc<KeyFrame>>,
+    /// Map points by id (read through `Arc`; change them with [`Map::point_mut`]).
+    pub points: BTreeMap<PointId, Arc<MapPoint>>,
     next_kf: KfId,
     next_point: PointId,
     changes: ChangeLog,
@@ -190,23 +195,62 @@ impl Map {
         }
     }
 
+    /// A copy of the map sharing every entry with this one (one pointer per entry), with an
+    /// empty change record: what the copy changes later is what it reports.
+    pub fn snapshot(&self) -> Map {
+        Map {
+            keyframes: self.keyframes.clone(),
+            points: self.points.clone(),
+            next_kf: self.next_kf,
+            next_point: self.next_point,
+            changes: ChangeLog::default(),
+            erased: self.erased.clone(),
+        }
+    }
+
+    /// Replaces this map by `other` (a snapshot of it that local mapping changed), keeping
+    /// the changes this map recorded since the snapshot was taken unreported.
+    pub fn replace_with(&mut self, mut other: Map) {
+        let mine = std::mem::take(&mut self.changes);
+        other.changes.keyframes.extend(mine.keyframes);
+        other.changes.points.extend(mine.points);
+        other.changes.removed_points.extend(mine.removed_points);
+        other
+            .changes
+            .removed_keyframes
+            .extend(mine.removed_keyframes);
+        other.changes.loop_closed |= mine.loop_closed;
+        *self = other;
+    }
+
+    /// A keyframe to change (copied first if a snapshot shares it).
+    pub fn keyframe_mut(&mut self, kf: KfId) -> Option<&mut KeyFrame> {
+        self.keyframes.get_mut(&kf).map(Arc::make_mut)
+    }
+
+    /// A point to change (copied first if a snapshot shares it). Positions go through
+    /// [`Map::set_point_pos`] so that they are reported as changes.
+    pub fn point_mut(&mut self, p: PointId) -> Option<&mut MapPoint> {
+        self.points.get_mut(&p).map(Arc::make_mut)
+    }
+
     /// Sets the pose of a keyframe (recorded as a change).
     pub fn set_keyframe_pose(&mut self, kf: KfId, t_cw: Se3) {
-        if let Some(k) = self.keyframes.get_mut(&kf) {
-            if k.t_cw != t_cw {
-                self.changes.keyframes.insert(kf);
-            }
-            k.t_cw = t_cw;
+        if let Some(k) = self.keyframes.get_mut(&kf)
+            && k.t_cw != t_cw
+        {
+            self.changes.keyframes.insert(kf);
+            Arc::make_mut(k).t_cw = t_cw;
         }
     }
 
     /// Sets the position of a point (recorded as a change).
     pub fn set_point_pos(&mut self, p: PointId, pos: Vector3<f64>) {
-        if let Some(mp) = self.points.get_mut(&p) {
-            if mp.pos != pos {
-                self.changes.points.insert(p);
-            }
-            mp.pos = pos;
+        if let Some(mp) = self.points.get_mut(&p)
+            && mp.pos != pos
+        {
+            self.changes.points.insert(p);
+            Arc::make_mut(mp).pos = pos;
         }
     }
 
@@ -243,7 +287,7 @@ impl Map {
         kf.id = self.next_kf;
         self.next_kf += 1;
         let id = kf.id;
-        self.keyframes.insert(id, kf);
+        self.keyframes.insert(id, Arc::new(kf));
         self.changes.keyframes.insert(id);
         id
     }
@@ -264,7 +308,7 @@ impl Map {
         obs.insert(kf, idx);
         self.points.insert(
             id,
-            MapPoint {
+            Arc::new(MapPoint {
                 pos,
                 descriptor: k.keypoints[idx].descriptor,
                 observations: obs,
@@ -274,9 +318,13 @@ impl Map {
                 visible: 1,
                 found: 1,
                 first_kf: kf,
-            },
+            }),
         );
-        self.keyframes.get_mut(&kf).unwrap().points[idx] = Some(id);
+        self.keyframes
+            .get_mut(&kf)
+            .map(Arc::make_mut)
+            .unwrap()
+            .points[idx] = Some(id);
         self.update_point(id, pyr);
         id
     }
@@ -285,11 +333,11 @@ impl Map {
     /// sides consistent: a previous observation of `p` in `kf` (another keypoint) and a
     /// previous point of the keypoint lose that association.
     pub fn add_observation(&mut self, p: PointId, kf: KfId, idx: usize) {
-        let Some(mp) = self.points.get_mut(&p) else {
+        let Some(mp) = self.points.get_mut(&p).map(Arc::make_mut) else {
             return;
         };
         let before = mp.observations.insert(kf, idx);
-        let k = self.keyframes.get_mut(&kf).unwrap();
+        let k = self.keyframes.get_mut(&kf).map(Arc::make_mut).unwrap();
         if let Some(b) = before
             && b != idx
             && k.points[b] == Some(p)
@@ -302,6 +350,7 @@ impl Map {
             && let Some(mq) = self.points.get_mut(&q)
             && mq.observations.get(&kf) == Some(&idx)
         {
+            let mq = Arc::make_mut(mq);
             mq.observations.remove(&kf);
             if mq.observations.is_empty() {
                 self.erase_point(q);
@@ -312,11 +361,11 @@ impl Map {
     /// Removes the observation of `p` in `kf`; the point is erased when fewer than 2
     /// observations remain (ORB-SLAM2 `EraseObservation`).
     pub fn erase_observation(&mut self, p: PointId, kf: KfId) {
-        let Some(mp) = self.points.get_mut(&p) else {
+        let Some(mp) = self.points.get_mut(&p).map(Arc::make_mut) else {
             return;
         };
         if let Some(idx) = mp.observations.remove(&kf)
-            && let Some(k) = self.keyframes.get_mut(&kf)
+            && let Some(k) = self.keyframes.get_mut(&kf).map(Arc::make_mut)
         {
             k.points[idx] = None;
         }
@@ -329,11 +378,11 @@ impl Map {
     pub fn erase_point(&mut self, p: PointId) {
         if let Some(mp) = self.points.remove(&p) {
             self.changes.removed_points.insert(p);
-            for (kf, idx) in mp.observations {
+            for (&kf, &idx) in &mp.observations {
                 if let Some(k) = self.keyframes.get_mut(&kf)
                     && k.points[idx] == Some(p)
                 {
-                    k.points[idx] = None;
+                    Arc::make_mut(k).points[idx] = None;
                 }
             }
         }
@@ -358,13 +407,13 @@ impl Map {
                 if let Some(kf) = self.keyframes.get_mut(&k)
                     && kf.points[i] == Some(old)
                 {
-                    kf.points[i] = None;
+                    Arc::make_mut(kf).points[i] = None;
                 }
             } else {
                 self.add_observation(new, k, i);
             }
         }
-        let n = self.points.get_mut(&new).unwrap();
+        let n = self.points.get_mut(&new).map(Arc::make_mut).unwrap();
         n.visible += visible;
         n.found += found;
         self.erase_point(old);
@@ -451,7 +500,7 @@ impl Map {
             }
         }
         let desc = descs[best.1];
-        let mp = self.points.get_mut(&p).unwrap();
+        let mp = self.points.get_mut(&p).map(Arc::make_mut).unwrap();
         mp.normal = normal.normalize();
         mp.max_dist = max_dist;
         mp.min_dist = min_dist;
@@ -487,21 +536,26 @@ impl Map {
         // Drop stale reverse edges, then add the new ones.
         let old: Vec<KfId> = self.keyframes[&kf].covisibility.keys().copied().collect();
         for o in old {
-            if let Some(k) = self.keyframes.get_mut(&o) {
+            if let Some(k) = self.keyframes.get_mut(&o).map(Arc::make_mut) {
                 k.covisibility.remove(&kf);
             }
         }
         for (&o, &w) in &edges {
-            if let Some(k) = self.keyframes.get_mut(&o) {
+            if let Some(k) = self.keyframes.get_mut(&o).map(Arc::make_mut) {
                 k.covisibility.insert(kf, w);
             }
         }
-        let me = self.keyframes.get_mut(&kf).unwrap();
+        let me = self.keyframes.get_mut(&kf).map(Arc::make_mut).unwrap();
         me.covisibility = edges;
         if me.parent.is_none() && kf != *self.keyframes.keys().next().unwrap() {
-            self.keyframes.get_mut(&kf).unwrap().parent = Some(best_kf);
+            self.keyframes
+                .get_mut(&kf)
+                .map(Arc::make_mut)
+                .unwrap()
+                .parent = Some(best_kf);
             self.keyframes
                 .get_mut(&best_kf)
+                .map(Arc::make_mut)
                 .unwrap()
                 .children
                 .insert(kf);
@@ -528,17 +582,17 @@ impl Map {
             self.erase_observation(p, kf);
         }
         for o in covis {
-            if let Some(x) = self.keyframes.get_mut(&o) {
+            if let Some(x) = self.keyframes.get_mut(&o).map(Arc::make_mut) {
                 x.covisibility.remove(&kf);
             }
         }
         if let Some(par) = parent {
-            if let Some(pk) = self.keyframes.get_mut(&par) {
+            if let Some(pk) = self.keyframes.get_mut(&par).map(Arc::make_mut) {
                 pk.children.remove(&kf);
                 pk.children.extend(children.iter().copied());
             }
             for c in &children {
-                if let Some(ck) = self.keyframes.get_mut(c) {
+                if let Some(ck) = self.keyframes.get_mut(c).map(Arc::make_mut) {
                     ck.parent = Some(par);
                 }
             }

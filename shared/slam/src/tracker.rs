@@ -1,23 +1,35 @@
-//! Stereo tracking and (synchronous) local mapping, after ORB-SLAM2's `Tracking` and
-//! `LocalMapping`.
+//! Stereo tracking and local mapping, after ORB-SLAM2's `Tracking` and `LocalMapping`.
 //!
 //! Per frame: initialisation from the first frame with enough stereo points; constant-velocity
 //! prediction with search by projection from the last frame (radius doubled on failure);
 //! fallback to descriptor matching against the reference keyframe; pose-only optimisation;
-//! local-map tracking; keyframe decision. On a new keyframe, local mapping runs at once (the
-//! tracker is a deterministic state machine, so "local mapping idle" is always true): point
-//! association, covisibility update, recent-point culling ([`crate::fusion::cull_recent_points`]),
-//! new points from two-view triangulation with the covisible keyframes
-//! ([`crate::triangulate`]; the stereo points were made with the keyframe), fusion of
-//! duplicates with the first- and second-order neighbours ([`crate::fusion`]), local BA
-//! (Schur, fixed outer keyframes) and keyframe culling.
+//! local-map tracking; keyframe decision. A new keyframe gets its stereo points and
+//! covisibility edges at once; then local mapping runs: point association, recent-point
+//! culling ([`crate::fusion::cull_recent_points`]), new points from two-view triangulation
+//! with the covisible keyframes ([`crate::triangulate`]), fusion of duplicates with the first-
+//! and second-order neighbours ([`crate::fusion`]), local BA (Schur, fixed outer keyframes)
+//! and keyframe culling, followed by loop closing ([`crate::loop_closing`]).
 //!
-//! When tracking fails, relocalisation against the keyframe database runs
-//! ([`crate::loop_closing`]); after each keyframe the loop closer runs synchronously. The
-//! trajectory ([`Tracker::trajectory`]) stores every frame relative to its reference keyframe,
-//! so local BA and loop corrections reach all past frames.
+//! **Concurrent and deterministic.** With [`TrackerParams::mapping_delay`] = D > 0, local
+//! mapping and loop closing of the keyframe made at frame f run on a thread, on a snapshot of
+//! the map ([`Map::snapshot`]: entries are shared and copied on write), while the tracker
+//! goes on tracking against the map as it was at f. The result replaces the tracker's map
+//! before frame f + D is tracked (the tracker waits for the thread if it is not done), never
+//! earlier or later, so every output depends on the inputs only, never on timing. While a
+//! job is pending no keyframe is made (ORB-SLAM2's "local mapping idle" condition), and a
+//! frame that needs relocalisation first takes the result (relocalisation searches the whole
+//! keyframe database, which the job owns). The point counters tracking raises (`visible`,
+//! `found`) are logged and applied when the next keyframe is made, so that local mapping
+//! reads them as in the synchronous schedule. After taking a result the last frame's pose is
+//! re-anchored on its reference keyframe (ORB-SLAM2's `UpdateLastFrame`), so local BA and
+//! loop corrections reach the motion model. D = 0 runs everything inside [`Tracker::track`].
+//!
+//! The trajectory ([`Tracker::trajectory`]) stores every frame relative to its reference
+//! keyframe, so local BA and loop corrections reach all past frames.
 
 use std::collections::{BTreeMap, BTreeSet};
+use std::sync::Arc;
+use std::thread::JoinHandle;
 
 use nfslam_geometry::{CHI2_MONO_95, CHI2_STEREO_95, Se3, StereoCamera, StereoObservation};
 
@@ -68,6 +80,10 @@ pub struct TrackerParams {
     /// LM iterations of the global BA after a loop closure (robust phase, after outlier
     /// removal).
     pub global_ba_iterations: (usize, usize),
+    /// Frames after which the local mapping (and loop closing) of a new keyframe is applied:
+    /// it runs on a thread meanwhile, and the tracker waits for it before tracking that
+    /// frame if it is not done. 0: synchronous, inside the keyframe's own `track` call.
+    pub mapping_delay: u64,
 }
 
 /// Counters of a tracker run.
@@ -103,6 +119,7 @@ impl TrackerParams {
             triangulation: Some(TriangulationParams::default()),
             fusion: Some(FusionParams::default()),
             global_ba_iterations: (10, 20),
+            mapping_delay: 3,
         }
     }
 }
@@ -162,6 +179,24 @@ pub enum TrackError {
     /// The essential-graph optimisation of a loop closure failed.
     #[error("loop closing: {0}")]
     PoseGraph(crate::pose_graph::PoseGraphError),
+    /// The local-mapping thread panicked (a bug; the map is unusable).
+    #[error("local mapping of keyframe {keyframe} panicked: {message}")]
+    MappingPanicked {
+        /// The keyframe being mapped.
+        keyframe: KfId,
+        /// The panic message.
+        message: String,
+    },
+}
+
+/// Local mapping (and loop closing) of one keyframe running on its thread.
+struct PendingMapping {
+    /// The keyframe.
+    keyframe: KfId,
+    /// The result is applied before the tracker's frame number `apply_at` is tracked.
+    apply_at: u64,
+    /// The thread: a mapping tracker owning the changed snapshot and the database.
+    handle: JoinHandle<Result<Box<Tracker>, TrackError>>,
 }
 
 /// The tracker and its map.
@@ -182,12 +217,17 @@ pub struct Tracker {
     /// Tracked frames: frame id, reference keyframe and `T_c_ref`.
     history: Vec<(u64, KfId, Se3)>,
     pub(crate) stats: TrackerStats,
-    pub(crate) vocabulary: Vocabulary,
+    pub(crate) vocabulary: Arc<Vocabulary>,
     pub(crate) database: KeyframeDatabase,
     /// Bag-of-words vector and direct-index nodes of each keyframe.
     pub(crate) bow: BTreeMap<KfId, (BowVector, Vec<u32>)>,
     /// Loop candidate groups of the previous keyframe and their consistency.
     pub(crate) consistent_groups: Vec<(BTreeSet<KfId>, u32)>,
+    /// The keyframe being mapped on its thread.
+    pending: Option<PendingMapping>,
+    /// Point counters raised by tracking since the last keyframe: (point, found); `false`
+    /// counts a `visible`, `true` a `found`.
+    counter_log: Vec<(PointId, bool)>,
 }
 
 fn check_input(obs: &FrameObservation) -> Result<(), TrackError> {
@@ -246,11 +286,124 @@ impl Tracker {
             frames: 0,
             history: Vec::new(),
             stats: TrackerStats::default(),
-            vocabulary: Vocabulary::default_vocabulary(),
+            vocabulary: Arc::new(Vocabulary::default_vocabulary()),
             database: KeyframeDatabase::default(),
             bow: BTreeMap::new(),
             consistent_groups: Vec::new(),
+            pending: None,
+            counter_log: Vec::new(),
         }
+    }
+
+    /// Applies the pending local mapping (waiting for its thread) and the logged point
+    /// counters. Call it after the last frame: until then the last keyframe's local mapping
+    /// may still be running, and [`Tracker::trajectory`] and the map miss it.
+    pub fn finish(&mut self) -> Result<(), TrackError> {
+        self.take_mapping()?;
+        self.apply_counters();
+        Ok(())
+    }
+
+    /// Whether a keyframe's local mapping is still to be applied.
+    pub fn mapping_pending(&self) -> bool {
+        self.pending.is_some()
+    }
+
+    /// Applies the logged `visible`/`found` counters to the points that still exist.
+    fn apply_counters(&mut self) {
+        for (p, found) in std::mem::take(&mut self.counter_log) {
+            if let Some(mp) = self.map.point_mut(p) {
+                if found {
+                    mp.found += 1;
+                } else {
+                    mp.visible += 1;
+                }
+            }
+        }
+    }
+
+    /// A tracker for the mapping thread: a snapshot of the map, the database and the
+    /// local-mapping state (moved out of `self` until the result is taken back).
+    fn mapping_job(&mut self) -> Tracker {
+        Tracker {
+            params: self.params,
+            map: self.map.snapshot(),
+            pyramid: self.pyramid,
+            state: self.state,
+            last: None,
+            velocity: None,
+            reference_kf: self.reference_kf,
+            last_kf_frame: self.last_kf_frame,
+            recent_points: std::mem::take(&mut self.recent_points),
+            frames: self.frames,
+            history: Vec::new(),
+            stats: TrackerStats::default(),
+            vocabulary: Arc::clone(&self.vocabulary),
+            database: std::mem::take(&mut self.database),
+            bow: std::mem::take(&mut self.bow),
+            consistent_groups: std::mem::take(&mut self.consistent_groups),
+            pending: None,
+            counter_log: Vec::new(),
+        }
+    }
+
+    /// Local mapping and loop closing of a new keyframe, on the tracker's own state.
+    fn map_keyframe(&mut self, kf: KfId) -> Result<(), TrackError> {
+        self.local_mapping(kf)?;
+        if self.params.loop_closing {
+            self.close_loops(kf)?;
+        }
+        Ok(())
+    }
+
+    /// Waits for the pending local mapping, if any, and takes its result: the changed map,
+    /// the database and the counters. The last frame drops points that were erased and is
+    /// re-anchored on its reference keyframe.
+    fn take_mapping(&mut self) -> Result<(), TrackError> {
+        let Some(p) = self.pending.take() else {
+            return Ok(());
+        };
+        let done = match p.handle.join() {
+            Ok(r) => r?,
+            Err(panic) => {
+                let message = panic
+                    .downcast_ref::<&str>()
+                    .map(|s| s.to_string())
+                    .or_else(|| panic.downcast_ref::<String>().cloned())
+                    .unwrap_or_else(|| "unknown panic".into());
+                return Err(TrackError::MappingPanicked {
+                    keyframe: p.keyframe,
+                    message,
+                });
+            }
+        };
+        let done = *done;
+        self.map.replace_with(done.map);
+        self.recent_points = done.recent_points;
+        self.database = done.database;
+        self.bow = done.bow;
+        self.consistent_groups = done.consistent_groups;
+        self.stats.loops_closed += done.stats.loops_closed;
+        self.stats.triangulated_points += done.stats.triangulated_points;
+        self.stats.fused_points += done.stats.fused_points;
+        self.stats.fusion_observations += done.stats.fusion_observations;
+        if !self.map.keyframes.contains_key(&self.reference_kf) {
+            self.reference_kf = p.keyframe;
+        }
+        // The last frame: drop erased points; its pose follows its reference keyframe.
+        if let Some(last) = self.last.as_mut() {
+            for q in last.points.iter_mut() {
+                if q.is_some_and(|id| !self.map.points.contains_key(&id)) {
+                    *q = None;
+                }
+            }
+            if let Some(&(_, r, t_cr)) = self.history.last()
+                && let Some(t_rw) = self.map.keyframe_pose_any(r)
+            {
+                last.t_cw = renormalize(&(t_cr * t_rw));
+            }
+        }
+        Ok(())
     }
 
     /// Camera trajectory of every tracked frame, `(frame id, T_world_camera)`, with the
@@ -293,6 +446,13 @@ impl Tracker {
     pub fn track(&mut self, obs: &FrameObservation) -> Result<FrameResult, TrackError> {
         check_input(obs)?;
         self.frames += 1;
+        if self
+            .pending
+            .as_ref()
+            .is_some_and(|p| self.frames >= p.apply_at)
+        {
+            self.take_mapping()?;
+        }
         let cam = self.params.camera;
         if self.state == TrackingState::NotInitialized {
             let n = obs.keypoints.iter().filter(|k| k.has_depth()).count();
@@ -339,6 +499,8 @@ impl Tracker {
             ok = self.track_reference_keyframe(&mut frame);
         }
         if !ok {
+            // Relocalisation searches the whole database, which a pending job owns.
+            self.take_mapping()?;
             frame.t_cw = last.t_cw;
             frame.points.iter_mut().for_each(|p| *p = None);
             ok = self.relocalise(&mut frame);
@@ -359,16 +521,28 @@ impl Tracker {
                     frame.outlier[i] = false;
                 }
             }
-            if self.need_new_keyframe(&frame, inliers, obs.frame_id) {
+            if self.pending.is_none() && self.need_new_keyframe(&frame, inliers, obs.frame_id) {
+                self.apply_counters();
                 let kf = self.insert_keyframe(&frame, obs, false);
                 // The bag-of-words nodes first: triangulation matches within them.
                 self.add_to_database(kf);
-                self.local_mapping(kf)?;
-                if self.params.loop_closing {
-                    self.close_loops(kf)?;
+                self.map.update_connections(kf);
+                if self.params.mapping_delay == 0 {
+                    self.map_keyframe(kf)?;
+                    frame.t_cw = self.map.keyframes[&kf].t_cw;
+                } else {
+                    let mut job = self.mapping_job();
+                    let handle = std::thread::Builder::new()
+                        .name(format!("local-mapping-{kf}"))
+                        .spawn(move || job.map_keyframe(kf).map(|()| Box::new(job)))
+                        .expect("spawning the local-mapping thread");
+                    self.pending = Some(PendingMapping {
+                        keyframe: kf,
+                        apply_at: self.frames + self.params.mapping_delay,
+                        handle,
+                    });
                 }
                 frame.points = self.map.keyframes[&kf].points.clone();
-                frame.t_cw = self.map.keyframes[&kf].t_cw;
                 self.reference_kf = kf;
                 self.last_kf_frame = obs.frame_id;
                 keyframe = Some(kf);
@@ -532,8 +706,8 @@ impl Tracker {
         }
         let already: BTreeSet<PointId> = frame.points.iter().flatten().copied().collect();
         for id in &already {
-            if let Some(mp) = self.map.points.get_mut(id) {
-                mp.visible += 1;
+            if self.map.points.contains_key(id) {
+                self.counter_log.push((*id, false));
             }
         }
         let mut local_points = BTreeSet::new();
@@ -547,7 +721,7 @@ impl Tracker {
         let center = frame.t_cw.inverse().translation.vector;
         let mut queries = Vec::new();
         for id in local_points {
-            let Some(mp) = self.map.points.get_mut(&id) else {
+            let Some(mp) = self.map.points.get(&id) else {
                 continue;
             };
             let pc = frame.t_cw.rotation * mp.pos + frame.t_cw.translation.vector;
@@ -564,7 +738,7 @@ impl Tracker {
             if view_cos < 0.5 {
                 continue;
             }
-            mp.visible += 1;
+            self.counter_log.push((id, false));
             let level = mp.predict_scale(dist, &self.pyramid);
             let r = if view_cos > 0.998 { 2.5 } else { 4.0 };
             queries.push(ProjectionQuery {
@@ -582,9 +756,9 @@ impl Tracker {
         for (i, p) in frame.points.iter().enumerate() {
             if let Some(id) = p
                 && !frame.outlier[i]
-                && let Some(mp) = self.map.points.get_mut(id)
+                && self.map.points.contains_key(id)
             {
-                mp.found += 1;
+                self.counter_log.push((*id, true));
             }
         }
         inliers
@@ -611,7 +785,7 @@ impl Tracker {
         let need_close = tracked_close < 100 && non_tracked_close > 70;
         let th_ref_ratio = if n_kfs < 2 { 0.4 } else { 0.75 };
         let c1a = frame_id >= self.last_kf_frame + self.params.max_frames;
-        // Local mapping is synchronous, hence always idle (c1b).
+        // Local mapping is idle (c1b): the caller makes no keyframe while a job is pending.
         let c1b = true;
         let c2 =
             ((inliers as f64) < ref_matches as f64 * th_ref_ratio || need_close) && inliers > 15;

@@ -542,7 +542,7 @@ mod tests {
         let pyr = ScalePyramid::default();
         let mut s = scene(Vector3::new(0.8, 0.0, 1.5));
         let mut rng = ChaCha8Rng::seed_from_u64(5);
-        let kb = s.map.keyframes.get_mut(&s.kf_b).unwrap();
+        let kb = s.map.keyframe_mut(s.kf_b).unwrap();
         for k in kb.keypoints.iter_mut() {
             k.x += (0.5 * gauss(&mut rng)) as f32;
             k.y += (0.5 * gauss(&mut rng)) as f32;
@@ -589,7 +589,7 @@ mod tests {
         let wrong = s.truth.len() - 1;
         assert!(triangulate_match(ka, wrong, kb, wrong, &cam, &pyr, &tp).is_none());
         // Scale inconsistency: same distance but 7 pyramid levels apart.
-        let mut kb7 = kb.clone();
+        let mut kb7 = (**kb).clone();
         kb7.keypoints[i].octave = 7;
         // Keep the reprojection gate passing (sigma of level 7 is larger) so only scale fails.
         assert!(triangulate_match(ka, i, &kb7, i, &cam, &pyr, &tp).is_none());

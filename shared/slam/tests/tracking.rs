@@ -257,3 +257,52 @@ fn kidnapped_camera_is_relocalised() {
     let d = (est.translation.vector - gt[10].translation.vector).norm();
     assert!(d < 0.3, "relocalised {d} m from the truth");
 }
+
+/// Local mapping on its thread: its result is applied at a fixed later frame, so the outputs
+/// are the same whether the tracker had to wait for it (frames back to back) or it was long
+/// done (frames paced like a camera), and the accuracy stays that of the synchronous schedule
+/// (mapping delay 0, local mapping inside the keyframe's frame).
+#[test]
+fn concurrent_local_mapping_does_not_depend_on_timing() {
+    use nfslam_slam::MapChanges;
+    let cam = StereoCamera::kitti_00();
+    let gt = kitti00(80);
+    let world = street_world(&gt, 80, 1);
+    let noise = ObservationNoise::default();
+    let obs: Vec<_> = gt
+        .iter()
+        .enumerate()
+        .map(|(i, p)| observe(&world, &cam, p, i as u64, &noise, 2))
+        .collect();
+    let run = |delay: u64, pause: std::time::Duration| {
+        let mut params = TrackerParams::new(cam);
+        params.mapping_delay = delay;
+        let mut t = Tracker::new(params);
+        let mut poses = Vec::new();
+        let mut changes: Vec<MapChanges> = Vec::new();
+        for o in &obs {
+            let r = t.track(o).unwrap();
+            assert_eq!(r.state, TrackingState::Ok, "frame {}", o.frame_id);
+            poses.push(r.pose_wc.unwrap());
+            changes.push(t.take_changes());
+            std::thread::sleep(pause);
+        }
+        t.finish().unwrap();
+        assert!(!t.mapping_pending());
+        t.map.check_consistency().unwrap();
+        let traj: Vec<Se3> = t.trajectory().into_iter().map(|x| x.1).collect();
+        (poses, changes, traj, t.stats())
+    };
+    let back_to_back = run(3, std::time::Duration::ZERO);
+    let paced = run(3, std::time::Duration::from_millis(40));
+    assert_eq!(back_to_back.0, paced.0, "per-frame poses depend on timing");
+    assert_eq!(back_to_back.1, paced.1, "map changes depend on timing");
+    assert_eq!(back_to_back.2, paced.2, "trajectories depend on timing");
+    assert!(back_to_back.3.fused_points > 0, "{:?}", back_to_back.3);
+    let sync = run(0, std::time::Duration::ZERO);
+    for (name, traj) in [("concurrent", &back_to_back.2), ("synchronous", &sync.2)] {
+        let a = ate(traj, &gt, false).unwrap();
+        eprintln!("{name}: ATE {:.4} m over {:.1} m", a.rmse, a.path_length);
+        assert!(a.rmse < 0.005 * a.path_length, "{name}: ATE {} m", a.rmse);
+    }
+}

@@ -6,7 +6,9 @@ use std::path::PathBuf;
 
 use serde::Serialize;
 
-use super::{RunReport, cached_observations, ensure_sequence, run_tracker, write_trajectory};
+use super::{
+    RunReport, cached_observations, ensure_sequence, run_tracker_delayed, write_trajectory,
+};
 
 /// Arguments of `nfslam eval sim`.
 #[derive(Debug, clap::Args)]
@@ -26,6 +28,10 @@ pub struct Args {
     /// Also run without loop closing and report both.
     #[arg(long)]
     pub compare_loop_closing: bool,
+    /// Frames after which local mapping is applied (0: synchronous; default: the
+    /// tracker's, 3).
+    #[arg(long)]
+    pub mapping_delay: Option<u64>,
     /// Print JSON.
     #[arg(long)]
     pub json: bool,
@@ -71,7 +77,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let gt = nfslam_kitti::read_poses(&dir.join("poses.txt"))?;
     let track = |lc: bool| -> anyhow::Result<RunReport> {
         let b = bar("tracking");
-        let r = run_tracker(seq.camera, &obs, &gt, lc, |i, n| {
+        let r = run_tracker_delayed(seq.camera, &obs, &gt, lc, args.mapping_delay, |i, n| {
             b.set_length(n as u64);
             b.set_position(i as u64);
         })?;
@@ -103,8 +109,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     println!("sequence {}", out.sequence.display());
     for r in std::iter::once(&out.run).chain(out.without_loop_closing.iter()) {
         println!(
-            "loop closing {}: frames {} lost {} keyframes {} points {} loops {} relocalisations {}; ATE {:.3} m over {:.1} m ({:.3} %), t_rel {} %, r_rel {} deg/100m, tracking median {:.1} ms, keyframe frames {} median {:.1} ms p90 {:.1} ms",
+            "loop closing {}, mapping delay {}: frames {} lost {} keyframes {} points {} loops {} relocalisations {}; ATE {:.3} m over {:.1} m ({:.3} %), t_rel {} %, r_rel {} deg/100m, tracking median {:.1} ms p99 {:.1} ms, keyframe frames {} median {:.1} ms p90 {:.1} ms",
             if r.loop_closing { "on" } else { "off" },
+            r.mapping_delay,
             r.frames,
             r.lost_frames,
             r.keyframes,
@@ -118,6 +125,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             r.r_rel_deg_per_100m
                 .map_or("-".into(), |v| format!("{v:.4}")),
             r.tracking_median_ms,
+            r.tracking_p99_ms,
             r.keyframe_frames,
             r.keyframe_median_ms,
             r.keyframe_p90_ms

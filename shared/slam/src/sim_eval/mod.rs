@@ -138,7 +138,14 @@ pub struct RunReport {
     pub r_rel_deg_per_100m: Option<f64>,
     /// Median tracking time per frame, milliseconds (wall clock, for information only).
     pub tracking_median_ms: f64,
-    /// Frames that created a keyframe (local mapping and loop closing run in them).
+    /// 99th percentile of the tracking time per frame, milliseconds (frames are fed back to
+    /// back, faster than a camera: a frame that must wait for local mapping counts the wait).
+    pub tracking_p99_ms: f64,
+    /// Frames after which local mapping is applied (0: synchronous, inside the keyframe's
+    /// frame).
+    pub mapping_delay: u64,
+    /// Frames that created a keyframe (with a mapping delay of 0, local mapping and loop
+    /// closing run in them).
     pub keyframe_frames: usize,
     /// Median time of the frames that created a keyframe, milliseconds (wall clock).
     pub keyframe_median_ms: f64,
@@ -157,8 +164,23 @@ pub fn run_tracker(
     loop_closing: bool,
     progress: impl FnMut(usize, usize),
 ) -> Result<RunReport, SimEvalError> {
+    run_tracker_delayed(camera, obs, gt, loop_closing, None, progress)
+}
+
+/// [`run_tracker`] with a mapping delay (`None`: the default of [`TrackerParams`]).
+pub fn run_tracker_delayed(
+    camera: StereoCamera,
+    obs: &[FrameObservation],
+    gt: &[Se3],
+    loop_closing: bool,
+    mapping_delay: Option<u64>,
+    progress: impl FnMut(usize, usize),
+) -> Result<RunReport, SimEvalError> {
     let mut params = TrackerParams::new(camera);
     params.loop_closing = loop_closing;
+    if let Some(d) = mapping_delay {
+        params.mapping_delay = d;
+    }
     run_tracker_with(params, obs, gt, progress)
 }
 
@@ -187,6 +209,8 @@ pub fn run_tracker_with(
         }
         progress(i + 1, obs.len());
     }
+    // The last keyframe's local mapping may still be running.
+    tracker.finish()?;
     // Final poses: frames relative to their (optimised) reference keyframes.
     let traj = tracker.trajectory();
     let mut estimate = Vec::with_capacity(obs.len());
@@ -228,6 +252,8 @@ pub fn run_tracker_with(
         t_rel_percent: k.as_ref().map(|k| k.t_rel_percent),
         r_rel_deg_per_100m: k.as_ref().map(|k| k.r_rel_deg_per_100m),
         tracking_median_ms: times.get(times.len() / 2).copied().unwrap_or(0.0),
+        tracking_p99_ms: pct(&times, 0.99),
+        mapping_delay: tracker.params.mapping_delay,
         keyframe_frames: kf_times.len(),
         keyframe_median_ms: pct(&kf_times, 0.5),
         keyframe_p90_ms: pct(&kf_times, 0.9),
