@@ -200,10 +200,12 @@ fn run(args: Args) -> Result<()> {
     let waiter = RunWaiter::new(&bus)?;
     let mut heartbeat = Heartbeat::new(&bus, "detector")?;
     let mut counters = Counters::default();
+    let mut prof = nfslam_profile::Profiler::from_env("detector");
     heartbeat.beat(ServiceState::Running, counters, "")?;
     loop {
         let stopping = shutdown.requested();
         while let Some((msg, header)) = frames.try_recv()? {
+            let t = prof.now();
             let root = msg.root();
             let (width, height) = (root.left().width(), root.left().height());
             let frame_id = header.frame_id;
@@ -228,6 +230,7 @@ fn run(args: Args) -> Result<()> {
                 }
             };
             check_size(&dets, width, height, &source.describe(frame_id))?;
+            let t = prof.record("read_masks", frame_id, t);
             let inputs = [InputRef::new(TopicId::StereoFrame, header.seq)];
             let meta = MessageMeta {
                 frame_id,
@@ -235,15 +238,22 @@ fn run(args: Args) -> Result<()> {
                 inputs: &inputs,
             };
             publish(&mut publisher, &meta, &dets, width, height)?;
+            prof.record("publish", frame_id, t);
+            prof.frame_done();
             counters.published += 1;
         }
         heartbeat.tick(ServiceState::Running, counters)?;
         if stopping {
             break;
         }
+        let t = prof.now();
         waiter.wait(Duration::from_millis(100))?;
+        prof.record("wait", u64::MAX, t);
     }
     heartbeat.beat(ServiceState::Stopped, counters, "")?;
+    if let Err(e) = prof.write() {
+        tracing::warn!("cannot write the profile: {e}");
+    }
     tracing::info!(
         "published detections of {} frames ({} without a detection file)",
         counters.published,

@@ -167,14 +167,17 @@ fn run(args: Args) -> Result<()> {
     // the wait only: it never enters the results except by what the frame was given).
     let mut waiting_since: Option<(u64, Instant)> = None;
     let timeout = Duration::from_secs_f64(args.detections_timeout_s.max(0.0));
+    let mut prof = nfslam_profile::Profiler::from_env("frontend");
     heartbeat.beat(ServiceState::Running, counters, "")?;
     loop {
         let stopping = shutdown.requested();
         // Take everything queued, in a fixed order: frames, then detections.
         while let Some((msg, header)) = frames.try_recv()? {
+            let t = prof.now();
             consumed.push(InputRef::new(TopicId::StereoFrame, header.seq));
             newest = newest.max(header.frame_id);
             pending.push_back(pending_of(&msg, header.frame_id, header.stamp_ns)?);
+            prof.record("copy_images", header.frame_id, t);
         }
         while let Some((msg, header)) = dets.try_recv()? {
             consumed.push(InputRef::new(TopicId::Detections, header.seq));
@@ -204,6 +207,7 @@ fn run(args: Args) -> Result<()> {
                 );
             }
             let p = pending.pop_front().expect("front exists");
+            let t = prof.now();
             let (left, right) = (&p.left, &p.right);
             if frontend.is_none() {
                 let camera = nfslam_msgs::camera_from_calibration(&p.calibration);
@@ -222,7 +226,10 @@ fn run(args: Args) -> Result<()> {
             };
             // Detections of frames already processed can no longer be used.
             detections.retain(|&k, _| k > p.frame_id);
+            let t = prof.record("features", p.frame_id, t);
             publish(&mut publisher, &p, &features, calib, &consumed)?;
+            prof.record("publish", p.frame_id, t);
+            prof.frame_done();
             consumed.clear();
             counters.processed += 1;
             counters.published += 1;
@@ -231,9 +238,14 @@ fn run(args: Args) -> Result<()> {
         if stopping && pending.is_empty() {
             break;
         }
+        let t = prof.now();
         waiter.wait(Duration::from_millis(100))?;
+        prof.record("wait", u64::MAX, t);
     }
     heartbeat.beat(ServiceState::Stopped, counters, "")?;
+    if let Err(e) = prof.write() {
+        tracing::warn!("cannot write the profile: {e}");
+    }
     tracing::info!(
         "processed {} frames ({} without their detections)",
         counters.processed,

@@ -3,7 +3,10 @@
 //! keyframe, a MapUpdate when the map changed (new keyframe, local BA, culling), and always
 //! a CameraPose (the lockstep topic: once it is recorded the whole frame is done). Every
 //! output's header names the FrameFeatures it was computed from and copies its frame id and
-//! stamp, so the outputs depend on the inputs only.
+//! stamp, so the outputs depend on the inputs only. Local mapping and loop closing of a
+//! keyframe run on a thread inside the tracker and reach the map (and a MapUpdate) a fixed
+//! number of frames later (`TrackerParams::mapping_delay`), so the outputs still depend on the
+//! inputs only; the local mapping of the last keyframe of a run is not published.
 //!
 //! A frame with unusable features (NaN, bad octave, descriptor size) is logged with its frame
 //! id, counted (`dropped` in the heartbeat) and reported as not tracked; an error that leaves
@@ -88,13 +91,17 @@ fn run(args: Args) -> Result<()> {
     let mut heartbeat = Heartbeat::new(&bus, "mapper")?;
     let mut mapper = mapper::Mapper::new();
     let mut counters = Counters::default();
+    let mut prof = nfslam_profile::Profiler::from_env("mapper");
     heartbeat.beat(ServiceState::Running, counters, "")?;
+    let mut waited = prof.now();
     loop {
         let stopping = shutdown.requested();
         while let Some((msg, header)) = features.try_recv()? {
+            let t = prof.record("wait", header.frame_id, waited);
             let decoded = convert::decode(&msg.root(), &header);
             // The features are copied out: return the sample before tracking.
             drop(msg);
+            let t = prof.record("decode", header.frame_id, t);
             let out = match decoded
                 .map_err(mapper::FatalError::from)
                 .and_then(|d| mapper.process(d))
@@ -111,8 +118,11 @@ fn run(args: Args) -> Result<()> {
                 counters.dropped += 1;
             }
             counters.processed += 1;
+            let t = prof.record("track", header.frame_id, t);
             counters.published +=
                 outputs.publish(&out, InputRef::new(TopicId::FrameFeatures, header.seq))?;
+            waited = prof.record("publish", header.frame_id, t);
+            prof.frame_done();
         }
         heartbeat.tick(ServiceState::Running, counters)?;
         if stopping {
@@ -121,6 +131,9 @@ fn run(args: Args) -> Result<()> {
         waiter.wait(Duration::from_millis(100))?;
     }
     heartbeat.beat(ServiceState::Stopped, counters, "")?;
+    if let Err(e) = prof.write() {
+        tracing::warn!("cannot write the profile: {e}");
+    }
     let s = mapper.stats();
     let (kfs, points) = mapper
         .tracker()

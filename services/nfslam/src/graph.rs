@@ -93,6 +93,16 @@ pub fn binary_path(spec: &ServiceSpec) -> anyhow::Result<std::path::PathBuf> {
 /// Ctrl-C reaches only the launcher, which then stops the graph in order. `incarnation` is 0
 /// for the first start and the restart count after that (`NFSLAM_INCARNATION`: the service's
 /// sequence numbers continue in a new range instead of repeating).
+/// Directory the services started by [`spawn`] write their profiles to (`nfslam run` sets
+/// it once per run; unset, services record nothing).
+static PROFILE_DIR: std::sync::OnceLock<std::path::PathBuf> = std::sync::OnceLock::new();
+
+/// Makes every service started later write its time profile into `dir`
+/// (`nfslam_profile::PROFILE_DIR_ENV`); the first call wins.
+pub fn set_profile_dir(dir: std::path::PathBuf) {
+    let _ = PROFILE_DIR.set(dir);
+}
+
 pub fn spawn(
     spec: &ServiceSpec,
     args: &[String],
@@ -109,6 +119,11 @@ pub fn spawn(
     let mut cmd = std::process::Command::new(&bin);
     cmd.args(args)
         .env(nfslam_msgs::INCARNATION_ENV, incarnation.to_string())
+        .envs(
+            PROFILE_DIR
+                .get()
+                .map(|d| (nfslam_profile::PROFILE_DIR_ENV, d)),
+        )
         .stdin(std::process::Stdio::null())
         .stdout(file.try_clone()?)
         .stderr(file);

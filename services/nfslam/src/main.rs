@@ -1,6 +1,7 @@
 //! `nfslam`: launches, supervises, replays and inspects NF-SLAM runs; simulates, trains,
 //! evaluates and benchmarks.
 
+mod bench_graph;
 mod bench_ipc;
 mod graph;
 mod replay;
@@ -71,6 +72,8 @@ enum BenchCommand {
     Shapes(nfslam_shape::cli::BenchArgs),
     /// Rendering of the synthetic world: time per stereo frame.
     Render(RenderArgs),
+    /// The whole process graph at max rate: Hz, CPU per frame per service, latency, MB/s.
+    Graph(bench_graph::GraphArgs),
 }
 
 /// Arguments of `nfslam bench render`.
@@ -118,6 +121,7 @@ fn main() {
         Command::Bench(BenchCommand::Slam(a)) => nfslam_slam::cli::run(a),
         Command::Bench(BenchCommand::Shapes(a)) => nfslam_shape::cli::run_bench(a),
         Command::Bench(BenchCommand::Render(a)) => bench_render(a),
+        Command::Bench(BenchCommand::Graph(a)) => bench_graph::run(a),
         Command::BenchIpcPeer(a) => bench_ipc::peer(a),
     };
     if let Err(e) = result {

@@ -217,6 +217,10 @@ pub struct RunSummary {
     pub seconds: f64,
     /// Whether every service ended cleanly.
     pub ok: bool,
+    /// Where the time went: CPU per frame per service and stage, waiting, end-to-end
+    /// latency (from the profiles the services wrote; `trace.json` beside the recording
+    /// holds every span).
+    pub profile: Option<nfslam_profile::RunProfile>,
 }
 
 /// Reads a launch config, naming the file in errors.
@@ -487,6 +491,11 @@ pub fn run(args: RunArgs) -> Result<()> {
         sequence_dir,
     } = source_args(&config, &run_dir)?;
     let has_recorder = config.service.iter().any(|s| s.name == "recorder");
+    let profile_dir = run_dir.join("profile");
+    let _ = std::fs::remove_dir_all(&profile_dir);
+    graph::set_profile_dir(profile_dir.clone());
+    // The launcher's own CPU from here on (preparing a sim source renders it first).
+    let launcher_cpu_start = nfslam_profile::process_cpu_seconds().map_or(0.0, |(u, s)| u + s);
 
     let bus = Bus::new(&prefix, "launcher")?;
     let health = Subscriber::<HealthTopic>::with_defaults(&bus)?;
@@ -785,6 +794,8 @@ pub fn run(args: RunArgs) -> Result<()> {
         statuses.insert(s.spec.name.to_string(), st);
         restarts.insert(s.spec.name.to_string(), s.total_restarts);
     }
+    let seconds = started.elapsed().as_secs_f64();
+    let profile = run_profile(&profile_dir, &run_dir, frames_published, launcher_cpu_start);
     let summary = RunSummary {
         recording: recording.clone(),
         prefix,
@@ -793,8 +804,9 @@ pub fn run(args: RunArgs) -> Result<()> {
         restarts,
         frames_published,
         undelivered,
-        seconds: started.elapsed().as_secs_f64(),
+        seconds,
         ok,
+        profile,
     };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
@@ -808,6 +820,13 @@ pub fn run(args: RunArgs) -> Result<()> {
         );
         for (name, st) in &summary.services {
             println!("  {name:<10} {st}");
+        }
+        if let Some(p) = &summary.profile {
+            print!("{}", p.to_text());
+            println!(
+                "  trace (Perfetto / chrome://tracing): {}",
+                run_dir.join("trace.json").display()
+            );
         }
         if summary.undelivered > 0 {
             println!(
@@ -828,4 +847,44 @@ pub fn run(args: RunArgs) -> Result<()> {
         );
     }
     Ok(())
+}
+
+/// Sums up the profiles the services wrote and writes `trace.json` into the run directory;
+/// `None` (with a warning) when there are none or they cannot be read.
+fn run_profile(
+    dir: &Path,
+    run_dir: &Path,
+    frames: u64,
+    launcher_cpu_start: f64,
+) -> Option<nfslam_profile::RunProfile> {
+    let profiles = match nfslam_profile::read_profiles(dir) {
+        Ok(p) if !p.is_empty() => p,
+        Ok(_) => return None,
+        Err(e) => {
+            tracing::warn!("no time profile: {e}");
+            return None;
+        }
+    };
+    let trace = nfslam_profile::trace::chrome_trace(&profiles);
+    let path = run_dir.join("trace.json");
+    if let Err(e) = std::fs::write(&path, trace.to_string()) {
+        tracing::warn!("cannot write {}: {e}", path.display());
+    }
+    let launcher =
+        nfslam_profile::process_cpu_seconds().map_or(0.0, |(u, s)| u + s) - launcher_cpu_start;
+    let mut p = nfslam_profile::RunProfile::new(&profiles, frames, launcher);
+    let seconds = p.wall_s;
+    p.services.push(nfslam_profile::ServiceProfile {
+        service: "launcher".into(),
+        processes: 1,
+        cpu_s: launcher,
+        cpu_ms_per_frame: launcher * 1000.0 / frames.max(1) as f64,
+        core_share: if seconds > 0.0 {
+            launcher / seconds
+        } else {
+            0.0
+        },
+        stages: Vec::new(),
+    });
+    Some(p)
 }

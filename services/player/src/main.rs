@@ -161,6 +161,7 @@ fn run(args: Args) -> Result<()> {
     };
     let wait = Duration::from_secs_f64(args.wait_timeout_s);
     let mut counters = Counters::default();
+    let mut prof = nfslam_profile::Profiler::from_env("player");
     match (&args.kitti, &args.mcap) {
         (Some(dir), None) => {
             let seq = OdometrySequence::open(dir)?;
@@ -195,7 +196,9 @@ fn run(args: Args) -> Result<()> {
                     tracing::warn!("stopped by signal after {} frames", counters.published);
                     break;
                 }
+                let t = prof.now();
                 let (left, right) = seq.load_stereo(i)?;
+                prof.record("load_png", i as u64, t);
                 let stamp_ns = stamp_ns(seq.times[i]).with_context(|| {
                     format!(
                         "{}: bad time for frame {i}",
@@ -208,13 +211,17 @@ fn run(args: Args) -> Result<()> {
                     stamp_ns,
                     inputs: &[],
                 };
+                let t = prof.now();
                 let sent = publisher.publish(&meta, |fbb, h| {
                     build::stereo_frame(fbb, h, &seq.camera, &left, &right)
                 });
+                let t = prof.record("publish", i as u64, t);
                 delivered(sent.map(|_| ()), &mut counters)?;
                 readers.check(publisher.subscribers(), i as u64, &mut counters);
                 counters.published += 1;
                 pacer.after(i as u64)?;
+                prof.record("wait", i as u64, t);
+                prof.frame_done();
                 heartbeat.tick(ServiceState::Running, counters)?;
             }
             // While the publisher is alive: readers that have not yet mapped its memory would
@@ -227,6 +234,9 @@ fn run(args: Args) -> Result<()> {
         _ => bail!("give exactly one source: --kitti DIR or --mcap FILE"),
     }
     heartbeat.beat(ServiceState::Stopped, counters, "end of data")?;
+    if let Err(e) = prof.write() {
+        tracing::warn!("cannot write the profile: {e}");
+    }
     tracing::info!("published {} frames", counters.published);
     let linger = Instant::now();
     while !shutdown.requested() && linger.elapsed().as_secs_f64() < args.linger_s {

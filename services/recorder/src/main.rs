@@ -133,6 +133,7 @@ fn run(args: Args) -> anyhow::Result<i32> {
         ports.len()
     );
 
+    let mut prof = nfslam_profile::Profiler::from_env("recorder");
     let looped = record(
         &stop,
         &ports,
@@ -141,9 +142,15 @@ fn run(args: Args) -> anyhow::Result<i32> {
         ack.as_ref(),
         lockstep,
         &mut writer,
+        &mut prof,
     );
     // Finish the file even when the loop failed, so what was recorded stays readable.
+    let t = prof.now();
     let finished = writer.finish();
+    prof.record("finish", u64::MAX, t);
+    if let Err(e) = prof.write() {
+        tracing::warn!("cannot write the profile: {e}");
+    }
     looped?;
     let stats = finished?;
     tracing::info!(
@@ -178,6 +185,7 @@ fn record(
     ack: Option<&AckPublisher>,
     lockstep: Option<&'static TopicInfo>,
     writer: &mut RecordingWriter,
+    prof: &mut nfslam_profile::Profiler,
 ) -> anyhow::Result<()> {
     let started = Instant::now();
     let mut last_beat: Option<Instant> = None;
@@ -195,8 +203,10 @@ fn record(
             for p in ports {
                 while let Some((msg, header)) = p.sub.try_recv()? {
                     any = true;
+                    let t = prof.now();
                     writer.write(p.info, msg.bytes())?;
                     drop(msg);
+                    prof.record(p.info.name, header.frame_id, t);
                     if lockstep.is_some_and(|t| std::ptr::eq(t, p.info))
                         && let Some(ack) = ack
                     {
@@ -260,7 +270,10 @@ fn record(
             }
             break;
         }
-        match waiter.wait(Duration::from_millis(100)) {
+        let t = prof.now();
+        let waited = waiter.wait(Duration::from_millis(100));
+        prof.record("wait", u64::MAX, t);
+        match waited {
             Ok(_) => {}
             // A signal interrupted the sleep: the loop head sees the stop flag.
             Err(e) if e.to_string().contains("Interrupt") => {}
