@@ -23,8 +23,8 @@ from flatbuffers.table import Table
 from mcap.reader import make_reader
 
 FOXGLOVE_FROM_STEREO = {
-    "/camera/left/image": "foxglove.RawImage",
-    "/camera/right/image": "foxglove.RawImage",
+    "/camera/left/image": "foxglove.CompressedImage",
+    "/camera/right/image": "foxglove.CompressedImage",
     "/camera/left/calibration": "foxglove.CameraCalibration",
     "/camera/right/calibration": "foxglove.CameraCalibration",
     "/tf": "foxglove.FrameTransforms",
@@ -124,6 +124,38 @@ def decode_header(data: bytes, layout) -> dict:
         "seq": _scalar(h, layout["seq"], N.Uint64Flags),
         "producer": _string(h, layout["producer"]) or "",
     }
+
+
+def check_png(data: bytes) -> str:
+    """An error text for anything but a valid 8-bit grey PNG ("" when fine): signature, IHDR,
+    and the zlib stream of its IDAT chunks inflating to height rows of 1 + width bytes with
+    valid filter types (an independent check of what the Rust encoder wrote)."""
+    import struct
+    import zlib
+    if data[:8] != b"\x89PNG\r\n\x1a\n":
+        return "not a PNG"
+    i, idat, ihdr = 8, b"", None
+    while i + 8 <= len(data):
+        n, kind = struct.unpack(">I4s", data[i:i + 8])
+        body = data[i + 8:i + 8 + n]
+        if zlib.crc32(kind + body) != struct.unpack(">I", data[i + 8 + n:i + 12 + n])[0]:
+            return f"bad CRC in chunk {kind!r}"
+        if kind == b"IHDR":
+            ihdr = struct.unpack(">IIBBBBB", body)
+        elif kind == b"IDAT":
+            idat += body
+        i += 12 + n
+    if ihdr is None:
+        return "no IHDR"
+    w, h, depth, colour = ihdr[:4]
+    if depth != 8 or colour != 0:
+        return f"PNG is depth {depth} colour type {colour}, expected 8-bit grey"
+    raw = zlib.decompress(idat)
+    if len(raw) != h * (w + 1):
+        return f"PNG {w}x{h} inflates to {len(raw)} bytes, expected {h * (w + 1)}"
+    if any(raw[r * (w + 1)] > 4 for r in range(h)):
+        return "PNG has an invalid filter type"
+    return ""
 
 
 # --- minimal protobuf wire decoding (foxglove.RawImage) ---------------------------------------
@@ -259,6 +291,12 @@ def check(path: str, allow_gaps: bool, expect: dict) -> dict:
                 fx = foxglove[cid]
                 fx["messages"] += 1
                 fx["bytes"] += len(message.data)
+                if fx["schema"] == "foxglove.CompressedImage" and fx["messages"] == 1:
+                    pb = protobuf_fields(message.data)
+                    fmt = pb.get(3, [b""])[0].decode()
+                    err = check_png(pb.get(2, [b""])[0]) if fmt == "png" else f"format {fmt!r}"
+                    if err:
+                        errors.append(f"{channel.topic}: CompressedImage: {err}")
                 if fx["schema"] == "foxglove.RawImage" and fx["messages"] == 1:
                     pb = protobuf_fields(message.data)
                     w, hgt, step = pb.get(2, [0])[0], pb.get(3, [0])[0], pb.get(5, [0])[0]

@@ -17,9 +17,11 @@ use foxglove::messages as fg;
 use nfslam_msgs::{self as msgs, HeaderView, TopicId};
 use std::collections::BTreeMap;
 
-/// Left rectified image, `foxglove.RawImage` mono8.
+/// Left rectified image: `foxglove.CompressedImage` (lossless PNG, the only copy of the
+/// pixels: see [`crate::images`]) as the recorder writes it, or `foxglove.RawImage` mono8
+/// from [`FoxgloveDeriver::with_images`].
 pub const LEFT_IMAGE: &str = "/camera/left/image";
-/// Right rectified image, `foxglove.RawImage` mono8.
+/// Right rectified image, as [`LEFT_IMAGE`].
 pub const RIGHT_IMAGE: &str = "/camera/right/image";
 /// Left camera calibration, `foxglove.CameraCalibration` (rectified: R = I, P = [K | 0]).
 pub const LEFT_CALIBRATION: &str = "/camera/left/calibration";
@@ -120,7 +122,8 @@ pub fn timestamp(stamp_ns: u64) -> fg::Timestamp {
     }
 }
 
-fn encode<M: Encode>(
+/// Appends the encoding of `msg` for channel `topic` to `out`.
+pub(crate) fn encode<M: Encode>(
     topic: &'static str,
     msg: &M,
     out: &mut Vec<DerivedMessage>,

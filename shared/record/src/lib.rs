@@ -13,7 +13,9 @@
 //! - MCAP `sequence` is the header's producer sequence number modulo 2^32 (the full u64 stays
 //!   in the payload); `log_time` and `publish_time` are the header's capture stamp in ns.
 //! - Derived Foxglove channels (protobuf well-known schemas) so that a recording opens in
-//!   Foxglove as it is: see [`foxglove_channels`].
+//!   Foxglove as it is: see [`foxglove_channels`]. Images are stored once: as PNG on the
+//!   Foxglove image channels, with zeros in the `/stereo_frame` message's pixel bytes
+//!   (channel metadata `nfslam.pixels`), put back by the reader: see [`images`].
 //! - Zstd chunks of ~4 MB (single-threaded compression at a fixed level, so the bytes do not
 //!   depend on the machine), message indexes, chunk indexes, statistics, summary offsets.
 //!
@@ -25,6 +27,7 @@ pub mod cli;
 mod error;
 pub mod foxglove_channels;
 mod gaps;
+pub mod images;
 mod reader;
 mod writer;
 

@@ -30,6 +30,18 @@ pub struct Recording {
     run: Option<RunInfo>,
     /// NF-SLAM channels by MCAP channel id.
     nfslam: BTreeMap<u16, &'static TopicInfo>,
+    /// When StereoFrame pixels are stored as PNG ([`crate::images`]): the stereo_frame
+    /// channel and the left and right image channels.
+    pixels: Option<(u16, [Option<u16>; 2])>,
+}
+
+/// A StereoFrame whose pixels are still to be put back from the PNGs that follow it.
+struct PendingFrame {
+    index: u64,
+    info: &'static TopicInfo,
+    bytes: Vec<u8>,
+    /// Sides still missing (left, right).
+    missing: [bool; 2],
 }
 
 impl std::fmt::Debug for Recording {
@@ -311,12 +323,39 @@ impl Recording {
             }
             nfslam.insert(c.id, info);
         }
+        let pixels = summary
+            .channels
+            .values()
+            .find(|c| {
+                c.topic == "/stereo_frame"
+                    && c.metadata
+                        .get(crate::images::PIXELS_META)
+                        .map(String::as_str)
+                        == Some(crate::images::PIXELS_PNG)
+            })
+            .map(|c| {
+                let id_of = |topic: &str| {
+                    summary
+                        .channels
+                        .values()
+                        .find(|x| x.topic == topic)
+                        .map(|x| x.id)
+                };
+                (
+                    c.id,
+                    [
+                        id_of(crate::foxglove_channels::LEFT_IMAGE),
+                        id_of(crate::foxglove_channels::RIGHT_IMAGE),
+                    ],
+                )
+            });
         Ok(Recording {
             path: path.to_path_buf(),
             len: len64,
             summary,
             run,
             nfslam,
+            pixels,
         })
     }
 
@@ -421,33 +460,92 @@ impl Recording {
 
     /// Streams every NF-SLAM message, verified, in file (= recording) order to `f` without
     /// collecting them (for long recordings); `f` may stop early by returning an error.
+    /// StereoFrames whose pixels are stored as PNG come with their pixels put back
+    /// ([`crate::images`]).
     pub fn for_each_message(
         &self,
         mut f: impl FnMut(RecordedMessage) -> Result<(), RecordError>,
     ) -> Result<(), RecordError> {
-        self.for_each(|i, info, _, data| match info {
-            Some(info) => f(RecordedMessage {
+        let mut pending: Option<PendingFrame> = None;
+        let missing_png = |p: &PendingFrame| RecordError::Corrupt {
+            path: self.path.clone(),
+            detail: format!(
+                "message {} of the file ({}): its pixels are stored as PNG on the Foxglove image channels, but the {} image does not follow it",
+                p.index,
+                p.info.name,
+                if p.missing[0] { "left" } else { "right" }
+            ),
+        };
+        self.for_each(|i, info, channel, data| {
+            if let (Some(p), Some((_, sides))) = (pending.as_mut(), self.pixels)
+                && let Some(side) = (0..2).find(|&s| sides[s] == Some(channel) && p.missing[s])
+            {
+                let png_bytes = crate::images::compressed_image_data(data).map_err(|detail| {
+                    RecordError::Corrupt {
+                        path: self.path.clone(),
+                        detail: format!("message {i} of the file: {detail}"),
+                    }
+                })?;
+                crate::images::restore_side(&mut p.bytes, side, &png_bytes).map_err(|detail| {
+                    RecordError::Corrupt {
+                        path: self.path.clone(),
+                        detail: format!(
+                            "message {} of the file ({}): pixels from message {i}: {detail}",
+                            p.index, p.info.name
+                        ),
+                    }
+                })?;
+                p.missing[side] = false;
+                if p.missing == [false, false] {
+                    let p = pending.take().expect("pending");
+                    let header = self.header(p.index, p.info, &p.bytes)?;
+                    f(RecordedMessage {
+                        topic: p.info,
+                        header,
+                        bytes: p.bytes,
+                    })?;
+                }
+                return Ok(());
+            }
+            let Some(info) = info else { return Ok(()) };
+            if let Some(p) = &pending {
+                return Err(missing_png(p));
+            }
+            if self.pixels.is_some_and(|(c, _)| c == channel) {
+                let ranges =
+                    crate::images::pixel_ranges(data).map_err(|detail| RecordError::Corrupt {
+                        path: self.path.clone(),
+                        detail: format!("message {i} of the file (stereo_frame): {detail}"),
+                    })?;
+                let missing = [ranges[0].is_some(), ranges[1].is_some()];
+                if missing != [false, false] {
+                    pending = Some(PendingFrame {
+                        index: i,
+                        info,
+                        bytes: data.to_vec(),
+                        missing,
+                    });
+                    return Ok(());
+                }
+            }
+            f(RecordedMessage {
                 topic: info,
                 header: self.header(i, info, data)?,
                 bytes: data.to_vec(),
-            }),
+            })
+        })?;
+        match &pending {
+            Some(p) => Err(missing_png(p)),
             None => Ok(()),
-        })
-        .map(|_| ())
+        }
     }
 
-    /// Every NF-SLAM message, verified, in file (= recording) order.
+    /// Every NF-SLAM message, verified, in file (= recording) order (StereoFrame pixels put
+    /// back, as [`Recording::for_each_message`]).
     pub fn messages(&self) -> Result<Vec<RecordedMessage>, RecordError> {
         let mut out = Vec::new();
-        self.for_each(|i, info, _, data| {
-            if let Some(info) = info {
-                let header = self.header(i, info, data)?;
-                out.push(RecordedMessage {
-                    topic: info,
-                    header,
-                    bytes: data.to_vec(),
-                });
-            }
+        self.for_each_message(|m| {
+            out.push(m);
             Ok(())
         })?;
         Ok(out)

@@ -27,8 +27,10 @@ pub struct WriterOptions {
     pub chunk_size: u64,
     /// Write the derived Foxglove channels.
     pub foxglove: bool,
-    /// Include the Foxglove image channels (they store every image a second time: a recorded
-    /// KITTI frame takes ~1.9x the space with them). Calibration, tf and trajectory stay.
+    /// Include the Foxglove image channels: lossless PNG `foxglove.CompressedImage`, the only
+    /// copy of the pixels (the `/stereo_frame` message is written with zeroed pixels, which
+    /// the reader puts back: [`crate::images`]). False: no image channels, and
+    /// `/stereo_frame` holds the pixels. Calibration, tf and trajectory stay either way.
     pub foxglove_images: bool,
 }
 
@@ -73,6 +75,8 @@ pub struct RecordingWriter {
     channels: BTreeMap<ChannelKey, u16>,
     foxglove: Option<FoxgloveDeriver>,
     foxglove_channels: BTreeMap<&'static str, u16>,
+    /// StereoFrame pixels go to the image channels as PNG ([`crate::images`]).
+    pixels_png: bool,
     scratch: Vec<DerivedMessage>,
     gaps: GapTracker,
     messages: u64,
@@ -121,10 +125,10 @@ impl RecordingWriter {
             path: path.to_path_buf(),
             writer,
             channels: BTreeMap::new(),
-            foxglove: opts
-                .foxglove
-                .then(|| FoxgloveDeriver::with_images(opts.foxglove_images)),
+            // The writer itself writes the images, as PNG (once).
+            foxglove: opts.foxglove.then(|| FoxgloveDeriver::with_images(false)),
             foxglove_channels: BTreeMap::new(),
+            pixels_png: opts.foxglove && opts.foxglove_images,
             scratch: Vec::new(),
             gaps: GapTracker::new(),
             messages: 0,
@@ -163,7 +167,7 @@ impl RecordingWriter {
             .writer
             .add_schema(info.schema_name, FLATBUFFER, info.bfbs)
             .map_err(|e| RecordError::mcap(&self.path, format!("add schema of {topic}"), e))?;
-        let metadata = BTreeMap::from([
+        let mut metadata = BTreeMap::from([
             (META_SCHEMA_VERSION.to_string(), info.version.to_string()),
             (META_TOPIC_ID.to_string(), info.id.0.to_string()),
             (
@@ -171,6 +175,12 @@ impl RecordingWriter {
                 format!("{:016x}", nfslam_msgs::fingerprint(info.bfbs)),
             ),
         ]);
+        if self.pixels_png && info.id == nfslam_msgs::TopicId::StereoFrame {
+            metadata.insert(
+                crate::images::PIXELS_META.to_string(),
+                crate::images::PIXELS_PNG.to_string(),
+            );
+        }
         let id = self
             .writer
             .add_channel(schema, &topic, FLATBUFFER, &metadata)
@@ -213,9 +223,51 @@ impl RecordingWriter {
             log_time: header.stamp_ns,
             publish_time: header.stamp_ns,
         };
+        // Images once: zeroed pixels here, PNG right after (left, right).
+        let mut images = Vec::new();
+        let stored = if self.pixels_png && info.id == nfslam_msgs::TopicId::StereoFrame {
+            let (blank, pngs) =
+                crate::images::split_stereo_frame(bytes).map_err(|detail| RecordError::Encode {
+                    path: self.path.clone(),
+                    channel: format!("images of /{} (frame {})", info.name, header.frame_id),
+                    detail,
+                })?;
+            let sides = [
+                (
+                    crate::foxglove_channels::LEFT_IMAGE,
+                    crate::foxglove_channels::LEFT_FRAME,
+                ),
+                (
+                    crate::foxglove_channels::RIGHT_IMAGE,
+                    crate::foxglove_channels::RIGHT_FRAME,
+                ),
+            ];
+            for ((topic, frame), png) in sides.into_iter().zip(pngs) {
+                if let Some(png) = png {
+                    let img = crate::images::compressed_image(png, frame, header.stamp_ns);
+                    crate::foxglove_channels::encode(topic, &img, &mut images).map_err(
+                        |detail| RecordError::Encode {
+                            path: self.path.clone(),
+                            channel: topic.into(),
+                            detail,
+                        },
+                    )?;
+                }
+            }
+            std::borrow::Cow::Owned(blank)
+        } else {
+            std::borrow::Cow::Borrowed(bytes)
+        };
         self.writer
-            .write_to_known_channel(&mh, bytes)
+            .write_to_known_channel(&mh, &stored)
             .map_err(|e| RecordError::mcap(&self.path, format!("write /{}", info.name), e))?;
+        for d in images {
+            let channel_id = self.foxglove_channel(&d)?;
+            self.writer
+                .write_to_known_channel(&MessageHeader { channel_id, ..mh }, &d.data)
+                .map_err(|e| RecordError::mcap(&self.path, format!("write {}", d.topic), e))?;
+            self.foxglove_messages += 1;
+        }
         self.messages += 1;
         self.payload_bytes += bytes.len() as u64;
         self.gaps.observe(info.name, &header.producer, header.seq);

@@ -310,14 +310,31 @@ fn plain_mcap_reader_sees_indexes_statistics_and_schemas() {
                 let h = (StereoFrameTopic::INFO.header_of)(&m.data).unwrap();
                 assert_eq!(m.sequence as u64, h.seq);
                 assert_eq!((m.log_time, m.publish_time), (h.stamp_ns, h.stamp_ns));
+                // Images once: the stored message's pixels are zero (the PNG holds them).
+                assert_eq!(
+                    m.channel
+                        .metadata
+                        .get(nfslam_record::images::PIXELS_META)
+                        .map(String::as_str),
+                    Some(nfslam_record::images::PIXELS_PNG)
+                );
+                let f = flatbuffers::root::<nfslam_msgs::StereoFrame>(&m.data).unwrap();
+                let px = f.left().data().unwrap().bytes();
+                assert_eq!(px.len(), 96 * 40);
+                assert!(px.iter().all(|&b| b == 0));
             }
             t if t == fx::LEFT_IMAGE => {
-                let img = fg::RawImage::decode(&m.data[..]).unwrap();
-                assert_eq!((img.width, img.height, img.step), (96, 40, 96));
-                assert_eq!(img.encoding, "mono8");
+                let img = fg::CompressedImage::decode(&m.data[..]).unwrap();
+                assert_eq!(img.format, "png");
                 assert_eq!(img.frame_id, fx::LEFT_FRAME);
+                // An independent decoder (png crate) gives the published pixels.
+                let dec = png::Decoder::new(std::io::Cursor::new(img.data.to_vec()));
+                let mut r = dec.read_info().unwrap();
+                let mut px = vec![0; r.output_buffer_size().unwrap()];
+                r.next_frame(&mut px).unwrap();
+                assert_eq!((r.info().width, r.info().height), (96, 40));
                 let k = m.sequence;
-                assert_eq!(img.data.as_ref(), &image(96, 40, k).data[..]);
+                assert_eq!(px, image(96, 40, k).data);
                 let ts = img.timestamp.unwrap();
                 assert_eq!(ts.total_nanos(), m.log_time);
                 left_images += 1;
