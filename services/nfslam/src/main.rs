@@ -37,6 +37,9 @@ enum Command {
     /// Benchmarks.
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// Fit models to data.
+    #[command(subcommand)]
+    Fit(FitCommand),
     /// Internal: the subscriber side of `nfslam bench ipc` (started by it).
     #[command(hide = true)]
     BenchIpcPeer(bench_ipc::PeerArgs),
@@ -48,6 +51,12 @@ enum TrainCommand {
     Shape(nfslam_shape::cli::TrainArgs),
     /// Train the bag-of-words vocabulary (place recognition) from ORB descriptors of synthetic images.
     Vocab(nfslam_slam::vocab::cli::Args),
+}
+
+#[derive(Subcommand)]
+enum FitCommand {
+    /// Fit a vehicle's shape code and 7-DoF pose to a point cloud (PLY, XYZ, KITTI velodyne .bin with a 3D box); writes code, pose and a PLY mesh.
+    Shape(nfslam_shape::cli::FitArgs),
 }
 
 #[derive(Subcommand)]
@@ -68,7 +77,7 @@ enum BenchCommand {
     Frontend(nfslam_vision::cli::Args),
     /// Mapper: tracking per frame and local bundle adjustment.
     Slam(nfslam_slam::cli::Args),
-    /// Shape fitting on held-out shapes: the paper's Tables I and II.
+    /// Shape fitting on held-out shapes: the paper's Tables I and II (`--views`: multi-view object fits, Tables III/IV).
     Shapes(nfslam_shape::cli::BenchArgs),
     /// Rendering of the synthetic world: time per stereo frame.
     Render(RenderArgs),
@@ -122,6 +131,7 @@ fn main() {
         Command::Bench(BenchCommand::Shapes(a)) => nfslam_shape::cli::run_bench(a),
         Command::Bench(BenchCommand::Render(a)) => bench_render(a),
         Command::Bench(BenchCommand::Graph(a)) => bench_graph::run(a),
+        Command::Fit(FitCommand::Shape(a)) => nfslam_shape::cli::run_fit(a),
         Command::BenchIpcPeer(a) => bench_ipc::peer(a),
     };
     if let Err(e) = result {

@@ -27,7 +27,7 @@ fn decoder_widths(c: &mut Criterion) {
     let mut jz = vec![[0.0; CODE_DIM]; 1000];
     for width in [32, 64, 128] {
         for backend in [Backend::Native, Backend::Faer, Backend::Simd] {
-            let mut d = Decoder::new(width, 1);
+            let mut d = Decoder::new(width, CODE_DIM, 1);
             d.backend = backend;
             let mut ws = d.workspace(1000);
             c.bench_function(
@@ -35,7 +35,13 @@ fn decoder_widths(c: &mut Criterion) {
                 |b| {
                     b.iter(|| {
                         d.forward(black_box(&pts), &z, &mut ws);
-                        d.backward(&mut ws, &ones, Some(&mut jx), Some(&mut jz), None);
+                        d.backward(
+                            &mut ws,
+                            &ones,
+                            Some(&mut jx),
+                            Some(jz.as_flattened_mut()),
+                            None,
+                        );
                     })
                 },
             );

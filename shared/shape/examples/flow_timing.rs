@@ -43,15 +43,27 @@ fn main() -> anyhow::Result<()> {
         let mut jz = vec![[0.0; 16]; 1000];
         let (a, b) = time(50, || {
             d.forward(&pts, &nf.codes[0], &mut ws);
-            d.backward(&mut ws, &ones, Some(&mut jx), Some(&mut jz), None);
+            d.backward(
+                &mut ws,
+                &ones,
+                Some(&mut jx),
+                Some(jz.as_flattened_mut()),
+                None,
+            );
         });
         println!("decoder forward + Jacobians, 1000 points: {a:.3} / {b:.3} ms");
         // The same followed by G_phi: the difference is G_phi's cost after a decoder pass
         // (inflated if the matrix kernels left the AVX upper state dirty).
-        let w1 = f.inverse(&nf.codes[0]);
+        let w1 = f.inverse(nf.codes[0].as_slice().try_into().unwrap());
         let (c, d) = time(50, || {
             d.forward(&pts, &nf.codes[0], &mut ws);
-            d.backward(&mut ws, &ones, Some(&mut jx), Some(&mut jz), None);
+            d.backward(
+                &mut ws,
+                &ones,
+                Some(&mut jx),
+                Some(jz.as_flattened_mut()),
+                None,
+            );
             std::hint::black_box(f.forward_with_jacobian(&w1));
         });
         println!("  ... followed by G_phi with dz/dw: {c:.3} / {d:.3} ms");

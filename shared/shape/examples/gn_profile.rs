@@ -24,7 +24,7 @@ fn main() -> anyhow::Result<()> {
     let flow = nf.flow.clone().expect("flow");
     let mesh = nfslam_shape::mesh::decoder_mesh(&nf, &nf.codes[3], 32);
     let pts = mesh.sample_surface(1000, 1);
-    let z = nf.codes[3];
+    let z: [f64; 16] = nf.codes[3].as_slice().try_into().unwrap();
     let w = flow.inverse(&z);
     let d = &nf.decoder;
     let mut ws = d.workspace(1000);
@@ -37,7 +37,13 @@ fn main() -> anyhow::Result<()> {
     p(
         "decoder backward (ds/dx, ds/dz)",
         time(r, || {
-            d.backward(&mut ws, &ones, Some(&mut jx), Some(&mut jz), None)
+            d.backward(
+                &mut ws,
+                &ones,
+                Some(&mut jx),
+                Some(jz.as_flattened_mut()),
+                None,
+            )
         }),
     );
     p(
@@ -83,7 +89,13 @@ fn main() -> anyhow::Result<()> {
         }
     };
     d.forward(&pts, &z, &mut ws);
-    d.backward(&mut ws, &ones, Some(&mut jx), Some(&mut jz), None);
+    d.backward(
+        &mut ws,
+        &ones,
+        Some(&mut jx),
+        Some(jz.as_flattened_mut()),
+        None,
+    );
     ws.sdf().iter().for_each(|&v| mix(v));
     jx.iter().flatten().for_each(|&v| mix(v));
     jz.iter().flatten().for_each(|&v| mix(v));

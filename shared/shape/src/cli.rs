@@ -1,5 +1,6 @@
 //! Command-line entry points the `nfslam` CLI wires in: `nfslam train shape` ([`TrainArgs`],
-//! [`run`]) and `nfslam bench shapes` ([`BenchArgs`], [`run_bench`]).
+//! [`run`]), `nfslam bench shapes` ([`BenchArgs`], [`run_bench`]) and `nfslam fit shape`
+//! ([`FitArgs`], [`run_fit`]).
 
 use crate::data;
 use crate::decoder::CODE_DIM;
@@ -10,10 +11,12 @@ use indicatif::{ProgressBar, ProgressStyle};
 use nfslam_sim::vehicle::Split;
 use std::path::PathBuf;
 
-/// `nfslam train shape`: trains the NF-DeepSDF model and the DeepSDF baseline.
+/// `nfslam train shape`: trains the NF-DeepSDF model, the DeepSDF baseline and the 64-d
+/// DeepSDF model of the DSP-SLAM baseline (`--code-dims`).
 #[derive(Debug, Clone, clap::Args)]
 pub struct TrainArgs {
-    /// Output directory (gets `nf.*`, `deepsdf.*`, `checkpoint.*`, `recorded.json`).
+    /// Output directory (gets `nf.*`, `deepsdf.*`, `deepsdf64.*`, `checkpoint*.*`,
+    /// `recorded*.json`).
     #[arg(long, default_value = "target/shape-model")]
     pub out: PathBuf,
     /// Train on a directory of user meshes (.obj/.ply) instead of the procedural family.
@@ -43,6 +46,11 @@ pub struct TrainArgs {
     /// Master seed.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Code dimensions to train, each its own stage-1 decoder on the same data: 16 gives the
+    /// NF model and the 16-d DeepSDF baseline (`nf.*`, `deepsdf.*`), any other D a DeepSDF
+    /// model `deepsdfD.*` (64: the DSP-SLAM baseline).
+    #[arg(long, value_delimiter = ',', default_values_t = [16, 64])]
+    pub code_dims: Vec<usize>,
     /// Checkpoint every N steps.
     #[arg(long, default_value_t = 500)]
     pub checkpoint_every: usize,
@@ -122,10 +130,193 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         }
     };
     let data_secs = clock.elapsed().as_secs_f64();
-    // Stage 1.
-    let ck = args.out.join("checkpoint");
+    anyhow::ensure!(
+        !args.code_dims.is_empty()
+            && args
+                .code_dims
+                .iter()
+                .all(|&d| (1..=crate::decoder::MAX_CODE_DIM).contains(&d)),
+        "--code-dims {:?}: each must be in 1..={}",
+        args.code_dims,
+        crate::decoder::MAX_CODE_DIM
+    );
+    let source = match &args.meshes {
+        Some(d) => format!("meshes in {}", d.display()),
+        None => format!(
+            "procedural family (nfslam-sim), Train split, first {} shapes",
+            args.shapes
+        ),
+    };
+    let command = format!(
+        "nfslam train shape --shapes {} --samples {} --steps {} --width {} --batch-shapes {} --batch-samples {} --flow-steps {} --seed {} --code-dims {}",
+        args.shapes,
+        args.samples,
+        args.steps,
+        args.width,
+        args.batch_shapes,
+        args.batch_samples,
+        args.flow_steps,
+        args.seed,
+        args.code_dims
+            .iter()
+            .map(|d| d.to_string())
+            .collect::<Vec<_>>()
+            .join(",")
+    );
+    let probes = probe_points();
+    let mut summary = Vec::new();
+    for &cd in &args.code_dims {
+        let t_dim = clock.elapsed().as_secs_f64();
+        // Stage 1 at this code dimension.
+        let (tr, config) = train_decoder(&args, &data, cd)?;
+        let stage1_secs = clock.elapsed().as_secs_f64() - t_dim;
+        let l1 = tr.mean_l1(&data);
+        let codes = tr.codes.clone();
+        let sigma = (codes.iter().flatten().map(|v| v * v).sum::<f64>()
+            / (codes.len() * cd).max(1) as f64)
+            .sqrt();
+        let base = ModelConfig {
+            format: "nfslam-shape/1".into(),
+            kind: ModelKind::Deepsdf,
+            width: args.width,
+            code_dim: cd,
+            n_layers: crate::decoder::N_LAYERS,
+            skip_layer: crate::decoder::SKIP_LAYER,
+            clamp: config.clamp,
+            flow_layers: 0,
+            flow_reflections: 0,
+            flow_kernels: 0,
+            code_sigma: sigma,
+            conventions: CONVENTIONS.into(),
+            training: serde_json::Value::Null,
+        };
+        if cd != CODE_DIM {
+            // A DeepSDF model only (the flow is 16-d): `deepsdf{cd}.*`.
+            let name = format!("deepsdf{cd}");
+            let ds = ShapeModel {
+                config: ModelConfig {
+                    training: serde_json::json!({
+                        "command": command,
+                        "source": source,
+                        "decoder": config,
+                        "final_mean_clamped_l1": l1,
+                        "stage1_seconds": stage1_secs,
+                    }),
+                    ..base
+                },
+                decoder: tr.decoder.clone(),
+                flow: None,
+                codes,
+            };
+            ds.save(&args.out.join(&name))?;
+            let rec = serde_json::json!({
+                "points": probes,
+                "code_index": 0,
+                "sdf": ds.decoder.sdf(&probes, &ds.codes[0]),
+            });
+            std::fs::write(
+                args.out.join(format!("recorded_{name}.json")),
+                serde_json::to_string_pretty(&rec)? + "\n",
+            )?;
+            summary.push(serde_json::json!({"model": name, "code_dim": cd, "stage1_s": stage1_secs, "mean_l1": l1, "code_sigma": sigma}));
+            continue;
+        }
+        // Stage 2: the flow on the 16-d codes.
+        let fcfg = FlowTrainConfig {
+            steps: args.flow_steps,
+            seed: args.seed ^ 0xf10,
+            ..Default::default()
+        };
+        let pb = bar(args.flow_steps as u64, "flow");
+        let codes16: Vec<[f64; CODE_DIM]> = codes
+            .iter()
+            .map(|c| c.as_slice().try_into().expect("16-d code"))
+            .collect();
+        let flow = train_flow(&codes16, &fcfg, |_, nll| {
+            pb.inc(1);
+            pb.set_prefix(format!("nll {nll:.3}"));
+        });
+        pb.finish();
+        let (nll, _) = crate::train::flow_nll_and_grad(&flow, &codes16);
+        let training = serde_json::json!({
+            "command": command,
+            "source": source,
+            "decoder": config,
+            "flow": fcfg,
+            "final_mean_clamped_l1": l1,
+            "final_flow_nll": nll,
+            "stage1_seconds": stage1_secs,
+        });
+        let nf = ShapeModel {
+            config: ModelConfig {
+                kind: ModelKind::Nf,
+                flow_layers: fcfg.layers,
+                flow_reflections: fcfg.reflections,
+                flow_kernels: fcfg.kernels,
+                training: training.clone(),
+                ..base.clone()
+            },
+            decoder: tr.decoder.clone(),
+            flow: Some(flow),
+            codes: codes.clone(),
+        };
+        nf.save(&args.out.join("nf"))?;
+        let ds = ShapeModel {
+            config: ModelConfig { training, ..base },
+            decoder: tr.decoder.clone(),
+            flow: None,
+            codes,
+        };
+        ds.save(&args.out.join("deepsdf"))?;
+        // Recorded values for the reproduction test.
+        let rec = serde_json::json!({
+            "points": probes,
+            "code_index": 0,
+            "sdf": nf.decoder.sdf(&probes, &nf.codes[0]),
+            "w_of_code0": nf.flow.as_ref().map(|f| {
+                let c0: &[f64; CODE_DIM] = nf.codes[0].as_slice().try_into().expect("16-d");
+                f.inverse(c0).to_vec()
+            }),
+        });
+        std::fs::write(
+            args.out.join("recorded.json"),
+            serde_json::to_string_pretty(&rec)? + "\n",
+        )?;
+        summary.push(serde_json::json!({"model": "nf+deepsdf", "code_dim": cd, "stage1_s": stage1_secs, "mean_l1": l1, "flow_nll": nll, "code_sigma": sigma}));
+    }
+    let total = clock.elapsed().as_secs_f64();
+    if args.json {
+        println!(
+            "{}",
+            serde_json::json!({"data_s": data_secs, "total_s": total, "models": summary})
+        );
+    } else {
+        println!(
+            "trained in {total:.0} s (data {data_secs:.0} s); wrote {}",
+            args.out.display()
+        );
+        for m in &summary {
+            println!("  {m}");
+        }
+    }
+    Ok(())
+}
+
+/// Stage 1 at code dimension `cd` (resuming from `OUT/checkpoint[cd].*` with `--resume`):
+/// the trained state and its configuration.
+fn train_decoder(
+    args: &TrainArgs,
+    data: &[ShapeSamples],
+    cd: usize,
+) -> anyhow::Result<(DecoderTrainer, DecoderTrainConfig)> {
+    let ck = if cd == CODE_DIM {
+        args.out.join("checkpoint")
+    } else {
+        args.out.join(format!("checkpoint{cd}"))
+    };
     let config = DecoderTrainConfig {
         width: args.width,
+        code_dim: cd,
         steps: args.steps,
         shapes_per_batch: args.batch_shapes,
         samples_per_shape: args.batch_samples,
@@ -143,11 +334,11 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     } else {
         DecoderTrainer::new(config.clone(), data.len())
     };
-    let pb = bar(args.steps as u64, "decoder");
+    let pb = bar(args.steps as u64, &format!("decoder {cd}-d"));
     pb.set_position(tr.step as u64);
     let mut avg = f64::NAN;
     while tr.step < args.steps {
-        let l = tr.train_step(&data);
+        let l = tr.train_step(data);
         avg = if avg.is_nan() {
             l
         } else {
@@ -162,104 +353,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         }
     }
     pb.finish();
-    let stage1_secs = clock.elapsed().as_secs_f64() - data_secs;
-    let l1 = tr.mean_l1(&data);
-    // Stage 2.
-    let fcfg = FlowTrainConfig {
-        steps: args.flow_steps,
-        seed: args.seed ^ 0xf10,
-        ..Default::default()
-    };
-    let pb = bar(args.flow_steps as u64, "flow");
-    let codes = tr.codes.clone();
-    let flow = train_flow(&codes, &fcfg, |_, nll| {
-        pb.inc(1);
-        pb.set_prefix(format!("nll {nll:.3}"));
-    });
-    pb.finish();
-    let (nll, _) = crate::train::flow_nll_and_grad(&flow, &codes);
-    let sigma = (codes.iter().flatten().map(|v| v * v).sum::<f64>()
-        / (codes.len() * CODE_DIM).max(1) as f64)
-        .sqrt();
-    let source = match &args.meshes {
-        Some(d) => format!("meshes in {}", d.display()),
-        None => format!(
-            "procedural family (nfslam-sim), Train split, first {} shapes",
-            args.shapes
-        ),
-    };
-    let training = serde_json::json!({
-        "command": format!(
-            "nfslam train shape --shapes {} --samples {} --steps {} --width {} --batch-shapes {} --batch-samples {} --flow-steps {} --seed {}",
-            args.shapes, args.samples, args.steps, args.width, args.batch_shapes, args.batch_samples, args.flow_steps, args.seed
-        ),
-        "source": source,
-        "decoder": config,
-        "flow": fcfg,
-        "final_mean_clamped_l1": l1,
-        "final_flow_nll": nll,
-    });
-    let base = ModelConfig {
-        format: "nfslam-shape/1".into(),
-        kind: ModelKind::Nf,
-        width: args.width,
-        code_dim: CODE_DIM,
-        n_layers: crate::decoder::N_LAYERS,
-        skip_layer: crate::decoder::SKIP_LAYER,
-        clamp: config.clamp,
-        flow_layers: fcfg.layers,
-        flow_reflections: fcfg.reflections,
-        flow_kernels: fcfg.kernels,
-        code_sigma: sigma,
-        conventions: CONVENTIONS.into(),
-        training,
-    };
-    let nf = ShapeModel {
-        config: base.clone(),
-        decoder: tr.decoder.clone(),
-        flow: Some(flow),
-        codes: codes.clone(),
-    };
-    nf.save(&args.out.join("nf"))?;
-    let ds = ShapeModel {
-        config: ModelConfig {
-            kind: ModelKind::Deepsdf,
-            flow_layers: 0,
-            flow_reflections: 0,
-            flow_kernels: 0,
-            ..base
-        },
-        decoder: tr.decoder.clone(),
-        flow: None,
-        codes,
-    };
-    ds.save(&args.out.join("deepsdf"))?;
-    // Recorded values for the reproduction test.
-    let probes = probe_points();
-    let rec = serde_json::json!({
-        "points": probes,
-        "code_index": 0,
-        "sdf": nf.decoder.sdf(&probes, &nf.codes[0]),
-        "w_of_code0": nf.flow.as_ref().map(|f| f.inverse(&nf.codes[0]).to_vec()),
-    });
-    std::fs::write(
-        args.out.join("recorded.json"),
-        serde_json::to_string_pretty(&rec)? + "\n",
-    )?;
-    let total = clock.elapsed().as_secs_f64();
-    if args.json {
-        println!(
-            "{}",
-            serde_json::json!({"data_s": data_secs, "stage1_s": stage1_secs, "total_s": total, "mean_l1": l1, "flow_nll": nll, "code_sigma": sigma})
-        );
-    } else {
-        println!(
-            "trained in {total:.0} s (data {data_secs:.0} s, decoder {stage1_s:.0} s); mean clamped L1 {l1:.5}, flow NLL {nll:.3}, code sigma {sigma:.4}; wrote {}",
-            args.out.display(),
-            stage1_s = stage1_secs
-        );
-    }
-    Ok(())
+    Ok((tr, config))
 }
 
 /// `nfslam bench shapes`: Tables I/II analogues on held-out procedural shapes.
@@ -299,6 +393,27 @@ pub struct BenchArgs {
     /// Gauss-Newton rows only (quick sweeps).
     #[arg(long)]
     pub gn_only: bool,
+    /// The multi-view bench instead (`bench_views`: rendered views, Q = 1, 3, 5, one row per
+    /// configuration with 3D IoU and chamfer; writes `views.md`, `views.csv`).
+    #[arg(long)]
+    pub views: bool,
+    /// `--views`: the 64-d DeepSDF model of the `dsp*` rows (default: the shipped
+    /// `shared/shape/weights/deepsdf64`).
+    #[arg(long)]
+    pub deepsdf64: Option<PathBuf>,
+    /// `--views`: the split of the shapes (`test`, or `val` for tuning).
+    #[arg(long, default_value = "test")]
+    pub split: String,
+    /// `--views`: the rows (configuration names, `nf-adam` for `nf` minimised by Adam).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "nf,nf-mask,surface,dsp,dsp-stereo,nf-adam"
+    )]
+    pub rows: Vec<String>,
+    /// `--views`: skip the speed comparison of the sampling modes.
+    #[arg(long)]
+    pub no_speed: bool,
     /// Write Markdown and CSV here (`shapes.md`, `shapes.csv`).
     #[arg(long, default_value = "target/bench-shapes")]
     pub out: PathBuf,
@@ -310,6 +425,37 @@ pub struct BenchArgs {
 /// Runs `nfslam bench shapes`.
 pub fn run_bench(args: BenchArgs) -> anyhow::Result<()> {
     let nf = ShapeModel::load(&args.nf.clone().unwrap_or_else(ShapeModel::default_nf_path))?;
+    if args.views {
+        let dsp = ShapeModel::load(
+            &args
+                .deepsdf64
+                .clone()
+                .unwrap_or_else(ShapeModel::default_deepsdf64_path),
+        )?;
+        let cfg = crate::bench_views::ViewsBenchConfig {
+            shapes: args.shapes,
+            split: args.split.clone(),
+            resolution: args.resolution,
+            rows: args.rows.clone(),
+            speed: !args.no_speed,
+            ..Default::default()
+        };
+        let pb = bar(args.shapes as u64, "shapes");
+        let report =
+            crate::bench_views::run_views_bench(&nf, &dsp, &cfg, |d, _| pb.set_position(d as u64))
+                .map_err(anyhow::Error::msg)?;
+        pb.finish();
+        std::fs::create_dir_all(&args.out)
+            .with_context(|| format!("creating {}", args.out.display()))?;
+        std::fs::write(args.out.join("views.md"), report.markdown())?;
+        std::fs::write(args.out.join("views.csv"), report.csv())?;
+        if args.json {
+            println!("{}", serde_json::to_string_pretty(&report)?);
+        } else {
+            println!("{}", report.markdown());
+        }
+        return Ok(());
+    }
     let ds = ShapeModel::load(
         &args
             .deepsdf
@@ -340,5 +486,188 @@ pub fn run_bench(args: BenchArgs) -> anyhow::Result<()> {
     } else {
         println!("{}", report.markdown());
     }
+    Ok(())
+}
+
+/// `nfslam fit shape`: fits a vehicle to a point cloud (lidar users, or to check a fit by
+/// hand) and writes its code, pose and mesh.
+#[derive(Debug, Clone, clap::Args)]
+pub struct FitArgs {
+    /// The cloud: `.ply` (vertices), `.xyz` / `.txt` (x y z per line) or a KITTI velodyne
+    /// `.bin`.
+    pub input: PathBuf,
+    /// The vehicle's 3D box in the cloud's frame (7 numbers; see `--frame`); without it the
+    /// cloud is taken as the vehicle in its object frame and the box is its bounds.
+    #[arg(
+        long = "box",
+        value_delimiter = ',',
+        num_args = 7,
+        allow_negative_numbers = true
+    )]
+    pub bbox: Option<Vec<f64>>,
+    /// Frame of the cloud and the box: `velodyne` (x forward, y left, z up; box `x,y,z,l,w,h,
+    /// yaw` with the centre and the yaw about z), `camera` (KITTI camera; box as a label_02
+    /// line: `x,y,z,h,w,l,ry` with the bottom centre), `object` (x forward, y down, z left;
+    /// box `x,y,z,l,h,w,0`). Default: velodyne for `.bin`, object otherwise.
+    #[arg(long, value_enum)]
+    pub frame: Option<crate::pointcloud::CloudFrame>,
+    /// Configuration (`surface` fits points only; the others need views).
+    #[arg(long, default_value = "surface")]
+    pub config: crate::object::Config,
+    /// Model base path (default: the shipped NF model, or the 64-d DeepSDF for `dsp*`).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Points inside the box widened by this factor (and 0.2 m) are fitted.
+    #[arg(long, default_value_t = 1.1)]
+    pub margin: f64,
+    /// At most this many points (evenly subsampled).
+    #[arg(long, default_value_t = 1000)]
+    pub max_points: usize,
+    /// Marching-cubes resolution of the mesh.
+    #[arg(long, default_value_t = 64)]
+    pub resolution: usize,
+    /// Output directory (`fit.json`, `mesh.ply` in the cloud's frame, `mesh_object.ply` in the
+    /// object frame, metres).
+    #[arg(long, default_value = "target/fit-shape")]
+    pub out: PathBuf,
+}
+
+/// Runs `nfslam fit shape`.
+pub fn run_fit(args: FitArgs) -> anyhow::Result<()> {
+    use crate::pointcloud::{CloudFrame, box_pose, crop_to_box, read_points};
+    let all = read_points(&args.input).map_err(anyhow::Error::msg)?;
+    let is_bin = args
+        .input
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("bin"));
+    let frame = args.frame.unwrap_or(if is_bin {
+        CloudFrame::Velodyne
+    } else {
+        CloudFrame::Object
+    });
+    let finite: Vec<[f64; 3]> = all
+        .iter()
+        .filter(|p| p.iter().all(|v| v.is_finite()))
+        .copied()
+        .collect();
+    anyhow::ensure!(
+        !finite.is_empty(),
+        "{}: no finite points (of {})",
+        args.input.display(),
+        all.len()
+    );
+    let bbox: [f64; 7] = match &args.bbox {
+        Some(b) => b.as_slice().try_into().expect("clap gives 7 values"),
+        None => {
+            anyhow::ensure!(
+                frame == CloudFrame::Object,
+                "--box is needed for a {frame:?} cloud (the vehicle is only part of it)"
+            );
+            let mut lo = [f64::INFINITY; 3];
+            let mut hi = [f64::NEG_INFINITY; 3];
+            for p in &finite {
+                for k in 0..3 {
+                    lo[k] = lo[k].min(p[k]);
+                    hi[k] = hi[k].max(p[k]);
+                }
+            }
+            [
+                0.5 * (lo[0] + hi[0]),
+                0.5 * (lo[1] + hi[1]),
+                0.5 * (lo[2] + hi[2]),
+                hi[0] - lo[0],
+                hi[1] - lo[1],
+                hi[2] - lo[2],
+                0.0,
+            ]
+        }
+    };
+    let (t_wo, half) = box_pose(frame, &bbox)
+        .ok_or_else(|| anyhow::anyhow!("--box {bbox:?}: not a box with positive dimensions"))?;
+    let mut pts = crop_to_box(&finite, &t_wo, half, args.margin, 0.2);
+    anyhow::ensure!(
+        !pts.is_empty(),
+        "{}: none of its {} points lies in the box",
+        args.input.display(),
+        finite.len()
+    );
+    if pts.len() > args.max_points.max(1) {
+        let (n, m) = (pts.len(), args.max_points.max(1));
+        pts = (0..m).map(|k| pts[k * n / m]).collect();
+    }
+    let model_path = args.model.clone().unwrap_or_else(|| {
+        if args.config.model_kind() == ModelKind::Deepsdf {
+            ShapeModel::default_deepsdf64_path()
+        } else {
+            ShapeModel::default_nf_path()
+        }
+    });
+    let model = ShapeModel::load(&model_path)?;
+    let problem = crate::object::ObjectProblem {
+        points: pts.clone(),
+        lidar_points: pts.clone(),
+        t_world_object: t_wo,
+        ..Default::default()
+    };
+    let opts = crate::object::ObjectFitOptions::for_config(args.config);
+    let fit = crate::object::fit_object(&model, &problem, &opts)
+        .with_context(|| format!("fitting {}", args.input.display()))?;
+    let mesh = crate::mesh::decoder_mesh(&model, &fit.code, args.resolution);
+    anyhow::ensure!(
+        !mesh.triangles.is_empty(),
+        "the fitted code has no surface (status {:?}, cost {:.3e})",
+        fit.status,
+        fit.final_cost
+    );
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let t = &fit.t_world_object;
+    let mut in_cloud = mesh.clone();
+    for v in &mut in_cloud.vertices {
+        *v = t.apply(*v);
+    }
+    in_cloud.normals.clear();
+    in_cloud.write_ply(&args.out.join("mesh.ply"))?;
+    let mut in_object = mesh.clone();
+    for v in &mut in_object.vertices {
+        *v = [v[0] * t.scale, v[1] * t.scale, v[2] * t.scale];
+    }
+    in_object.write_ply(&args.out.join("mesh_object.ply"))?;
+    let (lo, hi) = in_object.bounds();
+    let json = serde_json::json!({
+        "input": args.input.display().to_string(),
+        "frame": format!("{frame:?}").to_lowercase(),
+        "config": fit.config.name(),
+        "model": model_path.display().to_string(),
+        "points_fitted": pts.len(),
+        "latent": fit.latent,
+        "code": fit.code,
+        "t_world_object": {
+            "rotation": t.rotation,
+            "translation": t.translation,
+            "scale": t.scale,
+            "convention": "x_cloud = scale * R q + t, q in the normalised object frame (x forward, y down, z left)",
+        },
+        "mesh_box_object_frame": {"min": lo, "max": hi},
+        "status": format!("{:?}", fit.status),
+        "iterations": fit.iterations,
+        "initial_cost": fit.initial_cost,
+        "final_cost": fit.final_cost,
+        "costs": {"surface": fit.costs.surface, "prior": fit.costs.prior},
+    });
+    std::fs::write(
+        args.out.join("fit.json"),
+        serde_json::to_string_pretty(&json)? + "\n",
+    )?;
+    println!(
+        "{}: {} points fitted ({:?}, {} evaluations, cost {:.3e} -> {:.3e}); wrote {}",
+        args.input.display(),
+        pts.len(),
+        fit.status,
+        fit.iterations,
+        fit.initial_cost,
+        fit.final_cost,
+        args.out.display()
+    );
     Ok(())
 }

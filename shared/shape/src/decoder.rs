@@ -1,29 +1,33 @@
 //! The decoder F_theta(x, z): a DeepSDF-style MLP.
 //!
-//! 8 fully connected layers; input `[x (3), z (16)]`; hidden width `W`; the input is
+//! 8 fully connected layers; input `[x (3), z (D)]` (D = 16 for the NF models, any code
+//! dimension for a DeepSDF decoder, e.g. DSP-SLAM's 64); hidden width `W`; the input is
 //! concatenated again to the input of layer 4 (`[a3, x, z]`); ReLU after layers 0-6; layer 7
 //! maps to one output through `tanh`. `x` is a point in the normalized object frame (unit
 //! sphere), the output the (clamped-trained) signed distance in that frame, negative inside.
 //!
 //! One batched pass gives the SDF of N points with one code, and from the stored activations
-//! a second pass gives the analytic ds/dx (3) and ds/dz (16) of every point, or the gradients of
+//! a second pass gives the analytic ds/dx (3) and ds/dz (D) of every point, or the gradients of
 //! a training loss with respect to all weights.
 
 use crate::gemm::{Backend, Epilogue, Init, gemm_fused, gemm_tn_acc};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-/// Dimension of the latent shape code z (and of w).
+/// Code dimension of the NF-DeepSDF models (the paper's 16; the flow G_phi is built for it)
+/// and the default of a decoder.
 pub const CODE_DIM: usize = 16;
-/// Decoder input dimension: point (3) and code.
-pub const INPUT_DIM: usize = 3 + CODE_DIM;
+/// Largest supported code dimension.
+pub const MAX_CODE_DIM: usize = 256;
 /// Number of fully connected layers.
 pub const N_LAYERS: usize = 8;
 /// The layer whose input re-injects `[x, z]`.
 pub const SKIP_LAYER: usize = 4;
-/// Columns of the input-gradient blocks of the backward pass: `[ds/dz (16), ds/dx (3), 0 (5)]`,
-/// padded to whole SIMD vectors.
-const IN_PAD: usize = 24;
+/// Columns of the input-gradient blocks of the backward pass for code dimension `d`:
+/// `[ds/dz (d), ds/dx (3), 0...]`, padded to whole SIMD vectors (24 for d = 16).
+fn in_pad(d: usize) -> usize {
+    (d + 3).div_ceil(8) * 8
+}
 
 /// One fully connected layer, `out = W in + b`.
 #[derive(Debug, Clone, PartialEq)]
@@ -38,7 +42,7 @@ pub struct Linear {
     pub b: Vec<f64>,
     /// Transposed weights (`n_in x n_out`), kept in sync by [`Decoder::refresh`].
     wt: Vec<f64>,
-    /// Layers 0 and 4 only: the weights of the `[x, z]` input as `n_out x IN_PAD`, columns
+    /// Layers 0 and 4 only: the weights of the `[x, z]` input as `n_out x in_pad(d)`, columns
     /// reordered to `[z, x, 0]` (the backward pass's input-gradient block).
     w_in: Vec<f64>,
 }
@@ -54,7 +58,7 @@ impl Linear {
             w_in: Vec::new(),
         }
     }
-    fn refresh(&mut self, has_input: bool) {
+    fn refresh(&mut self, has_input: bool, d: usize) {
         for j in 0..self.n_out {
             for i in 0..self.n_in {
                 self.wt[i * self.n_out + j] = self.w[j * self.n_in + i];
@@ -62,14 +66,14 @@ impl Linear {
         }
         self.w_in.clear();
         if has_input {
-            // The [x, z] input occupies the last INPUT_DIM columns of W.
-            let off = self.n_in - INPUT_DIM;
-            self.w_in.resize(self.n_out * IN_PAD, 0.0);
+            // The [x, z] input occupies the last 3 + d columns of W.
+            let off = self.n_in - (3 + d);
+            let p = in_pad(d);
+            self.w_in.resize(self.n_out * p, 0.0);
             for j in 0..self.n_out {
                 let row = &self.w[j * self.n_in + off..(j + 1) * self.n_in];
-                self.w_in[j * IN_PAD..j * IN_PAD + CODE_DIM].copy_from_slice(&row[3..]);
-                self.w_in[j * IN_PAD + CODE_DIM..j * IN_PAD + CODE_DIM + 3]
-                    .copy_from_slice(&row[..3]);
+                self.w_in[j * p..j * p + d].copy_from_slice(&row[3..]);
+                self.w_in[j * p + d..j * p + d + 3].copy_from_slice(&row[..3]);
             }
         }
     }
@@ -80,18 +84,21 @@ impl Linear {
 pub struct Decoder {
     /// Hidden width.
     pub width: usize,
+    /// Code dimension D.
+    pub code_dim: usize,
     /// The 8 layers.
     pub layers: Vec<Linear>,
     /// Matrix-product backend.
     pub backend: Backend,
 }
 
-/// Per-layer `(n_in, n_out)` for a width.
-pub fn layer_shapes(width: usize) -> Vec<(usize, usize)> {
+/// Per-layer `(n_in, n_out)` for a width and a code dimension.
+pub fn layer_shapes(width: usize, code_dim: usize) -> Vec<(usize, usize)> {
+    let input = 3 + code_dim;
     (0..N_LAYERS)
         .map(|l| match l {
-            0 => (INPUT_DIM, width),
-            SKIP_LAYER => (width + INPUT_DIM, width),
+            0 => (input, width),
+            SKIP_LAYER => (width + input, width),
             7 => (width, 1),
             _ => (width, width),
         })
@@ -106,10 +113,10 @@ pub struct DecoderGrads {
 }
 
 impl DecoderGrads {
-    /// Zero gradients for a decoder of this width.
-    pub fn zeros(width: usize) -> DecoderGrads {
+    /// Zero gradients for a decoder of this width and code dimension.
+    pub fn zeros(width: usize, code_dim: usize) -> DecoderGrads {
         DecoderGrads {
-            layers: layer_shapes(width)
+            layers: layer_shapes(width, code_dim)
                 .into_iter()
                 .map(|(i, o)| (vec![0.0; i * o], vec![0.0; o]))
                 .collect(),
@@ -130,6 +137,7 @@ impl DecoderGrads {
 pub struct Workspace {
     capacity: usize,
     width: usize,
+    code_dim: usize,
     n: usize,
     /// Points of the last forward pass (`n x 3`).
     x: Vec<f64>,
@@ -139,20 +147,25 @@ pub struct Workspace {
     out: Vec<f64>,
     g_a: Vec<f64>,
     g_b: Vec<f64>,
-    /// Input gradients `[ds/dz, ds/dx, 0]` (`capacity x IN_PAD`) through layer 4 and layer 0.
+    /// Input gradients `[ds/dz, ds/dx, 0]` (`capacity x in_pad(d)`) through layer 4 and
+    /// layer 0.
     g_in4: Vec<f64>,
     g_in0: Vec<f64>,
     c0: Vec<f64>,
     c4: Vec<f64>,
-    z: [f64; CODE_DIM],
+    z: Vec<f64>,
+    /// dL/ds = 1 for every row ([`Decoder::backward_unit`]).
+    ones: Vec<f64>,
 }
 
 impl Workspace {
-    /// Buffers for up to `capacity` points at `width`.
-    pub fn new(width: usize, capacity: usize) -> Workspace {
+    /// Buffers for up to `capacity` points at `width` and code dimension `code_dim`.
+    pub fn new(width: usize, code_dim: usize, capacity: usize) -> Workspace {
+        let p = in_pad(code_dim);
         Workspace {
             capacity,
             width,
+            code_dim,
             n: 0,
             x: vec![0.0; capacity * 3],
             acts: (0..N_LAYERS - 1)
@@ -161,11 +174,12 @@ impl Workspace {
             out: vec![0.0; capacity],
             g_a: vec![0.0; capacity * width],
             g_b: vec![0.0; capacity * width],
-            g_in4: vec![0.0; capacity * IN_PAD],
-            g_in0: vec![0.0; capacity * IN_PAD],
+            g_in4: vec![0.0; capacity * p],
+            g_in0: vec![0.0; capacity * p],
             c0: vec![0.0; width],
             c4: vec![0.0; width],
-            z: [0.0; CODE_DIM],
+            z: vec![0.0; code_dim],
+            ones: vec![1.0; capacity],
         }
     }
     /// Maximum batch size.
@@ -181,9 +195,9 @@ impl Workspace {
 impl Decoder {
     /// A randomly initialised decoder (He-uniform hidden layers, small output layer, biases
     /// zero), deterministic for a seed.
-    pub fn new(width: usize, seed: u64) -> Decoder {
+    pub fn new(width: usize, code_dim: usize, seed: u64) -> Decoder {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let mut layers: Vec<Linear> = layer_shapes(width)
+        let mut layers: Vec<Linear> = layer_shapes(width, code_dim)
             .into_iter()
             .map(|(i, o)| Linear::new(i, o))
             .collect();
@@ -199,6 +213,7 @@ impl Decoder {
         }
         let mut d = Decoder {
             width,
+            code_dim,
             layers,
             backend: Backend::default(),
         };
@@ -207,8 +222,17 @@ impl Decoder {
     }
 
     /// Builds a decoder from explicit layers (shapes checked).
-    pub fn from_layers(width: usize, params: Vec<(Vec<f64>, Vec<f64>)>) -> Result<Decoder, String> {
-        let shapes = layer_shapes(width);
+    pub fn from_layers(
+        width: usize,
+        code_dim: usize,
+        params: Vec<(Vec<f64>, Vec<f64>)>,
+    ) -> Result<Decoder, String> {
+        if code_dim == 0 || code_dim > MAX_CODE_DIM {
+            return Err(format!(
+                "code dimension {code_dim} unsupported (1..={MAX_CODE_DIM})"
+            ));
+        }
+        let shapes = layer_shapes(width, code_dim);
         if params.len() != shapes.len() {
             return Err(format!(
                 "{} layers, expected {}",
@@ -238,6 +262,7 @@ impl Decoder {
         }
         let mut d = Decoder {
             width,
+            code_dim,
             layers,
             backend: Backend::default(),
         };
@@ -247,8 +272,9 @@ impl Decoder {
 
     /// Re-derives internal caches after the public weights were changed.
     pub fn refresh(&mut self) {
+        let d = self.code_dim;
         for (i, l) in self.layers.iter_mut().enumerate() {
-            l.refresh(i == 0 || i == SKIP_LAYER);
+            l.refresh(i == 0 || i == SKIP_LAYER, d);
         }
     }
 
@@ -259,22 +285,28 @@ impl Decoder {
 
     /// A workspace sized for this decoder.
     pub fn workspace(&self, capacity: usize) -> Workspace {
-        Workspace::new(self.width, capacity)
+        Workspace::new(self.width, self.code_dim, capacity)
+    }
+
+    /// Decoder input dimension, `3 + code_dim`.
+    pub fn input_dim(&self) -> usize {
+        3 + self.code_dim
     }
 
     /// Forward pass: SDF of `points` (normalized frame) for code `z`, into `ws.sdf()`.
     ///
-    /// Panics if `points.len() > ws.capacity()` or the workspace width differs (programming
-    /// errors, not data errors).
-    pub fn forward(&self, points: &[[f64; 3]], z: &[f64; CODE_DIM], ws: &mut Workspace) {
+    /// Panics if `points.len() > ws.capacity()`, the workspace was made for another decoder
+    /// shape or `z` has the wrong length (programming errors, not data errors).
+    pub fn forward(&self, points: &[[f64; 3]], z: &[f64], ws: &mut Workspace) {
         let n = points.len();
+        let cd = self.code_dim;
         assert!(
-            n <= ws.capacity && ws.width == self.width,
-            "workspace too small"
+            n <= ws.capacity && ws.width == self.width && ws.code_dim == cd && z.len() == cd,
+            "workspace too small or code of the wrong dimension"
         );
         let w = self.width;
         ws.n = n;
-        ws.z = *z;
+        ws.z.copy_from_slice(z);
         for (i, p) in points.iter().enumerate() {
             ws.x[3 * i..3 * i + 3].copy_from_slice(p);
         }
@@ -284,7 +316,7 @@ impl Decoder {
         for j in 0..w {
             let mut c = l0.b[j];
             let mut c4 = l4.b[j];
-            for k in 0..CODE_DIM {
+            for k in 0..cd {
                 c += l0.w[j * l0.n_in + 3 + k] * z[k];
                 c4 += l4.w[j * l4.n_in + w + 3 + k] * z[k];
             }
@@ -340,18 +372,44 @@ impl Decoder {
     ///
     /// `seed[i]` is dL/ds for point i (use 1 for plain Jacobians). Writes per point
     /// `seed[i] * ds_i/dx_i` into `jac_x` (`n x 3`) and `seed[i] * ds_i/dz` into `jac_z`
-    /// (`n x 16`) when given, and accumulates dL/dtheta into `grads` when given.
+    /// (row-major `n x code_dim`) when given, and accumulates dL/dtheta into `grads` when
+    /// given.
     pub fn backward(
         &self,
         ws: &mut Workspace,
         seed: &[f64],
+        jac_x: Option<&mut [[f64; 3]]>,
+        jac_z: Option<&mut [f64]>,
+        grads: Option<&mut DecoderGrads>,
+    ) {
+        self.backward_impl(ws, Some(seed), jac_x, jac_z, grads);
+    }
+
+    /// [`Decoder::backward`] with `dL/ds = 1` for every point: the plain Jacobians.
+    pub fn backward_unit(
+        &self,
+        ws: &mut Workspace,
+        jac_x: Option<&mut [[f64; 3]]>,
+        jac_z: Option<&mut [f64]>,
+    ) {
+        self.backward_impl(ws, None, jac_x, jac_z, None);
+    }
+
+    fn backward_impl(
+        &self,
+        ws: &mut Workspace,
+        seed: Option<&[f64]>,
         mut jac_x: Option<&mut [[f64; 3]]>,
-        mut jac_z: Option<&mut [[f64; CODE_DIM]]>,
+        mut jac_z: Option<&mut [f64]>,
         mut grads: Option<&mut DecoderGrads>,
     ) {
         let n = ws.n;
         let w = self.width;
+        let cd = self.code_dim;
+        let ip = in_pad(cd);
         let be = self.backend;
+        let ones = std::mem::take(&mut ws.ones);
+        let seed = seed.unwrap_or(&ones[..n]);
         // g_a holds dL/d(pre-activation) of the current layer.
         let l7 = &self.layers[N_LAYERS - 1];
         {
@@ -421,9 +479,7 @@ impl Decoder {
             if l == SKIP_LAYER && want_jac {
                 // The re-injected input's gradient, [z, x, 0] columns.
                 let (gi, ie) = (&mut ws.g_in4, (Init::Zero, Epilogue::None));
-                gemm_fused(
-                    be, n, w, IN_PAD, &ws.g_a, w, &lay.w_in, IN_PAD, gi, IN_PAD, ie.0, ie.1,
-                );
+                gemm_fused(be, n, w, ip, &ws.g_a, w, &lay.w_in, ip, gi, ip, ie.0, ie.1);
             }
             std::mem::swap(&mut ws.g_a, &mut ws.g_b);
         }
@@ -438,11 +494,11 @@ impl Decoder {
                         continue;
                     }
                     db[j] += gv;
-                    let row = &mut dw[j * INPUT_DIM..(j + 1) * INPUT_DIM];
+                    let row = &mut dw[j * (3 + cd)..(j + 1) * (3 + cd)];
                     for k in 0..3 {
                         row[k] += gv * ws.x[3 * r + k];
                     }
-                    for k in 0..CODE_DIM {
+                    for k in 0..cd {
                         row[3 + k] += gv * ws.z[k];
                     }
                 }
@@ -450,29 +506,29 @@ impl Decoder {
         }
         if want_jac {
             let (gi, ie) = (&mut ws.g_in0, (Init::Zero, Epilogue::None));
-            gemm_fused(
-                be, n, w, IN_PAD, &ws.g_a, w, &l0.w_in, IN_PAD, gi, IN_PAD, ie.0, ie.1,
-            );
+            gemm_fused(be, n, w, ip, &ws.g_a, w, &l0.w_in, ip, gi, ip, ie.0, ie.1);
             // Sum of the two paths (layer 4's first, as the chain rule is accumulated).
             for r in 0..n {
-                let g4 = &ws.g_in4[r * IN_PAD..(r + 1) * IN_PAD];
-                let g0 = &ws.g_in0[r * IN_PAD..(r + 1) * IN_PAD];
+                let g4 = &ws.g_in4[r * ip..(r + 1) * ip];
+                let g0 = &ws.g_in0[r * ip..(r + 1) * ip];
                 if let Some(jz) = jac_z.as_deref_mut() {
-                    for k in 0..CODE_DIM {
-                        jz[r][k] = g4[k] + g0[k];
+                    let row = &mut jz[r * cd..(r + 1) * cd];
+                    for k in 0..cd {
+                        row[k] = g4[k] + g0[k];
                     }
                 }
                 if let Some(jx) = jac_x.as_deref_mut() {
                     for k in 0..3 {
-                        jx[r][k] = g4[CODE_DIM + k] + g0[CODE_DIM + k];
+                        jx[r][k] = g4[cd + k] + g0[cd + k];
                     }
                 }
             }
         }
+        ws.ones = ones;
     }
 
     /// Convenience: SDF values of `points` for code `z` (allocates; not for hot loops).
-    pub fn sdf(&self, points: &[[f64; 3]], z: &[f64; CODE_DIM]) -> Vec<f64> {
+    pub fn sdf(&self, points: &[[f64; 3]], z: &[f64]) -> Vec<f64> {
         let mut out = Vec::with_capacity(points.len());
         let mut ws = self.workspace(points.len().clamp(1, 4096));
         for chunk in points.chunks(4096) {

@@ -134,7 +134,16 @@ fn huber_weight(r: f64, h: Option<f64>) -> (f64, f64) {
 
 impl Fitter {
     /// Buffers for `model` and up to `capacity` points.
+    ///
+    /// Panics unless the model's code is 16-d ([`CODE_DIM`]): this point-cloud fitter (the
+    /// Tables I/II benchmark) is specialised for the NF models' dimension; any dimension fits
+    /// through [`crate::objective`] and [`crate::object`].
     pub fn new(model: &ShapeModel, capacity: usize) -> Fitter {
+        assert_eq!(
+            model.code_dim(),
+            CODE_DIM,
+            "Fitter is for {CODE_DIM}-d codes; use the object objective for other dimensions"
+        );
         Fitter {
             ws: model.decoder.workspace(capacity),
             xs: vec![[0.0; 3]; capacity],
@@ -271,7 +280,7 @@ impl Fitter {
             &mut self.ws,
             &self.ones[..n],
             Some(&mut self.jx[..n]),
-            Some(&mut self.jz[..n]),
+            Some(self.jz[..n].as_flattened_mut()),
             None,
         );
         // Accumulate in (z, pose) coordinates, then map the z block through dz/dlatent.

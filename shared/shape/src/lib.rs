@@ -6,6 +6,8 @@
 //! * [`fit`]: Gauss-Newton / Adam fitting of a code (and a 7-DoF pose) to points.
 //! * [`object`]: [`fit_object`], fitting one object of the SLAM map from points, views
 //!   (masks, depths) and an initial pose, in named configurations.
+//! * [`rays`], [`render`], [`objective`], [`solve`]: the multi-frame objective (surface,
+//!   mask and depth terms, priors), its analytic Jacobians and its minimisers.
 //!
 //! Architecture invariant: a pure, deterministic library; no IPC, no wall clock in results.
 
@@ -13,6 +15,7 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod bench;
+pub mod bench_views;
 pub mod cli;
 pub mod data;
 pub mod decoder;
@@ -28,7 +31,12 @@ pub mod fit;
 pub mod mesh;
 pub mod model;
 pub mod object;
+pub mod objective;
+pub mod pointcloud;
 pub mod pose;
+pub mod rays;
+pub mod render;
+pub mod solve;
 
 pub use fit::{FitOptions, FitResult, Fitter, GnStep};
 pub use model::{ModelConfig, ModelKind, ShapeModel};

@@ -1,12 +1,11 @@
 //! Meshing a shape code: marching cubes (nfslam-mesh) on the decoder.
 
-use crate::decoder::CODE_DIM;
 use crate::model::ShapeModel;
 use nfslam_mesh::Mesh;
 
 /// Zero level set of F_theta(., z) in the normalized frame on `[-1, 1]^3` with `resolution`
 /// cells per axis; normals from the decoder's SDF gradient.
-pub fn decoder_mesh(model: &ShapeModel, z: &[f64; CODE_DIM], resolution: usize) -> Mesh {
+pub fn decoder_mesh(model: &ShapeModel, z: &[f64], resolution: usize) -> Mesh {
     let mut ws = model.decoder.workspace(8192);
     nfslam_mesh::marching_cubes(
         |pts, out| {

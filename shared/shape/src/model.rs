@@ -3,10 +3,11 @@
 //! On disk, a model `NAME` is two files side by side: `NAME.safetensors` (all tensors, f64,
 //! little-endian; names `decoder.{l}.weight` `[n_out, n_in]`, `decoder.{l}.bias` `[n_out]`,
 //! `flow.{l}.householder` `[m, 16]`, `flow.{l}.mu` / `flow.{l}.log_s` `[16, K]`, `codes`
-//! `[n_shapes, 16]`) and `NAME.json` ([`ModelConfig`]: architecture, normalisation and
-//! conventions, training provenance).
+//! `[n_shapes, code_dim]`) and `NAME.json` ([`ModelConfig`]: architecture, normalisation and
+//! conventions, training provenance). NF models have 16-d codes (the flow's dimension); a
+//! DeepSDF model any code dimension up to [`MAX_CODE_DIM`] (the DSP-SLAM baseline: 64).
 
-use crate::decoder::{CODE_DIM, Decoder, N_LAYERS, layer_shapes};
+use crate::decoder::{CODE_DIM, Decoder, MAX_CODE_DIM, N_LAYERS, layer_shapes};
 use crate::flow::{Flow, Householder, KernelLayer};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -30,7 +31,7 @@ pub struct ModelConfig {
     pub kind: ModelKind,
     /// Decoder hidden width.
     pub width: usize,
-    /// Latent dimension (always 16).
+    /// Latent dimension (16 for NF models; DeepSDF models any up to 256).
     pub code_dim: usize,
     /// Number of decoder layers (always 8).
     pub n_layers: usize,
@@ -85,8 +86,8 @@ pub struct ShapeModel {
     pub decoder: Decoder,
     /// G_phi (NF models only).
     pub flow: Option<Flow>,
-    /// The per-shape codes learned in training (`n_shapes x 16`).
-    pub codes: Vec<[f64; CODE_DIM]>,
+    /// The per-shape codes learned in training (`n_shapes` codes of `code_dim` values).
+    pub codes: Vec<Vec<f64>>,
 }
 
 fn f64_bytes(v: &[f64]) -> Vec<u8> {
@@ -140,7 +141,7 @@ impl ShapeModel {
         let codes: Vec<f64> = self.codes.iter().flatten().cloned().collect();
         tensors.push((
             "codes".into(),
-            vec![self.codes.len(), CODE_DIM],
+            vec![self.codes.len(), self.config.code_dim],
             f64_bytes(&codes),
         ));
         tensors.sort_by(|a, b| a.0.cmp(&b.0));
@@ -184,10 +185,22 @@ impl ShapeModel {
             path: js.clone(),
             what,
         };
-        if config.code_dim != CODE_DIM || config.n_layers != N_LAYERS {
+        if config.n_layers != N_LAYERS {
             return Err(ferr(format!(
-                "code_dim {} / n_layers {} unsupported (expected {CODE_DIM} / {N_LAYERS})",
-                config.code_dim, config.n_layers
+                "n_layers {} unsupported (expected {N_LAYERS})",
+                config.n_layers
+            )));
+        }
+        if config.code_dim == 0 || config.code_dim > MAX_CODE_DIM {
+            return Err(ferr(format!(
+                "code_dim {} unsupported (1..={MAX_CODE_DIM})",
+                config.code_dim
+            )));
+        }
+        if config.kind == ModelKind::Nf && config.code_dim != CODE_DIM {
+            return Err(ferr(format!(
+                "kind nf needs code_dim {CODE_DIM} (the flow's dimension), got {}",
+                config.code_dim
             )));
         }
         if config.kind == ModelKind::Nf && config.flow_layers == 0 {
@@ -230,13 +243,14 @@ impl ShapeModel {
             Ok(v)
         };
         let mut params = Vec::new();
-        for (l, (i, o)) in layer_shapes(config.width).into_iter().enumerate() {
+        let cd = config.code_dim;
+        for (l, (i, o)) in layer_shapes(config.width, cd).into_iter().enumerate() {
             params.push((
                 get(&format!("decoder.{l}.weight"), &[o, i])?,
                 get(&format!("decoder.{l}.bias"), &[o])?,
             ));
         }
-        let decoder = Decoder::from_layers(config.width, params).map_err(serr)?;
+        let decoder = Decoder::from_layers(config.width, cd, params).map_err(serr)?;
         let flow = if config.kind == ModelKind::Nf {
             let mut layers = Vec::new();
             for l in 0..config.flow_layers {
@@ -277,13 +291,9 @@ impl ShapeModel {
             .first()
             .copied()
             .unwrap_or(0);
-        let codes = get("codes", &[n_codes, CODE_DIM])?
-            .chunks_exact(CODE_DIM)
-            .map(|c| {
-                let mut v = [0.0; CODE_DIM];
-                v.copy_from_slice(c);
-                v
-            })
+        let codes = get("codes", &[n_codes, cd])?
+            .chunks_exact(cd)
+            .map(|c| c.to_vec())
             .collect();
         Ok(ShapeModel {
             config,
@@ -293,11 +303,26 @@ impl ShapeModel {
         })
     }
 
+    /// The code dimension.
+    pub fn code_dim(&self) -> usize {
+        self.decoder.code_dim
+    }
+
     /// z for a latent: G_phi(w) for NF models, the latent itself for the baseline.
-    pub fn latent_to_code(&self, latent: &[f64; CODE_DIM]) -> [f64; CODE_DIM] {
+    ///
+    /// Panics if `latent` does not have the model's code dimension.
+    pub fn latent_to_code(&self, latent: &[f64]) -> Vec<f64> {
+        assert_eq!(
+            latent.len(),
+            self.code_dim(),
+            "latent of the wrong dimension"
+        );
         match &self.flow {
-            Some(f) => f.forward(latent),
-            None => *latent,
+            Some(f) => {
+                let w: &[f64; CODE_DIM] = latent.try_into().expect("NF latent is 16-d");
+                f.forward(w).to_vec()
+            }
+            None => latent.to_vec(),
         }
     }
 
@@ -309,5 +334,10 @@ impl ShapeModel {
     /// The default DeepSDF baseline shipped in `shared/shape/weights/`.
     pub fn default_deepsdf_path() -> PathBuf {
         Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/deepsdf")
+    }
+
+    /// The 64-d DeepSDF model of the DSP-SLAM baseline shipped in `shared/shape/weights/`.
+    pub fn default_deepsdf64_path() -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/deepsdf64")
     }
 }

@@ -16,19 +16,20 @@
 //! **Configurations** ([`Config`], by name): `nf` (NF-SLAM: every term), `nf-mask` (NF-SLAM*:
 //! mask term and prior), `dsp` (DSP-SLAM: SDF term on lidar points, rendering term, prior),
 //! `dsp-stereo` (DSP-SLAM*: the same on stereo points), `surface` (the surface term and the
-//! prior only). This first version runs the surface term L_surf, the prior and the 7-DoF pose
-//! for every configuration (Levenberg-Marquardt Gauss-Newton, [`crate::fit::Fitter`]); the
-//! mask and depth terms follow.
+//! prior only). The objective and its residuals are documented in [`crate::objective`], the
+//! rays in [`crate::rays`], the solvers in [`crate::solve`]; [`ObjectFitOptions::for_config`]
+//! gives each configuration's weights (DSP-SLAM's from its KITTI configuration, see there).
 //!
 //! Bad input never panics: a view that cannot contribute (empty mask, box outside the image,
 //! box behind the camera, non-finite values) is skipped and listed with its reason in
 //! [`ObjectFit::skipped_views`]; input without any usable data (all points NaN, no usable
 //! view, a non-finite pose) is an [`InvalidInput`] error naming what is wrong.
 
-use crate::decoder::CODE_DIM;
-use crate::fit::{FitOptions, Fitter};
 use crate::model::{ModelKind, ShapeModel};
+use crate::objective::{Kernel, Objective, ObjectiveOptions, Sampling, Term};
 use crate::pose::Similarity;
+use crate::rays::{Ray, RayOptions, ViewSampling, view_rays};
+use crate::solve::{Solved, Solver, SolverState, Stop};
 
 /// Pinhole intrinsics of the left camera (pixels; pixel centres at integer coordinates).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -242,33 +243,163 @@ impl std::fmt::Display for Config {
 /// Options of [`fit_object`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ObjectFitOptions {
-    /// Which terms run.
+    /// Which configuration (decides which points feed the surface term).
     pub config: Config,
-    /// Maximum Gauss-Newton objective evaluations.
-    pub max_iterations: usize,
-    /// Huber threshold of the surface term (normalised SDF units; None: squares).
-    pub surface_huber: Option<f64>,
-    /// Weight of the latent prior (lambda_4); with `map_prior`, the weight of the first phase.
-    pub prior_weight: f64,
-    /// MAP prior weight (see [`FitOptions::map_prior`]).
-    pub map_prior: bool,
-    /// Relative decrease below which Gauss-Newton stops.
-    pub tolerance: f64,
+    /// Ray sampling.
+    pub rays: RayOptions,
+    /// Terms, weights, kernels, sigma, sampling mode.
+    pub objective: ObjectiveOptions,
+    /// Minimiser.
+    pub solver: Solver,
+}
+
+/// DSP-SLAM's joint-optimisation settings from its KITTI configuration
+/// (`configs/config_kitti.json` of DSP-SLAM: `k1` rendering 1.0, `k2` SDF 100.0, `k3` code
+/// 0.25, `k4` rotation 1e7, Huber `b1` 0.20 (rendering, metres) and `b2` 0.025 (SDF), 10
+/// iterations, learning rate 1, scale damping 1, 50 samples per ray, cut-off 0.01;
+/// `reconstruct/optimizer.py`: pose damping 1 added to the pose block; background rays: up to
+/// 200 pixels of the box widened by 5 pixels outside the mask, foreground rays: up to 250
+/// lidar points).
+pub mod dsp {
+    /// Rendering-term weight k1.
+    pub const K1_RENDER: f64 = 1.0;
+    /// SDF-term weight k2.
+    pub const K2_SDF: f64 = 100.0;
+    /// Code-prior weight k3 (on the raw `||z||^2`).
+    pub const K3_CODE: f64 = 0.25;
+    /// Rotation-prior weight k4.
+    pub const K4_ROTATION: f64 = 1e7;
+    /// Huber threshold of the rendering term (metres).
+    pub const B1_RENDER: f64 = 0.20;
+    /// Huber threshold of the SDF term.
+    pub const B2_SDF: f64 = 0.025;
+    /// Gauss-Newton iterations.
+    pub const ITERATIONS: usize = 10;
+    /// Samples per ray.
+    pub const SAMPLES_PER_RAY: usize = 50;
+    /// Cut-off of the occupancy (sigma).
+    pub const CUT_OFF: f64 = 0.01;
+    /// Background rays per view.
+    pub const BACKGROUND_RAYS: usize = 200;
+    /// Foreground (lidar / stereo) rays per view.
+    pub const FOREGROUND_RAYS: usize = 250;
 }
 
 impl ObjectFitOptions {
     /// The defaults of a configuration.
+    ///
+    /// NF configurations (`nf`, `nf-mask`, `surface`): Levenberg-Marquardt, at most 20
+    /// evaluations, tolerance 3e-3; surface weight 1 with Huber 0.02; mask weight and depth
+    /// weight (Huber 0.2 m) and the prior as tuned on the Val split by `bench shapes --views`
+    /// (README of `shared/shape`); sigma 0.03; coarse pass of stride 2. DSP-SLAM
+    /// configurations (`dsp`, `dsp-stereo`): the values of [`dsp`].
     pub fn for_config(config: Config) -> ObjectFitOptions {
-        ObjectFitOptions {
-            config,
-            max_iterations: 20,
-            surface_huber: Some(0.02),
-            prior_weight: 1e-6,
-            map_prior: true,
-            tolerance: FitOptions::default().tolerance,
+        let nf_obj = ObjectiveOptions {
+            surface: Term {
+                weight: 1.0,
+                kernel: Kernel::Huber(0.02),
+            },
+            mask: Term {
+                weight: NF_MASK_WEIGHT,
+                kernel: Kernel::Squared,
+            },
+            depth: Term {
+                weight: NF_DEPTH_WEIGHT,
+                kernel: Kernel::Huber(0.2),
+            },
+            prior: NF_PRIOR,
+            prior_raw: false,
+            rotation: 0.0,
+            sigma: 0.03,
+            sampling: Sampling::Coarse { stride: 2 },
+            lipschitz: 1.0,
+            optimise_pose: true,
+        };
+        let lm = Solver::LevenbergMarquardt {
+            max_evaluations: 20,
+            tolerance: 3e-3,
+            initial_damping: 1e-3,
+        };
+        let nf_rays = RayOptions::default();
+        match config {
+            Config::Nf => ObjectFitOptions {
+                config,
+                rays: nf_rays,
+                objective: nf_obj,
+                solver: lm,
+            },
+            Config::NfMask => ObjectFitOptions {
+                config,
+                rays: nf_rays,
+                objective: ObjectiveOptions {
+                    surface: Term::OFF,
+                    depth: Term::OFF,
+                    mask: Term {
+                        weight: 1.0,
+                        kernel: Kernel::Squared,
+                    },
+                    prior: NF_MASK_ONLY_PRIOR,
+                    ..nf_obj
+                },
+                solver: lm,
+            },
+            Config::Surface => ObjectFitOptions {
+                config,
+                rays: nf_rays,
+                objective: ObjectiveOptions {
+                    mask: Term::OFF,
+                    depth: Term::OFF,
+                    ..nf_obj
+                },
+                solver: lm,
+            },
+            Config::Dsp | Config::DspStereo => ObjectFitOptions {
+                config,
+                rays: RayOptions {
+                    rays_per_view: dsp::BACKGROUND_RAYS,
+                    samples_per_ray: dsp::SAMPLES_PER_RAY,
+                    margin: 1.0,
+                    max_depth_rays: dsp::FOREGROUND_RAYS,
+                    background_only: true,
+                    box_expand: 5.0,
+                },
+                objective: ObjectiveOptions {
+                    surface: Term {
+                        weight: dsp::K2_SDF,
+                        kernel: Kernel::Huber(dsp::B2_SDF),
+                    },
+                    mask: Term::OFF,
+                    depth: Term {
+                        weight: dsp::K1_RENDER,
+                        kernel: Kernel::Huber(dsp::B1_RENDER),
+                    },
+                    prior: dsp::K3_CODE,
+                    prior_raw: true,
+                    rotation: dsp::K4_ROTATION,
+                    sigma: dsp::CUT_OFF,
+                    sampling: Sampling::Band,
+                    lipschitz: 1.0,
+                    optimise_pose: true,
+                },
+                solver: Solver::DampedGaussNewton {
+                    iterations: dsp::ITERATIONS,
+                    pose_damping: 1.0,
+                    scale_damping: 1.0,
+                    learning_rate: 1.0,
+                },
+            },
         }
     }
 }
+
+/// NF: weight of the mask term relative to the surface term (tuned, see `for_config`).
+const NF_MASK_WEIGHT: f64 = 0.01;
+/// NF: weight of the depth term (metres^2).
+const NF_DEPTH_WEIGHT: f64 = 1e-3;
+/// NF: weight of the latent prior `||w||^2`.
+const NF_PRIOR: f64 = 1e-5;
+/// NF-SLAM* (mask term weight 1): weight of the latent prior.
+const NF_MASK_ONLY_PRIOR: f64 = 1e-3;
 
 impl Default for ObjectFitOptions {
     fn default() -> Self {
@@ -343,6 +474,10 @@ pub struct ObjectFit {
     pub skipped_views: Vec<SkippedView>,
     /// Input points dropped because a coordinate was not finite.
     pub dropped_points: usize,
+    /// Measured depths dropped (not finite, not positive, outside the image or the box).
+    pub dropped_depths: usize,
+    /// Rays of the mask and depth terms.
+    pub rays: usize,
 }
 
 /// Input that cannot be fitted at all.
@@ -427,18 +562,43 @@ pub fn view_skip_reason(view: &View, t_world_object: &Similarity) -> Option<Stri
 
 /// Preallocated state for fitting objects with one model (reuse it across jobs: the fits
 /// then allocate only for their result and when a job is larger than any before).
+///
+/// [`ObjectFitter::fit`] is [`ObjectFitter::prepare`] (validation, rays, data),
+/// [`ObjectFitter::run`] (the minimisation, which allocates nothing) and
+/// [`ObjectFitter::result`].
 #[derive(Debug, Clone)]
 pub struct ObjectFitter {
-    fitter: Fitter,
+    objective: Objective,
+    state: SolverState,
+    opts: ObjectFitOptions,
     points: Vec<[f64; 3]>,
+    rays: Vec<Ray>,
+    views: Vec<ViewSampling>,
+    latent0: Vec<f64>,
+    pose0: Similarity,
+    skipped: Vec<SkippedView>,
+    dropped_points: usize,
+    dropped_depths: usize,
 }
 
 impl ObjectFitter {
-    /// State for `model`, sized for `points` points (grows on demand).
-    pub fn new(model: &ShapeModel, points: usize) -> ObjectFitter {
+    /// State for `model` (buffers grow with the first jobs).
+    pub fn new(model: &ShapeModel) -> ObjectFitter {
+        let opts = ObjectFitOptions::default();
+        let objective = Objective::new(model, opts.objective);
+        let np = objective.n_params();
         ObjectFitter {
-            fitter: Fitter::new(model, points.max(1)),
-            points: Vec::with_capacity(points),
+            objective,
+            state: SolverState::new(np, model.code_dim()),
+            opts,
+            points: Vec::new(),
+            rays: Vec::new(),
+            views: Vec::new(),
+            latent0: vec![0.0; model.code_dim()],
+            pose0: Similarity::identity(),
+            skipped: Vec::new(),
+            dropped_points: 0,
+            dropped_depths: 0,
         }
     }
 
@@ -449,37 +609,49 @@ impl ObjectFitter {
         problem: &ObjectProblem,
         opts: &ObjectFitOptions,
     ) -> Result<ObjectFit, InvalidInput> {
+        self.prepare(model, problem, opts)?;
+        let solved = self.run(model);
+        Ok(self.result(&solved))
+    }
+
+    /// Validates the problem and sets up the points, the rays and the objective.
+    pub fn prepare(
+        &mut self,
+        model: &ShapeModel,
+        problem: &ObjectProblem,
+        opts: &ObjectFitOptions,
+    ) -> Result<(), InvalidInput> {
         let t0 = &problem.t_world_object;
         if !t0.is_valid() {
             return Err(invalid(
                 "T_world_object is not finite or its scale is not positive",
             ));
         }
-        if model.config.code_dim != CODE_DIM {
-            return Err(invalid(format!(
-                "model code dimension {} unsupported",
-                model.config.code_dim
-            )));
+        let d = model.code_dim();
+        if model.decoder.code_dim != d || (model.flow.is_some() && d != crate::decoder::CODE_DIM) {
+            return Err(invalid(format!("model code dimension {d} inconsistent")));
         }
-        let mut latent = [0.0; CODE_DIM];
+        self.latent0.clear();
+        self.latent0.resize(d, 0.0);
         if let Some(w) = &problem.init_latent {
-            if w.len() != CODE_DIM {
+            if w.len() != d {
                 return Err(invalid(format!(
-                    "warm-start latent has {} values, the model's code has {CODE_DIM}",
+                    "warm-start latent has {} values, the model's code has {d}",
                     w.len()
                 )));
             }
             if w.iter().any(|v| !v.is_finite()) {
                 return Err(invalid("warm-start latent is not finite"));
             }
-            latent.copy_from_slice(w);
+            self.latent0.copy_from_slice(w);
         }
-        let source = if opts.config.uses_lidar() {
+        let config = opts.config;
+        let source = if config.uses_lidar() {
             &problem.lidar_points
         } else {
             &problem.points
         };
-        if opts.config.uses_lidar() && source.is_empty() {
+        if config.uses_lidar() && source.is_empty() {
             return Err(invalid("configuration dsp needs lidar points (none given)"));
         }
         self.points.clear();
@@ -489,107 +661,226 @@ impl ObjectFitter {
                 .filter(|p| p.iter().all(|v| v.is_finite()))
                 .copied(),
         );
-        let dropped_points = source.len() - self.points.len();
-        let skipped_views: Vec<SkippedView> = problem
-            .views
-            .iter()
-            .enumerate()
-            .filter_map(|(index, v)| {
-                view_skip_reason(v, t0).map(|reason| SkippedView {
-                    frame_id: v.frame_id,
-                    index,
-                    reason,
-                })
-            })
-            .collect();
-        if self.points.is_empty() {
+        self.dropped_points = source.len() - self.points.len();
+        // Views: skip reasons, then rays.
+        self.skipped.clear();
+        self.rays.clear();
+        self.views.clear();
+        self.dropped_depths = 0;
+        let needs_rays = opts.objective.mask.on() || opts.objective.depth.on();
+        let mut down = [0.0; 3];
+        for (index, v) in problem.views.iter().enumerate() {
+            let skip = |reason: String| SkippedView {
+                frame_id: v.frame_id,
+                index,
+                reason,
+            };
+            if let Some(reason) = view_skip_reason(v, t0) {
+                self.skipped.push(skip(reason));
+                self.views.push(ViewSampling {
+                    d_min: 1.0,
+                    d_step: 1.0,
+                    d_far: 1.0,
+                });
+                continue;
+            }
+            let r = &v.t_world_camera.rotation;
+            for k in 0..3 {
+                down[k] += r[k][1];
+            }
+            if !needs_rays {
+                self.views.push(ViewSampling {
+                    d_min: 1.0,
+                    d_step: 1.0,
+                    d_far: 1.0,
+                });
+                continue;
+            }
+            // DSP-SLAM's foreground rays: the lidar points projected into the view.
+            let lidar_view;
+            let view = if config.uses_lidar() {
+                lidar_view = View {
+                    depths: lidar_depths(v, &self.points),
+                    ..v.clone()
+                };
+                &lidar_view
+            } else {
+                v
+            };
+            if opts.objective.mask.on() && view.mask.is_none() && !opts.objective.depth.on() {
+                self.skipped.push(skip("no mask".into()));
+                self.views.push(ViewSampling {
+                    d_min: 1.0,
+                    d_step: 1.0,
+                    d_far: 1.0,
+                });
+                continue;
+            }
+            match view_rays(
+                view,
+                index as u32,
+                t0,
+                &opts.rays,
+                problem.seed,
+                &mut self.rays,
+            ) {
+                Ok((sampling, dropped)) => {
+                    self.views.push(sampling);
+                    self.dropped_depths += dropped;
+                }
+                Err(reason) => {
+                    self.skipped.push(skip(reason));
+                    self.views.push(ViewSampling {
+                        d_min: 1.0,
+                        d_step: 1.0,
+                        d_far: 1.0,
+                    });
+                }
+            }
+        }
+        let n_down = (down[0] * down[0] + down[1] * down[1] + down[2] * down[2]).sqrt();
+        let down = if n_down > 0.0 {
+            [down[0] / n_down, down[1] / n_down, down[2] / n_down]
+        } else {
+            [0.0, 1.0, 0.0]
+        };
+        let has_surface = opts.objective.surface.on() && !self.points.is_empty();
+        if !has_surface && self.rays.is_empty() {
             return Err(invalid(format!(
-                "no finite {} (of {}): the surface term has no data",
-                if opts.config.uses_lidar() {
+                "nothing to fit: {} finite {} of {} and no usable view rays ({} of {} views skipped)",
+                self.points.len(),
+                if config.uses_lidar() {
                     "lidar points"
                 } else {
                     "points"
                 },
-                source.len()
+                source.len(),
+                self.skipped.len(),
+                problem.views.len()
             )));
         }
-        if self.fitter.capacity() < self.points.len() {
-            self.fitter = Fitter::new(model, self.points.len());
+        // (Re)build the objective when the options or the model's shape changed.
+        if self.opts.objective != opts.objective || self.state.latent.len() != d {
+            self.objective = Objective::new(model, opts.objective);
+            self.state = SolverState::new(self.objective.n_params(), d);
         }
-        // The fitter's pose maps input points into the normalised frame: T_object_world.
-        let fopts = FitOptions {
-            optimise_pose: true,
-            max_iterations: opts.max_iterations,
-            prior_weight: opts.prior_weight,
-            huber: opts.surface_huber,
-            tolerance: opts.tolerance,
-            map_prior: opts.map_prior,
-            ..FitOptions::default()
-        };
-        let r = self
-            .fitter
-            .fit_gn(model, &self.points, &latent, &t0.inverse(), &fopts);
-        let t_world_object = r.pose.inverse();
-        let lin = self
-            .fitter
-            .linearise(model, &self.points, &r.latent, &r.pose, &fopts, true);
-        let information = world_information(&lin.hess, &t_world_object);
-        let prior_scale = match model.flow {
-            Some(_) => 1.0,
-            None => 1.0 / (model.config.code_sigma * model.config.code_sigma),
-        };
-        let prior = r.latent.iter().map(|v| v * v).sum::<f64>() * opts.prior_weight * prior_scale;
-        let finite = r.cost.is_finite() && t_world_object.is_valid();
-        let status = if !finite {
-            FitStatus::Diverged
-        } else if r.iterations >= opts.max_iterations {
-            FitStatus::MaxIterations
+        self.opts = *opts;
+        self.objective.set_data(
+            &self.points,
+            &self.rays,
+            &self.views,
+            opts.rays.samples_per_ray,
+            down,
+        );
+        self.pose0 = t0.inverse();
+        Ok(())
+    }
+
+    /// Minimises the prepared objective (no allocation).
+    pub fn run(&mut self, model: &ShapeModel) -> Solved {
+        self.objective.reset_work();
+        self.state.solve(
+            model,
+            &mut self.objective,
+            &self.latent0,
+            &self.pose0,
+            &self.opts.solver,
+        )
+    }
+
+    /// The result of a [`ObjectFitter::run`].
+    pub fn result(&self, solved: &Solved) -> ObjectFit {
+        let t_world_object = solved.pose.inverse();
+        let d = self.state.latent.len();
+        let information = if self.opts.objective.optimise_pose {
+            world_information(&self.state.lin.hess, d, &t_world_object)
         } else {
-            FitStatus::Converged
+            [[0.0; 7]; 7]
         };
-        Ok(ObjectFit {
-            config: opts.config,
-            latent: r.latent.to_vec(),
-            code: r.code.to_vec(),
+        let finite = solved.final_cost.is_finite() && t_world_object.is_valid();
+        let increased = solved.final_cost > solved.initial_cost;
+        let status = match solved.stop {
+            _ if !finite => FitStatus::Diverged,
+            Stop::Diverged => FitStatus::Diverged,
+            _ if increased => FitStatus::Diverged,
+            Stop::Converged | Stop::Stalled => FitStatus::Converged,
+            Stop::MaxIterations => FitStatus::MaxIterations,
+        };
+        let c = solved.costs;
+        ObjectFit {
+            config: self.opts.config,
+            latent: self.state.latent.clone(),
+            code: self.state.code.clone(),
             t_world_object,
             information,
             costs: TermCosts {
-                surface: lin.cost - prior,
-                mask: 0.0,
-                depth: 0.0,
-                prior,
+                surface: c.surface,
+                mask: c.mask,
+                depth: c.depth,
+                prior: c.prior,
             },
-            initial_cost: r.initial_cost,
-            final_cost: lin.cost,
-            iterations: r.iterations,
+            initial_cost: solved.initial_cost,
+            final_cost: solved.final_cost,
+            iterations: solved.iterations,
             status,
-            skipped_views,
-            dropped_points,
-        })
+            skipped_views: self.skipped.clone(),
+            dropped_points: self.dropped_points,
+            dropped_depths: self.dropped_depths,
+            rays: self.rays.len(),
+        }
+    }
+
+    /// The objective (for diagnostics: the decoder rows of its last evaluation).
+    pub fn objective(&self) -> &Objective {
+        &self.objective
     }
 }
 
-/// The pose information in the world-left tangent from the halved GN Hessian of a fit over
-/// `T_object_world` (left increments in the normalised frame, latent first): code
-/// marginalised by the Schur complement, doubled (the full Hessian of E), then mapped through
-/// the adjoint: `T_wo Exp(-delta_f) = Exp(-Ad delta_f) T_wo`, so `H_w = Ad^-T H_f Ad^-1`.
-fn world_information(
-    hess: &[[f64; crate::fit::N_PARAMS]; crate::fit::N_PARAMS],
-    t_world_object: &Similarity,
-) -> [[f64; 7]; 7] {
-    let d = CODE_DIM;
+/// Depth samples of `points` (world) seen in `view`: in front of the camera and inside the
+/// box (DSP-SLAM's foreground rays, with the lidar depth).
+fn lidar_depths(view: &View, points: &[[f64; 3]]) -> Vec<DepthSample> {
+    let t_cw = view.t_world_camera.inverse();
+    let c = &view.camera;
+    let b = &view.bbox;
+    points
+        .iter()
+        .filter_map(|p| {
+            let x = t_cw.apply(*p);
+            if x[2] <= 0.1 {
+                return None;
+            }
+            let u = c.fx * x[0] / x[2] + c.cx;
+            let v = c.fy * x[1] / x[2] + c.cy;
+            let inside = u >= b.x_min - 0.5
+                && u <= b.x_max + 0.5
+                && v >= b.y_min - 0.5
+                && v <= b.y_max + 0.5;
+            inside.then_some(DepthSample { u, v, depth: x[2] })
+        })
+        .collect()
+}
+
+/// The pose information in the world-left tangent from the halved GN Hessian (`np x np`,
+/// latent first, then the pose of `T_object_world` with left increments in the normalised
+/// frame): code marginalised by the Schur complement, doubled (the full Hessian of E), then
+/// mapped through the adjoint: `T_wo Exp(-delta_f) = Exp(-Ad delta_f) T_wo`, so
+/// `H_w = Ad^-T H_f Ad^-1`.
+fn world_information(hess: &[f64], d: usize, t_world_object: &Similarity) -> [[f64; 7]; 7] {
+    let np = d + 7;
+    debug_assert_eq!(hess.len(), np * np);
+    let h = |a: usize, b: usize| hess[a * np + b];
     // Schur complement H_pp - H_pc H_cc^-1 H_cp (H_cc gets a tiny ridge if singular).
     let mut hcc = vec![0.0; d * d];
     for i in 0..d {
         for j in 0..d {
-            hcc[i * d + j] = hess[i][j];
+            hcc[i * d + j] = h(i, j);
         }
-        hcc[i * d + i] += 1e-12 * hess[i][i].abs() + 1e-300;
+        hcc[i * d + i] += 1e-12 * h(i, i).abs() + 1e-300;
     }
     let mut hp = [[0.0; 7]; 7];
     for a in 0..7 {
         for b in 0..7 {
-            hp[a][b] = hess[d + a][d + b];
+            hp[a][b] = h(d + a, d + b);
         }
     }
     if let Some(l) = crate::linalg::cholesky(&mut hcc, d) {
@@ -597,11 +888,11 @@ fn world_information(
         let mut col = vec![0.0; d];
         for b in 0..7 {
             for i in 0..d {
-                col[i] = hess[i][d + b];
+                col[i] = h(i, d + b);
             }
             crate::linalg::cholesky_solve_in_place(l, d, &mut col);
             for a in 0..7 {
-                let s: f64 = (0..d).map(|i| hess[d + a][i] * col[i]).sum();
+                let s: f64 = (0..d).map(|i| h(d + a, i) * col[i]).sum();
                 hp[a][b] -= s;
             }
         }
@@ -637,6 +928,5 @@ pub fn fit_object(
     problem: &ObjectProblem,
     opts: &ObjectFitOptions,
 ) -> Result<ObjectFit, InvalidInput> {
-    let n = problem.points.len().max(problem.lidar_points.len());
-    ObjectFitter::new(model, n).fit(model, problem, opts)
+    ObjectFitter::new(model).fit(model, problem, opts)
 }

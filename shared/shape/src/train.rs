@@ -28,6 +28,9 @@ pub struct ShapeSamples {
 pub struct DecoderTrainConfig {
     /// Hidden width.
     pub width: usize,
+    /// Code dimension (16 for NF models; the DSP-SLAM baseline uses 64).
+    #[serde(default = "default_code_dim")]
+    pub code_dim: usize,
     /// Optimisation steps.
     pub steps: usize,
     /// Shapes per step.
@@ -48,10 +51,15 @@ pub struct DecoderTrainConfig {
     pub seed: u64,
 }
 
+fn default_code_dim() -> usize {
+    CODE_DIM
+}
+
 impl Default for DecoderTrainConfig {
     fn default() -> Self {
         DecoderTrainConfig {
             width: 32,
+            code_dim: CODE_DIM,
             steps: 4000,
             shapes_per_batch: 8,
             samples_per_shape: 1024,
@@ -113,8 +121,8 @@ pub struct DecoderTrainer {
     pub config: DecoderTrainConfig,
     /// F_theta being trained.
     pub decoder: Decoder,
-    /// Per-shape codes.
-    pub codes: Vec<[f64; CODE_DIM]>,
+    /// Per-shape codes (`code_dim` values each).
+    pub codes: Vec<Vec<f64>>,
     /// Completed steps.
     pub step: usize,
     /// Adam first/second moments of the decoder parameters.
@@ -122,9 +130,9 @@ pub struct DecoderTrainer {
     /// Adam second moments of the decoder parameters.
     pub v_dec: Vec<f64>,
     /// Adam moments of the codes (first, second) and per-code step counts.
-    pub m_codes: Vec<[f64; CODE_DIM]>,
+    pub m_codes: Vec<Vec<f64>>,
     /// Second moments of the codes.
-    pub v_codes: Vec<[f64; CODE_DIM]>,
+    pub v_codes: Vec<Vec<f64>>,
     /// Adam step count per code.
     pub code_steps: Vec<u64>,
 }
@@ -136,16 +144,17 @@ pub type Batch = Vec<(usize, Vec<usize>)>;
 /// for the finite-difference test). Returns (loss, decoder grads, code grads per batch entry).
 pub fn batch_loss_and_grad(
     decoder: &Decoder,
-    codes: &[[f64; CODE_DIM]],
+    codes: &[Vec<f64>],
     data: &[ShapeSamples],
     batch: &Batch,
     clamp: f64,
     code_reg: f64,
-) -> (f64, DecoderGrads, Vec<[f64; CODE_DIM]>) {
+) -> (f64, DecoderGrads, Vec<Vec<f64>>) {
+    let cd = decoder.code_dim;
     let cap = batch.iter().map(|(_, s)| s.len()).max().unwrap_or(1).max(1);
     let mut ws = decoder.workspace(cap);
-    let mut grads = DecoderGrads::zeros(decoder.width);
-    let mut jz = vec![[0.0; CODE_DIM]; cap];
+    let mut grads = DecoderGrads::zeros(decoder.width, cd);
+    let mut jz = vec![0.0; cap * cd];
     let mut pts = Vec::with_capacity(cap);
     let mut seed = vec![0.0; cap];
     let total: usize = batch.iter().map(|(_, s)| s.len()).sum();
@@ -174,16 +183,16 @@ pub fn batch_loss_and_grad(
             &mut ws,
             &seed[..idx.len()],
             None,
-            Some(&mut jz[..idx.len()]),
+            Some(&mut jz[..idx.len() * cd]),
             Some(&mut grads),
         );
-        let mut gz = [0.0; CODE_DIM];
-        for row in &jz[..idx.len()] {
-            for k in 0..CODE_DIM {
+        let mut gz = vec![0.0; cd];
+        for row in jz[..idx.len() * cd].chunks_exact(cd) {
+            for k in 0..cd {
                 gz[k] += row[k];
             }
         }
-        for k in 0..CODE_DIM {
+        for k in 0..cd {
             loss += code_reg / nb * z[k] * z[k];
             gz[k] += 2.0 * code_reg / nb * z[k];
         }
@@ -195,11 +204,12 @@ pub fn batch_loss_and_grad(
 impl DecoderTrainer {
     /// Fresh state for `n_shapes` shapes.
     pub fn new(config: DecoderTrainConfig, n_shapes: usize) -> DecoderTrainer {
-        let decoder = Decoder::new(config.width, config.seed);
+        let cd = config.code_dim;
+        let decoder = Decoder::new(config.width, cd, config.seed);
         let mut rng = ChaCha8Rng::seed_from_u64(config.seed ^ 0xc0de);
         let codes = (0..n_shapes)
             .map(|_| {
-                let mut c = [0.0; CODE_DIM];
+                let mut c = vec![0.0; cd];
                 for v in c.iter_mut() {
                     let (u1, u2): (f64, f64) = (rng.random(), rng.random());
                     *v = config.code_init_std
@@ -217,8 +227,8 @@ impl DecoderTrainer {
             step: 0,
             m_dec: vec![0.0; np],
             v_dec: vec![0.0; np],
-            m_codes: vec![[0.0; CODE_DIM]; n_shapes],
-            v_codes: vec![[0.0; CODE_DIM]; n_shapes],
+            m_codes: vec![vec![0.0; cd]; n_shapes],
+            v_codes: vec![vec![0.0; cd]; n_shapes],
             code_steps: vec![0; n_shapes],
         }
     }
@@ -276,7 +286,7 @@ impl DecoderTrainer {
         for ((s, _), g) in batch.iter().zip(&code_grads) {
             self.code_steps[*s] += 1;
             let tc = self.code_steps[*s] as i32;
-            for k in 0..CODE_DIM {
+            for k in 0..self.config.code_dim {
                 self.m_codes[*s][k] = b1 * self.m_codes[*s][k] + (1.0 - b1) * g[k];
                 self.v_codes[*s][k] = b2 * self.v_codes[*s][k] + (1.0 - b2) * g[k] * g[k];
                 let mh = self.m_codes[*s][k] / (1.0 - b1.powi(tc));
@@ -419,7 +429,7 @@ impl DecoderTrainer {
     pub fn save_checkpoint(&self, base: &std::path::Path) -> Result<(), CheckpointError> {
         let st = base.with_extension("safetensors");
         let js = base.with_extension("json");
-        let flat = |v: &[[f64; CODE_DIM]]| -> Vec<f64> { v.iter().flatten().cloned().collect() };
+        let flat = |v: &[Vec<f64>]| -> Vec<f64> { v.iter().flatten().cloned().collect() };
         let steps: Vec<f64> = self.code_steps.iter().map(|&s| s as f64).collect();
         let tensors: Vec<(&str, Vec<f64>)> = vec![
             ("code_steps", steps),
@@ -521,12 +531,10 @@ impl DecoderTrainer {
             Ok(out)
         };
         let np = tr.decoder.n_params();
-        let nc = meta.n_shapes * CODE_DIM;
-        let unflat = |v: Vec<f64>| -> Vec<[f64; CODE_DIM]> {
-            v.chunks_exact(CODE_DIM)
-                .map(|c| c.try_into().expect("16"))
-                .collect()
-        };
+        let cd = meta.config.code_dim;
+        let nc = meta.n_shapes * cd;
+        let unflat =
+            |v: Vec<f64>| -> Vec<Vec<f64>> { v.chunks_exact(cd).map(|c| c.to_vec()).collect() };
         set_decoder_params(&mut tr.decoder, &get("decoder", np)?);
         tr.codes = unflat(get("codes", nc)?);
         tr.m_codes = unflat(get("m_codes", nc)?);

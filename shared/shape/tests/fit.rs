@@ -25,7 +25,7 @@ fn rv<const N: usize>(rng: &mut ChaCha8Rng, s: f64) -> [f64; N] {
 /// An untrained but non-degenerate model: random decoder whose output is shifted to look like
 /// a blob (sdf ~ |x| - 0.5 plus the network), and a flow initialised on random codes.
 fn toy_model(kind: ModelKind) -> ShapeModel {
-    let mut d = Decoder::new(24, 7);
+    let mut d = Decoder::new(24, CODE_DIM, 7);
     let mut rng = ChaCha8Rng::seed_from_u64(8);
     for l in &mut d.layers {
         for b in &mut l.b {
@@ -35,6 +35,7 @@ fn toy_model(kind: ModelKind) -> ShapeModel {
     d.refresh();
     let codes: Vec<[f64; CODE_DIM]> = (0..100).map(|_| rv(&mut rng, 0.3)).collect();
     let flow = Flow::init(&codes, 3, 16, 6, 3);
+    let codes: Vec<Vec<f64>> = codes.iter().map(|c| c.to_vec()).collect();
     ShapeModel {
         config: ModelConfig {
             format: "nfslam-shape/1".into(),
@@ -251,14 +252,16 @@ fn training_gradients_match_finite_differences() {
             ShapeSamples { points, sdf }
         })
         .collect();
-    let mut d = Decoder::new(16, 3);
+    let mut d = Decoder::new(16, CODE_DIM, 3);
     for l in &mut d.layers {
         for b in &mut l.b {
             *b = rng.random::<f64>() * 0.1;
         }
     }
     d.refresh();
-    let codes: Vec<[f64; CODE_DIM]> = (0..3).map(|_| rv(&mut rng, 0.3)).collect();
+    let codes: Vec<Vec<f64>> = (0..3)
+        .map(|_| rv::<CODE_DIM>(&mut rng, 0.3).to_vec())
+        .collect();
     let batch: Batch = vec![(0, (0..40).collect()), (2, (0..40).step_by(2).collect())];
     // A large clamp keeps every prediction in the linear part; FD of an L1 loss is fine away
     // from its kinks, which random data avoids.

@@ -2,7 +2,7 @@
 
 #![allow(clippy::needless_range_loop)]
 
-use nfslam_shape::decoder::{CODE_DIM, Decoder, DecoderGrads, INPUT_DIM, N_LAYERS, SKIP_LAYER};
+use nfslam_shape::decoder::{CODE_DIM, Decoder, DecoderGrads, N_LAYERS, SKIP_LAYER};
 use nfslam_shape::flow::{Flow, FlowGrads};
 use nfslam_shape::gemm::Backend;
 use rand::{RngExt, SeedableRng};
@@ -17,7 +17,7 @@ fn rand_vec<const N: usize>(rng: &mut ChaCha8Rng, scale: f64) -> [f64; N] {
 }
 
 /// An independent per-point reference implementation of F_theta.
-fn reference_sdf(d: &Decoder, x: [f64; 3], z: &[f64; CODE_DIM]) -> f64 {
+fn reference_sdf(d: &Decoder, x: [f64; 3], z: &[f64]) -> f64 {
     let mut input: Vec<f64> = x.to_vec();
     input.extend_from_slice(z);
     let mut h = input.clone();
@@ -55,7 +55,7 @@ fn rel_close(a: &[f64], b: &[f64], tol: f64) -> bool {
 
 #[test]
 fn decoder_forward_matches_reference_and_backends_agree() {
-    let mut d = Decoder::new(24, 3);
+    let mut d = Decoder::new(24, CODE_DIM, 3);
     d.backend = Backend::Native;
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     for l in &mut d.layers {
@@ -80,12 +80,11 @@ fn decoder_forward_matches_reference_and_backends_agree() {
     }
     let f = d.clone();
     assert_eq!(d.n_params(), f.n_params());
-    let _ = INPUT_DIM;
 }
 
 #[test]
 fn decoder_jacobians_match_finite_differences() {
-    let mut d = Decoder::new(32, 11);
+    let mut d = Decoder::new(32, CODE_DIM, 11);
     let mut rng = ChaCha8Rng::seed_from_u64(2);
     for l in &mut d.layers {
         for b in &mut l.b {
@@ -100,7 +99,13 @@ fn decoder_jacobians_match_finite_differences() {
     let ones = vec![1.0; 64];
     let mut jx = vec![[0.0; 3]; 64];
     let mut jz = vec![[0.0; CODE_DIM]; 64];
-    d.backward(&mut ws, &ones, Some(&mut jx), Some(&mut jz), None);
+    d.backward(
+        &mut ws,
+        &ones,
+        Some(&mut jx),
+        Some(jz.as_flattened_mut()),
+        None,
+    );
     let h = 1e-6;
     let mut checked = 0;
     for (i, p) in pts.iter().enumerate() {
@@ -144,7 +149,7 @@ fn decoder_jacobians_match_finite_differences() {
 
 #[test]
 fn decoder_parameter_gradients_match_finite_differences() {
-    let mut d = Decoder::new(16, 5);
+    let mut d = Decoder::new(16, CODE_DIM, 5);
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     for l in &mut d.layers {
         for b in &mut l.b {
@@ -158,7 +163,7 @@ fn decoder_parameter_gradients_match_finite_differences() {
     let loss = |d: &Decoder| -> f64 { d.sdf(&pts, &z).iter().zip(&seed).map(|(s, c)| s * c).sum() };
     let mut ws = d.workspace(20);
     d.forward(&pts, &z, &mut ws);
-    let mut g = DecoderGrads::zeros(16);
+    let mut g = DecoderGrads::zeros(16, CODE_DIM);
     d.backward(&mut ws, &seed, None, None, Some(&mut g));
     let h = 1e-6;
     let mut checked = 0;

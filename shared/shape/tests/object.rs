@@ -6,6 +6,8 @@
 #![allow(clippy::needless_range_loop)]
 
 use nfslam_shape::object::{Box2, Camera, Config, FitStatus, Mask, ObjectFitOptions, View};
+use nfslam_shape::objective::Kernel;
+use nfslam_shape::solve::Solver;
 use nfslam_shape::{ObjectProblem, ShapeModel, Similarity, fit_object};
 use nfslam_sim::vehicle::{Split, Vehicle, VehicleParams, split_seeds};
 
@@ -98,10 +100,7 @@ fn surface_fit_recovers_the_pose_and_reports_consistent_costs() {
     let (dt, ds) = err(&fit.t_world_object, &t_wo);
     assert!(dt < 0.3 * dt0 && ds < 0.5 * ds0, "{dt0} {ds0} -> {dt} {ds}");
     assert_eq!(fit.latent.len(), 16);
-    assert_eq!(
-        fit.code,
-        model.latent_to_code(fit.latent.as_slice().try_into().unwrap())
-    );
+    assert_eq!(fit.code, model.latent_to_code(&fit.latent));
     // Deterministic.
     assert_eq!(fit, fit_object(&model, &problem, &opts).unwrap());
 }
@@ -113,11 +112,12 @@ fn information_is_the_gauss_newton_hessian_in_the_world_left_tangent() {
     let (_, t_wo, pts) = world_vehicle(2);
     let pts: Vec<[f64; 3]> = pts.into_iter().take(120).collect();
     let init = perturbed(&t_wo, [0.05, 0.02, -0.03], 0.03, 0.02);
-    let opts = ObjectFitOptions {
-        surface_huber: None,
-        map_prior: false,
-        max_iterations: 3,
-        ..ObjectFitOptions::for_config(Config::Surface)
+    let mut opts = ObjectFitOptions::for_config(Config::Surface);
+    opts.objective.surface.kernel = Kernel::Squared;
+    opts.solver = Solver::LevenbergMarquardt {
+        max_evaluations: 3,
+        tolerance: 1e-12,
+        initial_damping: 1e-3,
     };
     let problem = ObjectProblem {
         points: pts.clone(),
@@ -160,7 +160,7 @@ fn information_is_the_gauss_newton_hessian_in_the_world_left_tangent() {
         }
     }
     for a in 0..16 {
-        hm[a][a] += 2.0 * opts.prior_weight;
+        hm[a][a] += 2.0 * opts.objective.prior;
     }
     // Schur complement onto the pose (Gauss-Jordan on the 16x16 block).
     let mut m = [[0.0; 23]; 16];

@@ -229,6 +229,7 @@ fn train_command_runs_on_a_mesh_directory_and_names_bad_files() {
         batch_samples: 128,
         flow_steps: 5,
         seed: 3,
+        code_dims: vec![16, 8],
         checkpoint_every: 20,
         resume: false,
         json: true,
@@ -238,6 +239,21 @@ fn train_command_runs_on_a_mesh_directory_and_names_bad_files() {
     let ds = nfslam_shape::ShapeModel::load(&out.join("deepsdf")).unwrap();
     assert_eq!((nf.codes.len(), ds.codes.len()), (3, 3));
     assert!(nf.flow.is_some() && ds.flow.is_none());
+    // The second code dimension gives a DeepSDF model of its own (as deepsdf64 is trained).
+    let d8 = nfslam_shape::ShapeModel::load(&out.join("deepsdf8")).unwrap();
+    assert_eq!(
+        (d8.code_dim(), d8.codes.len(), d8.codes[0].len()),
+        (8, 3, 8)
+    );
+    assert!(d8.flow.is_none());
+    let rec: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("recorded_deepsdf8.json")).unwrap())
+            .unwrap();
+    let pts: Vec<[f64; 3]> = serde_json::from_value(rec["points"].clone()).unwrap();
+    let want: Vec<f64> = serde_json::from_value(rec["sdf"].clone()).unwrap();
+    for (g, w) in d8.decoder.sdf(&pts, &d8.codes[0]).iter().zip(&want) {
+        assert!((g - w).abs() < 1e-12, "{g} vs {w}");
+    }
     let src = nf.config.training["source"].as_str().unwrap().to_string();
     assert!(src.starts_with("meshes in"), "{src}");
     // A corrupt mesh file: the error names it.

@@ -35,7 +35,8 @@ fn shipped_weights_reproduce_recorded_sdf_values() {
         }
     }
     let w0: Vec<f64> = serde_json::from_value(rec["w_of_code0"].clone()).unwrap();
-    let w = nf.flow.as_ref().unwrap().inverse(&nf.codes[0]);
+    let c0: &[f64; CODE_DIM] = nf.codes[0].as_slice().try_into().unwrap();
+    let w = nf.flow.as_ref().unwrap().inverse(c0);
     for k in 0..CODE_DIM {
         assert!((w[k] - w0[k]).abs() < 1e-9);
     }
