@@ -552,8 +552,8 @@ pub fn run_views_bench(
     }
     let seeds = split_seeds(split, cfg.shapes);
     let qmax = cfg.views.iter().copied().max().unwrap_or(1);
-    let mut fnf = ObjectFitter::new(nf);
-    let mut fds = ObjectFitter::new(dsp);
+    let mut fnf = ObjectFitter::new(nf, 1000);
+    let mut fds = ObjectFitter::new(dsp, 1000);
     // [row][q] -> scores.
     let mut scores = vec![vec![Vec::new(); cfg.views.len()]; row_opts.len()];
     let speed_modes = [

@@ -251,6 +251,11 @@ pub struct ObjectFitOptions {
     pub objective: ObjectiveOptions,
     /// Minimiser.
     pub solver: Solver,
+    /// Iteration budget overriding the solver's own count (Levenberg-Marquardt objective
+    /// evaluations, damped Gauss-Newton iterations or Adam steps); 0 = the solver's count
+    /// (what [`ObjectFitOptions::for_config`] gives: 20 evaluations for `nf*` / `surface`, 10
+    /// iterations for `dsp*`).
+    pub max_iterations: usize,
 }
 
 /// DSP-SLAM's joint-optimisation settings from its KITTI configuration
@@ -327,6 +332,7 @@ impl ObjectFitOptions {
                 rays: nf_rays,
                 objective: nf_obj,
                 solver: lm,
+                max_iterations: 0,
             },
             Config::NfMask => ObjectFitOptions {
                 config,
@@ -342,6 +348,7 @@ impl ObjectFitOptions {
                     ..nf_obj
                 },
                 solver: lm,
+                max_iterations: 0,
             },
             Config::Surface => ObjectFitOptions {
                 config,
@@ -352,6 +359,7 @@ impl ObjectFitOptions {
                     ..nf_obj
                 },
                 solver: lm,
+                max_iterations: 0,
             },
             Config::Dsp | Config::DspStereo => ObjectFitOptions {
                 config,
@@ -387,6 +395,7 @@ impl ObjectFitOptions {
                     scale_damping: 1.0,
                     learning_rate: 1.0,
                 },
+                max_iterations: 0,
             },
         }
     }
@@ -582,8 +591,9 @@ pub struct ObjectFitter {
 }
 
 impl ObjectFitter {
-    /// State for `model` (buffers grow with the first jobs).
-    pub fn new(model: &ShapeModel) -> ObjectFitter {
+    /// State for `model` with room for `points` input points (a capacity hint: every buffer
+    /// grows with the first jobs that need more).
+    pub fn new(model: &ShapeModel, points: usize) -> ObjectFitter {
         let opts = ObjectFitOptions::default();
         let objective = Objective::new(model, opts.objective);
         let np = objective.n_params();
@@ -591,7 +601,7 @@ impl ObjectFitter {
             objective,
             state: SolverState::new(np, model.code_dim()),
             opts,
-            points: Vec::new(),
+            points: Vec::with_capacity(points),
             rays: Vec::new(),
             views: Vec::new(),
             latent0: vec![0.0; model.code_dim()],
@@ -765,6 +775,9 @@ impl ObjectFitter {
             self.state = SolverState::new(self.objective.n_params(), d);
         }
         self.opts = *opts;
+        if opts.max_iterations > 0 {
+            self.opts.solver = opts.solver.with_iterations(opts.max_iterations);
+        }
         self.objective.set_data(
             &self.points,
             &self.rays,
@@ -928,5 +941,6 @@ pub fn fit_object(
     problem: &ObjectProblem,
     opts: &ObjectFitOptions,
 ) -> Result<ObjectFit, InvalidInput> {
-    ObjectFitter::new(model).fit(model, problem, opts)
+    ObjectFitter::new(model, problem.points.len().max(problem.lidar_points.len()))
+        .fit(model, problem, opts)
 }

@@ -50,6 +50,39 @@ pub enum Solver {
     },
 }
 
+impl Solver {
+    /// The same solver with `n` iterations (LM: objective evaluations; damped GN:
+    /// iterations; Adam: steps).
+    pub fn with_iterations(self, n: usize) -> Solver {
+        match self {
+            Solver::LevenbergMarquardt {
+                tolerance,
+                initial_damping,
+                ..
+            } => Solver::LevenbergMarquardt {
+                max_evaluations: n,
+                tolerance,
+                initial_damping,
+            },
+            Solver::DampedGaussNewton {
+                pose_damping,
+                scale_damping,
+                learning_rate,
+                ..
+            } => Solver::DampedGaussNewton {
+                iterations: n,
+                pose_damping,
+                scale_damping,
+                learning_rate,
+            },
+            Solver::Adam { learning_rate, .. } => Solver::Adam {
+                steps: n,
+                learning_rate,
+            },
+        }
+    }
+}
+
 /// Why a solve stopped.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Stop {

@@ -129,7 +129,7 @@ fn object_fits_do_not_allocate() {
         (&ds, ObjectFitOptions::for_config(Config::DspStereo)),
     ];
     for (model, opts) in cases {
-        let mut fitter = ObjectFitter::new(model);
+        let mut fitter = ObjectFitter::new(model, 0);
         fitter.prepare(model, &problem, &opts).expect("valid");
         let warm = fitter.run(model);
         fitter.prepare(model, &problem, &opts).expect("valid");

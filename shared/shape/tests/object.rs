@@ -103,6 +103,17 @@ fn surface_fit_recovers_the_pose_and_reports_consistent_costs() {
     assert_eq!(fit.code, model.latent_to_code(&fit.latent));
     // Deterministic.
     assert_eq!(fit, fit_object(&model, &problem, &opts).unwrap());
+    // The iteration budget overrides the solver's count: 3 evaluations stop early, short of
+    // the full fit's cost.
+    assert!(fit.iterations > 3, "{fit:?}");
+    let short_opts = ObjectFitOptions {
+        max_iterations: 3,
+        ..opts
+    };
+    let short = fit_object(&model, &problem, &short_opts).unwrap();
+    assert_eq!(short.iterations, 3, "{short:?}");
+    assert_eq!(short.status, FitStatus::MaxIterations);
+    assert!(short.final_cost > fit.final_cost, "{short:?}");
 }
 
 #[test]
