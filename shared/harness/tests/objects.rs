@@ -43,6 +43,30 @@ struct Car {
     half_extents: [f64; 3],
 }
 
+/// A small sim sequence with real CAD cars (`--car-meshes` over six models of
+/// `../shared/realdata/car-meshes/modelnet-car-test`), generated once per test process.
+fn cad_sequence() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let src = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("../../../shared/realdata/car-meshes/modelnet-car-test");
+        let models = tmp().join("cad-models");
+        std::fs::create_dir_all(&models).unwrap();
+        for f in nfslam_mesh::prep::mesh_files(&src).unwrap().iter().take(6) {
+            std::fs::copy(f, models.join(f.file_name().unwrap())).unwrap();
+        }
+        let out = tmp().join("sim-cad");
+        let mut cfg = nfslam_sim::output::SimConfig::preset("small", 3).unwrap();
+        cfg.frames = 4;
+        cfg.car_meshes = Some(nfslam_sim::output::CarMeshes {
+            dir: models,
+            share: 0.6,
+        });
+        nfslam_sim::output::generate(&cfg, &out, |_, _| {}).unwrap();
+        out
+    })
+}
+
 fn cars(dir: &Path) -> Vec<(Car, Mesh)> {
     let text = std::fs::read_to_string(dir.join("objects/cars.json")).unwrap();
     let cars: Vec<Car> = serde_json::from_str(&text).unwrap();
@@ -160,9 +184,13 @@ fn write_run(path: &Path, gt: &Path, drift: Se3, shift: Vector3<f64>) {
 }
 
 fn args(rec: &Path, frame: FrameMode) -> ObjectsArgs {
+    args_for(rec, sequence(), frame)
+}
+
+fn args_for(rec: &Path, gt: &Path, frame: FrameMode) -> ObjectsArgs {
     ObjectsArgs {
         recording: rec.to_path_buf(),
-        gt: sequence().to_path_buf(),
+        gt: gt.to_path_buf(),
         labels: None,
         json: false,
         frame,
@@ -184,7 +212,11 @@ fn report(name: &str, drift: Se3, shift: Vector3<f64>, frame: FrameMode) -> Obje
 
 /// The labelled (= visible) ground-truth cars of the sequence.
 fn labelled() -> Vec<u64> {
-    let labels = nfslam_kitti::read_tracking_labels(&sequence().join("labels.txt")).unwrap();
+    labelled_in(sequence())
+}
+
+fn labelled_in(dir: &Path) -> Vec<u64> {
+    let labels = nfslam_kitti::read_tracking_labels(&dir.join("labels.txt")).unwrap();
     let mut ids: Vec<u64> = labels.iter().map(|l| l.track_id as u64).collect();
     ids.sort();
     ids.dedup();
@@ -235,6 +267,52 @@ fn the_ground_truth_itself_scores_iou_one_and_chamfer_zero() {
     let iou = all.iou.unwrap();
     assert!((iou.mean - 1.0).abs() < 1e-6 && iou.std < 1e-6);
     assert_eq!(r.groups.keys().collect::<Vec<_>>(), ["all", "procedural"]);
+}
+
+#[test]
+fn real_cad_cars_are_reported_as_their_own_group() {
+    let dir = cad_sequence();
+    let rec = tmp().join("truth-cad.mcap");
+    write_run(&rec, dir, Se3::identity(), Vector3::zeros());
+    let r = objects_report(&args_for(&rec, dir, FrameMode::Camera)).unwrap();
+    assert_eq!(
+        r.groups.keys().collect::<Vec<_>>(),
+        ["all", "procedural", "real_mesh"]
+    );
+    // The groups split the labelled cars by the `source` of cars.json.
+    let text = std::fs::read_to_string(dir.join("objects/cars.json")).unwrap();
+    let info: Vec<serde_json::Value> = serde_json::from_str(&text).unwrap();
+    let visible = labelled_in(dir);
+    let real = visible
+        .iter()
+        .filter(|id| {
+            info.iter()
+                .any(|c| c["id"].as_u64() == Some(**id) && c.get("source").is_some())
+        })
+        .count();
+    assert!(real >= 1, "a CAD car is visible");
+    let (all, proc_, cad) = (
+        &r.groups["all"],
+        &r.groups["procedural"],
+        &r.groups["real_mesh"],
+    );
+    assert_eq!(proc_.gt_in_range + cad.gt_in_range, all.gt_in_range);
+    assert!(
+        cad.gt_in_range >= 1 && cad.gt_in_range <= real,
+        "{} CAD cars in range of {real} labelled",
+        cad.gt_in_range
+    );
+    for o in r.objects.iter().filter(|o| o.truth.is_some()) {
+        let is_cad = info
+            .iter()
+            .any(|c| c["id"].as_i64() == o.truth.map(i64::from) && c.get("source").is_some());
+        assert_eq!(o.group.as_deref() == Some("real_mesh"), is_cad, "{o:?}");
+    }
+    // The ground truth itself: every CAD car in range matched, IoU 1, chamfer 0 against its
+    // own mesh.
+    assert_eq!((cad.matched, cad.missed), (cad.gt_in_range, 0));
+    assert!((cad.iou.unwrap().mean - 1.0).abs() < 1e-6);
+    assert!(cad.chamfer_bi_x100.unwrap().mean < 1e-8);
 }
 
 #[test]

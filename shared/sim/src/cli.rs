@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use clap::{Args as ClapArgs, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::output::{Drive, ShapesConfig, SimConfig, export_shapes, generate};
+use crate::output::{CarMeshes, Drive, ShapesConfig, SimConfig, export_shapes, generate};
 use crate::vehicle::Split;
 
 /// Arguments of `nfslam sim`.
@@ -36,6 +36,13 @@ pub struct Args {
     /// Skip the velodyne scans.
     #[arg(long)]
     pub no_lidar: bool,
+    /// Place real CAD cars from this directory (`.ply` / `.obj`, any axes and units) among the
+    /// procedural ones: rendered, masked, labelled and scanned like them, GT meshes written.
+    #[arg(long)]
+    pub car_meshes: Option<PathBuf>,
+    /// Share of the main road's parking slots given a CAD car (with --car-meshes).
+    #[arg(long, default_value_t = 0.35)]
+    pub car_mesh_share: f64,
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
@@ -120,6 +127,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         cfg.noise = n;
     }
     cfg.lidar = !args.no_lidar;
+    cfg.car_meshes = args.car_meshes.clone().map(|dir| CarMeshes {
+        dir,
+        share: args.car_mesh_share,
+    });
     if let Some(p) = &args.poses {
         let poses = nfslam_kitti::read_poses(p)?;
         if args.frames.is_none() {
@@ -143,6 +154,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             summary.labels,
             args.out.display()
         );
+        if let Some(m) = &summary.car_meshes {
+            println!(
+                "{} CAD cars placed ({} usable models, {} skipped)",
+                m.placed,
+                m.usable.len(),
+                m.skipped.len()
+            );
+            for (name, why) in &m.skipped {
+                println!("  skipped {name}: {why}");
+            }
+        }
     }
     Ok(())
 }

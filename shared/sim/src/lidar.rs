@@ -89,11 +89,22 @@ fn intensity(world: &World, kind: &SurfaceKind, obj: &MeshObject, p_obj: [f64; 3
         SurfaceKind::Sign => 0.9,
         SurfaceKind::Car(i) => {
             let _ = obj;
-            match world.cars[*i].vehicle.material(p_obj) {
+            let car = &world.cars[*i];
+            let (material, albedo) = match &car.model {
+                crate::world::CarModel::Procedural(v) => (v.material(p_obj), v.params().albedo),
+                crate::world::CarModel::Cad(c) => {
+                    // The height rule alone (no normal here): horizontal-normal test skipped.
+                    (
+                        crate::shade::cad_material(c.half_extents, p_obj, [0.0; 3]),
+                        c.albedo,
+                    )
+                }
+            };
+            match material {
                 crate::vehicle::Material::Window => 0.05,
                 crate::vehicle::Material::Tyre => 0.1,
                 crate::vehicle::Material::HeadLight | crate::vehicle::Material::TailLight => 0.8,
-                _ => (0.2 + 0.5 * world.cars[*i].vehicle.params().albedo) as f32,
+                _ => (0.2 + 0.5 * albedo) as f32,
             }
         }
     }

@@ -7,7 +7,8 @@
 //!   `1000 * class + id`, class 1 = car).
 //! - `boxes_2d.txt`: `frame id x1 y1 x2 y2 pixels`: tight boxes of the visible mask pixels.
 //! - `labels.txt`: KITTI tracking labels of the left camera (cars with a visible mask).
-//! - `objects/cars.json` (id, shape parameters, `T_world_object`, half extents) and
+//! - `objects/cars.json` (id, shape parameters, `T_world_object`, half extents; for a real CAD
+//!   car (`--car-meshes`) `source: "mesh:<name>"` instead of parameters) and
 //!   `objects/car_III.ply`: GT meshes in the object frame.
 //! - `velodyne/NNNNNN.bin`: 64-beam lidar scans, float32 x, y, z, intensity in the velodyne frame.
 //! - `summary.json`: counts and values the independent checker compares with.
@@ -22,7 +23,7 @@ use serde::Serialize;
 use crate::lidar::{LidarConfig, scan, velodyne_to_camera};
 use crate::render::{CameraImage, RenderConfig, render_stereo};
 use crate::trajectory::{DriveKind, Trajectory, from_poses, procedural};
-use crate::world::{World, WorldConfig, build};
+use crate::world::{CadCars, CadModel, CarModel, World, WorldConfig, build_with_cad};
 
 /// Errors of the sequence generator.
 #[derive(Debug, thiserror::Error)]
@@ -86,6 +87,29 @@ pub struct SimConfig {
     pub lidar: bool,
     /// Lidar settings.
     pub lidar_config: LidarConfig,
+    /// Real CAD cars placed among the procedural ones (none by default).
+    pub car_meshes: Option<CarMeshes>,
+}
+
+/// Real CAD cars for the world (`nfslam sim --car-meshes DIR`).
+#[derive(Clone, Debug)]
+pub struct CarMeshes {
+    /// Directory of `.ply` / `.obj` car meshes in any axes and units; each is oriented and
+    /// scaled by `nfslam_mesh::prep::load_oriented_car` (with the directory's overrides).
+    pub dir: PathBuf,
+    /// Fraction of the main road's parking slots given a CAD car.
+    pub share: f64,
+}
+
+/// What happened to the CAD meshes of a run (in `summary.json` when `--car-meshes` is given).
+#[derive(Clone, Debug, Serialize)]
+pub struct CarMeshReport {
+    /// Models that could be used.
+    pub usable: Vec<String>,
+    /// Files that could not be used, with the reason.
+    pub skipped: Vec<(String, String)>,
+    /// CAD cars placed in the world.
+    pub placed: usize,
 }
 
 impl SimConfig {
@@ -100,6 +124,7 @@ impl SimConfig {
             car_resolution: 56,
             lidar: true,
             lidar_config: LidarConfig::default(),
+            car_meshes: None,
         };
         match name {
             "small" => Ok(base),
@@ -168,6 +193,64 @@ pub struct Summary {
     pub mean_left: Vec<f64>,
     /// Position of the last camera.
     pub last_position: [f64; 3],
+    /// The CAD cars (only with `--car-meshes`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub car_meshes: Option<CarMeshReport>,
+}
+
+/// Loads and orients the CAD models of `m.dir`; unusable files are reported, not fatal, unless
+/// none is usable.
+pub fn load_car_meshes(m: &CarMeshes) -> Result<(CadCars, CarMeshReport), SimError> {
+    use nfslam_mesh::prep::{load_oriented_car, mesh_files, overrides_for_dir};
+    if !(0.0..=1.0).contains(&m.share) {
+        return Err(SimError::Config(format!(
+            "car mesh share must be in [0, 1], got {}",
+            m.share
+        )));
+    }
+    let files = mesh_files(&m.dir).map_err(SimError::Config)?;
+    let overrides = overrides_for_dir(&m.dir).map_err(SimError::Config)?;
+    let mut models = Vec::new();
+    let mut report = CarMeshReport {
+        usable: Vec::new(),
+        skipped: Vec::new(),
+        placed: 0,
+    };
+    for f in &files {
+        let name = f
+            .file_stem()
+            .map(|s| s.to_string_lossy().to_string())
+            .unwrap_or_default();
+        match load_oriented_car(f, &overrides) {
+            Ok(car) => {
+                report.usable.push(car.name.clone());
+                models.push(CadModel {
+                    name: car.name,
+                    mesh: std::sync::Arc::new(car.mesh),
+                });
+            }
+            Err(why) => report.skipped.push((name, why)),
+        }
+    }
+    if models.is_empty() {
+        return Err(SimError::Config(format!(
+            "{}: no usable car mesh ({} files{})",
+            m.dir.display(),
+            files.len(),
+            report
+                .skipped
+                .first()
+                .map(|(_, w)| format!("; first: {w}"))
+                .unwrap_or_default()
+        )));
+    }
+    Ok((
+        CadCars {
+            models,
+            share: m.share,
+        },
+        report,
+    ))
 }
 
 fn wrap_angle(a: f64) -> f64 {
@@ -235,7 +318,7 @@ pub fn label_for(
     } else {
         2
     };
-    let he = car.vehicle.half_extents();
+    let he = car.half_extents();
     let r = t_cam_obj.rotation.to_rotation_matrix();
     let m = r.matrix();
     let rotation_y = m[(0, 2)].atan2(m[(0, 0)]);
@@ -244,7 +327,7 @@ pub fn label_for(
     Some(TrackingLabel {
         frame,
         track_id: car.id as i32,
-        kind: car.vehicle.params().body.kitti_type().to_string(),
+        kind: car.kitti_type().to_string(),
         truncated: (truncated * 100.0).round() / 100.0,
         occluded,
         alpha,
@@ -301,14 +384,29 @@ pub fn generate(
     }
     let traj = cfg.trajectory()?;
     let frames = traj.poses.len();
-    let world = build(
+    let (cad, mut cad_report) = match &cfg.car_meshes {
+        Some(m) => {
+            let (c, r) = load_car_meshes(m)?;
+            (c, Some(r))
+        }
+        None => (CadCars::default(), None),
+    };
+    let world = build_with_cad(
         &traj.path,
         &WorldConfig {
             seed: cfg.seed,
             car_resolution: cfg.car_resolution,
             ..Default::default()
         },
+        &cad,
     );
+    if let Some(r) = &mut cad_report {
+        r.placed = world
+            .cars
+            .iter()
+            .filter(|c| matches!(c.model, CarModel::Cad(_)))
+            .count();
+    }
     for d in ["image_0", "image_1", "instance_0", "objects", "velodyne"] {
         mkdir(&out.join(d))?;
     }
@@ -356,6 +454,7 @@ pub fn generate(
             let t = traj.poses[frames - 1].translation.vector;
             [t.x, t.y, t.z]
         },
+        car_meshes: cad_report,
     };
     for (f, pose) in traj.poses.iter().enumerate() {
         let (l, r) = render_stereo(&world, &cfg.camera, pose, &rcfg, f as u64);

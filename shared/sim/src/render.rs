@@ -8,7 +8,6 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::raster::{GBuffer, NO_OBJECT, View, rasterise};
 use crate::shade::shade;
-use crate::vehicle::Vehicle;
 use crate::world::{SurfaceKind, World};
 
 /// One rendered camera image with its per-pixel ground truth.
@@ -135,7 +134,7 @@ fn shade_view(
     cfg: &RenderConfig,
     stream: u64,
 ) -> CameraImage {
-    let vehicles: Vec<&Vehicle> = world.cars.iter().map(|c| &c.vehicle).collect();
+    let models: Vec<&crate::world::CarModel> = world.cars.iter().map(|c| &c.model).collect();
     let mut img = GreyImage::new(view.width as u32, view.height as u32);
     let mut instance = vec![0u16; view.width * view.height];
     let mut class = vec![CLASS_SKY; view.width * view.height];
@@ -173,7 +172,7 @@ fn shade_view(
                     instance[i] = world.cars[*ci].id;
                 }
                 let fp = g.depth[i] as f64 / view.fx;
-                shade(kind, &vehicles, tex, n, fp)
+                shade(kind, &models, tex, n, fp)
             };
             let noisy = if cfg.noise > 0.0 {
                 // Box-Muller gives two normals per draw: use both.

@@ -3,6 +3,7 @@
 //! keeps far textures from aliasing into noise.
 
 use crate::vehicle::{Material, Vehicle};
+use crate::world::CarModel;
 use crate::world::{FacadeStyle, SurfaceKind};
 
 #[inline]
@@ -119,13 +120,7 @@ fn band(x: f64, h: f64, fp: f64) -> f64 {
 ///
 /// `tex`: the interpolated texture coordinates, `n`: world normal (unit), `fp`: the pixel
 /// footprint in metres at that depth.
-pub fn shade(
-    kind: &SurfaceKind,
-    vehicles: &[&Vehicle],
-    tex: [f64; 3],
-    n: [f64; 3],
-    fp: f64,
-) -> f64 {
+pub fn shade(kind: &SurfaceKind, cars: &[&CarModel], tex: [f64; 3], n: [f64; 3], fp: f64) -> f64 {
     let light = 0.5 + 0.55 * lambert(n);
     let v = match kind {
         SurfaceKind::Road => road(tex[0], tex[1], fp),
@@ -164,7 +159,12 @@ pub fn shade(
             0.26 + w * 0.22 * (leaf - 0.5)
                 + 0.1 * (value_noise3([tex[0], tex[1], tex[2]], 23) - 0.5)
         }
-        SurfaceKind::Car(i) => return car(vehicles[*i], tex, n, fp),
+        SurfaceKind::Car(i) => {
+            return match cars[*i] {
+                CarModel::Procedural(v) => car(v, tex, n, fp),
+                CarModel::Cad(c) => cad_car(c.albedo, c.half_extents, tex, n, fp),
+            };
+        }
     };
     (v * light * 255.0).clamp(0.0, 255.0)
 }
@@ -234,6 +234,41 @@ fn facade(st: &FacadeStyle, u: f64, h: f64, fp: f64) -> f64 {
     let sill = band(in_storey + wh / 2.0 + 0.1, 0.05, fp) * band(in_bay, ww / 2.0 + 0.15, fp);
     let framed = wall * (1.0 - frame) + 0.82 * (frame - glass) + glass_v * glass;
     framed * (1.0 - sill) + 0.9 * sill
+}
+
+/// Rough material of a CAD car point from its height alone (CAD meshes carry no materials):
+/// the greenhouse band (glass) where the surface is not roof-like, the bottom band (tyres,
+/// underbody), paint elsewhere.
+pub fn cad_material(half: [f64; 3], p: [f64; 3], n_world: [f64; 3]) -> Material {
+    // Height above the ground as a fraction of the car's height (object y down).
+    let h = (half[1] - p[1]) / (2.0 * half[1]).max(1e-6);
+    if h > 0.62 && h < 0.94 && n_world[1].abs() < 0.8 {
+        Material::Window
+    } else if h < 0.2 {
+        Material::Tyre
+    } else {
+        Material::Paint
+    }
+}
+
+/// A CAD car: paint with the procedural car's lighting and fine noise (ORB needs texture),
+/// dark glass and a dark bottom band (see [`cad_material`]).
+fn cad_car(albedo: f64, half: [f64; 3], p: [f64; 3], n: [f64; 3], fp: f64) -> f64 {
+    let lam = lambert(n);
+    let sky = (-n[1]).max(0.0);
+    let g = match cad_material(half, p, n) {
+        Material::Window => {
+            0.07 + 0.25 * sky
+                + 0.05 * lam
+                + 0.04 * (value_noise2([p[0] * 1.3, p[1] * 2.0], 37) - 0.5)
+        }
+        Material::Tyre => 0.07 + 0.05 * lam + fbm2([p[0], p[2]], 0.3, fp, 41) * 0.03,
+        _ => {
+            let base = albedo * (0.42 + 0.55 * lam) + 0.1 * sky * sky;
+            base + fbm2([p[0] * 0.9 + p[2], p[1] + p[2] * 0.7], 0.4, fp, 31) * 0.04
+        }
+    };
+    (g * 255.0).clamp(0.0, 255.0)
 }
 
 fn car(v: &Vehicle, p: [f64; 3], n: [f64; 3], fp: f64) -> f64 {

@@ -67,17 +67,92 @@ pub struct FacadeStyle {
     pub seed: u32,
 }
 
+/// What a car of the world is made of.
+#[derive(Clone, Debug)]
+#[allow(clippy::large_enum_variant)] // one per car of the world: its size does not matter
+pub enum CarModel {
+    /// A procedural vehicle: exact SDF, materials, the family the shape model is trained on.
+    Procedural(Vehicle),
+    /// A real CAD mesh (`nfslam sim --car-meshes`), oriented and scaled into the object frame by
+    /// `nfslam_mesh::prep`.
+    Cad(CadCar),
+}
+
+/// A placed CAD car: which model, its size and paint.
+#[derive(Clone, Debug)]
+pub struct CadCar {
+    /// Model name (file name without extension).
+    pub name: String,
+    /// Tight box half extents of the oriented mesh (object x, y, z), metres.
+    pub half_extents: [f64; 3],
+    /// Paint brightness in [0, 1].
+    pub albedo: f64,
+}
+
+/// A CAD model available for placement: a mesh in the object frame (x forward, y down, z left,
+/// origin at the tight box centre, metres), as `nfslam_mesh::prep::load_oriented_car` gives.
+#[derive(Clone, Debug)]
+pub struct CadModel {
+    /// Model name.
+    pub name: String,
+    /// The oriented mesh.
+    pub mesh: std::sync::Arc<nfslam_mesh::Mesh>,
+}
+
+impl CadModel {
+    /// Tight box half extents of the mesh.
+    pub fn half_extents(&self) -> [f64; 3] {
+        let (lo, hi) = self.mesh.bounds();
+        [0, 1, 2].map(|k| 0.5 * (hi[k] - lo[k]))
+    }
+}
+
+/// Real CAD cars to place among the procedural ones.
+#[derive(Clone, Debug, Default)]
+pub struct CadCars {
+    /// The models, in the order they are cycled through.
+    pub models: Vec<CadModel>,
+    /// Fraction of the parking slots on the main road given a CAD car.
+    pub share: f64,
+}
+
 /// A parked vehicle in the world.
 #[derive(Clone, Debug)]
 pub struct Car {
     /// Instance id (1-based; MOTS id = 1000 + id).
     pub id: u16,
     /// Its shape.
-    pub vehicle: Vehicle,
+    pub model: CarModel,
     /// Object -> world transform (object frame: see [`crate::vehicle`]).
     pub pose: Se3,
     /// Its GT mesh in the object frame.
     pub mesh: nfslam_mesh::Mesh,
+}
+
+impl Car {
+    /// The procedural vehicle, for procedural cars.
+    pub fn vehicle(&self) -> Option<&Vehicle> {
+        match &self.model {
+            CarModel::Procedural(v) => Some(v),
+            CarModel::Cad(_) => None,
+        }
+    }
+
+    /// Tight box half extents (object x, y, z), metres.
+    pub fn half_extents(&self) -> [f64; 3] {
+        match &self.model {
+            CarModel::Procedural(v) => v.half_extents(),
+            CarModel::Cad(c) => c.half_extents,
+        }
+    }
+
+    /// KITTI object type of its labels.
+    pub fn kitti_type(&self) -> &'static str {
+        match &self.model {
+            CarModel::Procedural(v) => v.params().body.kitti_type(),
+            CarModel::Cad(_) => "Car",
+        }
+    }
 }
 
 /// Metadata of one car, as written to `objects/`.
@@ -85,12 +160,16 @@ pub struct Car {
 pub struct CarInfo {
     /// Instance id.
     pub id: u16,
-    /// Shape parameters.
-    pub params: VehicleParams,
+    /// Shape parameters (procedural cars).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub params: Option<VehicleParams>,
     /// `T_world_object` as a row-major 3x4.
     pub t_world_object: [f64; 12],
     /// Tight box half extents (object x, y, z).
     pub half_extents: [f64; 3],
+    /// `mesh:<name>` for a CAD car (absent for procedural cars).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub source: Option<String>,
 }
 
 /// The whole static world.
@@ -177,7 +256,93 @@ impl Builder<'_> {
 
 /// Builds the world along a road centreline.
 pub fn build(path: &Path, cfg: &WorldConfig) -> World {
+    build_with_cad(path, cfg, &CadCars::default())
+}
+
+/// Picks CAD cars for parking slots from its own random stream, so the procedural world (and
+/// its random draws) is the same with and without CAD cars.
+struct CadPicker<'a> {
+    cad: &'a CadCars,
+    rng: ChaCha8Rng,
+    /// Models in a seeded order, cycled through.
+    order: Vec<usize>,
+    next: usize,
+}
+
+impl CadPicker<'_> {
+    /// A CAD car for a slot of a procedural car of length `slot_len`, or `None` (the slot keeps
+    /// its procedural car): drawn with probability `share`, the next model in the cycle that is
+    /// at most 0.5 m longer than the slot (parked cars stand at least 0.6 m apart).
+    fn pick(&mut self, slot_len: f64) -> Option<CadCar> {
+        if self.order.is_empty() || self.rng.random::<f64>() >= self.cad.share {
+            return None;
+        }
+        let albedo = self.rng.random_range(0.15..0.85);
+        for k in 0..self.order.len() {
+            let m = &self.cad.models[self.order[(self.next + k) % self.order.len()]];
+            let he = m.half_extents();
+            if 2.0 * he[0] <= slot_len + 0.5 {
+                self.next = (self.next + k + 1) % self.order.len();
+                return Some(CadCar {
+                    name: m.name.clone(),
+                    half_extents: he,
+                    albedo,
+                });
+            }
+        }
+        None
+    }
+}
+
+/// Outward vertex normals of a CAD mesh: area-weighted face normals, each turned to point away
+/// from the box centre (CAD triangles come in either winding).
+fn outward_normals(mesh: &nfslam_mesh::Mesh) -> Vec<[f64; 3]> {
+    let mut n = vec![Vector3::zeros(); mesh.vertices.len()];
+    for t in 0..mesh.triangles.len() {
+        let [a, b, c] = mesh.triangle(t);
+        let fnrm = (v3(b) - v3(a)).cross(&(v3(c) - v3(a)));
+        let centroid = (v3(a) + v3(b) + v3(c)) / 3.0;
+        let f = if fnrm.dot(&centroid) < 0.0 {
+            -fnrm
+        } else {
+            fnrm
+        };
+        for &i in &mesh.triangles[t] {
+            n[i as usize] += f;
+        }
+    }
+    n.iter()
+        .zip(&mesh.vertices)
+        .map(|(v, p)| {
+            let l = v.norm();
+            if l > 1e-12 {
+                [v.x / l, v.y / l, v.z / l]
+            } else {
+                let q = v3(*p).normalize();
+                [q.x, q.y, q.z]
+            }
+        })
+        .collect()
+}
+
+/// Builds the world along a road centreline, with a share of the main road's parked cars
+/// replaced by real CAD cars (`cad`; none: the same world as [`build`]).
+pub fn build_with_cad(path: &Path, cfg: &WorldConfig, cad: &CadCars) -> World {
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x3011_d000);
+    let mut picker = {
+        let mut prng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0xcad0_ca75);
+        let mut order: Vec<usize> = (0..cad.models.len()).collect();
+        for i in (1..order.len()).rev() {
+            let j = prng.random_range(0..=i);
+            order.swap(i, j);
+        }
+        CadPicker {
+            cad,
+            rng: prng,
+            order,
+            next: 0,
+        }
+    };
     let n = path.points.len();
     let mut b = Builder {
         path,
@@ -186,7 +351,7 @@ pub fn build(path: &Path, cfg: &WorldConfig) -> World {
         revisit: vec![false; n],
         junctions: Vec::new(),
     };
-    let mut cars_spec_junction: Vec<(Vehicle, Se3)> = Vec::new();
+    let mut cars_spec_junction: Vec<(CarModel, Se3)> = Vec::new();
     // Stretches driven a second time in the same place reuse the first pass's road.
     let far = (40.0 / PATH_STEP) as usize;
     for i in 0..n {
@@ -214,9 +379,18 @@ pub fn build(path: &Path, cfg: &WorldConfig) -> World {
     for side in [1.0, -1.0] {
         buildings(&mut b, &mut rng, side);
         street_furniture(&mut b, &mut rng, side);
-        parked_cars(&b, &mut rng, side, cfg, &mut cars_spec);
+        parked_cars(&b, &mut rng, side, cfg, &mut picker, &mut cars_spec);
     }
     // Car meshes (the expensive part) on two threads; results in a fixed order.
+    let mesh_of = |m: &CarModel, res: usize| match m {
+        CarModel::Procedural(v) => v.mesh(res),
+        CarModel::Cad(c) => cad
+            .models
+            .iter()
+            .find(|k| k.name == c.name)
+            .map(|k| (*k.mesh).clone())
+            .unwrap_or_default(),
+    };
     let meshes: Vec<nfslam_mesh::Mesh> = {
         let specs = &cars_spec;
         let res = cfg.car_resolution;
@@ -225,31 +399,42 @@ pub fn build(path: &Path, cfg: &WorldConfig) -> World {
             let a = sc.spawn(move || {
                 specs[..half]
                     .iter()
-                    .map(|(v, _): &(Vehicle, Se3)| v.mesh(res))
+                    .map(|(m, _): &(CarModel, Se3)| mesh_of(m, res))
                     .collect::<Vec<_>>()
             });
-            let rest: Vec<_> = specs[half..].iter().map(|(v, _)| v.mesh(res)).collect();
+            let rest: Vec<_> = specs[half..].iter().map(|(m, _)| mesh_of(m, res)).collect();
             let mut out = a.join().expect("mesh thread");
             out.extend(rest);
             out
         })
     };
     let mut cars = Vec::new();
-    for (i, ((vehicle, pose), mesh)) in cars_spec.into_iter().zip(meshes).enumerate() {
+    for (i, ((model, pose), mesh)) in cars_spec.into_iter().zip(meshes).enumerate() {
         let surf = b.surface(SurfaceKind::Car(i));
         let mut o = MeshObject::new(surf);
+        // CAD meshes are open and wound either way: outward normals, no back-face culling.
+        let is_cad = matches!(model, CarModel::Cad(_));
+        let cad_normals = if is_cad {
+            outward_normals(&mesh)
+        } else {
+            Vec::new()
+        };
         for (k, v) in mesh.vertices.iter().enumerate() {
             let pw = pose * Point3::new(v[0], v[1], v[2]);
-            let nrm = mesh.normals.get(k).copied().unwrap_or([0.0, -1.0, 0.0]);
+            let nrm = if is_cad {
+                cad_normals[k]
+            } else {
+                mesh.normals.get(k).copied().unwrap_or([0.0, -1.0, 0.0])
+            };
             let nw = pose.rotation * v3(nrm);
             o.vertex([pw.x, pw.y, pw.z], [nw.x, nw.y, nw.z], *v);
         }
         o.tris = mesh.triangles.clone();
-        o.cull_back = true;
+        o.cull_back = !is_cad;
         b.push(o);
         cars.push(Car {
             id: (i + 1) as u16,
-            vehicle,
+            model,
             pose,
             mesh,
         });
@@ -459,7 +644,7 @@ fn buildings(b: &mut Builder, rng: &mut ChaCha8Rng, side: f64) {
 
 /// Side streets: a road stub leaving the main road at each junction (flush with the
 /// pavement), sometimes with a car waiting in it.
-fn side_streets(b: &mut Builder, rng: &mut ChaCha8Rng, cars: &mut Vec<(Vehicle, Se3)>) {
+fn side_streets(b: &mut Builder, rng: &mut ChaCha8Rng, cars: &mut Vec<(CarModel, Se3)>) {
     let path = b.path;
     let road_s = b.surface(SurfaceKind::Road);
     let up = [0.0, -1.0, 0.0];
@@ -506,7 +691,7 @@ fn side_streets(b: &mut Builder, rng: &mut ChaCha8Rng, cars: &mut Vec<(Vehicle, 
             let theta = (-heading.sin()).atan2(heading.cos());
             let rot = nalgebra::UnitQuaternion::from_axis_angle(&Vector3::y_axis(), theta);
             let pose = Se3::from_parts(nalgebra::Translation3::new(g[0], g[1] - h[1], g[2]), rot);
-            cars.push((vehicle, pose));
+            cars.push((CarModel::Procedural(vehicle), pose));
         }
     }
 }
@@ -656,13 +841,14 @@ fn street_furniture(b: &mut Builder, rng: &mut ChaCha8Rng, side: f64) {
     }
 }
 
-/// Parked cars along one side.
+/// Parked cars along one side (some replaced by CAD cars from `cad`).
 fn parked_cars(
     b: &Builder,
     rng: &mut ChaCha8Rng,
     side: f64,
     cfg: &WorldConfig,
-    out: &mut Vec<(Vehicle, Se3)>,
+    cad: &mut CadPicker,
+    out: &mut Vec<(CarModel, Se3)>,
 ) {
     let path = b.path;
     let len = path.length();
@@ -683,7 +869,8 @@ fn parked_cars(
         if angled {
             yaw += side * rng.random_range(0.25..0.6);
         }
-        let lat = side * (ROAD_HALF - params.width / 2.0 - rng.random_range(0.15..0.45));
+        let kerb_gap = rng.random_range(0.15..0.45);
+        let lat = side * (ROAD_HALF - params.width / 2.0 - kerb_gap);
         let k = (s_c / PATH_STEP) as usize;
         let mouth = b
             .junctions
@@ -692,8 +879,20 @@ fn parked_cars(
         if take && !mouth && k < path.points.len() {
             let (g, t) = path.at(s_c, lat);
             if !b.blocked(g, k, ROAD_HALF + 1.0) && !b.revisit[k] {
-                let vehicle = Vehicle::new(params);
-                let h = vehicle.half_extents();
+                // A CAD car keeps the slot's kerb gap: its own width moves it across the road.
+                let (model, h, g) = match cad.pick(l) {
+                    Some(c) => {
+                        let h = c.half_extents;
+                        let lat_cad = side * (ROAD_HALF - h[2] - kerb_gap);
+                        let (g, _) = path.at(s_c, lat_cad);
+                        (CarModel::Cad(c), h, g)
+                    }
+                    None => {
+                        let vehicle = Vehicle::new(params);
+                        let h = vehicle.half_extents();
+                        (CarModel::Procedural(vehicle), h, g)
+                    }
+                };
                 // Object x forward = road tangent rotated by yaw about the down axis.
                 let heading = t[1].atan2(t[0]) + yaw;
                 let (fx, fz) = (heading.cos(), heading.sin());
@@ -702,7 +901,7 @@ fn parked_cars(
                 let rot = nalgebra::UnitQuaternion::from_axis_angle(&Vector3::y_axis(), theta);
                 let pose =
                     Se3::from_parts(nalgebra::Translation3::new(g[0], g[1] - h[1], g[2]), rot);
-                out.push((vehicle, pose));
+                out.push((model, pose));
             }
         }
         s += l + gap + if angled { 1.5 } else { 0.0 };
@@ -716,9 +915,13 @@ impl World {
             .iter()
             .map(|c| CarInfo {
                 id: c.id,
-                params: c.vehicle.params().clone(),
+                params: c.vehicle().map(|v| v.params().clone()),
                 t_world_object: nfslam_kitti::se3_to_row_major(&c.pose),
-                half_extents: c.vehicle.half_extents(),
+                half_extents: c.half_extents(),
+                source: match &c.model {
+                    CarModel::Procedural(_) => None,
+                    CarModel::Cad(k) => Some(format!("mesh:{}", k.name)),
+                },
             })
             .collect()
     }

@@ -279,9 +279,10 @@ fn lidar_points_lie_on_gt_surfaces() {
             .fold(f64::INFINITY, f64::min);
         assert!(d < 1e-6, "car {} point {q} is {d} m off its mesh", car.id);
         // The mesh (32 cells across) approximates the analytic surface within a cell.
-        let he = car.vehicle.half_extents();
+        let vehicle = car.vehicle().expect("procedural world");
+        let he = vehicle.half_extents();
         let cell = 2.0 * (he[0].max(he[1]).max(he[2]) + 0.02) / 32.0;
-        let sd = car.vehicle.sdf([q.x, q.y, q.z]).abs();
+        let sd = vehicle.sdf([q.x, q.y, q.z]).abs();
         assert!(sd < cell, "{sd} vs cell {cell}");
         near += (sd < cell / 4.0) as usize;
         car_pts += 1;
