@@ -67,6 +67,8 @@ enum EvalCommand {
     Sim(nfslam_slam::sim_eval::cli::Args),
     /// Objects of a recording against ground truth: 3D IoU, chamfer distances, pose errors, counts.
     Objects(nfslam_harness::cli::ObjectsArgs),
+    /// The paper's Tables III/IV on synthetic sequences: generate, run every configuration, evaluate.
+    Tables(nfslam_harness::tables::TablesArgs),
 }
 
 #[derive(Subcommand)]
@@ -125,6 +127,7 @@ fn main() {
         Command::Eval(EvalCommand::Traj(a)) => nfslam_eval::cli::run(a),
         Command::Eval(EvalCommand::Sim(a)) => nfslam_slam::sim_eval::cli::run(a),
         Command::Eval(EvalCommand::Objects(a)) => nfslam_harness::cli::run_objects(a),
+        Command::Eval(EvalCommand::Tables(a)) => nfslam_harness::tables::run(a),
         Command::Bench(BenchCommand::Ipc(a)) => bench_ipc::run(a),
         Command::Bench(BenchCommand::Frontend(a)) => nfslam_vision::cli::run(a),
         Command::Bench(BenchCommand::Slam(a)) => nfslam_slam::cli::run(a),

@@ -7,11 +7,16 @@
 //! - [`estimates`]: the object map, keyframes and camera poses of a recording.
 //! - [`evaluate`]: `nfslam eval objects` (matching, 3D IoU, chamfer distances, pose errors,
 //!   counts).
+//! - [`tables`]: `nfslam eval tables` (sequences, runs of every configuration, the paper's
+//!   Tables III/IV analogues as Markdown/CSV/JSON).
+//! - [`plot`]: top-view PNGs (ground-truth and estimated boxes, mesh silhouettes, trajectory).
 //! - [`cli`]: the command-line entry points.
 
 pub mod cli;
 pub mod estimates;
 pub mod evaluate;
+pub mod plot;
+pub mod tables;
 pub mod truth;
 
 pub use estimates::{EstObject, Estimates};
