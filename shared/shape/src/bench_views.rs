@@ -97,6 +97,9 @@ pub struct ViewsRow {
     pub median_iterations: f64,
     /// Fits that failed (error, divergence or empty mesh).
     pub failures: usize,
+    /// Median fit time over the median fit time of the baseline row at the same Q
+    /// ([`ViewsReport::baseline`], measured in the same run).
+    pub time_ratio: f64,
     /// Per-shape IoU.
     pub per_shape_iou: Vec<f64>,
     /// Per-shape chamfer x 1000.
@@ -129,10 +132,24 @@ pub struct ViewsReport {
     pub config: ViewsBenchConfig,
     /// Rows.
     pub rows: Vec<ViewsRow>,
+    /// The row whose fit time the others are divided by (`dsp-stereo` when it ran, else the
+    /// first row).
+    pub baseline: String,
     /// Speed rows (nf at the largest Q).
     pub speed: Vec<SpeedRow>,
     /// Rays and points of the speed job (medians).
     pub speed_job: (f64, f64),
+    /// The 1-minute load average at the start and at the end (`/proc/loadavg`; NaN where it
+    /// cannot be read): the fit times are only comparable within one run.
+    pub load_average: [f64; 2],
+}
+
+/// The 1-minute load average (NaN where `/proc/loadavg` cannot be read).
+pub fn load_average() -> f64 {
+    std::fs::read_to_string("/proc/loadavg")
+        .ok()
+        .and_then(|s| s.split_whitespace().next()?.parse().ok())
+        .unwrap_or(f64::NAN)
 }
 
 /// One rendered scene.
@@ -550,6 +567,7 @@ pub fn run_views_bench(
         let o = row_options(name).ok_or_else(|| format!("unknown row {name:?}"))?;
         row_opts.push((name.clone(), o));
     }
+    let load_start = load_average();
     let seeds = split_seeds(split, cfg.shapes);
     let qmax = cfg.views.iter().copied().max().unwrap_or(1);
     let mut fnf = ObjectFitter::new(nf, 1000);
@@ -601,9 +619,26 @@ pub fn run_views_bench(
                     &s.iter().map(|x| x.iterations as f64).collect::<Vec<_>>(),
                 )[0],
                 failures: s.iter().filter(|x| x.failed).count(),
+                time_ratio: f64::NAN,
                 per_shape_iou: iou,
                 per_shape_chamfer: ch,
             });
+        }
+    }
+    let baseline = row_opts
+        .iter()
+        .find(|(n, _)| n == "dsp-stereo")
+        .or(row_opts.first())
+        .map(|(n, _)| n.clone())
+        .unwrap_or_default();
+    let base_ms: Vec<(usize, f64)> = rows
+        .iter()
+        .filter(|r| r.config == baseline)
+        .map(|r| (r.q, r.median_ms))
+        .collect();
+    for r in &mut rows {
+        if let Some((_, b)) = base_ms.iter().find(|(q, _)| *q == r.q) {
+            r.time_ratio = r.median_ms / b;
         }
     }
     let med = |v: &[Scored], f: fn(&Scored) -> f64| stats(&v.iter().map(f).collect::<Vec<_>>())[0];
@@ -640,8 +675,10 @@ pub fn run_views_bench(
     Ok(ViewsReport {
         config: cfg.clone(),
         rows,
+        baseline,
         speed: speed_rows,
         speed_job,
+        load_average: [load_start, load_average()],
     })
 }
 
@@ -649,17 +686,22 @@ impl ViewsReport {
     /// Markdown tables.
     pub fn markdown(&self) -> String {
         let mut s = format!(
-            "**Multi-view fits** ({} {} shapes, {} keypoints per view, disparity noise {} px)\n\n",
+            "**Multi-view fits** ({} {} shapes, {} keypoints per view, disparity noise {} px; one thread, load average {:.1} -> {:.1})\n\n",
             self.config.shapes,
             self.config.split,
             self.config.points_per_view,
-            self.config.disparity_sigma
+            self.config.disparity_sigma,
+            self.load_average[0],
+            self.load_average[1]
         );
-        s += "| Config | Q | IoU median | IoU mean | IoU std | Chamfer median | Chamfer mean | Chamfer std | Median fit (ms) | Median iterations | Failures |\n";
-        s += "|---|---|---|---|---|---|---|---|---|---|---|\n";
+        s += &format!(
+            "| Config | Q | IoU median | IoU mean | IoU std | Chamfer median | Chamfer mean | Chamfer std | Median fit (ms) | Time vs {} | Median iterations | Failures |\n",
+            self.baseline
+        );
+        s += "|---|---|---|---|---|---|---|---|---|---|---|---|\n";
         for r in &self.rows {
             s += &format!(
-                "| {} | {} | {:.4} | {:.4} | {:.4} | {:.3} | {:.3} | {:.3} | {:.1} | {:.0} | {} |\n",
+                "| {} | {} | {:.4} | {:.4} | {:.4} | {:.3} | {:.3} | {:.3} | {:.1} | {:.2} | {:.0} | {} |\n",
                 r.config,
                 r.q,
                 r.iou[0],
@@ -669,6 +711,7 @@ impl ViewsReport {
                 r.chamfer[1],
                 r.chamfer[2],
                 r.median_ms,
+                r.time_ratio,
                 r.median_iterations,
                 r.failures
             );
@@ -701,11 +744,11 @@ impl ViewsReport {
     /// CSV, one line per row.
     pub fn csv(&self) -> String {
         let mut s = String::from(
-            "config,q,iou_median,iou_mean,iou_std,chamfer_median,chamfer_mean,chamfer_std,median_ms,median_iterations,failures\n",
+            "config,q,iou_median,iou_mean,iou_std,chamfer_median,chamfer_mean,chamfer_std,median_ms,time_ratio,median_iterations,failures\n",
         );
         for r in &self.rows {
             s += &format!(
-                "{},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.3},{},{}\n",
+                "{},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.3},{:.4},{},{}\n",
                 r.config,
                 r.q,
                 r.iou[0],
@@ -715,6 +758,7 @@ impl ViewsReport {
                 r.chamfer[1],
                 r.chamfer[2],
                 r.median_ms,
+                r.time_ratio,
                 r.median_iterations,
                 r.failures
             );

@@ -1,5 +1,6 @@
 //! The shipped default weights load and reproduce the SDF values recorded when they were
-//! trained (`weights/recorded.json`, written by `nfslam train shape`).
+//! trained (`weights/recorded.json`, `weights/recorded_deepsdf64.json`, written by `nfslam
+//! train shape`).
 
 use nfslam_shape::cli::probe_points;
 use nfslam_shape::decoder::CODE_DIM;
@@ -40,6 +41,37 @@ fn shipped_weights_reproduce_recorded_sdf_values() {
     for k in 0..CODE_DIM {
         assert!((w[k] - w0[k]).abs() < 1e-9);
     }
+}
+
+#[test]
+fn shipped_64d_deepsdf_reproduces_its_recorded_sdf_values() {
+    let ds = ShapeModel::load(&ShapeModel::default_deepsdf64_path()).unwrap();
+    assert_eq!(ds.config.kind, ModelKind::Deepsdf);
+    assert_eq!(ds.code_dim(), 64);
+    assert!(ds.flow.is_none());
+    let p = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/weights/recorded_deepsdf64.json"
+    );
+    let rec: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(p).expect("recorded_deepsdf64.json"))
+            .expect("json");
+    let pts: Vec<[f64; 3]> = serde_json::from_value(rec["points"].clone()).unwrap();
+    for (a, b) in pts.iter().zip(probe_points()) {
+        for k in 0..3 {
+            assert!((a[k] - b[k]).abs() < 1e-12);
+        }
+    }
+    let want: Vec<f64> = serde_json::from_value(rec["sdf"].clone()).unwrap();
+    let got = ds.decoder.sdf(&pts, &ds.codes[0]);
+    assert_eq!(got.len(), want.len());
+    for (g, w) in got.iter().zip(&want) {
+        assert!((g - w).abs() < 1e-12, "{g} vs {w}");
+    }
+    // Trained codes: one per training shape, of the recorded scale.
+    assert_eq!(ds.codes.len(), 200);
+    let rms = (ds.codes.iter().flatten().map(|v| v * v).sum::<f64>() / (200.0 * 64.0)).sqrt();
+    assert!((rms - ds.config.code_sigma).abs() < 1e-12 * rms.max(1.0));
 }
 
 #[test]
