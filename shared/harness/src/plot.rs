@@ -77,28 +77,13 @@ impl Canvas {
     }
 
     fn triangle(&mut self, p: [[f64; 2]; 3], c: Rgb) {
-        let xmin = p
-            .iter()
-            .map(|q| q[0])
-            .fold(f64::INFINITY, f64::min)
-            .floor()
-            .max(0.0) as i64;
-        let xmax = p
-            .iter()
-            .map(|q| q[0])
-            .fold(f64::NEG_INFINITY, f64::max)
-            .ceil() as i64;
-        let ymin = p
-            .iter()
-            .map(|q| q[1])
-            .fold(f64::INFINITY, f64::min)
-            .floor()
-            .max(0.0) as i64;
-        let ymax = p
-            .iter()
-            .map(|q| q[1])
-            .fold(f64::NEG_INFINITY, f64::max)
-            .ceil() as i64;
+        // Pixel bounds of coordinate k, clipped below at 0 (above in the loops).
+        let span = |k: usize| {
+            let lo = p.iter().map(|q| q[k]).fold(f64::INFINITY, f64::min);
+            let hi = p.iter().map(|q| q[k]).fold(f64::NEG_INFINITY, f64::max);
+            (lo.floor().max(0.0) as i64, hi.ceil() as i64)
+        };
+        let ((xmin, xmax), (ymin, ymax)) = (span(0), span(1));
         let edge = |a: [f64; 2], b: [f64; 2], x: f64, y: f64| {
             (b[0] - a[0]) * (y - a[1]) - (b[1] - a[1]) * (x - a[0])
         };

@@ -342,14 +342,20 @@ fn run_one(
         .with_context(|| format!("starting {}", exe.display()))?;
     let seconds = t0.elapsed().as_secs_f64();
     let stdout = String::from_utf8_lossy(&out.stdout);
-    let summary: RunSummaryJson = serde_json::from_str(&stdout).with_context(|| {
-        format!(
-            "nfslam run on {} ({config}) exited with {} and printed no run summary; see {}",
-            seq_dir.display(),
-            out.status,
-            log.display()
-        )
-    })?;
+    let summary: RunSummaryJson = match serde_json::from_str(&stdout) {
+        Ok(s) => s,
+        Err(_) => {
+            let text = std::fs::read_to_string(&log).unwrap_or_default();
+            let lines: Vec<&str> = text.lines().collect();
+            let tail = lines[lines.len().saturating_sub(6)..].join("\n  ");
+            bail!(
+                "nfslam run on {} ({config}) exited with {} and printed no run summary; {}:\n  {tail}",
+                seq_dir.display(),
+                out.status,
+                log.display()
+            );
+        }
+    };
     std::fs::write(
         &done,
         serde_json::to_string_pretty(&serde_json::json!({
