@@ -79,6 +79,43 @@ pub fn se3_log(t: &Se3) -> Vector6<f64> {
     xi
 }
 
+/// The coupling block `Q(rho, phi)` of the SE(3) left Jacobian (Barfoot, "State Estimation for
+/// Robotics", eq. 7.86), with `phi` the rotation and `rho` the translation part of the tangent.
+fn se3_q(phi: &Vector3<f64>, rho: &Vector3<f64>) -> Matrix3<f64> {
+    let th2 = phi.norm_squared();
+    let (p, r) = (hat(phi), hat(rho));
+    let (c1, c2, c3) = if th2 < 1e-8 {
+        (1.0 / 6.0, 1.0 / 24.0, 1.0 / 120.0)
+    } else {
+        let th = th2.sqrt();
+        let (s, c) = th.sin_cos();
+        (
+            (th - s) / (th2 * th),
+            (th2 + 2.0 * c - 2.0) / (2.0 * th2 * th2),
+            (2.0 * th - 3.0 * s + th * c) / (2.0 * th2 * th2 * th),
+        )
+    };
+    let prp = p * r * p;
+    0.5 * r
+        + c1 * (p * r + r * p + prp)
+        + c2 * (p * p * r + r * p * p - 3.0 * prp)
+        + c3 * (prp * p + p * prp)
+}
+
+/// Inverse of the SE(3) left Jacobian at `xi = [omega; upsilon]`:
+/// `log(exp(delta) * exp(xi)) = xi + J_l^-1(xi) delta + O(|delta|^2)`.
+pub fn se3_left_jacobian_inv(xi: &Vector6<f64>) -> nalgebra::Matrix6<f64> {
+    let w = xi.fixed_rows::<3>(0).into_owned();
+    let u = xi.fixed_rows::<3>(3).into_owned();
+    let ji = so3_left_jacobian_inv(&w);
+    let q = se3_q(&w, &u);
+    let mut out = nalgebra::Matrix6::zeros();
+    out.fixed_view_mut::<3, 3>(0, 0).copy_from(&ji);
+    out.fixed_view_mut::<3, 3>(3, 3).copy_from(&ji);
+    out.fixed_view_mut::<3, 3>(3, 0).copy_from(&(-ji * q * ji));
+    out
+}
+
 /// The adjoint of SE(3) in the `[omega; upsilon]` ordering:
 /// `T exp(xi) T^-1 = exp(Ad(T) xi)`.
 pub fn se3_adjoint(t: &Se3) -> nalgebra::Matrix6<f64> {
@@ -165,5 +202,31 @@ mod tests {
         let lhs = t * se3_exp(&x) * t.inverse();
         let rhs = se3_exp(&(se3_adjoint(&t) * x));
         assert!((lhs.to_homogeneous() - rhs.to_homogeneous()).norm() < 1e-10);
+    }
+    #[test]
+    fn se3_left_jacobian_inverse_matches_finite_differences() {
+        for a in [
+            [0.3, -0.2, 0.5, 1.0, -2.0, 0.7],
+            [1e-6, 2e-6, -1e-6, 0.4, 0.1, -0.3],
+            [0.0, 0.0, 0.0, 1.0, 2.0, 3.0],
+            [2.0, -1.0, 0.5, -3.0, 0.2, 5.0],
+        ] {
+            let x = xi(a);
+            let t = se3_exp(&x);
+            let ji = se3_left_jacobian_inv(&x);
+            let h = 1e-6;
+            for c in 0..6 {
+                let mut d = Vector6::zeros();
+                d[c] = h;
+                let p = se3_log(&(se3_exp(&d) * t));
+                let m = se3_log(&(se3_exp(&-d) * t));
+                let fd = (p - m) / (2.0 * h);
+                let an = ji.column(c);
+                assert!(
+                    (fd - an).norm() < 1e-6 * (1.0 + an.norm()),
+                    "{x} col {c}: {fd} vs {an}"
+                );
+            }
+        }
     }
 }
