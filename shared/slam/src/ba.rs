@@ -4,6 +4,7 @@
 use nfslam_geometry::{CHI2_MONO_95, CHI2_STEREO_95};
 
 use crate::graph::solver::{Graph, LmOptions, LmReport, SolveError};
+use crate::object_nodes::CHI2_6D_95;
 
 /// Early exit: a phase stops once an accepted step lowers the robust cost by less than this
 /// fraction (the remaining steps would move poses by far less than their uncertainty).
@@ -21,9 +22,9 @@ pub struct BaReport {
 }
 
 /// ORB-SLAM2's local BA schedule on a prepared graph: `iters.0` LM iterations, then every
-/// active factor whose chi2 exceeds its gate (7.815 for 3-d residuals, 5.991 for 2-d) or whose
-/// point is behind the camera is deactivated, then `iters.1` more iterations. Factors already
-/// undefined at the start are deactivated first.
+/// active factor whose chi2 exceeds its gate (12.592 for 6-d camera-object residuals, 7.815 for
+/// 3-d, 5.991 for 2-d) or whose point is behind the camera is deactivated, then `iters.1` more
+/// iterations. Factors already undefined at the start are deactivated first.
 pub fn bundle_adjust(g: &mut Graph, iters: (usize, usize)) -> Result<BaReport, SolveError> {
     // Observations that are undefined at the start (point behind the camera) are outliers.
     let mut outliers = Vec::new();
@@ -42,10 +43,10 @@ pub fn bundle_adjust(g: &mut Graph, iters: (usize, usize)) -> Result<BaReport, S
         if !g.active[i] {
             continue;
         }
-        let gate = if g.factors[i].dim() >= 3 {
-            CHI2_STEREO_95
-        } else {
-            CHI2_MONO_95
+        let gate = match g.factors[i].dim() {
+            d if d >= 6 => CHI2_6D_95,
+            d if d >= 3 => CHI2_STEREO_95,
+            _ => CHI2_MONO_95,
         };
         match g.chi2(i) {
             Some(c) if c <= gate => {}

@@ -26,6 +26,7 @@ pub mod graph;
 pub mod loop_closing;
 pub mod map;
 pub mod matcher;
+pub mod object_nodes;
 pub mod pose_graph;
 pub mod pose_opt;
 pub mod sim_eval;

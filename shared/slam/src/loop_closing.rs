@@ -7,7 +7,9 @@
 //! keyframes; descriptor matches between the two keyframes' map points and an SE3 RANSAC on
 //! their 3D positions (stereo, so the scale is known), refined by pose optimisation against the
 //! loop keyframe's neighbourhood; correction of the current neighbourhood, point fusion, an
-//! essential-graph optimisation ([`crate::pose_graph`]) and a global bundle adjustment.
+//! essential-graph optimisation ([`crate::pose_graph`]) and a global bundle adjustment. Object
+//! nodes of the joint graph move with their anchor keyframes at both corrections and join the
+//! global BA with their camera-object factors.
 //!
 //! Relocalisation when lost: bag-of-words candidates, descriptor matches to their map points,
 //! RANSAC over the stereo 3D-3D matches (3-point Umeyama), pose optimisation, then search by
@@ -25,6 +27,7 @@ use crate::ba::bundle_adjust;
 use crate::frame::{Keypoint, hamming};
 use crate::map::{KfId, PointId};
 use crate::matcher::{Frame, ProjectionQuery, TH_LOW, search_by_projection};
+use crate::object_nodes::move_with_anchors;
 use crate::pose_graph::{PoseEdge, optimize as optimize_pose_graph};
 use crate::tracker::{LocalProblem, TrackError, Tracker};
 use crate::vocab::{BowVector, score};
@@ -425,6 +428,12 @@ impl Tracker {
                 }
             }
         }
+        // Object nodes anchored in the neighbourhood move with it.
+        let corrections: BTreeMap<KfId, (Se3, Se3)> = corrected
+            .iter()
+            .map(|(&c, t)| (c, (old_poses[&c], *t)))
+            .collect();
+        move_with_anchors(&mut self.map, &corrections);
         for (&c, t) in &corrected {
             self.map.set_keyframe_pose(c, *t);
         }
@@ -628,6 +637,13 @@ impl Tracker {
             self.map
                 .set_point_pos(p, (delta * nalgebra::Point3::from(pos)).coords);
         }
+        // Object nodes follow their anchor keyframe.
+        let corrections: BTreeMap<KfId, (Se3, Se3)> = ids
+            .iter()
+            .enumerate()
+            .map(|(i, &k)| (k, (before[i], poses[i])))
+            .collect();
+        move_with_anchors(&mut self.map, &corrections);
         for (i, &k) in ids.iter().enumerate() {
             self.map.set_keyframe_pose(k, poses[i]);
         }

@@ -7,6 +7,7 @@ use nalgebra::Vector3;
 use nfslam_geometry::Se3;
 
 use crate::frame::{Descriptor, Grid, Keypoint, ScalePyramid, hamming};
+use crate::object_nodes::{ObjectId, ObjectNode};
 
 /// Keyframe id (increasing in creation order).
 pub type KfId = u64;
@@ -143,8 +144,11 @@ pub struct Map {
     pub keyframes: BTreeMap<KfId, Arc<KeyFrame>>,
     /// Map points by id (read through `Arc`; change them with [`Map::point_mut`]).
     pub points: BTreeMap<PointId, Arc<MapPoint>>,
+    /// Object pose nodes of the joint graph by id ([`crate::object_nodes`]).
+    pub objects: BTreeMap<ObjectId, ObjectNode>,
     next_kf: KfId,
     next_point: PointId,
+    object_revision: u64,
     changes: ChangeLog,
     /// Erased keyframes: their spanning-tree parent then and `T_kf_parent` (for trajectories).
     erased: BTreeMap<KfId, (KfId, Se3)>,
@@ -163,6 +167,8 @@ pub struct MapChanges {
     pub removed_keyframes: Vec<KfId>,
     /// Whether a loop was closed since the last call.
     pub loop_closed: bool,
+    /// Object nodes that are new or whose pose moved.
+    pub objects: Vec<ObjectId>,
 }
 
 #[derive(Clone, Debug, Default)]
@@ -172,6 +178,7 @@ struct ChangeLog {
     removed_points: BTreeSet<PointId>,
     removed_keyframes: BTreeSet<KfId>,
     loop_closed: bool,
+    objects: BTreeSet<ObjectId>,
 }
 
 impl Map {
@@ -192,6 +199,34 @@ impl Map {
             removed_points: c.removed_points.into_iter().collect(),
             removed_keyframes: c.removed_keyframes.into_iter().collect(),
             loop_closed: c.loop_closed,
+            objects: c
+                .objects
+                .into_iter()
+                .filter(|o| self.objects.contains_key(o))
+                .collect(),
+        }
+    }
+
+    /// Inserts or replaces an object node (recorded as a change); it gets a new revision.
+    pub fn set_object(&mut self, id: ObjectId, mut node: ObjectNode) {
+        self.object_revision += 1;
+        node.revision = self.object_revision;
+        self.changes.objects.insert(id);
+        self.objects.insert(id, node);
+    }
+
+    /// Removes an object node.
+    pub fn remove_object(&mut self, id: ObjectId) -> Option<ObjectNode> {
+        self.objects.remove(&id)
+    }
+
+    /// Sets the pose `T_wo` of an object node (recorded as a change).
+    pub fn set_object_pose(&mut self, id: ObjectId, t_wo: Se3) {
+        if let Some(n) = self.objects.get_mut(&id) {
+            if n.t_wo != t_wo {
+                self.changes.objects.insert(id);
+            }
+            n.t_wo = t_wo;
         }
     }
 
@@ -202,7 +237,9 @@ impl Map {
             keyframes: self.keyframes.clone(),
             points: self.points.clone(),
             next_kf: self.next_kf,
+            objects: self.objects.clone(),
             next_point: self.next_point,
+            object_revision: self.object_revision,
             changes: ChangeLog::default(),
             erased: self.erased.clone(),
         }
@@ -220,7 +257,24 @@ impl Map {
             .removed_keyframes
             .extend(mine.removed_keyframes);
         other.changes.loop_closed |= mine.loop_closed;
+        // Object nodes are written by the owner (the object library) while local mapping runs:
+        // keep those writes, take local mapping's moves of the others.
+        other.objects = self.merged_object_nodes(&other);
+        other.object_revision = other.object_revision.max(self.object_revision);
+        other.changes.objects.extend(mine.objects);
         *self = other;
+    }
+
+    /// The keyframe that stands for `kf` in this map: itself if it exists, else the nearest
+    /// existing ancestor through the spanning-tree parents erased keyframes had.
+    pub(crate) fn surviving_keyframe(&self, mut kf: KfId) -> Option<KfId> {
+        for _ in 0..=self.erased.len() {
+            if self.keyframes.contains_key(&kf) {
+                return Some(kf);
+            }
+            kf = self.erased.get(&kf)?.0;
+        }
+        None
     }
 
     /// A keyframe to change (copied first if a snapshot shares it).
@@ -599,5 +653,16 @@ impl Map {
         }
         self.keyframes.remove(&kf);
         self.changes.removed_keyframes.insert(kf);
+        // Object nodes lose the keyframe's measurement; one anchored there moves to the
+        // parent (or its oldest remaining measuring keyframe).
+        for n in self.objects.values_mut() {
+            n.measurements.remove(&kf);
+            if n.anchor == kf {
+                n.anchor = parent
+                    .filter(|p| self.keyframes.contains_key(p))
+                    .or_else(|| n.measurements.keys().next().copied())
+                    .unwrap_or(n.anchor);
+            }
+        }
     }
 }

@@ -44,6 +44,7 @@ use crate::graph::stereo::StereoFactor;
 use crate::graph::{Factor, Robust, Values};
 use crate::map::{KeyFrame, KfId, Map, MapChanges, PointId};
 use crate::matcher::{Frame, ProjectionQuery, search_by_descriptor, search_by_projection};
+use crate::object_nodes::{ObjectBlock, add_object_factors, apply_object_block};
 use crate::pose_opt::{PoseObservation, optimize_pose};
 use crate::triangulate::{TriangulationParams, create_new_points};
 use crate::vocab::{BowVector, KeyframeDatabase, Vocabulary};
@@ -892,9 +893,12 @@ impl Tracker {
 
     /// Writes an optimised problem back: free poses, points, and outlier observations erased.
     pub(crate) fn apply_problem(&mut self, problem: &LocalProblem, outliers: &[usize]) {
-        // Outlier observations leave the map.
-        let mut erase: Vec<(PointId, KfId)> =
-            outliers.iter().map(|&f| problem.factor_obs[f]).collect();
+        // Outlier observations leave the map (camera-object factors stay: the next fit
+        // replaces them).
+        let mut erase: Vec<(PointId, KfId)> = outliers
+            .iter()
+            .filter_map(|&f| problem.factor_obs.get(f).copied())
+            .collect();
         erase.sort_unstable();
         for (i, &id) in problem.pose_ids.iter().enumerate() {
             if !problem.graph.fixed_poses[i] {
@@ -905,6 +909,7 @@ impl Tracker {
         for (j, &id) in problem.point_ids.iter().enumerate() {
             self.map.set_point_pos(id, problem.graph.values.points[j]);
         }
+        apply_object_block(&mut self.map, &problem.graph, &problem.objects);
         for (p, k) in erase {
             self.map.erase_observation(p, k);
         }
@@ -970,13 +975,16 @@ pub struct LocalProblem {
     pub pose_ids: Vec<KfId>,
     /// Map point id of each point.
     pub point_ids: Vec<PointId>,
-    /// (point, keyframe) of each factor.
+    /// (point, keyframe) of each point factor (the camera-object factors follow them).
     pub factor_obs: Vec<(PointId, KfId)>,
+    /// Object pose nodes and camera-object factors of the joint graph.
+    pub objects: ObjectBlock,
 }
 
 impl LocalProblem {
     /// Builds the local BA of `local` keyframes: every point they see, every keyframe that sees
-    /// those points (non-local ones and the map's first keyframe fixed).
+    /// those points (non-local ones and the map's first keyframe fixed), and every object node
+    /// measured from a local keyframe ([`add_object_factors`]).
     pub fn build(map: &Map, local: &[KfId], pyr: &ScalePyramid, cam: &StereoCamera) -> Self {
         let first = map.keyframes.keys().next().copied();
         let local_set: BTreeSet<KfId> = local.iter().copied().collect();
@@ -1036,11 +1044,14 @@ impl LocalProblem {
                 factor_obs.push((*p, *kf));
             }
         }
+        let mut pose_ids = pose_ids;
+        let objects = add_object_factors(map, &local_set, &mut graph, &mut pose_ids);
         Self {
             graph,
             pose_ids,
             point_ids,
             factor_obs,
+            objects,
         }
     }
 }

@@ -4,12 +4,16 @@
 //!   tangent `[omega; upsilon]`) and 3D points (3-DoF, eliminated by the Schur complement).
 //! - Factors implement [`Factor`]: they name their variables and return a whitened residual
 //!   with one Jacobian per variable. A new residual type is one small file implementing the
-//!   trait ([`stereo::StereoFactor`], [`mono::MonoFactor`]); the solver ([`solver`]) never
-//!   knows which factor types exist.
+//!   trait ([`stereo::StereoFactor`], [`mono::MonoFactor`], the joint graph's
+//!   [`object::CameraObjectFactor`]); the solver ([`solver`]) never knows which factor types
+//!   exist.
+//! - A pose variable is any left-perturbed SE3: camera poses `T_cw`, and object pose nodes
+//!   `T_wo` of the joint graph ([`crate::object_nodes`]).
 //! - Constraint: a factor may touch any number of poses but at most one point (this is what
 //!   makes point blocks 3x3 block-diagonal for the Schur complement).
 
 pub mod mono;
+pub mod object;
 pub mod solver;
 pub mod stereo;
 
