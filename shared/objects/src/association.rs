@@ -1,0 +1,248 @@
+//! Association of a keyframe's instances with the object landmarks (paper III-B): one object
+//! per physical vehicle.
+//!
+//! Evidence per (instance, object) pair, all computed from the current map:
+//! - **shared map points, majority vote**: each depth-consistent map point of the instance
+//!   votes for the object that holds it (the object in whose masks it was seen most often);
+//!   an object needs `min_votes` votes and at least half of the instance's votes;
+//! - **3D proximity**: the distance from the instance's 3D centroid to the object's box;
+//! - **detector track ids** when present: the same track id as the object's last observation
+//!   relaxes the proximity gate (`track_near` instead of `near`) but never suffices alone:
+//!   real detectors switch ids.
+//!
+//! A pair is admissible when the classes agree and either the vote test passes (and the
+//! instance is within `max_vote_distance` of the object, so points fused across vehicles
+//! cannot jump far), or it is within `near`, or within `track_near` with the same track id.
+//! Admissible pairs are taken greedily by score (votes, then proximity and track agreement;
+//! ties by object then instance index): each object takes at most one instance per keyframe.
+
+use std::collections::BTreeMap;
+
+use nalgebra::Vector3;
+
+use crate::messages::ObjectId;
+use crate::segment::InstanceObservation;
+
+/// Settings of the association.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct AssociationParams {
+    /// Votes an object needs.
+    pub min_votes: usize,
+    /// Instance centroid within this distance of the object's box: associated, metres.
+    pub near: f64,
+    /// The same, with the same detector track id, metres.
+    pub track_near: f64,
+    /// Votes from an object farther than this are ignored, metres.
+    pub max_vote_distance: f64,
+}
+
+impl Default for AssociationParams {
+    fn default() -> Self {
+        Self {
+            min_votes: 3,
+            near: 0.8,
+            track_near: 2.0,
+            max_vote_distance: 3.0,
+        }
+    }
+}
+
+/// What the association needs to know about an object.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Candidate {
+    /// The object.
+    pub id: ObjectId,
+    /// Its class.
+    pub class_id: u16,
+    /// Distance from a world point to the object (its box; its last centroid if it has none).
+    pub reference: Reference,
+    /// Track id of its last observation (0 = none).
+    pub last_track_id: u32,
+}
+
+/// The spatial extent of an object for the proximity test.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Reference {
+    /// An oriented box.
+    Box(crate::box3d::Box3),
+    /// A point (an object without a box yet).
+    Point(Vector3<f64>),
+}
+
+impl Reference {
+    /// Distance from a world point.
+    pub fn distance(&self, p: &Vector3<f64>) -> f64 {
+        match self {
+            Reference::Box(b) => b.distance(p),
+            Reference::Point(c) => (p - c).norm(),
+        }
+    }
+}
+
+/// One decided pair.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Match {
+    /// Index into the instances.
+    pub instance: usize,
+    /// The object.
+    pub object: ObjectId,
+    /// Votes it had.
+    pub votes: usize,
+    /// Distance of the instance centroid to the object, metres (infinite without a centroid).
+    pub distance: f64,
+}
+
+/// Associates instances (of one keyframe) with candidates. `owner` maps a map point to the
+/// object that holds it. Returns the matches (sorted by instance) and the indices of unmatched
+/// instances.
+pub fn associate(
+    instances: &[InstanceObservation],
+    candidates: &[Candidate],
+    owner: &BTreeMap<u64, ObjectId>,
+    params: &AssociationParams,
+) -> (Vec<Match>, Vec<usize>) {
+    let by_id: BTreeMap<ObjectId, &Candidate> = candidates.iter().map(|c| (c.id, c)).collect();
+    // (score, object, instance, votes, distance); higher score first.
+    let mut pairs: Vec<(f64, ObjectId, usize, usize, f64)> = Vec::new();
+    for (ii, inst) in instances.iter().enumerate() {
+        let mut votes: BTreeMap<ObjectId, usize> = BTreeMap::new();
+        for p in &inst.points {
+            if let Some(o) = owner.get(p) {
+                *votes.entry(*o).or_default() += 1;
+            }
+        }
+        let total: usize = votes.values().sum();
+        for c in candidates {
+            if c.class_id != inst.class_id {
+                continue;
+            }
+            let v = votes.get(&c.id).copied().unwrap_or(0);
+            let d = inst
+                .centroid
+                .map_or(f64::INFINITY, |x| c.reference.distance(&x));
+            let track = inst.track_id != 0 && inst.track_id == c.last_track_id;
+            let by_votes = v >= params.min_votes && 2 * v >= total && d <= params.max_vote_distance;
+            let by_near = d <= params.near;
+            let by_track = track && d <= params.track_near;
+            if !(by_votes || by_near || by_track) {
+                continue;
+            }
+            let score =
+                v as f64 + 5.0 * (params.track_near - d).max(0.0) + if track { 3.0 } else { 0.0 };
+            pairs.push((score, c.id, ii, v, d));
+        }
+    }
+    pairs.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
+    let mut taken_obj = std::collections::BTreeSet::new();
+    let mut taken_inst = vec![false; instances.len()];
+    let mut matches = Vec::new();
+    for (_, o, ii, v, d) in pairs {
+        if taken_inst[ii] || !by_id.contains_key(&o) || !taken_obj.insert(o) {
+            continue;
+        }
+        taken_inst[ii] = true;
+        matches.push(Match {
+            instance: ii,
+            object: o,
+            votes: v,
+            distance: d,
+        });
+    }
+    matches.sort_by_key(|m| m.instance);
+    let unmatched = (0..instances.len()).filter(|&i| !taken_inst[i]).collect();
+    (matches, unmatched)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::box3d::Box3;
+
+    fn inst(points: Vec<u64>, centroid: [f64; 3], track: u32) -> InstanceObservation {
+        InstanceObservation {
+            index: 0,
+            class_id: 1,
+            score: 1.0,
+            bbox: [0.0, 0.0, 10.0, 10.0],
+            track_id: track,
+            keypoints: vec![],
+            all_points: points.clone(),
+            points,
+            positions: vec![],
+            median_depth: Some(10.0),
+            window: Some((9.0, 11.0)),
+            centroid: Some(Vector3::from(centroid)),
+        }
+    }
+
+    fn car_box(x: f64) -> Reference {
+        Reference::Box(
+            Box3::from_axes(
+                Vector3::new(x, 0.8, 10.0),
+                Vector3::x(),
+                Vector3::y(),
+                Vector3::new(4.0, 1.5, 1.8),
+            )
+            .unwrap(),
+        )
+    }
+
+    fn cand(id: ObjectId, x: f64, track: u32) -> Candidate {
+        Candidate {
+            id,
+            class_id: 1,
+            reference: car_box(x),
+            last_track_id: track,
+        }
+    }
+
+    #[test]
+    fn votes_proximity_and_track_ids_each_play_their_part() {
+        // Two parked cars 5 m apart (boxes 1 m apart), objects 1 and 2.
+        let cands = vec![cand(1, 0.0, 7), cand(2, 5.0, 8)];
+        let mut owner = BTreeMap::new();
+        for p in 0..10 {
+            owner.insert(p, 1);
+        }
+        for p in 10..20 {
+            owner.insert(p, 2);
+        }
+        let p = AssociationParams::default();
+        // Majority of votes for object 2 although the centroid is between the cars.
+        let a = inst(vec![3, 11, 12, 13, 14, 15], [2.5, 0.8, 10.0], 0);
+        // No shared points, but inside object 1's box.
+        let b = inst(vec![100, 101], [0.5, 0.9, 10.2], 0);
+        let (m, un) = associate(&[a.clone(), b.clone()], &cands, &owner, &p);
+        assert_eq!(
+            m.iter().map(|x| (x.instance, x.object)).collect::<Vec<_>>(),
+            vec![(0, 2), (1, 1)]
+        );
+        assert!(un.is_empty());
+        // Track ids alone never associate: far away with object 1's track id.
+        let far = inst(vec![200], [0.0, 0.8, 30.0], 7);
+        let (m, un) = associate(&[far], &cands, &owner, &p);
+        assert!(m.is_empty() && un == vec![0]);
+        // A switched track id (object 2's) next to object 1 still goes to object 1.
+        let switched = inst(vec![201], [0.3, 0.8, 11.2], 8);
+        let (m, _) = associate(&[switched], &cands, &owner, &p);
+        assert_eq!(m[0].object, 1);
+        // Near enough for the track gate only: associated with the track id, not without.
+        let edge = inst(vec![202], [-3.3, 0.8, 10.0], 7);
+        let (m, _) = associate(std::slice::from_ref(&edge), &cands, &owner, &p);
+        assert_eq!(m.len(), 1);
+        let mut no_track = edge;
+        no_track.track_id = 0;
+        assert!(associate(&[no_track], &cands, &owner, &p).0.is_empty());
+        // Votes from an object far away (points fused across vehicles) are ignored.
+        let jump = inst(vec![11, 12, 13, 14], [5.0, 0.8, 20.0], 0);
+        assert!(associate(&[jump], &cands, &owner, &p).0.is_empty());
+        // Each object takes one instance per keyframe: the better one.
+        let (m, un) = associate(&[b.clone(), b], &cands, &owner, &p);
+        assert_eq!(m.len(), 1);
+        assert_eq!(un.len(), 1);
+        // Classes must agree.
+        let mut ped = a;
+        ped.class_id = 2;
+        assert!(associate(&[ped], &cands, &owner, &p).0.is_empty());
+    }
+}

@@ -1,0 +1,624 @@
+//! 3D box initialisation (paper III-C): the stereo method of Li et al. 2018 with the viewpoint
+//! classifier replaced by a discretised PCA orientation of the object's points.
+//!
+//! 1. The box stands on the ground plane ([`crate::ground`]): its y axis is the plane's down
+//!    normal and its bottom face lies on the plane.
+//! 2. Yaw: the principal axis of the object's points projected on the ground, discretised to
+//!    `yaw_step` bins. A partial view (only the rear, or one side) makes the principal axis
+//!    ambiguous, so the candidates are the bins around the principal axis *and* around its
+//!    perpendicular.
+//! 3. Per candidate, the box is refined by the best fit of its projection to the 2D boxes of the
+//!    sub-graph's keyframes (Li et al.'s edge constraints: each image edge of the detection is
+//!    the extreme projection of a box corner), with the points inside the box and the
+//!    dimensions near the class prior adjusted to the points' extent; parameters: centre on
+//!    the ground (2), yaw, length, width, height; Levenberg-Marquardt on robust residuals.
+//!    Detection edges at the image border (truncated) or next to a nearer instance (occluded)
+//!    constrain nothing and are left out by the caller ([`BoxView::edges`]).
+//! 4. The lowest cost wins; the heading sign (a box is symmetric) points along `heading_hint`.
+//!
+//! The result is `T_world_object` in the normalised-frame convention ([`Box3::t_world_object`]).
+
+use nalgebra::{DMatrix, DVector, Vector2, Vector3};
+use nfslam_geometry::{Se3, StereoCamera};
+
+use crate::box3d::{Box3, project_box};
+use crate::ground::Plane;
+
+/// Dimensions prior of a class: `(length, height, width)` means and standard deviations.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ClassPrior {
+    /// Mean `(length, height, width)`, metres.
+    pub mean: Vector3<f64>,
+    /// Standard deviation of each, metres.
+    pub sigma: Vector3<f64>,
+}
+
+impl ClassPrior {
+    /// Cars (KITTI-MOTS class 1): a compromise of KITTI's mean car (3.9 x 1.5 x 1.6 m) and
+    /// the procedural family's (4.6 x 1.6 x 1.8 m), loose enough for vans.
+    pub fn car() -> Self {
+        Self {
+            mean: Vector3::new(4.3, 1.55, 1.78),
+            sigma: Vector3::new(0.5, 0.2, 0.12),
+        }
+    }
+
+    /// The prior of a detector class (cars for every vehicle class; 2 = pedestrian).
+    pub fn for_class(class_id: u16) -> Self {
+        match class_id {
+            2 => Self {
+                mean: Vector3::new(0.8, 1.75, 0.6),
+                sigma: Vector3::new(0.2, 0.15, 0.15),
+            },
+            _ => Self::car(),
+        }
+    }
+}
+
+/// One keyframe's 2D evidence.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BoxView {
+    /// Pose `T_cw` (world to camera).
+    pub t_cw: Se3,
+    /// Camera.
+    pub camera: StereoCamera,
+    /// Detection box `[x_min, y_min, x_max, y_max]`, pixels.
+    pub bbox: [f64; 4],
+    /// Which edges constrain the box (left, top, right, bottom): false when truncated by the
+    /// image border or occluded by a nearer instance.
+    pub edges: [bool; 4],
+}
+
+impl BoxView {
+    /// Edge flags of a box: edges within `border` pixels of the image border are truncated.
+    pub fn untruncated_edges(bbox: &[f64; 4], camera: &StereoCamera, border: f64) -> [bool; 4] {
+        [
+            bbox[0] > border,
+            bbox[1] > border,
+            bbox[2] < camera.width as f64 - 1.0 - border,
+            bbox[3] < camera.height as f64 - 1.0 - border,
+        ]
+    }
+}
+
+/// Settings of the initialisation.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct InitParams {
+    /// Yaw bin width, degrees.
+    pub yaw_step_deg: f64,
+    /// Bins tried on each side of the principal axis and of its perpendicular.
+    pub yaw_bins: i32,
+    /// Pixel standard deviation of a detection edge.
+    pub sigma_px: f64,
+    /// Huber threshold of edge residuals, in standard deviations.
+    pub huber_px: f64,
+    /// Standard deviation of a point outside the box, metres.
+    pub sigma_point: f64,
+    /// Huber threshold of point residuals, in standard deviations.
+    pub huber_point: f64,
+    /// Levenberg-Marquardt iterations per candidate.
+    pub iterations: usize,
+}
+
+impl Default for InitParams {
+    fn default() -> Self {
+        Self {
+            yaw_step_deg: 15.0,
+            yaw_bins: 2,
+            sigma_px: 3.0,
+            huber_px: 2.0,
+            sigma_point: 0.1,
+            huber_point: 2.0,
+            iterations: 25,
+        }
+    }
+}
+
+/// Why no box could be initialised.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum InitError {
+    /// Too few finite points.
+    #[error("{0} finite points (need 3)")]
+    TooFewPoints(usize),
+    /// The ground plane is unusable.
+    #[error("ground plane has a non-finite or zero normal")]
+    BadGround,
+    /// No candidate converged to a finite box.
+    #[error("no yaw candidate gave a finite box")]
+    NoFiniteBox,
+}
+
+/// What the initialisation found.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct InitResult {
+    /// The box.
+    pub bbox: Box3,
+    /// Final robust cost of the winning candidate.
+    pub cost: f64,
+    /// Yaw of the principal axis (radians, in the ground basis), before discretisation.
+    pub pca_yaw: f64,
+    /// Candidates evaluated.
+    pub candidates: usize,
+    /// Edge constraints used (over all views).
+    pub edges_used: usize,
+}
+
+/// Ground basis: `e1` along the projected hint, `e2 = down x e1`, and the 2D coordinates of a
+/// point.
+struct Basis {
+    down: Vector3<f64>,
+    e1: Vector3<f64>,
+    e2: Vector3<f64>,
+    plane: Plane,
+}
+
+impl Basis {
+    fn new(plane: &Plane, hint: &Vector3<f64>) -> Option<Basis> {
+        let down = plane.down.try_normalize(1e-9)?;
+        let mut e1 = (hint - down * down.dot(hint)).try_normalize(1e-9);
+        if e1.is_none() {
+            let h = if down.x.abs() < 0.9 {
+                Vector3::x()
+            } else {
+                Vector3::z()
+            };
+            e1 = (h - down * down.dot(&h)).try_normalize(1e-9);
+        }
+        let e1 = e1?;
+        let e2 = down.cross(&e1);
+        Some(Basis {
+            down,
+            e1,
+            e2,
+            plane: Plane {
+                down,
+                offset: plane.offset / plane.down.norm(),
+            },
+        })
+    }
+
+    fn uv(&self, p: &Vector3<f64>) -> Vector2<f64> {
+        Vector2::new(p.dot(&self.e1), p.dot(&self.e2))
+    }
+
+    /// World direction of yaw `a` on the ground (a = 0 along e1).
+    fn dir(&self, a: f64) -> Vector3<f64> {
+        self.e1 * a.cos() + self.e2 * a.sin()
+    }
+
+    /// The box of parameters `(u, v, yaw, length, width, height)`: footprint centre `(u, v)`
+    /// on the plane, bottom on the plane.
+    fn make(&self, x: &[f64]) -> Option<Box3> {
+        let dims = Vector3::new(x[3], x[5], x[4]);
+        if !dims.iter().all(|d| d.is_finite() && *d > 0.05) {
+            return None;
+        }
+        let foot = self.e1 * x[0] + self.e2 * x[1] + self.down * self.plane.offset;
+        let center = foot - self.down * (0.5 * x[5]);
+        Box3::from_axes(center, self.dir(x[2]), self.down, dims)
+    }
+}
+
+fn huber_residual(r: f64, delta: f64) -> f64 {
+    let a = r.abs();
+    if a <= delta {
+        r
+    } else {
+        r.signum() * (2.0 * delta * a - delta * delta).sqrt()
+    }
+}
+
+/// Robust residuals of a parameter vector (see the module docs).
+fn residuals(
+    basis: &Basis,
+    x: &[f64],
+    points: &[Vector3<f64>],
+    views: &[BoxView],
+    prior: &ClassPrior,
+    p: &InitParams,
+    out: &mut Vec<f64>,
+) -> bool {
+    out.clear();
+    let Some(b) = basis.make(x) else {
+        return false;
+    };
+    let h = b.half();
+    for q in points {
+        let o = b.to_object(q);
+        for i in 0..3 {
+            let e = (o[i].abs() - h[i]).max(0.0) / p.sigma_point;
+            out.push(huber_residual(e, p.huber_point));
+        }
+    }
+    for v in views {
+        let proj = project_box(&b, &v.t_cw, &v.camera);
+        for e in 0..4 {
+            if !v.edges[e] {
+                continue;
+            }
+            let r = match proj {
+                Some(r) => (r[e] - v.bbox[e]) / p.sigma_px,
+                // A box behind the camera explains nothing: a constant, large penalty.
+                None => 50.0,
+            };
+            out.push(huber_residual(r, p.huber_px));
+        }
+    }
+    for (i, d) in [x[3], x[5], x[4]].into_iter().enumerate() {
+        out.push((d - prior.mean[i]) / prior.sigma[i]);
+    }
+    out.iter().all(|r| r.is_finite())
+}
+
+fn cost_of(r: &[f64]) -> f64 {
+    r.iter().map(|v| v * v).sum()
+}
+
+/// Levenberg-Marquardt with central-difference Jacobians on a parameter vector.
+fn refine(
+    basis: &Basis,
+    x0: [f64; 6],
+    points: &[Vector3<f64>],
+    views: &[BoxView],
+    prior: &ClassPrior,
+    p: &InitParams,
+) -> Option<([f64; 6], f64)> {
+    let mut x = x0;
+    let mut r = Vec::new();
+    if !residuals(basis, &x, points, views, prior, p, &mut r) {
+        return None;
+    }
+    let mut cost = cost_of(&r);
+    let mut lambda = 1e-3;
+    let steps = [1e-4, 1e-4, 1e-5, 1e-4, 1e-4, 1e-4];
+    let (mut rp, mut rm) = (Vec::new(), Vec::new());
+    for _ in 0..p.iterations {
+        let m = r.len();
+        let mut j = DMatrix::<f64>::zeros(m, 6);
+        for c in 0..6 {
+            let (mut xp, mut xm) = (x, x);
+            xp[c] += steps[c];
+            xm[c] -= steps[c];
+            if !residuals(basis, &xp, points, views, prior, p, &mut rp)
+                || !residuals(basis, &xm, points, views, prior, p, &mut rm)
+                || rp.len() != m
+                || rm.len() != m
+            {
+                return Some((x, cost));
+            }
+            for k in 0..m {
+                j[(k, c)] = (rp[k] - rm[k]) / (2.0 * steps[c]);
+            }
+        }
+        let jt = j.transpose();
+        let h = &jt * &j;
+        let g = &jt * DVector::from_column_slice(&r);
+        let mut improved = false;
+        for _ in 0..8 {
+            let mut a = h.clone();
+            for i in 0..6 {
+                a[(i, i)] += lambda * (1.0 + h[(i, i)]);
+            }
+            let Some(ch) = a.cholesky() else {
+                lambda *= 10.0;
+                continue;
+            };
+            let dx = ch.solve(&(-&g));
+            let mut xn = x;
+            for i in 0..6 {
+                xn[i] += dx[i];
+            }
+            let mut rn = Vec::new();
+            if residuals(basis, &xn, points, views, prior, p, &mut rn) && rn.len() == m {
+                let cn = cost_of(&rn);
+                if cn < cost {
+                    let rel = (cost - cn) / cost.max(1e-12);
+                    x = xn;
+                    r = rn;
+                    cost = cn;
+                    lambda = (lambda * 0.3).max(1e-9);
+                    improved = rel > 1e-7;
+                    break;
+                }
+            }
+            lambda *= 10.0;
+        }
+        if !improved {
+            break;
+        }
+    }
+    Some((x, cost))
+}
+
+/// Robust quantile of a sorted slice.
+fn quantile(sorted: &[f64], q: f64) -> f64 {
+    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
+}
+
+/// Initial footprint centre and extents along direction `a` for a candidate yaw: the visible
+/// face is the one nearest the cameras, the box extends away from them.
+fn initial_guess(
+    basis: &Basis,
+    uv: &[Vector2<f64>],
+    camera_uv: &Vector2<f64>,
+    a: f64,
+    prior: &ClassPrior,
+) -> [f64; 6] {
+    let d = Vector2::new(a.cos(), a.sin());
+    let n = Vector2::new(-a.sin(), a.cos());
+    let mut along: Vec<f64> = uv.iter().map(|p| p.dot(&d)).collect();
+    let mut across: Vec<f64> = uv.iter().map(|p| p.dot(&n)).collect();
+    along.sort_by(f64::total_cmp);
+    across.sort_by(f64::total_cmp);
+    let place = |s: &[f64], cam: f64, size: f64| -> (f64, f64) {
+        let (lo, hi) = (quantile(s, 0.05), quantile(s, 0.95));
+        let size = size.max(hi - lo + 0.1);
+        let c = if cam < lo {
+            lo + 0.5 * size
+        } else if cam > hi {
+            hi - 0.5 * size
+        } else {
+            0.5 * (lo + hi)
+        };
+        (c, size)
+    };
+    let (ca, len) = place(&along, camera_uv.dot(&d), prior.mean.x);
+    let (cn, wid) = place(&across, camera_uv.dot(&n), prior.mean.z);
+    let c = d * ca + n * cn;
+    let _ = basis;
+    [c.x, c.y, a, len, wid, prior.mean.y]
+}
+
+/// Initialises the 3D box of an object from its points, the 2D boxes of its keyframes, the
+/// ground plane and the class prior; `heading_hint` (e.g. the direction of travel) picks the
+/// sign of the object x axis.
+pub fn init_box(
+    points: &[Vector3<f64>],
+    views: &[BoxView],
+    ground: &Plane,
+    prior: &ClassPrior,
+    heading_hint: &Vector3<f64>,
+    params: &InitParams,
+) -> Result<InitResult, InitError> {
+    let pts: Vec<Vector3<f64>> = points
+        .iter()
+        .filter(|p| p.iter().all(|v| v.is_finite()))
+        .copied()
+        .collect();
+    if pts.len() < 3 {
+        return Err(InitError::TooFewPoints(pts.len()));
+    }
+    if !ground.down.iter().all(|v| v.is_finite()) || !ground.offset.is_finite() {
+        return Err(InitError::BadGround);
+    }
+    let basis = Basis::new(ground, heading_hint).ok_or(InitError::BadGround)?;
+    let views: Vec<BoxView> = views
+        .iter()
+        .filter(|v| {
+            v.bbox.iter().all(|x| x.is_finite())
+                && v.bbox[2] > v.bbox[0]
+                && v.bbox[3] > v.bbox[1]
+                && v.t_cw.translation.vector.iter().all(|x| x.is_finite())
+                && v.t_cw.rotation.coords.iter().all(|x| x.is_finite())
+        })
+        .cloned()
+        .collect();
+    let edges_used = views
+        .iter()
+        .map(|v| v.edges.iter().filter(|e| **e).count())
+        .sum();
+    let uv: Vec<Vector2<f64>> = pts.iter().map(|p| basis.uv(p)).collect();
+    let mean = uv.iter().sum::<Vector2<f64>>() / uv.len() as f64;
+    let mut cov = nalgebra::Matrix2::zeros();
+    for p in &uv {
+        let d = p - mean;
+        cov += d * d.transpose();
+    }
+    let pca_yaw = 0.5 * (2.0 * cov[(0, 1)]).atan2(cov[(0, 0)] - cov[(1, 1)]);
+    let cam_uv = if views.is_empty() {
+        mean
+    } else {
+        views
+            .iter()
+            .map(|v| basis.uv(&v.t_cw.inverse().translation.vector))
+            .sum::<Vector2<f64>>()
+            / views.len() as f64
+    };
+    let step = params.yaw_step_deg.to_radians();
+    let base = (pca_yaw / step).round() * step;
+    let mut cands: Vec<f64> = Vec::new();
+    for axis in [0.0, std::f64::consts::FRAC_PI_2] {
+        for k in -params.yaw_bins..=params.yaw_bins {
+            let a = base + axis + k as f64 * step;
+            // Modulo pi (a box is symmetric), in [-pi/2, pi/2).
+            let a = (a + std::f64::consts::FRAC_PI_2).rem_euclid(std::f64::consts::PI)
+                - std::f64::consts::FRAC_PI_2;
+            if !cands.iter().any(|c| (c - a).abs() < 1e-9) {
+                cands.push(a);
+            }
+        }
+    }
+    let mut best: Option<([f64; 6], f64)> = None;
+    for &a in &cands {
+        let x0 = initial_guess(&basis, &uv, &cam_uv, a, prior);
+        if let Some((x, c)) = refine(&basis, x0, &pts, &views, prior, params)
+            && best.as_ref().is_none_or(|b| c < b.1)
+        {
+            best = Some((x, c));
+        }
+    }
+    let (x, cost) = best.ok_or(InitError::NoFiniteBox)?;
+    let mut b = basis.make(&x).ok_or(InitError::NoFiniteBox)?;
+    // Heading sign along the hint.
+    let r = b.rotation.to_rotation_matrix();
+    let fwd: Vector3<f64> = r.matrix().column(0).into_owned();
+    if fwd.dot(heading_hint) < 0.0 {
+        b = Box3::from_axes(b.center, -fwd, basis.down, b.dimensions)
+            .ok_or(InitError::NoFiniteBox)?;
+    }
+    if !b.is_valid() {
+        return Err(InitError::NoFiniteBox);
+    }
+    Ok(InitResult {
+        bbox: b,
+        cost,
+        pca_yaw,
+        candidates: cands.len(),
+        edges_used,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::box3d::overlap;
+    use nalgebra::Point3;
+
+    /// Surface points of the faces of `b` visible from `eye` (a coarse grid on each face whose
+    /// outward normal faces the eye), bottom face excluded.
+    fn visible_surface(b: &Box3, eye: &Vector3<f64>) -> Vec<Vector3<f64>> {
+        let h = b.half();
+        let mut out = Vec::new();
+        let r = b.rotation;
+        for axis in [0usize, 1, 2] {
+            for sign in [-1.0, 1.0] {
+                if axis == 1 && sign > 0.0 {
+                    continue;
+                }
+                let mut n = Vector3::zeros();
+                n[axis] = sign;
+                let c = b.center + r * (n.component_mul(&h));
+                if (eye - c).dot(&(r * n)) <= 0.0 {
+                    continue;
+                }
+                let (a1, a2) = ((axis + 1) % 3, (axis + 2) % 3);
+                for i in 0..7 {
+                    for j in 0..7 {
+                        let mut q = n.component_mul(&h);
+                        q[a1] = h[a1] * (-0.9 + 0.3 * i as f64);
+                        q[a2] = h[a2] * (-0.9 + 0.3 * j as f64);
+                        out.push(b.center + r * q);
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    fn view_of(b: &Box3, t_wc: &Se3, cam: &StereoCamera) -> BoxView {
+        let t_cw = t_wc.inverse();
+        let r = project_box(b, &t_cw, cam).unwrap();
+        BoxView {
+            t_cw,
+            camera: *cam,
+            bbox: r,
+            edges: BoxView::untruncated_edges(&r, cam, 2.0),
+        }
+    }
+
+    /// A car parked 6 m to the right of a straight road, at several yaws, seen from three
+    /// camera positions while driving past: the box is recovered from its visible faces.
+    #[test]
+    fn boxes_of_parked_cars_are_recovered_from_partial_views() {
+        let cam = StereoCamera::kitti_00();
+        let ground = Plane {
+            down: Vector3::y(),
+            offset: 1.65,
+        };
+        for (k, yaw) in [0.0f64, 0.35, -0.5, 1.2, std::f64::consts::PI]
+            .into_iter()
+            .enumerate()
+        {
+            let dims = Vector3::new(4.6, 1.5, 1.8);
+            let f = Vector3::new(yaw.sin(), 0.0, yaw.cos());
+            let truth = Box3::from_axes(
+                Vector3::new(4.0, 1.65 - 0.75, 15.0 + k as f64),
+                f,
+                Vector3::y(),
+                dims,
+            )
+            .unwrap();
+            let poses: Vec<Se3> = [0.0, 3.0, 6.0]
+                .iter()
+                .map(|z| Se3::translation(0.0, 0.0, *z))
+                .collect();
+            let mut pts = Vec::new();
+            let mut views = Vec::new();
+            for p in &poses {
+                pts.extend(visible_surface(&truth, &p.translation.vector));
+                views.push(view_of(&truth, p, &cam));
+            }
+            let r = init_box(
+                &pts,
+                &views,
+                &ground,
+                &ClassPrior::car(),
+                &Vector3::z(),
+                &InitParams::default(),
+            )
+            .unwrap();
+            let (_, iou) = overlap(&r.bbox, &truth, &Vector3::y());
+            assert!(iou > 0.8, "yaw {yaw}: IoU {iou}, box {:?}", r.bbox);
+            // The heading follows the hint (z forward).
+            let x = r.bbox.rotation * Vector3::x();
+            assert!(x.z >= 0.0);
+            // The result is a valid T_world_object.
+            let t = r.bbox.t_world_object();
+            let c = t * Point3::origin();
+            assert!((c.coords - r.bbox.center).norm() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn bad_input_is_an_error_not_a_panic() {
+        let g = Plane {
+            down: Vector3::y(),
+            offset: 1.65,
+        };
+        let p = ClassPrior::car();
+        let ip = InitParams::default();
+        let nan = Vector3::new(f64::NAN, 0.0, 1.0);
+        assert_eq!(
+            init_box(&[nan, nan, nan], &[], &g, &p, &Vector3::z(), &ip).unwrap_err(),
+            InitError::TooFewPoints(0)
+        );
+        let pts: Vec<Vector3<f64>> = (0..10)
+            .map(|i| Vector3::new(i as f64 * 0.3, 1.0, 10.0))
+            .collect();
+        let bad_ground = Plane {
+            down: Vector3::zeros(),
+            offset: 1.0,
+        };
+        assert_eq!(
+            init_box(&pts, &[], &bad_ground, &p, &Vector3::z(), &ip).unwrap_err(),
+            InitError::BadGround
+        );
+        // Degenerate and NaN boxes, a view behind the points: skipped or penalised, no panic.
+        let cam = StereoCamera::kitti_00();
+        let views = vec![
+            BoxView {
+                t_cw: Se3::identity(),
+                camera: cam,
+                bbox: [100.0, 50.0, 100.0, 40.0],
+                edges: [true; 4],
+            },
+            BoxView {
+                t_cw: Se3::identity(),
+                camera: cam,
+                bbox: [f64::NAN, 0.0, 1.0, 1.0],
+                edges: [true; 4],
+            },
+            BoxView {
+                t_cw: Se3::translation(0.0, 0.0, -30.0),
+                camera: cam,
+                bbox: [100.0, 100.0, 200.0, 200.0],
+                edges: [true; 4],
+            },
+        ];
+        let r = init_box(&pts, &views, &g, &p, &Vector3::z(), &ip).unwrap();
+        assert!(r.bbox.is_valid());
+        // Collinear points with no view: a box on the ground around them.
+        let r = init_box(&pts, &[], &g, &p, &Vector3::z(), &ip).unwrap();
+        assert!((r.bbox.center.y + 0.5 * r.bbox.dimensions.y - 1.65).abs() < 1e-9);
+    }
+}

@@ -1,0 +1,490 @@
+//! End-to-end object test against the synthetic world's ground truth: `nfslam sim --preset
+//! kitti-like --seed 1` (300 frames, rendered once into `target/objects-cache/`), the
+//! front-end with the sim's instance masks as detections, the tracker, and the object map.
+//!
+//! How it counts (per sequence):
+//! - A ground-truth car is *seen* in a keyframe when its instance is among the keyframe's
+//!   detections with a mask box at least 25 px tall (KITTI's smallest evaluated height) and its
+//!   centre is within 25 m of the camera. A car seen in at least Q keyframes *qualifies*.
+//! - An object's ground-truth car is the majority car of its observations (from the
+//!   detections' instance ids, which the object map itself never needs).
+//! - Exactly one object: every qualifying car is the majority car of exactly one published
+//!   object.
+//! - Association precision: of all observations of published objects, the fraction whose car
+//!   is the object's car. Recall: of all seen observations of qualifying cars, the fraction
+//!   assigned to their car's main object (the one holding most of them).
+//! - 3D IoU: per qualifying car, its main object's box against the ground-truth box, compared
+//!   in the camera frame of the object's newest keyframe (estimated box through the estimated
+//!   camera, ground truth through the true camera), so trajectory drift does not count.
+//!
+//! Run: `cargo test --release -p nfslam-objects --test sim_objects -- --ignored --nocapture`
+//! (a debug build takes several minutes of tracking).
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use nalgebra::Vector3;
+use nfslam_geometry::Se3;
+use nfslam_objects::box3d::{Box3, overlap};
+use nfslam_objects::{ObjectMap, ObjectParams, ObjectState};
+use nfslam_slam::sim_eval::{
+    ensure_sequence, observation_from_features, read_observations, write_observations,
+};
+use nfslam_slam::{FrameObservation, Tracker, TrackerParams};
+use nfslam_vision::detection::{Detection, read_mots_png};
+use nfslam_vision::frontend::{Frontend, FrontendConfig};
+
+const RANGE: f64 = 25.0;
+const MIN_HEIGHT_PX: f32 = 25.0;
+
+struct GtCar {
+    id: u32,
+    pose: Se3,
+    dims: Vector3<f64>,
+}
+
+struct Sequence {
+    camera: nfslam_geometry::StereoCamera,
+    obs: Vec<FrameObservation>,
+    dets: Vec<Vec<Detection>>,
+    gt: Vec<Se3>,
+    cars: BTreeMap<u32, GtCar>,
+}
+
+fn cache_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../target/objects-cache")
+}
+
+fn load() -> Sequence {
+    let dir = ensure_sequence("kitti-like", None, 1, &cache_dir(), |_, _| {}).expect("render");
+    let seq = nfslam_kitti::OdometrySequence::open(&dir).expect("open");
+    let dets: Vec<Vec<Detection>> = (0..seq.len)
+        .map(|i| read_mots_png(&dir.join(format!("instance_0/{i:06}.png"))).expect("masks"))
+        .collect();
+    let cache = dir.join("observations-masks.bin");
+    let obs = match read_observations(&cache) {
+        Ok(o) if o.len() == seq.len => o,
+        _ => {
+            let mut fe = Frontend::new(FrontendConfig::default(), seq.camera).unwrap();
+            let mut out = Vec::new();
+            for (i, d) in dets.iter().enumerate() {
+                let (l, r) = seq.load_stereo(i).unwrap();
+                let f = fe.process(i as u64, &l, &r, d).unwrap();
+                out.push(observation_from_features(
+                    &f,
+                    (seq.times[i] * 1e9).round() as u64,
+                ));
+            }
+            write_observations(&cache, &out).unwrap();
+            out
+        }
+    };
+    // Keypoint instances are 1 + the index into the frame's detections (FrameFeatures v2); a
+    // cache written by a front-end that tagged track ids is translated.
+    let mut obs = obs;
+    for (o, d) in obs.iter_mut().zip(&dets) {
+        for k in o.keypoints.iter_mut() {
+            if k.instance as usize > d.len() {
+                k.instance = d
+                    .iter()
+                    .position(|x| x.track_id == k.instance)
+                    .map_or(0, |i| i as u32 + 1);
+            }
+        }
+    }
+    let gt = nfslam_kitti::read_poses(&dir.join("poses.txt")).unwrap();
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("objects/cars.json")).unwrap())
+            .unwrap();
+    let mut cars = BTreeMap::new();
+    for c in json.as_array().unwrap() {
+        let id = c["id"].as_u64().unwrap() as u32;
+        let m: Vec<f64> = c["t_world_object"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        let pose = nfslam_kitti::se3_from_row_major(&m.try_into().unwrap()).unwrap();
+        let h: Vec<f64> = c["half_extents"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        cars.insert(
+            id,
+            GtCar {
+                id,
+                pose,
+                dims: Vector3::new(2.0 * h[0], 2.0 * h[1], 2.0 * h[2]),
+            },
+        );
+    }
+    Sequence {
+        camera: seq.camera,
+        obs,
+        dets,
+        gt,
+        cars,
+    }
+}
+
+/// Ground-truth car of a detection (the sim's MOTS ids are `1000 * class + car id`).
+fn gt_car(d: &Detection) -> u32 {
+    d.track_id % 1000
+}
+
+/// A published object at the end of the run.
+struct Estimate {
+    /// Observations as (frame, ground-truth car).
+    obs: Vec<(u64, u32)>,
+    /// Its box (after the joint graph).
+    bbox: Box3,
+    /// Frame of its newest keyframe.
+    frame: u64,
+    /// That keyframe's estimated `T_cw`.
+    t_cw: Se3,
+}
+
+struct Outcome {
+    objects: BTreeMap<u64, Estimate>,
+    keyframe_frames: Vec<u64>,
+}
+
+fn run(s: &Sequence, strip_track_ids: bool) -> Outcome {
+    let mut tracker = Tracker::new(TrackerParams::new(s.camera));
+    let mut objects = ObjectMap::new(ObjectParams::default());
+    let mut keyframe_frames = Vec::new();
+    let trace: Option<u32> = std::env::var("NFSLAM_TRACE_CAR")
+        .ok()
+        .and_then(|v| v.parse().ok());
+    for (i, o) in s.obs.iter().enumerate() {
+        let r = tracker.track(o).unwrap();
+        if let Some(kf) = r.keyframe {
+            keyframe_frames.push(i as u64);
+            let mut d = s.dets[i].clone();
+            if strip_track_ids {
+                d.iter_mut().for_each(|x| x.track_id = 0);
+            }
+            let rep = objects
+                .on_keyframe(&mut tracker.map, &s.camera, kf, &d)
+                .unwrap();
+            for (_, why) in &rep.invalid {
+                eprintln!("invalid: {why}");
+            }
+            if let Some(car) = trace {
+                trace_car(s, &objects, &tracker.map, kf, i, car, &d);
+            }
+            if !rep.merged.is_empty() || !rep.dropped.is_empty() {
+                eprintln!(
+                    "frame {i}: merged {:?} dropped {:?}",
+                    rep.merged, rep.dropped
+                );
+            }
+        }
+        let _ = objects.take_updates(&tracker.map);
+    }
+    let map = &tracker.map;
+    let mut out = BTreeMap::new();
+    for (id, o) in objects.objects() {
+        if o.state == ObjectState::Tentative {
+            continue;
+        }
+        let Some(b) = objects.current_box(*id, map) else {
+            continue;
+        };
+        let obs: Vec<(u64, u32)> = o
+            .observations
+            .values()
+            .map(|ob| (ob.frame_id, gt_car(&s.dets[ob.frame_id as usize][ob.index])))
+            .collect();
+        let Some((kf, newest)) = o
+            .observations
+            .iter()
+            .rev()
+            .find(|(k, _)| map.keyframes.contains_key(k))
+        else {
+            continue;
+        };
+        out.insert(
+            *id,
+            Estimate {
+                obs,
+                bbox: b,
+                frame: newest.frame_id,
+                t_cw: map.keyframes[kf].t_cw,
+            },
+        );
+    }
+    eprintln!("object map: {:?}", objects.stats());
+    Outcome {
+        objects: out,
+        keyframe_frames,
+    }
+}
+
+struct Metrics {
+    qualifying: usize,
+    exactly_one: usize,
+    missing: Vec<u32>,
+    split: Vec<(u32, usize)>,
+    precision: f64,
+    recall: f64,
+    ious: Vec<f64>,
+}
+
+fn evaluate(s: &Sequence, out: &Outcome, q: usize) -> Metrics {
+    // Seen observations of every car over the keyframes.
+    let mut seen: BTreeMap<u32, Vec<u64>> = BTreeMap::new();
+    for &f in &out.keyframe_frames {
+        let c = s.gt[f as usize].translation.vector;
+        for d in &s.dets[f as usize] {
+            let car = gt_car(d);
+            let Some(g) = s.cars.get(&car) else { continue };
+            if d.bbox[3] - d.bbox[1] + 1.0 < MIN_HEIGHT_PX {
+                continue;
+            }
+            if (g.pose.translation.vector - c).norm() > RANGE {
+                continue;
+            }
+            seen.entry(car).or_default().push(f);
+        }
+    }
+    let qualifying: Vec<u32> = seen
+        .iter()
+        .filter(|(_, v)| v.len() >= q)
+        .map(|(c, _)| *c)
+        .collect();
+    // Majority car of each object.
+    let majority: BTreeMap<u64, u32> = out
+        .objects
+        .iter()
+        .map(|(id, e)| {
+            let mut n: BTreeMap<u32, usize> = BTreeMap::new();
+            for (_, c) in &e.obs {
+                *n.entry(*c).or_default() += 1;
+            }
+            let best = n
+                .iter()
+                .max_by(|a, b| a.1.cmp(b.1).then(b.0.cmp(a.0)))
+                .map(|x| *x.0)
+                .unwrap();
+            (*id, best)
+        })
+        .collect();
+    let (mut good, mut total) = (0usize, 0usize);
+    for (id, e) in &out.objects {
+        for (_, c) in &e.obs {
+            total += 1;
+            good += (*c == majority[id]) as usize;
+        }
+    }
+    let precision = good as f64 / total.max(1) as f64;
+    let (mut found, mut wanted) = (0usize, 0usize);
+    let mut exactly_one = 0;
+    let mut missing = Vec::new();
+    let mut split = Vec::new();
+    let mut ious = Vec::new();
+    for car in &qualifying {
+        let objs: Vec<u64> = majority
+            .iter()
+            .filter(|(_, c)| *c == car)
+            .map(|(o, _)| *o)
+            .collect();
+        match objs.len() {
+            0 => missing.push(*car),
+            1 => exactly_one += 1,
+            n => split.push((*car, n)),
+        }
+        // Main object: the one holding most seen observations of the car.
+        let frames = &seen[car];
+        let holds = |o: u64| {
+            out.objects[&o]
+                .obs
+                .iter()
+                .filter(|(f, c)| c == car && frames.contains(f))
+                .count()
+        };
+        let main = out
+            .objects
+            .keys()
+            .copied()
+            .max_by(|a, b| holds(*a).cmp(&holds(*b)).then(b.cmp(a)));
+        wanted += frames.len();
+        if let Some(m) = main {
+            found += holds(m);
+            if holds(m) > 0 {
+                let e = &out.objects[&m];
+                let (b, frame, t_cw) = (&e.bbox, e.frame, e.t_cw);
+                let g = &s.cars[car];
+                // The estimated box in its keyframe's camera, then through the true camera.
+                let to_gt_world = s.gt[frame as usize] * t_cw;
+                let est = Box3 {
+                    center: (to_gt_world * nalgebra::Point3::from(b.center)).coords,
+                    rotation: to_gt_world.rotation * b.rotation,
+                    dimensions: b.dimensions,
+                };
+                let truth = Box3 {
+                    center: g.pose.translation.vector,
+                    rotation: g.pose.rotation,
+                    dimensions: g.dims,
+                };
+                let (_, iou) = overlap(&est, &truth, &(g.pose.rotation * Vector3::y()));
+                ious.push(iou);
+                let _ = g.id;
+            }
+        }
+    }
+    Metrics {
+        qualifying: qualifying.len(),
+        exactly_one,
+        missing,
+        split,
+        precision,
+        recall: found as f64 / wanted.max(1) as f64,
+        ious,
+    }
+}
+
+/// Diagnostics of one car at one keyframe (`NFSLAM_TRACE_CAR=id`).
+fn trace_car(
+    s: &Sequence,
+    objects: &ObjectMap,
+    map: &nfslam_slam::Map,
+    kf: u64,
+    frame: usize,
+    car: u32,
+    dets: &[Detection],
+) {
+    let Some(idx) = s.dets[frame].iter().position(|d| gt_car(d) == car) else {
+        return;
+    };
+    let segs =
+        nfslam_objects::segment::segment_keyframe(map, kf, &s.camera, dets, &Default::default());
+    let seg = segs.iter().find(|x| x.index == idx);
+    for x in &segs {
+        eprintln!(
+            "    instance {} (car {}) box {:?} median depth {:?} n {}",
+            x.index,
+            gt_car(&s.dets[frame][x.index]),
+            x.bbox,
+            x.median_depth.map(|v| v as f32),
+            x.positions.len()
+        );
+    }
+    let holder = objects
+        .objects()
+        .iter()
+        .find(|(_, o)| o.observations.get(&kf).is_some_and(|ob| ob.index == idx));
+    let c = s.gt[frame].translation.vector;
+    let g = &s.cars[&car];
+    let est_c = seg.and_then(|x| x.centroid);
+    eprintln!(
+        "trace car {car} frame {frame} kf {kf}: dist {:.1} m, kps {}, points {}, positions {}, centroid {:?}, object {:?}",
+        (g.pose.translation.vector - c).norm(),
+        seg.map_or(0, |x| x.keypoints.len()),
+        seg.map_or(0, |x| x.points.len()),
+        seg.map_or(0, |x| x.positions.len()),
+        est_c.map(|v| [v.x as f32, v.y as f32, v.z as f32]),
+        holder.map(|(id, o)| (
+            *id,
+            o.state,
+            o.points.len(),
+            o.observations.len(),
+            objects.current_box(*id, map).map(|b| {
+                let v = b.center;
+                [v.x as f32, v.y as f32, v.z as f32]
+            })
+        )),
+    );
+    let gc = g.pose.translation.vector;
+    let zc = (s.gt[frame].inverse() * nalgebra::Point3::from(gc)).z;
+    let d = &s.dets[frame][idx];
+    eprintln!(
+        "    gt centre {:?}, gt depth {zc:.1}, median depth {:?}, box {:?}, depths of kps {:?}",
+        [gc.x as f32, gc.y as f32, gc.z as f32],
+        seg.and_then(|x| x.median_depth),
+        d.bbox,
+        seg.map(|x| {
+            let k = &map.keyframes[&kf];
+            let mut v: Vec<i32> = x
+                .keypoints
+                .iter()
+                .filter(|&&i| k.keypoints[i].has_depth())
+                .map(|&i| k.keypoints[i].depth.round() as i32)
+                .collect();
+            v.sort();
+            v
+        })
+    );
+}
+
+/// Which objects hold observations of a car, and in which frames it was detected.
+fn describe(s: &Sequence, out: &Outcome, car: u32) -> String {
+    let mut t = String::new();
+    for &f in &out.keyframe_frames {
+        if let Some(d) = s.dets[f as usize].iter().find(|d| gt_car(d) == car) {
+            let c = s.gt[f as usize].translation.vector;
+            let dist = (s.cars[&car].pose.translation.vector - c).norm();
+            t += &format!(
+                " kf@{f}(h {:.0} px, {dist:.1} m)",
+                d.bbox[3] - d.bbox[1] + 1.0
+            );
+        }
+    }
+    for (id, e) in &out.objects {
+        let mine: Vec<u64> = e.obs.iter().filter(|x| x.1 == car).map(|x| x.0).collect();
+        if !mine.is_empty() {
+            t += &format!("; object {id} holds frames {mine:?} of {}", e.obs.len());
+        }
+    }
+    t
+}
+
+fn median(v: &[f64]) -> f64 {
+    let mut v = v.to_vec();
+    v.sort_by(f64::total_cmp);
+    if v.is_empty() { 0.0 } else { v[v.len() / 2] }
+}
+
+#[test]
+#[ignore = "renders and tracks 300 frames: run with --release -- --ignored"]
+fn kitti_like_seed1_objects_match_the_ground_truth() {
+    let s = load();
+    let q = ObjectParams::default().q;
+    for strip in [false, true] {
+        let out = run(&s, strip);
+        let m = evaluate(&s, &out, q);
+        eprintln!(
+            "track ids {}: {} published objects; {} qualifying cars, {} exactly one, missing {:?}, split {:?}; association precision {:.3} recall {:.3}; initial-box 3D IoU median {:.3} over {} (min {:.3})",
+            if strip { "stripped" } else { "kept" },
+            out.objects.len(),
+            m.qualifying,
+            m.exactly_one,
+            m.missing,
+            m.split,
+            m.precision,
+            m.recall,
+            median(&m.ious),
+            m.ious.len(),
+            m.ious.iter().copied().fold(f64::INFINITY, f64::min),
+        );
+        for car in m.missing.iter().chain(m.split.iter().map(|x| &x.0)) {
+            eprintln!("car {car}: {}", describe(&s, &out, *car));
+        }
+        assert!(m.qualifying >= 10, "the sequence has cars to find");
+        assert_eq!(
+            m.exactly_one, m.qualifying,
+            "missing {:?}, split {:?}",
+            m.missing, m.split
+        );
+        assert!(m.precision >= 0.95, "precision {}", m.precision);
+        assert!(m.recall >= 0.95, "recall {}", m.recall);
+        assert!(
+            median(&m.ious) >= 0.5,
+            "initial IoU median {}",
+            median(&m.ious)
+        );
+    }
+}
