@@ -2,6 +2,7 @@
 //! box centre), their projection into a camera, and their overlap.
 
 use nalgebra::{Matrix3, Point3, Rotation3, UnitQuaternion, Vector3};
+use nfslam_eval::objects::box3d::{convex_intersection, polygon_area};
 use nfslam_geometry::{Se3, Sim3, StereoCamera};
 
 /// Normalisation scale of a box: `s = 1.05 |half extents|` (ARCHITECTURE.md; the shape lies in
@@ -138,53 +139,6 @@ pub fn project_box(b: &Box3, t_cw: &Se3, camera: &StereoCamera) -> Option<[f64; 
     Some(r)
 }
 
-/// Area of the intersection of two convex polygons (counter-clockwise or clockwise, the same
-/// for both), by Sutherland-Hodgman clipping.
-fn convex_intersection_area(a: &[[f64; 2]], b: &[[f64; 2]]) -> f64 {
-    let orient = signed_area(b).signum();
-    let mut poly: Vec<[f64; 2]> = a.to_vec();
-    for i in 0..b.len() {
-        if poly.is_empty() {
-            return 0.0;
-        }
-        let (p, q) = (b[i], b[(i + 1) % b.len()]);
-        let side =
-            |x: [f64; 2]| orient * ((q[0] - p[0]) * (x[1] - p[1]) - (q[1] - p[1]) * (x[0] - p[0]));
-        let mut out = Vec::with_capacity(poly.len() + 2);
-        for k in 0..poly.len() {
-            let (s, e) = (poly[k], poly[(k + 1) % poly.len()]);
-            let (ds, de) = (side(s), side(e));
-            if de >= 0.0 {
-                if ds < 0.0 {
-                    out.push(lerp2(s, e, ds / (ds - de)));
-                }
-                out.push(e);
-            } else if ds >= 0.0 {
-                out.push(lerp2(s, e, ds / (ds - de)));
-            }
-        }
-        poly = out;
-    }
-    if poly.len() < 3 {
-        0.0
-    } else {
-        signed_area(&poly).abs()
-    }
-}
-
-fn lerp2(a: [f64; 2], b: [f64; 2], t: f64) -> [f64; 2] {
-    [a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])]
-}
-
-fn signed_area(p: &[[f64; 2]]) -> f64 {
-    let mut s = 0.0;
-    for i in 0..p.len() {
-        let (a, b) = (p[i], p[(i + 1) % p.len()]);
-        s += a[0] * b[1] - a[1] * b[0];
-    }
-    0.5 * s
-}
-
 /// Footprint of a box on the plane orthogonal to `up_axis` (a unit vector), in the basis
 /// `(e1, e2)` of that plane, corners in order.
 fn footprint(b: &Box3, e1: &Vector3<f64>, e2: &Vector3<f64>) -> [[f64; 2]; 4] {
@@ -205,7 +159,8 @@ fn footprint(b: &Box3, e1: &Vector3<f64>, e2: &Vector3<f64>) -> [[f64; 2]; 4] {
 }
 
 /// Bird's-eye-view and 3D overlap of two boxes whose y axes are (nearly) the same `down`
-/// direction (boxes standing on one ground plane): `(bev_iou, iou_3d)`. The footprints are
+/// direction (boxes standing on one ground plane, which need not be the world's x-z plane as
+/// in `nfslam_eval::objects::OrientedBox`): `(bev_iou, iou_3d)`. The footprints are
 /// intersected exactly on the plane orthogonal to `down`; heights overlap along `down`.
 pub fn overlap(a: &Box3, b: &Box3, down: &Vector3<f64>) -> (f64, f64) {
     let Some(n) = down.try_normalize(1e-12) else {
@@ -221,9 +176,16 @@ pub fn overlap(a: &Box3, b: &Box3, down: &Vector3<f64>) -> (f64, f64) {
     };
     let e1 = n.cross(&helper).normalize();
     let e2 = n.cross(&e1);
-    let (fa, fb) = (footprint(a, &e1, &e2), footprint(b, &e1, &e2));
-    let inter = convex_intersection_area(&fa, &fb);
-    let (aa, ab) = (signed_area(&fa).abs(), signed_area(&fb).abs());
+    // Counter-clockwise footprints, intersected exactly (nfslam-eval's polygon clipping).
+    let ccw = |mut f: [[f64; 2]; 4]| {
+        if polygon_area(&f) < 0.0 {
+            f.reverse();
+        }
+        f
+    };
+    let (fa, fb) = (ccw(footprint(a, &e1, &e2)), ccw(footprint(b, &e1, &e2)));
+    let inter = polygon_area(&convex_intersection(&fa, &fb)).abs();
+    let (aa, ab) = (polygon_area(&fa).abs(), polygon_area(&fb).abs());
     let bev = inter / (aa + ab - inter).max(1e-12);
     let (ca, cb) = (a.center.dot(&n), b.center.dot(&n));
     let ha = a.half().y;

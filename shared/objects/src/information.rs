@@ -13,9 +13,10 @@
 //!    marginalised by the Schur complement: what remains is the information of the centre and
 //!    orientation whatever the size. (Marginalising `ds` in `x` would wrongly remove most of
 //!    the translation information along `t`.)
-//! 2. **Statistical scale.** The objective is a mean over the job's points of squared residuals
-//!    in normalised SDF units, so `H` is uncalibrated: `I = n H / max(E, e_min)` (the
-//!    residual variance estimated by the final cost `E`), then capped so that no direction of
+//! 2. **Statistical scale.** The objective `E = 1/n sum r^2` is a mean over the job's points of
+//!    squared residuals in normalised SDF units, whose Hessian is `(2/n) sum J^T J`, so `H` is
+//!    uncalibrated: `I = n H / (2 max(E, e_min))` (the residual variance estimated by the
+//!    final cost `E`), then capped so that no direction of
 //!    the centre is known better than `sigma_min` metres (a fit's residuals are correlated,
 //!    its formal precision is optimistic).
 //! 3. **Per keyframe.** With cameras fixed, `e = Log(Z^-1 T_cw T_wo) ~ Ad(T_wo^-1) b` for a
@@ -103,7 +104,7 @@ pub fn calibrate(
         *v = v.max(0.0);
     }
     let psd = e.eigenvectors * Matrix6::from_diagonal(&vals) * e.eigenvectors.transpose();
-    let k = n_points.max(1) as f64 / final_cost.max(params.min_cost);
+    let k = n_points.max(1) as f64 / (2.0 * final_cost.max(params.min_cost));
     let info = psd * k;
     // The centre's best-known direction: largest eigenvalue of its information with the
     // rotation marginalised (the translation block of the Schur complement).
@@ -215,10 +216,10 @@ mod tests {
         // Ratios kept.
         assert!((c[(4, 4)] / c[(3, 3)] - 0.4).abs() < 1e-9);
         assert!((c[(0, 0)] / c[(3, 3)] - 1e-2).abs() < 1e-9);
-        // A weak fit stays weak: n / E scaling only.
+        // A weak fit stays weak: n / 2E scaling only.
         let weak = Matrix6::from_diagonal(&Vector6::repeat(1e-4));
         let c = calibrate(&weak, 10, 0.1, &p).unwrap();
-        assert!((c[(0, 0)] - 1e-2).abs() < 1e-12);
+        assert!((c[(0, 0)] - 5e-3).abs() < 1e-12);
         assert!(calibrate(&Matrix6::zeros(), 10, 0.1, &p).is_none());
         assert!(calibrate(&raw, 10, f64::NAN, &p).is_none());
     }

@@ -18,6 +18,8 @@
 //! - [`object_map`]: the state machine the mapper drives ([`ObjectMap`]): keyframes in, shape
 //!   jobs out, results in, object updates out; object nodes of the joint graph written to the
 //!   SLAM map (`nfslam_slam::object_nodes`).
+//! - [`worker`]: the shape worker's computation (ShapeJob -> `nfslam_shape` fit -> mesh ->
+//!   ShapeResult), for the shape-worker process and the end-to-end test.
 //!
 //! Architecture invariant: a pure, deterministic library (no IPC, no wall clock, ordered
 //! containers only); the same keyframes and results in the same order give the same objects.
@@ -31,6 +33,7 @@ pub mod messages;
 pub mod object_map;
 pub mod schedule;
 pub mod segment;
+pub mod worker;
 
 pub use messages::{
     FitConfig, FitStatus, JobKey, ObjectId, ObjectState, ObjectUpdate, ShapeJob, ShapeResult,

@@ -25,8 +25,11 @@ use std::path::PathBuf;
 
 use nalgebra::Vector3;
 use nfslam_geometry::Se3;
-use nfslam_objects::box3d::{Box3, overlap};
-use nfslam_objects::{ObjectMap, ObjectParams, ObjectState};
+use nfslam_eval::objects::OrientedBox;
+use nfslam_objects::box3d::Box3;
+use nfslam_objects::worker::Worker;
+use nfslam_objects::{ObjectMap, ObjectParams, ObjectState, ResultQueue};
+use nfslam_shape::ShapeModel;
 use nfslam_slam::sim_eval::{
     ensure_sequence, observation_from_features, read_observations, write_observations,
 };
@@ -139,8 +142,10 @@ fn gt_car(d: &Detection) -> u32 {
 struct Estimate {
     /// Observations as (frame, ground-truth car).
     obs: Vec<(u64, u32)>,
-    /// Its box (after the joint graph).
-    bbox: Box3,
+    /// Its last 3D box initialisation (before its first fit).
+    init_box: Option<Box3>,
+    /// Its fitted box: the mesh's tight box placed by the node's pose (after the joint graph).
+    fitted_box: Option<Box3>,
     /// Frame of its newest keyframe.
     frame: u64,
     /// That keyframe's estimated `T_cw`.
@@ -150,16 +155,32 @@ struct Estimate {
 struct Outcome {
     objects: BTreeMap<u64, Estimate>,
     keyframe_frames: Vec<u64>,
+    /// Wall time of each `on_keyframe`, milliseconds (information only).
+    keyframe_ms: Vec<f64>,
+    /// Wall time of each fit, milliseconds (information only).
+    fit_ms: Vec<f64>,
+    /// Trajectory ATE against the ground truth, metres.
+    ate: f64,
+    stats: nfslam_objects::ObjectStats,
 }
 
-fn run(s: &Sequence, strip_track_ids: bool) -> Outcome {
+/// The tracker and the object map over the sequence; with `fit`, every job is fitted at once by
+/// a [`Worker`] and its result applied in lockstep order (exactly the due results, before the
+/// next frame; the rest at the end, as the mapper drains at end of data).
+fn run(s: &Sequence, strip_track_ids: bool, fit: bool) -> Outcome {
     let mut tracker = Tracker::new(TrackerParams::new(s.camera));
     let mut objects = ObjectMap::new(ObjectParams::default());
+    let mut worker = fit.then(|| Worker::new(ShapeModel::load(&ShapeModel::default_nf_path()).unwrap()));
+    let mut queue = ResultQueue::new();
     let mut keyframe_frames = Vec::new();
+    let (mut keyframe_ms, mut fit_ms) = (Vec::new(), Vec::new());
     let trace: Option<u32> = std::env::var("NFSLAM_TRACE_CAR")
         .ok()
         .and_then(|v| v.parse().ok());
     for (i, o) in s.obs.iter().enumerate() {
+        for r in queue.take_ready(true, &objects.due()) {
+            objects.apply_result(&mut tracker.map, &r).unwrap();
+        }
         let r = tracker.track(o).unwrap();
         if let Some(kf) = r.keyframe {
             keyframe_frames.push(i as u64);
@@ -167,9 +188,11 @@ fn run(s: &Sequence, strip_track_ids: bool) -> Outcome {
             if strip_track_ids {
                 d.iter_mut().for_each(|x| x.track_id = 0);
             }
+            let t0 = std::time::Instant::now();
             let rep = objects
                 .on_keyframe(&mut tracker.map, &s.camera, kf, &d)
                 .unwrap();
+            keyframe_ms.push(t0.elapsed().as_secs_f64() * 1e3);
             for (_, why) in &rep.invalid {
                 eprintln!("invalid: {why}");
             }
@@ -182,8 +205,18 @@ fn run(s: &Sequence, strip_track_ids: bool) -> Outcome {
                     rep.merged, rep.dropped
                 );
             }
+            if let Some(w) = worker.as_mut() {
+                for job in &rep.jobs {
+                    let t0 = std::time::Instant::now();
+                    queue.push(w.run(job));
+                    fit_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+                }
+            }
         }
         let _ = objects.take_updates(&tracker.map);
+    }
+    for r in queue.take_ready(false, &[]) {
+        objects.apply_result(&mut tracker.map, &r).unwrap();
     }
     let map = &tracker.map;
     let mut out = BTreeMap::new();
@@ -191,9 +224,6 @@ fn run(s: &Sequence, strip_track_ids: bool) -> Outcome {
         if o.state == ObjectState::Tentative {
             continue;
         }
-        let Some(b) = objects.current_box(*id, map) else {
-            continue;
-        };
         let obs: Vec<(u64, u32)> = o
             .observations
             .values()
@@ -207,21 +237,53 @@ fn run(s: &Sequence, strip_track_ids: bool) -> Outcome {
         else {
             continue;
         };
+        let fitted_box = o.fit.as_ref().and_then(|f| {
+            let b = objects.current_box(*id, map)?;
+            mesh_box(&f.mesh_vertices).map(|(offset, dims)| Box3 {
+                center: b.center + b.rotation * offset,
+                rotation: b.rotation,
+                dimensions: dims,
+            })
+        });
         out.insert(
             *id,
             Estimate {
                 obs,
-                bbox: b,
+                init_box: o.init_box,
+                fitted_box,
                 frame: newest.frame_id,
                 t_cw: map.keyframes[kf].t_cw,
             },
         );
     }
-    eprintln!("object map: {:?}", objects.stats());
+    let traj = tracker.trajectory();
+    let (est, gt): (Vec<Se3>, Vec<Se3>) = traj
+        .iter()
+        .map(|(f, p)| (*p, s.gt[*f as usize]))
+        .unzip();
+    let ate = nfslam_eval::ate(&est, &gt, false).map_or(f64::NAN, |a| a.rmse);
     Outcome {
         objects: out,
         keyframe_frames,
+        keyframe_ms,
+        fit_ms,
+        ate,
+        stats: objects.stats(),
     }
+}
+
+/// Centre offset and extents of a mesh's tight box (object frame).
+fn mesh_box(v: &[[f32; 3]]) -> Option<(Vector3<f64>, Vector3<f64>)> {
+    if v.is_empty() {
+        return None;
+    }
+    let (mut lo, mut hi) = (Vector3::repeat(f64::INFINITY), Vector3::repeat(f64::NEG_INFINITY));
+    for p in v {
+        let p = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+        lo = lo.inf(&p);
+        hi = hi.sup(&p);
+    }
+    Some((0.5 * (lo + hi), hi - lo))
 }
 
 struct Metrics {
@@ -231,7 +293,10 @@ struct Metrics {
     split: Vec<(u32, usize)>,
     precision: f64,
     recall: f64,
-    ious: Vec<f64>,
+    /// 3D IoU of the initial boxes of the qualifying cars' main objects.
+    ious_init: Vec<f64>,
+    /// 3D IoU of the fitted boxes (main objects with a fit).
+    ious_fit: Vec<f64>,
 }
 
 fn evaluate(s: &Sequence, out: &Outcome, q: usize) -> Metrics {
@@ -285,7 +350,7 @@ fn evaluate(s: &Sequence, out: &Outcome, q: usize) -> Metrics {
     let mut exactly_one = 0;
     let mut missing = Vec::new();
     let mut split = Vec::new();
-    let mut ious = Vec::new();
+    let (mut ious_init, mut ious_fit) = (Vec::new(), Vec::new());
     for car in &qualifying {
         let objs: Vec<u64> = majority
             .iter()
@@ -316,23 +381,24 @@ fn evaluate(s: &Sequence, out: &Outcome, q: usize) -> Metrics {
             found += holds(m);
             if holds(m) > 0 {
                 let e = &out.objects[&m];
-                let (b, frame, t_cw) = (&e.bbox, e.frame, e.t_cw);
                 let g = &s.cars[car];
+                let truth = OrientedBox::from_rotation(
+                    g.pose.translation.vector,
+                    g.pose.rotation.to_rotation_matrix().matrix(),
+                    [g.dims.x, g.dims.y, g.dims.z],
+                );
                 // The estimated box in its keyframe's camera, then through the true camera.
-                let to_gt_world = s.gt[frame as usize] * t_cw;
-                let est = Box3 {
-                    center: (to_gt_world * nalgebra::Point3::from(b.center)).coords,
-                    rotation: to_gt_world.rotation * b.rotation,
-                    dimensions: b.dimensions,
+                let to_gt_world = s.gt[e.frame as usize] * e.t_cw;
+                let iou = |b: &Box3| {
+                    let c = (to_gt_world * nalgebra::Point3::from(b.center)).coords;
+                    let r = (to_gt_world.rotation * b.rotation).to_rotation_matrix();
+                    let d = b.dimensions;
+                    OrientedBox::from_rotation(c, r.matrix(), [d.x, d.y, d.z]).iou(&truth)
                 };
-                let truth = Box3 {
-                    center: g.pose.translation.vector,
-                    rotation: g.pose.rotation,
-                    dimensions: g.dims,
-                };
-                let (_, iou) = overlap(&est, &truth, &(g.pose.rotation * Vector3::y()));
-                ious.push(iou);
-                let _ = g.id;
+                ious_init.push(e.init_box.as_ref().map_or(0.0, iou));
+                if let Some(b) = &e.fitted_box {
+                    ious_fit.push(iou(b));
+                }
             }
         }
     }
@@ -343,7 +409,8 @@ fn evaluate(s: &Sequence, out: &Outcome, q: usize) -> Metrics {
         split,
         precision,
         recall: found as f64 / wanted.max(1) as f64,
-        ious,
+        ious_init,
+        ious_fit,
     }
 }
 
@@ -448,43 +515,86 @@ fn median(v: &[f64]) -> f64 {
     if v.is_empty() { 0.0 } else { v[v.len() / 2] }
 }
 
+fn percentile(v: &[f64], q: f64) -> f64 {
+    let mut v = v.to_vec();
+    v.sort_by(f64::total_cmp);
+    if v.is_empty() {
+        0.0
+    } else {
+        v[((v.len() - 1) as f64 * q).round() as usize]
+    }
+}
+
+fn report(s: &Sequence, label: &str, out: &Outcome, m: &Metrics) {
+    eprintln!(
+        "{label}: {} published objects; {} qualifying cars, {} exactly one, missing {:?}, split {:?}; \
+         association precision {:.3} recall {:.3}; 3D IoU median initial {:.3} over {} (min {:.3}), \
+         fitted {:.3} over {}; ATE {:.3} m; on_keyframe median {:.2} ms p90 {:.2} ms; fit median {:.1} ms p90 {:.1} ms; {:?}",
+        out.objects.len(),
+        m.qualifying,
+        m.exactly_one,
+        m.missing,
+        m.split,
+        m.precision,
+        m.recall,
+        median(&m.ious_init),
+        m.ious_init.len(),
+        m.ious_init.iter().copied().fold(f64::INFINITY, f64::min),
+        median(&m.ious_fit),
+        m.ious_fit.len(),
+        out.ate,
+        percentile(&out.keyframe_ms, 0.5),
+        percentile(&out.keyframe_ms, 0.9),
+        percentile(&out.fit_ms, 0.5),
+        percentile(&out.fit_ms, 0.9),
+        out.stats,
+    );
+    for car in m.missing.iter().chain(m.split.iter().map(|x| &x.0)) {
+        eprintln!("car {car}: {}", describe(s, out, *car));
+    }
+}
+
+fn check_association(m: &Metrics) {
+    assert!(m.qualifying >= 10, "the sequence has cars to find");
+    assert_eq!(
+        m.exactly_one, m.qualifying,
+        "missing {:?}, split {:?}",
+        m.missing, m.split
+    );
+    assert!(m.precision >= 0.95, "precision {}", m.precision);
+    assert!(m.recall >= 0.95, "recall {}", m.recall);
+    assert!(
+        median(&m.ious_init) >= 0.5,
+        "initial IoU median {}",
+        median(&m.ious_init)
+    );
+}
+
+/// Association and initial boxes, with and without detector track ids.
 #[test]
 #[ignore = "renders and tracks 300 frames: run with --release -- --ignored"]
 fn kitti_like_seed1_objects_match_the_ground_truth() {
     let s = load();
     let q = ObjectParams::default().q;
     for strip in [false, true] {
-        let out = run(&s, strip);
+        let out = run(&s, strip, false);
         let m = evaluate(&s, &out, q);
-        eprintln!(
-            "track ids {}: {} published objects; {} qualifying cars, {} exactly one, missing {:?}, split {:?}; association precision {:.3} recall {:.3}; initial-box 3D IoU median {:.3} over {} (min {:.3})",
-            if strip { "stripped" } else { "kept" },
-            out.objects.len(),
-            m.qualifying,
-            m.exactly_one,
-            m.missing,
-            m.split,
-            m.precision,
-            m.recall,
-            median(&m.ious),
-            m.ious.len(),
-            m.ious.iter().copied().fold(f64::INFINITY, f64::min),
-        );
-        for car in m.missing.iter().chain(m.split.iter().map(|x| &x.0)) {
-            eprintln!("car {car}: {}", describe(&s, &out, *car));
-        }
-        assert!(m.qualifying >= 10, "the sequence has cars to find");
-        assert_eq!(
-            m.exactly_one, m.qualifying,
-            "missing {:?}, split {:?}",
-            m.missing, m.split
-        );
-        assert!(m.precision >= 0.95, "precision {}", m.precision);
-        assert!(m.recall >= 0.95, "recall {}", m.recall);
-        assert!(
-            median(&m.ious) >= 0.5,
-            "initial IoU median {}",
-            median(&m.ious)
-        );
+        report(&s, if strip { "track ids stripped" } else { "track ids kept" }, &out, &m);
+        check_association(&m);
     }
+}
+
+/// The whole pipeline with shape fits applied in lockstep: association as above, and the
+/// fitted boxes against the ground truth.
+#[test]
+#[ignore = "renders, tracks and fits 300 frames: run with --release -- --ignored"]
+fn kitti_like_seed1_fitted_objects_match_the_ground_truth() {
+    let s = load();
+    let q = ObjectParams::default().q;
+    let out = run(&s, false, true);
+    let m = evaluate(&s, &out, q);
+    report(&s, "fitted", &out, &m);
+    check_association(&m);
+    assert_eq!(m.ious_fit.len(), m.qualifying, "every qualifying car has a fit");
+    assert!(median(&m.ious_fit) >= 0.7, "fitted IoU median {}", median(&m.ious_fit));
 }

@@ -1,0 +1,254 @@
+//! The shape worker's computation as a library: a [`ShapeJob`] in, a [`ShapeResult`] out.
+//!
+//! The job becomes an `nfslam_shape::object::ObjectProblem` (views with their masks cut to the
+//! box window, depths, warm-start latent), `fit_object` fits code and 7-DoF pose, and the fitted
+//! code is meshed by marching cubes at [`Worker::mesh_resolution`] cells per axis over the
+//! decoder's unit cube (default [`MESH_RESOLUTION`]), scaled into the object frame (metres);
+//! the result's dimensions are the mesh's tight box. Input the fit rejects, or a job that
+//! cannot even be converted, gives status `InvalidInput` with the reason; a fit whose mesh
+//! is empty keeps the job's dimensions. Deterministic: the same job gives the same bytes.
+
+use nfslam_geometry::Sim3;
+use nfslam_shape::ShapeModel;
+use nfslam_shape::object::{
+    Box2, Camera, Config, DepthSample, FitStatus as ShapeStatus, Mask, ObjectFitOptions,
+    ObjectFitter, ObjectProblem, View,
+};
+use nfslam_shape::pose::Similarity;
+
+use crate::messages::{FitConfig, FitStatus, ShapeJob, ShapeResult};
+
+/// Marching-cubes cells per axis of the published meshes (over the decoder's `[-1, 1]^3`:
+/// about 7 cm per cell for a 4.5 m car).
+pub const MESH_RESOLUTION: usize = 32;
+
+/// A `T_world_x` as the shape library's similarity.
+pub fn similarity(t: &Sim3) -> Similarity {
+    let q = t.isometry.rotation.coords;
+    let v = t.isometry.translation.vector;
+    Similarity::from_quaternion([q.x, q.y, q.z, q.w], [v.x, v.y, v.z], t.scaling())
+}
+
+/// The shape library's similarity as a `Sim3` (`None` when not a valid similarity).
+pub fn sim3(s: &Similarity) -> Option<Sim3> {
+    if !s.is_valid() {
+        return None;
+    }
+    let q = s.quaternion();
+    let rot = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+        q[3], q[0], q[1], q[2],
+    ));
+    let t = nalgebra::Translation3::new(s.translation[0], s.translation[1], s.translation[2]);
+    Some(Sim3::from_parts(t, rot, s.scale))
+}
+
+fn config_of(c: FitConfig) -> Config {
+    match c {
+        FitConfig::Nf => Config::Nf,
+        FitConfig::NfMask => Config::NfMask,
+        FitConfig::Dsp => Config::Dsp,
+        FitConfig::DspStereo => Config::DspStereo,
+        FitConfig::Surface => Config::Surface,
+    }
+}
+
+/// The fit problem of a job (masks cut to their box window, which the shape library samples
+/// rays in).
+pub fn problem_of(job: &ShapeJob) -> ObjectProblem {
+    let views = job
+        .views
+        .iter()
+        .map(|v| {
+            let c = &v.camera;
+            let b = v.bbox;
+            let mask = v.mask.as_ref().and_then(|m| {
+                if !b.iter().all(|x| x.is_finite()) || b[2] < b[0] || b[3] < b[1] {
+                    return None;
+                }
+                let x0 = b[0].max(0.0).floor() as u32;
+                let y0 = b[1].max(0.0).floor() as u32;
+                let x1 = (b[2].ceil() as u32).min(m.width().saturating_sub(1));
+                let y1 = (b[3].ceil() as u32).min(m.height().saturating_sub(1));
+                (x1 >= x0 && y1 >= y0).then(|| {
+                    Mask::from_fn(x0, y0, x1 - x0 + 1, y1 - y0 + 1, |x, y| {
+                        m.contains(x as i64, y as i64)
+                    })
+                })
+            });
+            View {
+                frame_id: v.frame_id,
+                t_world_camera: similarity(&Sim3::from_isometry(v.pose_wc, 1.0)),
+                camera: Camera {
+                    fx: c.fx,
+                    fy: c.fy,
+                    cx: c.cx,
+                    cy: c.cy,
+                    width: c.width,
+                    height: c.height,
+                },
+                bbox: Box2 {
+                    x_min: b[0] as f64,
+                    y_min: b[1] as f64,
+                    x_max: b[2] as f64,
+                    y_max: b[3] as f64,
+                },
+                mask,
+                depths: v
+                    .depths
+                    .iter()
+                    .map(|d| DepthSample {
+                        u: d[0] as f64,
+                        v: d[1] as f64,
+                        depth: d[2] as f64,
+                    })
+                    .collect(),
+            }
+        })
+        .collect();
+    ObjectProblem {
+        points: job.points.iter().map(|p| [p.x, p.y, p.z]).collect(),
+        lidar_points: Vec::new(),
+        views,
+        t_world_object: similarity(&job.init_pose),
+        init_latent: (!job.init_code.is_empty())
+            .then(|| job.init_code.iter().map(|&v| v as f64).collect()),
+        seed: job.seed,
+    }
+}
+
+/// A shape worker: the model, reusable fit buffers, the mesh resolution.
+pub struct Worker {
+    model: ShapeModel,
+    fitter: ObjectFitter,
+    /// Marching-cubes cells per axis.
+    pub mesh_resolution: usize,
+}
+
+impl std::fmt::Debug for Worker {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Worker")
+            .field("mesh_resolution", &self.mesh_resolution)
+            .finish()
+    }
+}
+
+impl Worker {
+    /// A worker for a model.
+    pub fn new(model: ShapeModel) -> Self {
+        let fitter = ObjectFitter::new(&model, 256);
+        Self {
+            model,
+            fitter,
+            mesh_resolution: MESH_RESOLUTION,
+        }
+    }
+
+    /// Fits one job.
+    pub fn run(&mut self, job: &ShapeJob) -> ShapeResult {
+        let mut out = ShapeResult {
+            object_id: job.object_id,
+            revision: job.revision,
+            worker: job.worker,
+            config: job.config,
+            code_w: Vec::new(),
+            code_z: Vec::new(),
+            pose: job.init_pose,
+            information: [0.0; 49],
+            dimensions: job.dimensions,
+            mesh_vertices: Vec::new(),
+            mesh_triangles: Vec::new(),
+            initial_cost: 0.0,
+            final_cost: 0.0,
+            cost_surface: 0.0,
+            cost_mask: 0.0,
+            cost_depth: 0.0,
+            cost_prior: 0.0,
+            iterations: 0,
+            status: FitStatus::InvalidInput,
+            reason: String::new(),
+        };
+        let mut opts = ObjectFitOptions::for_config(config_of(job.config));
+        opts.max_iterations = job.max_iterations.max(1) as usize;
+        let fit = match self.fitter.fit(&self.model, &problem_of(job), &opts) {
+            Ok(f) => f,
+            Err(e) => {
+                out.reason = format!("object {} revision {}: {e}", job.object_id, job.revision);
+                return out;
+            }
+        };
+        let Some(pose) = sim3(&fit.t_world_object) else {
+            out.status = FitStatus::Diverged;
+            out.reason = "fitted pose is not a valid similarity".into();
+            return out;
+        };
+        out.status = match fit.status {
+            ShapeStatus::Converged => FitStatus::Converged,
+            ShapeStatus::MaxIterations => FitStatus::MaxIterations,
+            ShapeStatus::Diverged => FitStatus::Diverged,
+            ShapeStatus::Failed => FitStatus::Failed,
+        };
+        if !out.status.usable() {
+            out.reason = format!("fit ended {:?} after {} evaluations", fit.status, fit.iterations);
+        }
+        out.pose = pose;
+        for a in 0..7 {
+            for b in 0..7 {
+                out.information[a * 7 + b] = fit.information[a][b];
+            }
+        }
+        out.code_w = fit.latent.iter().map(|&v| v as f32).collect();
+        out.code_z = fit.code.iter().map(|&v| v as f32).collect();
+        out.initial_cost = fit.initial_cost;
+        out.final_cost = fit.final_cost;
+        out.cost_surface = fit.costs.surface;
+        out.cost_mask = fit.costs.mask;
+        out.cost_depth = fit.costs.depth;
+        out.cost_prior = fit.costs.prior;
+        out.iterations = fit.iterations as u32;
+        if out.status.usable() && fit.code.len() == nfslam_shape::CODE_DIM {
+            let mut z = [0.0; nfslam_shape::CODE_DIM];
+            z.copy_from_slice(&fit.code);
+            let mesh = nfslam_shape::mesh::decoder_mesh(&self.model, &z, self.mesh_resolution);
+            let s = pose.scaling();
+            let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+            for v in &mesh.vertices {
+                let p = [v[0] * s, v[1] * s, v[2] * s];
+                for k in 0..3 {
+                    lo[k] = lo[k].min(p[k]);
+                    hi[k] = hi[k].max(p[k]);
+                }
+                out.mesh_vertices.push([p[0] as f32, p[1] as f32, p[2] as f32]);
+            }
+            out.mesh_triangles = mesh.triangles;
+            if !mesh.vertices.is_empty() {
+                out.dimensions = nalgebra::Vector3::new(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]);
+            }
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{UnitQuaternion, Vector3};
+
+    #[test]
+    fn similarities_round_trip() {
+        let t = Sim3::from_parts(
+            nalgebra::Translation3::new(1.0, -2.0, 30.0),
+            UnitQuaternion::from_euler_angles(0.1, -0.7, 0.3),
+            2.6,
+        );
+        let s = similarity(&t);
+        let p = nalgebra::Point3::new(0.3, -0.2, 0.5);
+        let a = t * p;
+        let b = s.apply([p.x, p.y, p.z]);
+        assert!((a.coords - Vector3::from(b)).norm() < 1e-12);
+        let back = sim3(&s).unwrap();
+        assert!((back * p - a).norm() < 1e-12);
+        let mut bad = s;
+        bad.scale = f64::NAN;
+        assert!(sim3(&bad).is_none());
+    }
+}
