@@ -154,15 +154,17 @@ impl Map {
                 }
                 let mut n = mine.clone();
                 // Written against this map's keyframe poses: follow the anchor's move.
-                if let (Some(before), Some(after)) =
-                    (self.keyframes.get(&n.anchor), other.keyframes.get(&n.anchor))
-                    && before.t_cw != after.t_cw
+                if let (Some(before), Some(after)) = (
+                    self.keyframes.get(&n.anchor),
+                    other.keyframes.get(&n.anchor),
+                ) && before.t_cw != after.t_cw
                 {
                     n.t_wo = nfslam_geometry::lie::renormalize(
                         &(after.t_cw.inverse() * before.t_cw * n.t_wo),
                     );
                 }
-                n.measurements.retain(|k, _| other.keyframes.contains_key(k));
+                n.measurements
+                    .retain(|k, _| other.keyframes.contains_key(k));
                 if !other.keyframes.contains_key(&n.anchor) {
                     n.anchor = other
                         .surviving_keyframe(n.anchor)
