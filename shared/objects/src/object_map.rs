@@ -154,6 +154,8 @@ struct PendingJob {
     /// Views' keyframes and their `T_cw` when the job was issued.
     views: Vec<(KfId, Se3)>,
     n_points: usize,
+    /// The job as issued (sent again to a restarted worker, [`ObjectMap::resend`]).
+    job: ShapeJob,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -356,6 +358,17 @@ impl ObjectMap {
     /// Outstanding jobs that are due (lockstep applies exactly these before the next frame).
     pub fn due(&self) -> Vec<JobKey> {
         self.scheduler.due()
+    }
+
+    /// The outstanding jobs of `worker`, as issued, in job order: what a restarted worker is
+    /// sent again (their results are applied as if the first sending had answered).
+    pub fn resend(&self, worker: u32) -> Vec<ShapeJob> {
+        self.objects
+            .values()
+            .filter_map(|o| o.pending.as_ref())
+            .filter(|p| p.job.worker == worker)
+            .map(|p| p.job.clone())
+            .collect()
     }
 
     /// Every outstanding job.
@@ -966,6 +979,7 @@ impl ObjectMap {
             revision,
             views: pending_views,
             n_points,
+            job: job.clone(),
         });
         Some(job)
     }
@@ -1445,10 +1459,18 @@ mod tests {
         let (kf, d) = w.keyframe(3);
         om.on_keyframe(&mut w.map, &cam, kf, &d).unwrap();
         assert_eq!(om.due(), vec![job.key()]);
+        // A restarted worker 0 gets the job again, as issued; worker 1 holds none.
+        let again = om.resend(0);
+        assert_eq!(again.len(), 1);
+        assert_eq!(again[0].key(), job.key());
+        assert_eq!(again[0].points, job.points);
+        assert_eq!(again[0].seed, job.seed);
+        assert!(om.resend(1).is_empty());
         // The result: fitted, a node with one measurement per view in the joint graph.
         let res = result_for(&job, &w.truth, FitStatus::Converged);
         let a = om.apply_result(&mut w.map, &res).unwrap();
         assert_eq!(a, Applied::Fitted { measurements: 2 });
+        assert!(om.resend(0).is_empty(), "answered jobs are not resent");
         let node = &w.map.objects[&0];
         assert_eq!(node.measurements.len(), 2);
         assert!((node.scale - res.pose.scaling()).abs() < 1e-12);

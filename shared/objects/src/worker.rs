@@ -188,7 +188,10 @@ impl Worker {
             ShapeStatus::Failed => FitStatus::Failed,
         };
         if !out.status.usable() {
-            out.reason = format!("fit ended {:?} after {} evaluations", fit.status, fit.iterations);
+            out.reason = format!(
+                "fit ended {:?} after {} evaluations",
+                fit.status, fit.iterations
+            );
         }
         out.pose = pose;
         for a in 0..7 {
@@ -217,11 +220,13 @@ impl Worker {
                     lo[k] = lo[k].min(p[k]);
                     hi[k] = hi[k].max(p[k]);
                 }
-                out.mesh_vertices.push([p[0] as f32, p[1] as f32, p[2] as f32]);
+                out.mesh_vertices
+                    .push([p[0] as f32, p[1] as f32, p[2] as f32]);
             }
             out.mesh_triangles = mesh.triangles;
             if !mesh.vertices.is_empty() {
-                out.dimensions = nalgebra::Vector3::new(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]);
+                out.dimensions =
+                    nalgebra::Vector3::new(hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]);
             }
         }
         out

@@ -24,8 +24,8 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use nalgebra::Vector3;
-use nfslam_geometry::Se3;
 use nfslam_eval::objects::OrientedBox;
+use nfslam_geometry::Se3;
 use nfslam_objects::box3d::Box3;
 use nfslam_objects::worker::Worker;
 use nfslam_objects::{ObjectMap, ObjectParams, ObjectState, ResultQueue};
@@ -41,7 +41,6 @@ const RANGE: f64 = 25.0;
 const MIN_HEIGHT_PX: f32 = 25.0;
 
 struct GtCar {
-    id: u32,
     pose: Se3,
     dims: Vector3<f64>,
 }
@@ -118,7 +117,6 @@ fn load() -> Sequence {
         cars.insert(
             id,
             GtCar {
-                id,
                 pose,
                 dims: Vector3::new(2.0 * h[0], 2.0 * h[1], 2.0 * h[2]),
             },
@@ -170,7 +168,8 @@ struct Outcome {
 fn run(s: &Sequence, strip_track_ids: bool, fit: bool) -> Outcome {
     let mut tracker = Tracker::new(TrackerParams::new(s.camera));
     let mut objects = ObjectMap::new(ObjectParams::default());
-    let mut worker = fit.then(|| Worker::new(ShapeModel::load(&ShapeModel::default_nf_path()).unwrap()));
+    let mut worker =
+        fit.then(|| Worker::new(ShapeModel::load(&ShapeModel::default_nf_path()).unwrap()));
     let mut queue = ResultQueue::new();
     let mut keyframe_frames = Vec::new();
     let (mut keyframe_ms, mut fit_ms) = (Vec::new(), Vec::new());
@@ -257,10 +256,7 @@ fn run(s: &Sequence, strip_track_ids: bool, fit: bool) -> Outcome {
         );
     }
     let traj = tracker.trajectory();
-    let (est, gt): (Vec<Se3>, Vec<Se3>) = traj
-        .iter()
-        .map(|(f, p)| (*p, s.gt[*f as usize]))
-        .unzip();
+    let (est, gt): (Vec<Se3>, Vec<Se3>) = traj.iter().map(|(f, p)| (*p, s.gt[*f as usize])).unzip();
     let ate = nfslam_eval::ate(&est, &gt, false).map_or(f64::NAN, |a| a.rmse);
     Outcome {
         objects: out,
@@ -277,7 +273,10 @@ fn mesh_box(v: &[[f32; 3]]) -> Option<(Vector3<f64>, Vector3<f64>)> {
     if v.is_empty() {
         return None;
     }
-    let (mut lo, mut hi) = (Vector3::repeat(f64::INFINITY), Vector3::repeat(f64::NEG_INFINITY));
+    let (mut lo, mut hi) = (
+        Vector3::repeat(f64::INFINITY),
+        Vector3::repeat(f64::NEG_INFINITY),
+    );
     for p in v {
         let p = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
         lo = lo.inf(&p);
@@ -579,7 +578,16 @@ fn kitti_like_seed1_objects_match_the_ground_truth() {
     for strip in [false, true] {
         let out = run(&s, strip, false);
         let m = evaluate(&s, &out, q);
-        report(&s, if strip { "track ids stripped" } else { "track ids kept" }, &out, &m);
+        report(
+            &s,
+            if strip {
+                "track ids stripped"
+            } else {
+                "track ids kept"
+            },
+            &out,
+            &m,
+        );
         check_association(&m);
     }
 }
@@ -595,6 +603,14 @@ fn kitti_like_seed1_fitted_objects_match_the_ground_truth() {
     let m = evaluate(&s, &out, q);
     report(&s, "fitted", &out, &m);
     check_association(&m);
-    assert_eq!(m.ious_fit.len(), m.qualifying, "every qualifying car has a fit");
-    assert!(median(&m.ious_fit) >= 0.7, "fitted IoU median {}", median(&m.ious_fit));
+    assert_eq!(
+        m.ious_fit.len(),
+        m.qualifying,
+        "every qualifying car has a fit"
+    );
+    assert!(
+        median(&m.ious_fit) >= 0.7,
+        "fitted IoU median {}",
+        median(&m.ious_fit)
+    );
 }
