@@ -955,7 +955,13 @@ impl ObjectMap {
         if views.is_empty() {
             return None;
         }
-        let points: Vec<Vector3<f64>> = obj.points.iter().map(|p| map.points[p].pos).collect();
+        // Points erased since the object's last refresh (culled or fused by local mapping)
+        // are left out.
+        let points: Vec<Vector3<f64>> = obj
+            .points
+            .iter()
+            .filter_map(|p| map.points.get(p).map(|mp| mp.pos))
+            .collect();
         let job = ShapeJob {
             object_id: id,
             revision,
