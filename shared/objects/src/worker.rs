@@ -208,10 +208,10 @@ impl Worker {
         out.cost_depth = fit.costs.depth;
         out.cost_prior = fit.costs.prior;
         out.iterations = fit.iterations as u32;
-        if out.status.usable() && fit.code.len() == nfslam_shape::CODE_DIM {
-            let mut z = [0.0; nfslam_shape::CODE_DIM];
-            z.copy_from_slice(&fit.code);
-            let mesh = nfslam_shape::mesh::decoder_mesh(&self.model, &z, self.mesh_resolution);
+        // Any code dimension (16 for NF-DeepSDF, 64 for the DSP-SLAM baseline's DeepSDF).
+        if out.status.usable() && fit.code.len() == self.model.code_dim() {
+            let mesh =
+                nfslam_shape::mesh::decoder_mesh(&self.model, &fit.code, self.mesh_resolution);
             let s = pose.scaling();
             let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
             for v in &mesh.vertices {
@@ -237,6 +237,140 @@ impl Worker {
 mod tests {
     use super::*;
     use nalgebra::{UnitQuaternion, Vector3};
+
+    use nalgebra::{Point3, Translation3};
+    use nfslam_geometry::{Se3, StereoCamera};
+
+    use crate::messages::ShapeView;
+
+    /// A parked car 12 m ahead and 3 m right: the model's mean shape (code 0) placed by a
+    /// known `T_world_object`, its surface points as the job's points, one view; the job
+    /// starts 0.3 m and 0.08 rad off.
+    fn car_job(model: &ShapeModel) -> (ShapeJob, Sim3) {
+        let truth = Sim3::from_parts(
+            Translation3::new(3.0, 0.9, 12.0),
+            UnitQuaternion::from_euler_angles(0.0, 0.3, 0.0),
+            2.4,
+        );
+        let mean = nfslam_shape::mesh::decoder_mesh(model, &vec![0.0; model.code_dim()], 24);
+        let points: Vec<Vector3<f64>> = mean
+            .vertices
+            .iter()
+            .step_by(7)
+            .map(|v| (truth * Point3::new(v[0], v[1], v[2])).coords)
+            .collect();
+        let init = Sim3::from_parts(
+            Translation3::new(3.2, 0.9, 12.22),
+            UnitQuaternion::from_euler_angles(0.0, 0.38, 0.0),
+            2.4,
+        );
+        let job = ShapeJob {
+            object_id: 3,
+            revision: 0,
+            worker: 1,
+            config: FitConfig::Surface,
+            class_id: 1,
+            init_pose: init,
+            dimensions: Vector3::new(4.4, 1.5, 1.8),
+            init_code: Vec::new(),
+            points,
+            views: vec![ShapeView {
+                frame_id: 40,
+                pose_wc: Se3::identity(),
+                camera: StereoCamera::kitti_00(),
+                bbox: [700.0, 150.0, 1000.0, 280.0],
+                mask: None,
+                depths: Vec::new(),
+            }],
+            max_iterations: 30,
+            seed: 11,
+        };
+        (job, truth)
+    }
+
+    fn model() -> ShapeModel {
+        ShapeModel::load(&ShapeModel::default_nf_path()).expect("shipped NF-DeepSDF weights")
+    }
+
+    #[test]
+    fn a_job_is_fitted_onto_its_points_with_a_mesh_and_is_deterministic() {
+        let model = model();
+        let (job, truth) = car_job(&model);
+        let mut w = Worker::new(model);
+        let r = w.run(&job);
+        assert!(r.status.usable(), "{:?}: {}", r.status, r.reason);
+        assert_eq!((r.object_id, r.revision, r.worker), (3, 0, 1));
+        let before =
+            (job.init_pose.isometry.translation.vector - truth.isometry.translation.vector).norm();
+        let after = (r.pose.isometry.translation.vector - truth.isometry.translation.vector).norm();
+        assert!(
+            after < 0.5 * before,
+            "centre error {after} m (started {before} m)"
+        );
+        assert!(r.final_cost < r.initial_cost);
+        assert!(!r.mesh_vertices.is_empty() && !r.mesh_triangles.is_empty());
+        let n = r.mesh_vertices.len() as u32;
+        assert!(r.mesh_triangles.iter().flatten().all(|&i| i < n));
+        // Dimensions: the mesh's tight box, about a car's.
+        assert!(
+            r.dimensions.x > 2.5 && r.dimensions.x < 6.5,
+            "{:?}",
+            r.dimensions
+        );
+        assert!(r.information.iter().all(|v| v.is_finite()));
+        assert_eq!(w.run(&job), r, "same job, same result");
+    }
+
+    #[test]
+    fn bad_jobs_give_invalid_input_with_a_reason() {
+        let model = model();
+        let (good, _) = car_job(&model);
+        let mut w = Worker::new(model);
+        let mut no_points = good.clone();
+        no_points.points.clear();
+        let mut nan_points = good.clone();
+        nan_points.points.iter_mut().for_each(|p| p.x = f64::NAN);
+        let mut bad_pose = good.clone();
+        bad_pose.init_pose = Sim3::from_parts(
+            Translation3::new(f64::NAN, 0.0, 0.0),
+            UnitQuaternion::identity(),
+            2.4,
+        );
+        let mut bad_code = good.clone();
+        bad_code.init_code = vec![0.0; 3];
+        for (what, job) in [
+            ("no points", &no_points),
+            ("NaN points", &nan_points),
+            ("NaN pose", &bad_pose),
+            ("code of the wrong size", &bad_code),
+        ] {
+            let r = w.run(job);
+            assert_eq!(r.status, FitStatus::InvalidInput, "{what}: {:?}", r.status);
+            assert!(
+                r.reason.contains("object 3 revision 0"),
+                "{what}: {}",
+                r.reason
+            );
+            assert!(r.mesh_vertices.is_empty(), "{what}");
+        }
+        // A degenerate box or a view behind the camera is not a crash either.
+        let mut odd = good.clone();
+        odd.views[0].bbox = [900.0, 200.0, 800.0, f32::NAN];
+        odd.views.push(ShapeView {
+            pose_wc: Se3::from_parts(
+                Translation3::new(0.0, 0.0, 30.0),
+                UnitQuaternion::identity(),
+            ),
+            ..good.views[0].clone()
+        });
+        let r = w.run(&odd);
+        assert!(
+            r.status.usable() || r.status == FitStatus::InvalidInput,
+            "{:?}: {}",
+            r.status,
+            r.reason
+        );
+    }
 
     #[test]
     fn similarities_round_trip() {
