@@ -2,9 +2,10 @@
 //! of `nfslam bench shapes --views`):
 //! `cargo run --release -p nfslam-shape --example tune_views -- SHAPES CONFIG SETTING...`
 //! where CONFIG is `nf` or `nf-mask` and each SETTING is a comma-separated list of
-//! `mask=W`, `depth=W`, `surface=W`, `prior=W`, `sigma=S`, `maxit=N` overriding the
+//! `mask=W`, `depth=W`, `surface=W`, `prior=W`, `sigma=S`, `maxit=N`, `stride=N` (coarse
+//! pass), `rays=N` (box rays per view), `samples=N` (per ray) overriding the
 //! configuration's defaults (an empty SETTING `-` is the defaults). One line per setting and
-//! Q: median / mean IoU, median / mean chamfer x 1000, median fit time.
+//! Q: median / mean IoU, median / mean chamfer x 1000, median fit CPU time and evaluations.
 use nfslam_shape::ObjectFitter;
 use nfslam_shape::ShapeModel;
 use nfslam_shape::bench_views::{ViewsBenchConfig, fit_and_score, scene};
@@ -48,24 +49,33 @@ fn main() -> anyhow::Result<()> {
                 "prior" => o.objective.prior = x,
                 "sigma" => o.objective.sigma = x,
                 "maxit" => o.max_iterations = x as usize,
+                "stride" => {
+                    o.objective.sampling =
+                        nfslam_shape::objective::Sampling::Coarse { stride: x as usize }
+                }
+                "rays" => o.rays.rays_per_view = x as usize,
+                "samples" => o.rays.samples_per_ray = x as usize,
                 _ => anyhow::bail!("unknown setting {k}"),
             }
         }
         for q in [1, 3, 5] {
-            let (mut iou, mut ch, mut ms) = (Vec::new(), Vec::new(), Vec::new());
+            let (mut iou, mut ch, mut ms, mut evals) =
+                (Vec::new(), Vec::new(), Vec::new(), Vec::new());
             for (seed, sc) in &scenes {
                 let s = fit_and_score(&nf, &mut fitter, sc, q, &o, &cfg, *seed);
                 iou.push(s.iou);
                 ch.push(s.chamfer);
                 ms.push(s.ms);
+                evals.push(s.iterations as f64);
             }
             println!(
-                "{config} {setting:40} Q={q} IoU {:.3} / {:.3}  chamfer {:.2} / {:.2}  {:.0} ms",
+                "{config} {setting:40} Q={q} IoU {:.3} / {:.3}  chamfer {:.2} / {:.2}  {:.1} ms CPU  {:.0} evaluations",
                 med(&iou),
                 mean(&iou),
                 med(&ch),
                 mean(&ch),
-                med(&ms)
+                med(&ms),
+                med(&evals)
             );
         }
     }

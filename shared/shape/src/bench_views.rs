@@ -24,6 +24,9 @@
 //! pose); bidirectional chamfer (x 1000, the shape bench's unit) between 5000 samples of the
 //! fitted mesh and 5000 of the true surface, both in the true shape's normalised frame. A fit
 //! that fails (error, divergence, empty mesh) scores IoU 0 and the chamfer of the origin.
+//! Fit times are the CPU time of the fitting thread (`/proc/thread-self/schedstat`; wall time
+//! where it cannot be read), with the wall time beside them and the ratio to the `dsp-stereo`
+//! row of the same run; the report gives the load average.
 
 use crate::model::ShapeModel;
 use crate::object::{Box2, Camera, Config, DepthSample, Mask, ObjectFitOptions, View};
@@ -91,8 +94,10 @@ pub struct ViewsRow {
     pub iou: [f64; 3],
     /// Median / mean / std chamfer x 1000.
     pub chamfer: [f64; 3],
-    /// Median fit time (ms).
+    /// Median fit time (ms; CPU time of the thread, see [`Scored::ms`]).
     pub median_ms: f64,
+    /// Median wall time of the fits (ms).
+    pub median_wall_ms: f64,
     /// Median iterations.
     pub median_iterations: f64,
     /// Fits that failed (error, divergence or empty mesh).
@@ -111,7 +116,7 @@ pub struct ViewsRow {
 pub struct SpeedRow {
     /// Sampling mode.
     pub sampling: String,
-    /// Median fit time (ms).
+    /// Median fit time (ms; CPU time of the thread, see [`Scored::ms`]).
     pub median_ms: f64,
     /// Median objective evaluations.
     pub median_iterations: f64,
@@ -446,8 +451,11 @@ pub struct Scored {
     pub iou: f64,
     /// Bidirectional chamfer x 1000.
     pub chamfer: f64,
-    /// Fit time (ms).
+    /// Fit time (ms): CPU time of the fitting thread where `/proc/thread-self/schedstat` can
+    /// be read (what one core spends, robust to the machine's load), wall time otherwise.
     pub ms: f64,
+    /// Wall time of the fit (ms).
+    pub wall_ms: f64,
     /// Iterations.
     pub iterations: usize,
     /// Failed.
@@ -456,6 +464,13 @@ pub struct Scored {
     pub work: (usize, usize),
     /// Rays and points of the job.
     pub job: (usize, usize),
+}
+
+/// CPU time of the calling thread (ms) from `/proc/thread-self/schedstat` (Linux), or None.
+pub fn thread_cpu_ms() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    let ns: f64 = s.split_whitespace().next()?.parse().ok()?;
+    Some(ns * 1e-6)
 }
 
 /// Fits one scene with the first `q` views and scores it.
@@ -476,14 +491,20 @@ pub fn fit_and_score(
         init_latent: None,
         seed,
     };
+    let cpu0 = thread_cpu_ms();
     let t0 = std::time::Instant::now();
     let fit = fitter.fit(model, &problem, opts);
-    let ms = t0.elapsed().as_secs_f64() * 1e3;
+    let wall_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let ms = match (cpu0, thread_cpu_ms()) {
+        (Some(a), Some(b)) => b - a,
+        _ => wall_ms,
+    };
     let work = fitter.objective().work();
     let fail = Scored {
         iou: 0.0,
         chamfer: chamfer_bidirectional(&[[0.0; 3]], &sc.truth) * 1000.0,
         ms,
+        wall_ms,
         iterations: 0,
         failed: true,
         work,
@@ -542,6 +563,7 @@ pub fn fit_and_score(
         iou: truth.iou(&fitted),
         chamfer: chamfer_bidirectional(&samples, &sc.truth) * 1000.0,
         ms,
+        wall_ms,
         iterations: fit.iterations,
         failed: false,
         work,
@@ -615,6 +637,7 @@ pub fn run_views_bench(
                 iou: stats(&iou),
                 chamfer: stats(&ch),
                 median_ms: stats(&s.iter().map(|x| x.ms).collect::<Vec<_>>())[0],
+                median_wall_ms: stats(&s.iter().map(|x| x.wall_ms).collect::<Vec<_>>())[0],
                 median_iterations: stats(
                     &s.iter().map(|x| x.iterations as f64).collect::<Vec<_>>(),
                 )[0],
@@ -695,13 +718,13 @@ impl ViewsReport {
             self.load_average[1]
         );
         s += &format!(
-            "| Config | Q | IoU median | IoU mean | IoU std | Chamfer median | Chamfer mean | Chamfer std | Median fit (ms) | Time vs {} | Median iterations | Failures |\n",
+            "| Config | Q | IoU median | IoU mean | IoU std | Chamfer median | Chamfer mean | Chamfer std | Median fit CPU (ms) | Median fit wall (ms) | Time vs {} | Median iterations | Failures |\n",
             self.baseline
         );
-        s += "|---|---|---|---|---|---|---|---|---|---|---|---|\n";
+        s += "|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";
         for r in &self.rows {
             s += &format!(
-                "| {} | {} | {:.4} | {:.4} | {:.4} | {:.3} | {:.3} | {:.3} | {:.1} | {:.2} | {:.0} | {} |\n",
+                "| {} | {} | {:.4} | {:.4} | {:.4} | {:.3} | {:.3} | {:.3} | {:.1} | {:.1} | {:.2} | {:.0} | {} |\n",
                 r.config,
                 r.q,
                 r.iou[0],
@@ -711,6 +734,7 @@ impl ViewsReport {
                 r.chamfer[1],
                 r.chamfer[2],
                 r.median_ms,
+                r.median_wall_ms,
                 r.time_ratio,
                 r.median_iterations,
                 r.failures
@@ -723,7 +747,7 @@ impl ViewsReport {
                 self.speed_job.0,
                 self.speed_job.1
             );
-            s += "| Sampling | Median fit (ms) | Median evaluations | Decoder rows / fit | Jacobian rows / fit | vs all | Median IoU |\n";
+            s += "| Sampling | Median fit CPU (ms) | Median evaluations | Decoder rows / fit | Jacobian rows / fit | vs all | Median IoU |\n";
             s += "|---|---|---|---|---|---|---|\n";
             for r in &self.speed {
                 s += &format!(
@@ -744,11 +768,11 @@ impl ViewsReport {
     /// CSV, one line per row.
     pub fn csv(&self) -> String {
         let mut s = String::from(
-            "config,q,iou_median,iou_mean,iou_std,chamfer_median,chamfer_mean,chamfer_std,median_ms,time_ratio,median_iterations,failures\n",
+            "config,q,iou_median,iou_mean,iou_std,chamfer_median,chamfer_mean,chamfer_std,median_cpu_ms,median_wall_ms,time_ratio,median_iterations,failures\n",
         );
         for r in &self.rows {
             s += &format!(
-                "{},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.3},{:.4},{},{}\n",
+                "{},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.3},{:.3},{:.4},{},{}\n",
                 r.config,
                 r.q,
                 r.iou[0],
@@ -758,6 +782,7 @@ impl ViewsReport {
                 r.chamfer[1],
                 r.chamfer[2],
                 r.median_ms,
+                r.median_wall_ms,
                 r.time_ratio,
                 r.median_iterations,
                 r.failures

@@ -294,10 +294,11 @@ impl ObjectFitOptions {
     /// The defaults of a configuration.
     ///
     /// NF configurations (`nf`, `nf-mask`, `surface`): Levenberg-Marquardt, at most 20
-    /// evaluations, tolerance 3e-3; surface weight 1 with Huber 0.02; mask weight and depth
-    /// weight (Huber 0.2 m) and the prior as tuned on the Val split by `bench shapes --views`
-    /// (README of `shared/shape`); sigma 0.03; coarse pass of stride 2. DSP-SLAM
-    /// configurations (`dsp`, `dsp-stereo`): the values of [`dsp`].
+    /// evaluations, tolerance 3e-3; surface weight 1 with Huber 0.02; mask weight 0.01, depth
+    /// weight 1e-3 (Huber 0.2 m) and prior 3e-5 for `nf`, mask weight 1 and prior 1e-3 for
+    /// `nf-mask`, chosen on the Val split with `examples/tune_views.rs` (README of
+    /// `shared/shape`); sigma 0.03; coarse pass of stride 2. DSP-SLAM configurations (`dsp`,
+    /// `dsp-stereo`): the values of [`dsp`].
     pub fn for_config(config: Config) -> ObjectFitOptions {
         let nf_obj = ObjectiveOptions {
             surface: Term {
@@ -405,8 +406,9 @@ impl ObjectFitOptions {
 const NF_MASK_WEIGHT: f64 = 0.01;
 /// NF: weight of the depth term (metres^2).
 const NF_DEPTH_WEIGHT: f64 = 1e-3;
-/// NF: weight of the latent prior `||w||^2`.
-const NF_PRIOR: f64 = 1e-5;
+/// NF: weight of the latent prior `||w||^2` (Val split: 3e-5 against 1e-5 raised the
+/// median IoU at Q = 1 / 3 from 0.74 / 0.84 to 0.81 / 0.87, 0.88 -> 0.87 at Q = 5).
+const NF_PRIOR: f64 = 3e-5;
 /// NF-SLAM* (mask term weight 1): weight of the latent prior.
 const NF_MASK_ONLY_PRIOR: f64 = 1e-3;
 

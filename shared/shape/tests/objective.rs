@@ -1,6 +1,6 @@
 //! The multi-frame objective: finite-difference checks of the mask and depth Jacobians with
-//! respect to w (NF, through G_phi), z (DeepSDF) and the 7-DoF pose, the Gauss-Newton
-//! Hessian of single residuals, and the sampling modes against each other.
+//! respect to w (NF, through G_phi), z (the 16-d and the 64-d DeepSDF) and the 7-DoF pose,
+//! the Gauss-Newton Hessian of single residuals, and the sampling modes against each other.
 
 #![allow(clippy::needless_range_loop)]
 
@@ -14,6 +14,7 @@ fn models() -> Vec<ShapeModel> {
     vec![
         ShapeModel::load(&ShapeModel::default_nf_path()).expect("shipped NF weights"),
         ShapeModel::load(&ShapeModel::default_deepsdf_path()).expect("shipped DeepSDF"),
+        ShapeModel::load(&ShapeModel::default_deepsdf64_path()).expect("shipped 64-d DeepSDF"),
     ]
 }
 
