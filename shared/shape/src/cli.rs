@@ -496,13 +496,14 @@ pub struct FitArgs {
     /// The cloud: `.ply` (vertices), `.xyz` / `.txt` (x y z per line) or a KITTI velodyne
     /// `.bin`.
     pub input: PathBuf,
-    /// The vehicle's 3D box in the cloud's frame (7 numbers; see `--frame`); without it the
+    /// The vehicle's 3D box in the cloud's frame (7 comma-separated numbers, e.g. `--box
+    /// -4.2,1.0,-0.9,4.1,1.7,1.5,0.3`; see `--frame`); without it the
     /// cloud is taken as the vehicle in its object frame and the box is its bounds.
     #[arg(
         long = "box",
         value_delimiter = ',',
-        num_args = 7,
-        allow_negative_numbers = true
+        num_args = 1,
+        allow_hyphen_values = true
     )]
     pub bbox: Option<Vec<f64>>,
     /// Frame of the cloud and the box: `velodyne` (x forward, y left, z up; box `x,y,z,l,w,h,
@@ -557,7 +558,12 @@ pub fn run_fit(args: FitArgs) -> anyhow::Result<()> {
         all.len()
     );
     let bbox: [f64; 7] = match &args.bbox {
-        Some(b) => b.as_slice().try_into().expect("clap gives 7 values"),
+        Some(b) => b.as_slice().try_into().map_err(|_| {
+            anyhow::anyhow!(
+                "--box takes 7 comma-separated numbers, got {}: {b:?}",
+                b.len()
+            )
+        })?,
         None => {
             anyhow::ensure!(
                 frame == CloudFrame::Object,
