@@ -2,7 +2,8 @@
 //! matches them by frame id (a frame waits at most `--detections-wait-frames` newer frames
 //! for its detections, or `--detections-timeout-s` seconds, then is processed without
 //! densification and counted), and publishes
-//! one FrameFeatures per frame naming the inputs it consumed.
+//! one FrameFeatures per frame naming the inputs it consumed, with the frame's detections
+//! forwarded as `instances` (v2; `Keypoint.instance` is 1 + an index into them).
 
 use anyhow::{Context, Result};
 use clap::Parser;
@@ -99,10 +100,43 @@ fn detections_of(msg: &Received<DetectionsTopic>) -> Result<Vec<Detection>> {
     Ok(out)
 }
 
+/// The frame's detections as FrameFeatures v2 `instances`: every instance of the Detections
+/// message, in its order, fields copied (an instance without mask keeps an empty mask), so
+/// that `Keypoint.instance - 1` indexes this list.
+fn forwarded_instances<'a, A: nfslam_msgs::flatbuffers::Allocator + 'a>(
+    fbb: &mut nfslam_msgs::flatbuffers::FlatBufferBuilder<'a, A>,
+    detections: &[Detection],
+) -> nfslam_msgs::flatbuffers::WIPOffset<
+    nfslam_msgs::flatbuffers::Vector<
+        'a,
+        nfslam_msgs::flatbuffers::ForwardsUOffset<nfslam_msgs::Instance<'a>>,
+    >,
+> {
+    let instances: Vec<_> = detections
+        .iter()
+        .map(|d| {
+            let mask = d.mask.as_ref().map(|m| fbb.create_vector(m.runs()));
+            let b = nfslam_msgs::Box2::new(d.bbox[0], d.bbox[1], d.bbox[2], d.bbox[3]);
+            nfslam_msgs::Instance::create(
+                fbb,
+                &nfslam_msgs::InstanceArgs {
+                    class_id: d.class_id,
+                    score: d.score,
+                    box_: Some(&b),
+                    track_id: d.track_id,
+                    mask_rle: mask,
+                },
+            )
+        })
+        .collect();
+    fbb.create_vector(&instances)
+}
+
 fn publish(
     publisher: &mut Publisher<FrameFeaturesTopic>,
     p: &Pending,
     features: &StereoFeatures,
+    detections: &[Detection],
     calibration: &nfslam_msgs::StereoCalibration,
     inputs: &[InputRef],
 ) -> Result<()> {
@@ -111,15 +145,7 @@ fn publish(
         .iter()
         .map(|f| {
             Keypoint::new(
-                f.x,
-                f.y,
-                f.angle,
-                f.response,
-                f.size,
-                f.u_right,
-                f.depth,
-                f.instance_id,
-                f.octave,
+                f.x, f.y, f.angle, f.response, f.size, f.u_right, f.depth, f.instance, f.octave,
             )
         })
         .collect();
@@ -136,6 +162,7 @@ fn publish(
     publisher.publish(&meta, |fbb, header| {
         let kp = fbb.create_vector(&keypoints);
         let desc = fbb.create_vector(&descriptors);
+        let instances = forwarded_instances(fbb, detections);
         FrameFeatures::create(
             fbb,
             &FrameFeaturesArgs {
@@ -143,6 +170,7 @@ fn publish(
                 calibration: Some(calibration),
                 keypoints: Some(kp),
                 descriptors: Some(desc),
+                instances: Some(instances),
             },
         )
     })?;
@@ -216,8 +244,9 @@ fn run(args: Args) -> Result<()> {
                 frontend = Some((f, p.calibration));
             }
             let (f, calib) = frontend.as_mut().expect("created");
-            let features = match detections.remove(&p.frame_id) {
-                Some(d) => f.process(p.frame_id, left, right, &d)?,
+            let given = detections.remove(&p.frame_id);
+            let features = match &given {
+                Some(d) => f.process(p.frame_id, left, right, d)?,
                 None if detector => {
                     counters.dropped += 1;
                     f.process_without_detections(p.frame_id, left, right)?
@@ -227,7 +256,8 @@ fn run(args: Args) -> Result<()> {
             // Detections of frames already processed can no longer be used.
             detections.retain(|&k, _| k > p.frame_id);
             let t = prof.record("features", p.frame_id, t);
-            publish(&mut publisher, &p, &features, calib, &consumed)?;
+            let given = given.unwrap_or_default();
+            publish(&mut publisher, &p, &features, &given, calib, &consumed)?;
             prof.record("publish", p.frame_id, t);
             prof.frame_done();
             consumed.clear();

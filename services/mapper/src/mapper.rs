@@ -362,6 +362,7 @@ pub(crate) mod tests {
                     frame_id: i as u64,
                     stamp_ns: i as u64 * 100_000_000,
                     camera: cam,
+                    instances: Vec::new(),
                     observation: Ok(obs),
                 }
             })

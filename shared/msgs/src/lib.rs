@@ -22,7 +22,10 @@ pub mod build;
 mod convert;
 mod topics;
 
-pub use convert::{calibration_from_camera, camera_from_calibration, pose_from_se3, se3_from_pose};
+pub use convert::{
+    calibration_from_camera, camera_from_calibration, pose_from_se3, se3_from_pose,
+    sim3_from_sim3_pose, sim3_pose_from_sim3,
+};
 pub use generated::nfslam::msgs::*;
 pub use topics::markers;
 pub use topics::{

@@ -133,13 +133,13 @@ pub mod markers {
     topics! {
         StereoFrameTopic => StereoFrame, StereoFrame, "stereo_frame", "stereo_frame", v 1, 0x6e1712ed979ef2dd;
         DetectionsTopic => Detections, Detections, "detections", "detections", v 1, 0x30e08399259bc11b;
-        FrameFeaturesTopic => FrameFeatures, FrameFeatures, "frame_features", "frame_features", v 1, 0xdbcf335182a1b1d5;
+        FrameFeaturesTopic => FrameFeatures, FrameFeatures, "frame_features", "frame_features", v 2, 0xcecc1cff58e7df23;
         CameraPoseTopic => CameraPose, CameraPose, "camera_pose", "camera_pose", v 1, 0xb6d0e8ea8df83678;
         KeyframeUpdateTopic => KeyframeUpdate, KeyframeUpdate, "keyframe_update", "keyframe_update", v 1, 0x3806c8b47bfa42dd;
         MapUpdateTopic => MapUpdate, MapUpdate, "map_update", "map_update", v 2, 0xe0ebf54b325d58b8;
-        ShapeJobTopic => ShapeJob, ShapeJob, "shape_job", "shape_job", v 1, 0x48f3bedc8be84fca;
-        ShapeResultTopic => ShapeResult, ShapeResult, "shape_result", "shape_result", v 1, 0x1d852f012f6d2ada;
-        ObjectUpdateTopic => ObjectUpdate, ObjectUpdate, "object_update", "object_update", v 1, 0x1b929491d60b9f3d;
+        ShapeJobTopic => ShapeJob, ShapeJob, "shape_job", "shape_job", v 2, 0x5dbc713613a18fd8;
+        ShapeResultTopic => ShapeResult, ShapeResult, "shape_result", "shape_result", v 2, 0x554770d2698d0e6c;
+        ObjectUpdateTopic => ObjectUpdate, ObjectUpdate, "object_update", "object_update", v 2, 0xa931ebba369b9ffc;
         HealthTopic => Health, Health, "health", "health", v 1, 0x633e31af9b2b48ad;
     }
 }

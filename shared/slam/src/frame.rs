@@ -36,7 +36,9 @@ pub struct Keypoint {
     pub u_right: f32,
     /// Depth from the stereo match in metres; `-1` when there is none.
     pub depth: f32,
-    /// Instance id of the object mask the keypoint falls in (0 = background).
+    /// 1 + the index of the frame's detection (FrameFeatures v2 `instances`) whose mask holds
+    /// the keypoint, 0 = background. Per frame: the same object has other indices in other
+    /// frames.
     pub instance: u32,
 }
 

@@ -134,7 +134,9 @@ fn reprojects(
     }
 }
 
-/// Matches free keypoints of `k1` and `k2` (same instance id, distance <= `max_distance`,
+/// Matches free keypoints of `k1` and `k2` (both on an instance or both on the background:
+/// instance ids index each frame's own detections, so only "on an object" compares across
+/// frames; distance <= `max_distance`,
 /// within the epipolar band, each keypoint of `k2` used once, rotation-consistent).
 fn match_for_triangulation(
     map: &Map,
@@ -176,7 +178,8 @@ fn match_for_triangulation(
         let mut best: Option<(u32, usize)> = None;
         for &i2 in cands {
             let b = &k2.keypoints[i2];
-            if a.instance != b.instance || (!params.stereo_pairs && a.has_depth() && b.has_depth())
+            if (a.instance == 0) != (b.instance == 0)
+                || (!params.stereo_pairs && a.has_depth() && b.has_depth())
             {
                 continue;
             }

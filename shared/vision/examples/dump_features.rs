@@ -27,7 +27,7 @@ fn main() -> anyhow::Result<()> {
         .map(|f| {
             serde_json::json!({
                 "x": f.x, "y": f.y, "octave": f.octave, "angle": f.angle, "response": f.response,
-                "size": f.size, "u_right": f.u_right, "depth": f.depth, "instance_id": f.instance_id,
+                "size": f.size, "u_right": f.u_right, "depth": f.depth, "instance": f.instance,
                 "descriptor": f.descriptor.iter().map(|b| format!("{b:02x}")).collect::<String>(),
             })
         })

@@ -578,7 +578,7 @@ pub fn mask_counts(
         stereo: features.stats.n_stereo,
         ..Default::default()
     };
-    for f in features.features.iter().filter(|f| f.instance_id != 0) {
+    for f in features.features.iter().filter(|f| f.instance != 0) {
         c.keypoints_on_cars += 1;
         if f.depth <= 0.0 {
             continue;

@@ -74,8 +74,11 @@ pub struct StereoFeature {
     pub u_right: f32,
     /// Depth in metres, -1 when unmatched.
     pub depth: f32,
-    /// Track id of the detection whose mask (or box) holds the keypoint, 0 for none.
-    pub instance_id: u32,
+    /// 1 + the index (into the detections given to [`Frontend::process`]) of the detection
+    /// whose mask (or box, without mask) holds the keypoint, the smallest covering box first;
+    /// 0 for none. Per frame, as `Keypoint.instance` of FrameFeatures v2 (the message carries
+    /// the detections as `instances`, in the same order).
+    pub instance: u32,
 }
 
 /// Per-frame counts.
@@ -132,7 +135,7 @@ impl StereoFeatures {
             eat(&f.descriptor);
             eat(&f.u_right.to_bits().to_le_bytes());
             eat(&f.depth.to_bits().to_le_bytes());
-            eat(&f.instance_id.to_le_bytes());
+            eat(&f.instance.to_le_bytes());
         }
         h
     }
@@ -650,25 +653,28 @@ impl Frontend {
         detections: &[Detection],
         n_rois: usize,
     ) -> StereoFeatures {
-        let taggers: Vec<&Detection> = detections
+        // (1 + index, detection) of the detections that may tag keypoints.
+        let taggers: Vec<(u32, &Detection)> = detections
             .iter()
-            .filter(|d| d.track_id != 0 && d.score >= self.config.min_score && d.validate().is_ok())
+            .enumerate()
+            .filter(|(_, d)| d.score >= self.config.min_score && d.validate().is_ok())
+            .map(|(i, d)| (i as u32 + 1, d))
             .collect();
         let mut features = Vec::with_capacity(l.features.keypoints.len());
         let mut n_tagged = 0;
         for (i, kp) in l.features.keypoints.iter().enumerate() {
             // Smallest covering box wins (the nearer object when boxes overlap), then order.
             let mut best: Option<(f32, u32)> = None;
-            for d in &taggers {
+            for &(index, d) in &taggers {
                 if d.covers(kp.x, kp.y) {
                     let area = (d.bbox[2] - d.bbox[0]) * (d.bbox[3] - d.bbox[1]);
                     if best.is_none_or(|(a, _)| area < a) {
-                        best = Some((area, d.track_id));
+                        best = Some((area, index));
                     }
                 }
             }
-            let instance_id = best.map_or(0, |(_, id)| id);
-            n_tagged += (instance_id != 0) as usize;
+            let instance = best.map_or(0, |(_, index)| index);
+            n_tagged += (instance != 0) as usize;
             features.push(StereoFeature {
                 x: kp.x,
                 y: kp.y,
@@ -679,7 +685,7 @@ impl Frontend {
                 descriptor: l.features.descriptors[i],
                 u_right: m.u_right[i],
                 depth: m.depth[i],
-                instance_id,
+                instance,
             });
         }
         StereoFeatures {

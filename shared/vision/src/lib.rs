@@ -26,7 +26,9 @@
 //!    keypoints (844 of 2003 on the KITTI test pair; 1047 with factor 2, 1556 with factor 2 and
 //!    densification). The left keypoints, which are what SLAM uses, are unchanged.
 //! 4. Instance tagging: a left keypoint inside a detection's mask (or box, without mask) gets
-//!    the detection's `track_id`; with overlaps the smallest box wins.
+//!    1 + the detection's index in the frame's list (`StereoFeature::instance`, the
+//!    FrameFeatures v2 `Keypoint.instance`); with overlaps the smallest box wins. Detections
+//!    below `min_score` or with invalid fields tag nothing.
 //!
 //! # Contract for an external detector process
 //! Any process (any language with an iceoryx2 binding: Rust, C, C++, Python) may act as the
@@ -39,7 +41,7 @@
 //!   integer coordinates, inclusive), optional `mask` as [`RleMask`] runs (row-major, starting
 //!   with a 0-run, over the full image, summing to `width * height`), and `track_id` >= 1
 //!   (stable across frames if the detector tracks, otherwise unique within the frame; 0 means
-//!   "no id": used for densification but tags no keypoint).
+//!   "no id"; tagging is by index, so an instance without id still tags keypoints).
 //! - a message with zero objects means "looked, found nothing" and is different from no message.
 //! - messages should be published in frame order; a message for a frame that was already
 //!   processed is dropped and counted as late ([`DetectionQueue::late`]).

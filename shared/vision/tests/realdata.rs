@@ -201,12 +201,28 @@ fn keypoints_are_tagged_with_their_box() {
     let out = fe.process(0, &l, &r, &dets).unwrap();
     let mut tagged = 0;
     for f in &out.features {
-        let inside: Vec<_> = dets.iter().filter(|d| d.covers(f.x, f.y)).collect();
+        // Independent truth: the smallest box among the detections covering the keypoint.
+        let inside: Vec<(usize, f32)> = dets
+            .iter()
+            .enumerate()
+            .filter(|(_, d)| d.covers(f.x, f.y))
+            .map(|(i, d)| (i, (d.bbox[2] - d.bbox[0]) * (d.bbox[3] - d.bbox[1])))
+            .collect();
         if inside.is_empty() {
-            assert_eq!(f.instance_id, 0);
+            assert_eq!(f.instance, 0);
         } else {
             tagged += 1;
-            assert!(inside.iter().any(|d| d.track_id == f.instance_id));
+            let smallest = inside.iter().map(|x| x.1).fold(f32::INFINITY, f32::min);
+            let i = f.instance as usize - 1;
+            assert!(
+                i < dets.len(),
+                "instance {} of {} detections",
+                f.instance,
+                dets.len()
+            );
+            assert!(dets[i].covers(f.x, f.y));
+            let area = (dets[i].bbox[2] - dets[i].bbox[0]) * (dets[i].bbox[3] - dets[i].bbox[1]);
+            assert_eq!(area, smallest);
         }
     }
     assert_eq!(tagged, out.stats.n_tagged);

@@ -63,7 +63,7 @@ pub fn observation_from_features(f: &StereoFeatures, stamp_ns: u64) -> FrameObse
                 descriptor: s.descriptor,
                 u_right: s.u_right,
                 depth: s.depth,
-                instance: s.instance_id,
+                instance: s.instance,
             })
             .collect(),
     }

@@ -6,7 +6,8 @@ pub enum FrameFeaturesOffset {}
 #[derive(Copy, Clone, PartialEq)]
 
 /// Stereo features of one frame: keypoints and their 32-byte descriptors
-/// (`descriptors.length == 32 * keypoints.length`).
+/// (`descriptors.length == 32 * keypoints.length`), and (v2) the instances of the frame's
+/// Detections, forwarded verbatim (the mapper's only view of the detector).
 pub struct FrameFeatures<'a> {
   pub _tab: ::flatbuffers::Table<'a>,
 }
@@ -24,6 +25,7 @@ impl<'a> FrameFeatures<'a> {
   pub const VT_CALIBRATION: ::flatbuffers::VOffsetT = 6;
   pub const VT_KEYPOINTS: ::flatbuffers::VOffsetT = 8;
   pub const VT_DESCRIPTORS: ::flatbuffers::VOffsetT = 10;
+  pub const VT_INSTANCES: ::flatbuffers::VOffsetT = 12;
 
   #[inline]
   pub unsafe fn init_from_table(table: ::flatbuffers::Table<'a>) -> Self {
@@ -35,6 +37,7 @@ impl<'a> FrameFeatures<'a> {
     args: &'args FrameFeaturesArgs<'args>
   ) -> ::flatbuffers::WIPOffset<FrameFeatures<'bldr>> {
     let mut builder = FrameFeaturesBuilder::new(_fbb);
+    if let Some(x) = args.instances { builder.add_instances(x); }
     if let Some(x) = args.descriptors { builder.add_descriptors(x); }
     if let Some(x) = args.keypoints { builder.add_keypoints(x); }
     if let Some(x) = args.calibration { builder.add_calibration(x); }
@@ -71,6 +74,13 @@ impl<'a> FrameFeatures<'a> {
     // which contains a valid value in this slot
     unsafe { self._tab.get::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'a, u8>>>(FrameFeatures::VT_DESCRIPTORS, None)}
   }
+  #[inline]
+  pub fn instances(&self) -> Option<::flatbuffers::Vector<'a, ::flatbuffers::ForwardsUOffset<Instance<'a>>>> {
+    // Safety:
+    // Created from valid Table for this object
+    // which contains a valid value in this slot
+    unsafe { self._tab.get::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'a, ::flatbuffers::ForwardsUOffset<Instance>>>>(FrameFeatures::VT_INSTANCES, None)}
+  }
 }
 
 impl ::flatbuffers::Verifiable for FrameFeatures<'_> {
@@ -83,6 +93,7 @@ impl ::flatbuffers::Verifiable for FrameFeatures<'_> {
      .visit_field::<StereoCalibration>("calibration", Self::VT_CALIBRATION, false)?
      .visit_field::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'_, Keypoint>>>("keypoints", Self::VT_KEYPOINTS, false)?
      .visit_field::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'_, u8>>>("descriptors", Self::VT_DESCRIPTORS, false)?
+     .visit_field::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'_, ::flatbuffers::ForwardsUOffset<Instance>>>>("instances", Self::VT_INSTANCES, false)?
      .finish();
     Ok(())
   }
@@ -92,6 +103,7 @@ pub struct FrameFeaturesArgs<'a> {
     pub calibration: Option<&'a StereoCalibration>,
     pub keypoints: Option<::flatbuffers::WIPOffset<::flatbuffers::Vector<'a, Keypoint>>>,
     pub descriptors: Option<::flatbuffers::WIPOffset<::flatbuffers::Vector<'a, u8>>>,
+    pub instances: Option<::flatbuffers::WIPOffset<::flatbuffers::Vector<'a, ::flatbuffers::ForwardsUOffset<Instance<'a>>>>>,
 }
 impl<'a> Default for FrameFeaturesArgs<'a> {
   #[inline]
@@ -101,6 +113,7 @@ impl<'a> Default for FrameFeaturesArgs<'a> {
       calibration: None,
       keypoints: None,
       descriptors: None,
+      instances: None,
     }
   }
 }
@@ -127,6 +140,10 @@ impl<'a: 'b, 'b, A: ::flatbuffers::Allocator + 'a> FrameFeaturesBuilder<'a, 'b, 
     self.fbb_.push_slot_always::<::flatbuffers::WIPOffset<_>>(FrameFeatures::VT_DESCRIPTORS, descriptors);
   }
   #[inline]
+  pub fn add_instances(&mut self, instances: ::flatbuffers::WIPOffset<::flatbuffers::Vector<'b , ::flatbuffers::ForwardsUOffset<Instance<'b >>>>) {
+    self.fbb_.push_slot_always::<::flatbuffers::WIPOffset<_>>(FrameFeatures::VT_INSTANCES, instances);
+  }
+  #[inline]
   pub fn new(_fbb: &'b mut ::flatbuffers::FlatBufferBuilder<'a, A>) -> FrameFeaturesBuilder<'a, 'b, A> {
     let start = _fbb.start_table();
     FrameFeaturesBuilder {
@@ -149,6 +166,7 @@ impl ::core::fmt::Debug for FrameFeatures<'_> {
       ds.field("calibration", &self.calibration());
       ds.field("keypoints", &self.keypoints());
       ds.field("descriptors", &self.descriptors());
+      ds.field("instances", &self.instances());
       ds.finish()
   }
 }

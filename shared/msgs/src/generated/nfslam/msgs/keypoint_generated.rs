@@ -3,7 +3,9 @@
 extern crate alloc;
 use super::*;
 /// An ORB keypoint of the left image, coordinates at pyramid level 0, angle in degrees.
-/// `u_right` and `depth` are -1 when no stereo match was found; `instance` 0 means none.
+/// `u_right` and `depth` are -1 when no stereo match was found. `instance` (v2) is 1 + the
+/// index into `FrameFeatures.instances` of the instance whose mask (its box when it has no
+/// mask) covers the keypoint, the smallest covering box first; 0 means none.
 // struct Keypoint, aligned to 4
 #[repr(transparent)]
 #[derive(Clone, Copy, PartialEq)]

@@ -5,8 +5,9 @@ use super::*;
 pub enum ObjectUpdateOffset {}
 #[derive(Copy, Clone, PartialEq)]
 
-/// An object of the map: pose, box and mesh in the object frame
-/// (x forward, y down, z left, origin at the box centre).
+/// One changed object of the map (v2). Pose, box and mesh in the object frame
+/// (x forward, y down, z left, origin at the box centre). The mesh is empty until fitted and
+/// omitted when unchanged since the object's previous update: readers keep the last mesh.
 pub struct ObjectUpdate<'a> {
   pub _tab: ::flatbuffers::Table<'a>,
 }
@@ -23,10 +24,14 @@ impl<'a> ObjectUpdate<'a> {
   pub const VT_HEADER: ::flatbuffers::VOffsetT = 4;
   pub const VT_OBJECT_ID: ::flatbuffers::VOffsetT = 6;
   pub const VT_CLASS_ID: ::flatbuffers::VOffsetT = 8;
-  pub const VT_POSE: ::flatbuffers::VOffsetT = 10;
-  pub const VT_DIMENSIONS: ::flatbuffers::VOffsetT = 12;
-  pub const VT_MESH_VERTICES: ::flatbuffers::VOffsetT = 14;
-  pub const VT_MESH_TRIANGLES: ::flatbuffers::VOffsetT = 16;
+  pub const VT_STATE: ::flatbuffers::VOffsetT = 10;
+  pub const VT_POSE: ::flatbuffers::VOffsetT = 12;
+  pub const VT_DIMENSIONS: ::flatbuffers::VOffsetT = 14;
+  pub const VT_CODE_W: ::flatbuffers::VOffsetT = 16;
+  pub const VT_MESH_VERTICES: ::flatbuffers::VOffsetT = 18;
+  pub const VT_MESH_TRIANGLES: ::flatbuffers::VOffsetT = 20;
+  pub const VT_OBSERVATIONS: ::flatbuffers::VOffsetT = 22;
+  pub const VT_FIT_REVISION: ::flatbuffers::VOffsetT = 24;
 
   #[inline]
   pub unsafe fn init_from_table(table: ::flatbuffers::Table<'a>) -> Self {
@@ -39,12 +44,16 @@ impl<'a> ObjectUpdate<'a> {
   ) -> ::flatbuffers::WIPOffset<ObjectUpdate<'bldr>> {
     let mut builder = ObjectUpdateBuilder::new(_fbb);
     builder.add_object_id(args.object_id);
+    builder.add_fit_revision(args.fit_revision);
+    if let Some(x) = args.observations { builder.add_observations(x); }
     if let Some(x) = args.mesh_triangles { builder.add_mesh_triangles(x); }
     if let Some(x) = args.mesh_vertices { builder.add_mesh_vertices(x); }
+    if let Some(x) = args.code_w { builder.add_code_w(x); }
     if let Some(x) = args.dimensions { builder.add_dimensions(x); }
     if let Some(x) = args.pose { builder.add_pose(x); }
     if let Some(x) = args.header { builder.add_header(x); }
     builder.add_class_id(args.class_id);
+    builder.add_state(args.state);
     builder.finish()
   }
 
@@ -71,6 +80,13 @@ impl<'a> ObjectUpdate<'a> {
     unsafe { self._tab.get::<u16>(ObjectUpdate::VT_CLASS_ID, Some(0)).unwrap()}
   }
   #[inline]
+  pub fn state(&self) -> ObjectState {
+    // Safety:
+    // Created from valid Table for this object
+    // which contains a valid value in this slot
+    unsafe { self._tab.get::<ObjectState>(ObjectUpdate::VT_STATE, Some(ObjectState::Tentative)).unwrap()}
+  }
+  #[inline]
   pub fn pose(&self) -> Option<&'a Sim3Pose> {
     // Safety:
     // Created from valid Table for this object
@@ -83,6 +99,13 @@ impl<'a> ObjectUpdate<'a> {
     // Created from valid Table for this object
     // which contains a valid value in this slot
     unsafe { self._tab.get::<Vec3>(ObjectUpdate::VT_DIMENSIONS, None)}
+  }
+  #[inline]
+  pub fn code_w(&self) -> Option<::flatbuffers::Vector<'a, f32>> {
+    // Safety:
+    // Created from valid Table for this object
+    // which contains a valid value in this slot
+    unsafe { self._tab.get::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'a, f32>>>(ObjectUpdate::VT_CODE_W, None)}
   }
   #[inline]
   pub fn mesh_vertices(&self) -> Option<::flatbuffers::Vector<'a, Vec3f>> {
@@ -98,6 +121,22 @@ impl<'a> ObjectUpdate<'a> {
     // which contains a valid value in this slot
     unsafe { self._tab.get::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'a, u32>>>(ObjectUpdate::VT_MESH_TRIANGLES, None)}
   }
+  /// Keyframes observing the object, ascending id.
+  #[inline]
+  pub fn observations(&self) -> Option<::flatbuffers::Vector<'a, u64>> {
+    // Safety:
+    // Created from valid Table for this object
+    // which contains a valid value in this slot
+    unsafe { self._tab.get::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'a, u64>>>(ObjectUpdate::VT_OBSERVATIONS, None)}
+  }
+  /// Revision of the applied fit (0 before the first; revision + 1 after).
+  #[inline]
+  pub fn fit_revision(&self) -> u32 {
+    // Safety:
+    // Created from valid Table for this object
+    // which contains a valid value in this slot
+    unsafe { self._tab.get::<u32>(ObjectUpdate::VT_FIT_REVISION, Some(0)).unwrap()}
+  }
 }
 
 impl ::flatbuffers::Verifiable for ObjectUpdate<'_> {
@@ -109,10 +148,14 @@ impl ::flatbuffers::Verifiable for ObjectUpdate<'_> {
      .visit_field::<::flatbuffers::ForwardsUOffset<Header>>("header", Self::VT_HEADER, true)?
      .visit_field::<u64>("object_id", Self::VT_OBJECT_ID, false)?
      .visit_field::<u16>("class_id", Self::VT_CLASS_ID, false)?
+     .visit_field::<ObjectState>("state", Self::VT_STATE, false)?
      .visit_field::<Sim3Pose>("pose", Self::VT_POSE, false)?
      .visit_field::<Vec3>("dimensions", Self::VT_DIMENSIONS, false)?
+     .visit_field::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'_, f32>>>("code_w", Self::VT_CODE_W, false)?
      .visit_field::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'_, Vec3f>>>("mesh_vertices", Self::VT_MESH_VERTICES, false)?
      .visit_field::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'_, u32>>>("mesh_triangles", Self::VT_MESH_TRIANGLES, false)?
+     .visit_field::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'_, u64>>>("observations", Self::VT_OBSERVATIONS, false)?
+     .visit_field::<u32>("fit_revision", Self::VT_FIT_REVISION, false)?
      .finish();
     Ok(())
   }
@@ -121,10 +164,14 @@ pub struct ObjectUpdateArgs<'a> {
     pub header: Option<::flatbuffers::WIPOffset<Header<'a>>>,
     pub object_id: u64,
     pub class_id: u16,
+    pub state: ObjectState,
     pub pose: Option<&'a Sim3Pose>,
     pub dimensions: Option<&'a Vec3>,
+    pub code_w: Option<::flatbuffers::WIPOffset<::flatbuffers::Vector<'a, f32>>>,
     pub mesh_vertices: Option<::flatbuffers::WIPOffset<::flatbuffers::Vector<'a, Vec3f>>>,
     pub mesh_triangles: Option<::flatbuffers::WIPOffset<::flatbuffers::Vector<'a, u32>>>,
+    pub observations: Option<::flatbuffers::WIPOffset<::flatbuffers::Vector<'a, u64>>>,
+    pub fit_revision: u32,
 }
 impl<'a> Default for ObjectUpdateArgs<'a> {
   #[inline]
@@ -133,10 +180,14 @@ impl<'a> Default for ObjectUpdateArgs<'a> {
       header: None, // required field
       object_id: 0,
       class_id: 0,
+      state: ObjectState::Tentative,
       pose: None,
       dimensions: None,
+      code_w: None,
       mesh_vertices: None,
       mesh_triangles: None,
+      observations: None,
+      fit_revision: 0,
     }
   }
 }
@@ -159,6 +210,10 @@ impl<'a: 'b, 'b, A: ::flatbuffers::Allocator + 'a> ObjectUpdateBuilder<'a, 'b, A
     self.fbb_.push_slot::<u16>(ObjectUpdate::VT_CLASS_ID, class_id, 0);
   }
   #[inline]
+  pub fn add_state(&mut self, state: ObjectState) {
+    self.fbb_.push_slot::<ObjectState>(ObjectUpdate::VT_STATE, state, ObjectState::Tentative);
+  }
+  #[inline]
   pub fn add_pose(&mut self, pose: &Sim3Pose) {
     self.fbb_.push_slot_always::<&Sim3Pose>(ObjectUpdate::VT_POSE, pose);
   }
@@ -167,12 +222,24 @@ impl<'a: 'b, 'b, A: ::flatbuffers::Allocator + 'a> ObjectUpdateBuilder<'a, 'b, A
     self.fbb_.push_slot_always::<&Vec3>(ObjectUpdate::VT_DIMENSIONS, dimensions);
   }
   #[inline]
+  pub fn add_code_w(&mut self, code_w: ::flatbuffers::WIPOffset<::flatbuffers::Vector<'b , f32>>) {
+    self.fbb_.push_slot_always::<::flatbuffers::WIPOffset<_>>(ObjectUpdate::VT_CODE_W, code_w);
+  }
+  #[inline]
   pub fn add_mesh_vertices(&mut self, mesh_vertices: ::flatbuffers::WIPOffset<::flatbuffers::Vector<'b , Vec3f>>) {
     self.fbb_.push_slot_always::<::flatbuffers::WIPOffset<_>>(ObjectUpdate::VT_MESH_VERTICES, mesh_vertices);
   }
   #[inline]
   pub fn add_mesh_triangles(&mut self, mesh_triangles: ::flatbuffers::WIPOffset<::flatbuffers::Vector<'b , u32>>) {
     self.fbb_.push_slot_always::<::flatbuffers::WIPOffset<_>>(ObjectUpdate::VT_MESH_TRIANGLES, mesh_triangles);
+  }
+  #[inline]
+  pub fn add_observations(&mut self, observations: ::flatbuffers::WIPOffset<::flatbuffers::Vector<'b , u64>>) {
+    self.fbb_.push_slot_always::<::flatbuffers::WIPOffset<_>>(ObjectUpdate::VT_OBSERVATIONS, observations);
+  }
+  #[inline]
+  pub fn add_fit_revision(&mut self, fit_revision: u32) {
+    self.fbb_.push_slot::<u32>(ObjectUpdate::VT_FIT_REVISION, fit_revision, 0);
   }
   #[inline]
   pub fn new(_fbb: &'b mut ::flatbuffers::FlatBufferBuilder<'a, A>) -> ObjectUpdateBuilder<'a, 'b, A> {
@@ -196,10 +263,14 @@ impl ::core::fmt::Debug for ObjectUpdate<'_> {
       ds.field("header", &self.header());
       ds.field("object_id", &self.object_id());
       ds.field("class_id", &self.class_id());
+      ds.field("state", &self.state());
       ds.field("pose", &self.pose());
       ds.field("dimensions", &self.dimensions());
+      ds.field("code_w", &self.code_w());
       ds.field("mesh_vertices", &self.mesh_vertices());
       ds.field("mesh_triangles", &self.mesh_triangles());
+      ds.field("observations", &self.observations());
+      ds.field("fit_revision", &self.fit_revision());
       ds.finish()
   }
 }

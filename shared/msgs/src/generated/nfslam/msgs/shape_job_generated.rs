@@ -5,7 +5,9 @@ use super::*;
 pub enum ShapeJobOffset {}
 #[derive(Copy, Clone, PartialEq)]
 
-/// Everything a shape worker needs to fit one object.
+/// Everything a shape worker needs to fit one object. v2: the job names its worker
+/// (`object_id mod n_workers`) and revision; views carry masks and depths, and the shape
+/// library samples the rays.
 pub struct ShapeJob<'a> {
   pub _tab: ::flatbuffers::Table<'a>,
 }
@@ -21,12 +23,17 @@ impl<'a> ::flatbuffers::Follow<'a> for ShapeJob<'a> {
 impl<'a> ShapeJob<'a> {
   pub const VT_HEADER: ::flatbuffers::VOffsetT = 4;
   pub const VT_OBJECT_ID: ::flatbuffers::VOffsetT = 6;
-  pub const VT_CLASS_ID: ::flatbuffers::VOffsetT = 8;
-  pub const VT_INIT_POSE: ::flatbuffers::VOffsetT = 10;
-  pub const VT_INIT_CODE: ::flatbuffers::VOffsetT = 12;
-  pub const VT_POINTS: ::flatbuffers::VOffsetT = 14;
-  pub const VT_VIEWS: ::flatbuffers::VOffsetT = 16;
-  pub const VT_MAX_ITERATIONS: ::flatbuffers::VOffsetT = 18;
+  pub const VT_REVISION: ::flatbuffers::VOffsetT = 8;
+  pub const VT_WORKER: ::flatbuffers::VOffsetT = 10;
+  pub const VT_CONFIG: ::flatbuffers::VOffsetT = 12;
+  pub const VT_CLASS_ID: ::flatbuffers::VOffsetT = 14;
+  pub const VT_INIT_POSE: ::flatbuffers::VOffsetT = 16;
+  pub const VT_DIMENSIONS: ::flatbuffers::VOffsetT = 18;
+  pub const VT_INIT_CODE: ::flatbuffers::VOffsetT = 20;
+  pub const VT_POINTS: ::flatbuffers::VOffsetT = 22;
+  pub const VT_VIEWS: ::flatbuffers::VOffsetT = 24;
+  pub const VT_MAX_ITERATIONS: ::flatbuffers::VOffsetT = 26;
+  pub const VT_SEED: ::flatbuffers::VOffsetT = 28;
 
   #[inline]
   pub unsafe fn init_from_table(table: ::flatbuffers::Table<'a>) -> Self {
@@ -38,14 +45,19 @@ impl<'a> ShapeJob<'a> {
     args: &'args ShapeJobArgs<'args>
   ) -> ::flatbuffers::WIPOffset<ShapeJob<'bldr>> {
     let mut builder = ShapeJobBuilder::new(_fbb);
+    builder.add_seed(args.seed);
     builder.add_object_id(args.object_id);
     builder.add_max_iterations(args.max_iterations);
     if let Some(x) = args.views { builder.add_views(x); }
     if let Some(x) = args.points { builder.add_points(x); }
     if let Some(x) = args.init_code { builder.add_init_code(x); }
+    if let Some(x) = args.dimensions { builder.add_dimensions(x); }
     if let Some(x) = args.init_pose { builder.add_init_pose(x); }
+    builder.add_worker(args.worker);
+    builder.add_revision(args.revision);
     if let Some(x) = args.header { builder.add_header(x); }
     builder.add_class_id(args.class_id);
+    builder.add_config(args.config);
     builder.finish()
   }
 
@@ -64,6 +76,29 @@ impl<'a> ShapeJob<'a> {
     // which contains a valid value in this slot
     unsafe { self._tab.get::<u64>(ShapeJob::VT_OBJECT_ID, Some(0)).unwrap()}
   }
+  /// Per-object job counter from 0.
+  #[inline]
+  pub fn revision(&self) -> u32 {
+    // Safety:
+    // Created from valid Table for this object
+    // which contains a valid value in this slot
+    unsafe { self._tab.get::<u32>(ShapeJob::VT_REVISION, Some(0)).unwrap()}
+  }
+  /// The only worker that fits this job (`object_id mod n_workers`).
+  #[inline]
+  pub fn worker(&self) -> u32 {
+    // Safety:
+    // Created from valid Table for this object
+    // which contains a valid value in this slot
+    unsafe { self._tab.get::<u32>(ShapeJob::VT_WORKER, Some(0)).unwrap()}
+  }
+  #[inline]
+  pub fn config(&self) -> ShapeConfig {
+    // Safety:
+    // Created from valid Table for this object
+    // which contains a valid value in this slot
+    unsafe { self._tab.get::<ShapeConfig>(ShapeJob::VT_CONFIG, Some(ShapeConfig::Nf)).unwrap()}
+  }
   #[inline]
   pub fn class_id(&self) -> u16 {
     // Safety:
@@ -77,6 +112,13 @@ impl<'a> ShapeJob<'a> {
     // Created from valid Table for this object
     // which contains a valid value in this slot
     unsafe { self._tab.get::<Sim3Pose>(ShapeJob::VT_INIT_POSE, None)}
+  }
+  #[inline]
+  pub fn dimensions(&self) -> Option<&'a Vec3> {
+    // Safety:
+    // Created from valid Table for this object
+    // which contains a valid value in this slot
+    unsafe { self._tab.get::<Vec3>(ShapeJob::VT_DIMENSIONS, None)}
   }
   #[inline]
   pub fn init_code(&self) -> Option<::flatbuffers::Vector<'a, f32>> {
@@ -106,6 +148,14 @@ impl<'a> ShapeJob<'a> {
     // which contains a valid value in this slot
     unsafe { self._tab.get::<u32>(ShapeJob::VT_MAX_ITERATIONS, Some(0)).unwrap()}
   }
+  /// Seed of the ray sampling.
+  #[inline]
+  pub fn seed(&self) -> u64 {
+    // Safety:
+    // Created from valid Table for this object
+    // which contains a valid value in this slot
+    unsafe { self._tab.get::<u64>(ShapeJob::VT_SEED, Some(0)).unwrap()}
+  }
 }
 
 impl ::flatbuffers::Verifiable for ShapeJob<'_> {
@@ -116,12 +166,17 @@ impl ::flatbuffers::Verifiable for ShapeJob<'_> {
     v.visit_table(pos)?
      .visit_field::<::flatbuffers::ForwardsUOffset<Header>>("header", Self::VT_HEADER, true)?
      .visit_field::<u64>("object_id", Self::VT_OBJECT_ID, false)?
+     .visit_field::<u32>("revision", Self::VT_REVISION, false)?
+     .visit_field::<u32>("worker", Self::VT_WORKER, false)?
+     .visit_field::<ShapeConfig>("config", Self::VT_CONFIG, false)?
      .visit_field::<u16>("class_id", Self::VT_CLASS_ID, false)?
      .visit_field::<Sim3Pose>("init_pose", Self::VT_INIT_POSE, false)?
+     .visit_field::<Vec3>("dimensions", Self::VT_DIMENSIONS, false)?
      .visit_field::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'_, f32>>>("init_code", Self::VT_INIT_CODE, false)?
      .visit_field::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'_, Vec3>>>("points", Self::VT_POINTS, false)?
      .visit_field::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'_, ::flatbuffers::ForwardsUOffset<ShapeView>>>>("views", Self::VT_VIEWS, false)?
      .visit_field::<u32>("max_iterations", Self::VT_MAX_ITERATIONS, false)?
+     .visit_field::<u64>("seed", Self::VT_SEED, false)?
      .finish();
     Ok(())
   }
@@ -129,12 +184,17 @@ impl ::flatbuffers::Verifiable for ShapeJob<'_> {
 pub struct ShapeJobArgs<'a> {
     pub header: Option<::flatbuffers::WIPOffset<Header<'a>>>,
     pub object_id: u64,
+    pub revision: u32,
+    pub worker: u32,
+    pub config: ShapeConfig,
     pub class_id: u16,
     pub init_pose: Option<&'a Sim3Pose>,
+    pub dimensions: Option<&'a Vec3>,
     pub init_code: Option<::flatbuffers::WIPOffset<::flatbuffers::Vector<'a, f32>>>,
     pub points: Option<::flatbuffers::WIPOffset<::flatbuffers::Vector<'a, Vec3>>>,
     pub views: Option<::flatbuffers::WIPOffset<::flatbuffers::Vector<'a, ::flatbuffers::ForwardsUOffset<ShapeView<'a>>>>>,
     pub max_iterations: u32,
+    pub seed: u64,
 }
 impl<'a> Default for ShapeJobArgs<'a> {
   #[inline]
@@ -142,12 +202,17 @@ impl<'a> Default for ShapeJobArgs<'a> {
     ShapeJobArgs {
       header: None, // required field
       object_id: 0,
+      revision: 0,
+      worker: 0,
+      config: ShapeConfig::Nf,
       class_id: 0,
       init_pose: None,
+      dimensions: None,
       init_code: None,
       points: None,
       views: None,
       max_iterations: 0,
+      seed: 0,
     }
   }
 }
@@ -166,12 +231,28 @@ impl<'a: 'b, 'b, A: ::flatbuffers::Allocator + 'a> ShapeJobBuilder<'a, 'b, A> {
     self.fbb_.push_slot::<u64>(ShapeJob::VT_OBJECT_ID, object_id, 0);
   }
   #[inline]
+  pub fn add_revision(&mut self, revision: u32) {
+    self.fbb_.push_slot::<u32>(ShapeJob::VT_REVISION, revision, 0);
+  }
+  #[inline]
+  pub fn add_worker(&mut self, worker: u32) {
+    self.fbb_.push_slot::<u32>(ShapeJob::VT_WORKER, worker, 0);
+  }
+  #[inline]
+  pub fn add_config(&mut self, config: ShapeConfig) {
+    self.fbb_.push_slot::<ShapeConfig>(ShapeJob::VT_CONFIG, config, ShapeConfig::Nf);
+  }
+  #[inline]
   pub fn add_class_id(&mut self, class_id: u16) {
     self.fbb_.push_slot::<u16>(ShapeJob::VT_CLASS_ID, class_id, 0);
   }
   #[inline]
   pub fn add_init_pose(&mut self, init_pose: &Sim3Pose) {
     self.fbb_.push_slot_always::<&Sim3Pose>(ShapeJob::VT_INIT_POSE, init_pose);
+  }
+  #[inline]
+  pub fn add_dimensions(&mut self, dimensions: &Vec3) {
+    self.fbb_.push_slot_always::<&Vec3>(ShapeJob::VT_DIMENSIONS, dimensions);
   }
   #[inline]
   pub fn add_init_code(&mut self, init_code: ::flatbuffers::WIPOffset<::flatbuffers::Vector<'b , f32>>) {
@@ -188,6 +269,10 @@ impl<'a: 'b, 'b, A: ::flatbuffers::Allocator + 'a> ShapeJobBuilder<'a, 'b, A> {
   #[inline]
   pub fn add_max_iterations(&mut self, max_iterations: u32) {
     self.fbb_.push_slot::<u32>(ShapeJob::VT_MAX_ITERATIONS, max_iterations, 0);
+  }
+  #[inline]
+  pub fn add_seed(&mut self, seed: u64) {
+    self.fbb_.push_slot::<u64>(ShapeJob::VT_SEED, seed, 0);
   }
   #[inline]
   pub fn new(_fbb: &'b mut ::flatbuffers::FlatBufferBuilder<'a, A>) -> ShapeJobBuilder<'a, 'b, A> {
@@ -210,12 +295,17 @@ impl ::core::fmt::Debug for ShapeJob<'_> {
     let mut ds = f.debug_struct("ShapeJob");
       ds.field("header", &self.header());
       ds.field("object_id", &self.object_id());
+      ds.field("revision", &self.revision());
+      ds.field("worker", &self.worker());
+      ds.field("config", &self.config());
       ds.field("class_id", &self.class_id());
       ds.field("init_pose", &self.init_pose());
+      ds.field("dimensions", &self.dimensions());
       ds.field("init_code", &self.init_code());
       ds.field("points", &self.points());
       ds.field("views", &self.views());
       ds.field("max_iterations", &self.max_iterations());
+      ds.field("seed", &self.seed());
       ds.finish()
   }
 }

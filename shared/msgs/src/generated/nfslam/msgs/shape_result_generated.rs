@@ -5,7 +5,8 @@ use super::*;
 pub enum ShapeResultOffset {}
 #[derive(Copy, Clone, PartialEq)]
 
-/// The fitted shape code and 7-DoF pose of one object.
+/// The fitted shape code and 7-DoF pose of one object (v2: names its job, carries the pose
+/// information, the fitted box and the mesh).
 pub struct ShapeResult<'a> {
   pub _tab: ::flatbuffers::Table<'a>,
 }
@@ -21,16 +22,25 @@ impl<'a> ::flatbuffers::Follow<'a> for ShapeResult<'a> {
 impl<'a> ShapeResult<'a> {
   pub const VT_HEADER: ::flatbuffers::VOffsetT = 4;
   pub const VT_OBJECT_ID: ::flatbuffers::VOffsetT = 6;
-  pub const VT_CODE_W: ::flatbuffers::VOffsetT = 8;
-  pub const VT_CODE_Z: ::flatbuffers::VOffsetT = 10;
-  pub const VT_POSE: ::flatbuffers::VOffsetT = 12;
-  pub const VT_INITIAL_COST: ::flatbuffers::VOffsetT = 14;
-  pub const VT_FINAL_COST: ::flatbuffers::VOffsetT = 16;
-  pub const VT_COST_SURFACE: ::flatbuffers::VOffsetT = 18;
-  pub const VT_COST_MASK: ::flatbuffers::VOffsetT = 20;
-  pub const VT_COST_DEPTH: ::flatbuffers::VOffsetT = 22;
-  pub const VT_ITERATIONS: ::flatbuffers::VOffsetT = 24;
-  pub const VT_STATUS: ::flatbuffers::VOffsetT = 26;
+  pub const VT_REVISION: ::flatbuffers::VOffsetT = 8;
+  pub const VT_WORKER: ::flatbuffers::VOffsetT = 10;
+  pub const VT_CONFIG: ::flatbuffers::VOffsetT = 12;
+  pub const VT_CODE_W: ::flatbuffers::VOffsetT = 14;
+  pub const VT_CODE_Z: ::flatbuffers::VOffsetT = 16;
+  pub const VT_POSE: ::flatbuffers::VOffsetT = 18;
+  pub const VT_INFORMATION: ::flatbuffers::VOffsetT = 20;
+  pub const VT_DIMENSIONS: ::flatbuffers::VOffsetT = 22;
+  pub const VT_MESH_VERTICES: ::flatbuffers::VOffsetT = 24;
+  pub const VT_MESH_TRIANGLES: ::flatbuffers::VOffsetT = 26;
+  pub const VT_INITIAL_COST: ::flatbuffers::VOffsetT = 28;
+  pub const VT_FINAL_COST: ::flatbuffers::VOffsetT = 30;
+  pub const VT_COST_SURFACE: ::flatbuffers::VOffsetT = 32;
+  pub const VT_COST_MASK: ::flatbuffers::VOffsetT = 34;
+  pub const VT_COST_DEPTH: ::flatbuffers::VOffsetT = 36;
+  pub const VT_COST_PRIOR: ::flatbuffers::VOffsetT = 38;
+  pub const VT_ITERATIONS: ::flatbuffers::VOffsetT = 40;
+  pub const VT_STATUS: ::flatbuffers::VOffsetT = 42;
+  pub const VT_REASON: ::flatbuffers::VOffsetT = 44;
 
   #[inline]
   pub unsafe fn init_from_table(table: ::flatbuffers::Table<'a>) -> Self {
@@ -42,18 +52,27 @@ impl<'a> ShapeResult<'a> {
     args: &'args ShapeResultArgs<'args>
   ) -> ::flatbuffers::WIPOffset<ShapeResult<'bldr>> {
     let mut builder = ShapeResultBuilder::new(_fbb);
+    builder.add_cost_prior(args.cost_prior);
     builder.add_cost_depth(args.cost_depth);
     builder.add_cost_mask(args.cost_mask);
     builder.add_cost_surface(args.cost_surface);
     builder.add_final_cost(args.final_cost);
     builder.add_initial_cost(args.initial_cost);
     builder.add_object_id(args.object_id);
+    if let Some(x) = args.reason { builder.add_reason(x); }
     builder.add_iterations(args.iterations);
+    if let Some(x) = args.mesh_triangles { builder.add_mesh_triangles(x); }
+    if let Some(x) = args.mesh_vertices { builder.add_mesh_vertices(x); }
+    if let Some(x) = args.dimensions { builder.add_dimensions(x); }
+    if let Some(x) = args.information { builder.add_information(x); }
     if let Some(x) = args.pose { builder.add_pose(x); }
     if let Some(x) = args.code_z { builder.add_code_z(x); }
     if let Some(x) = args.code_w { builder.add_code_w(x); }
+    builder.add_worker(args.worker);
+    builder.add_revision(args.revision);
     if let Some(x) = args.header { builder.add_header(x); }
     builder.add_status(args.status);
+    builder.add_config(args.config);
     builder.finish()
   }
 
@@ -71,6 +90,27 @@ impl<'a> ShapeResult<'a> {
     // Created from valid Table for this object
     // which contains a valid value in this slot
     unsafe { self._tab.get::<u64>(ShapeResult::VT_OBJECT_ID, Some(0)).unwrap()}
+  }
+  #[inline]
+  pub fn revision(&self) -> u32 {
+    // Safety:
+    // Created from valid Table for this object
+    // which contains a valid value in this slot
+    unsafe { self._tab.get::<u32>(ShapeResult::VT_REVISION, Some(0)).unwrap()}
+  }
+  #[inline]
+  pub fn worker(&self) -> u32 {
+    // Safety:
+    // Created from valid Table for this object
+    // which contains a valid value in this slot
+    unsafe { self._tab.get::<u32>(ShapeResult::VT_WORKER, Some(0)).unwrap()}
+  }
+  #[inline]
+  pub fn config(&self) -> ShapeConfig {
+    // Safety:
+    // Created from valid Table for this object
+    // which contains a valid value in this slot
+    unsafe { self._tab.get::<ShapeConfig>(ShapeResult::VT_CONFIG, Some(ShapeConfig::Nf)).unwrap()}
   }
   #[inline]
   pub fn code_w(&self) -> Option<::flatbuffers::Vector<'a, f32>> {
@@ -92,6 +132,36 @@ impl<'a> ShapeResult<'a> {
     // Created from valid Table for this object
     // which contains a valid value in this slot
     unsafe { self._tab.get::<Sim3Pose>(ShapeResult::VT_POSE, None)}
+  }
+  /// 7x7 Gauss-Newton Hessian block of the pose, row-major, in the tangent
+  /// (dt, dw, ds) applied on the left in the world frame.
+  #[inline]
+  pub fn information(&self) -> Option<::flatbuffers::Vector<'a, f64>> {
+    // Safety:
+    // Created from valid Table for this object
+    // which contains a valid value in this slot
+    unsafe { self._tab.get::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'a, f64>>>(ShapeResult::VT_INFORMATION, None)}
+  }
+  #[inline]
+  pub fn dimensions(&self) -> Option<&'a Vec3> {
+    // Safety:
+    // Created from valid Table for this object
+    // which contains a valid value in this slot
+    unsafe { self._tab.get::<Vec3>(ShapeResult::VT_DIMENSIONS, None)}
+  }
+  #[inline]
+  pub fn mesh_vertices(&self) -> Option<::flatbuffers::Vector<'a, Vec3f>> {
+    // Safety:
+    // Created from valid Table for this object
+    // which contains a valid value in this slot
+    unsafe { self._tab.get::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'a, Vec3f>>>(ShapeResult::VT_MESH_VERTICES, None)}
+  }
+  #[inline]
+  pub fn mesh_triangles(&self) -> Option<::flatbuffers::Vector<'a, u32>> {
+    // Safety:
+    // Created from valid Table for this object
+    // which contains a valid value in this slot
+    unsafe { self._tab.get::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'a, u32>>>(ShapeResult::VT_MESH_TRIANGLES, None)}
   }
   #[inline]
   pub fn initial_cost(&self) -> f64 {
@@ -129,6 +199,13 @@ impl<'a> ShapeResult<'a> {
     unsafe { self._tab.get::<f64>(ShapeResult::VT_COST_DEPTH, Some(0.0)).unwrap()}
   }
   #[inline]
+  pub fn cost_prior(&self) -> f64 {
+    // Safety:
+    // Created from valid Table for this object
+    // which contains a valid value in this slot
+    unsafe { self._tab.get::<f64>(ShapeResult::VT_COST_PRIOR, Some(0.0)).unwrap()}
+  }
+  #[inline]
   pub fn iterations(&self) -> u32 {
     // Safety:
     // Created from valid Table for this object
@@ -142,6 +219,14 @@ impl<'a> ShapeResult<'a> {
     // which contains a valid value in this slot
     unsafe { self._tab.get::<ShapeStatus>(ShapeResult::VT_STATUS, Some(ShapeStatus::Converged)).unwrap()}
   }
+  /// Why, for InvalidInput and Failed.
+  #[inline]
+  pub fn reason(&self) -> Option<&'a str> {
+    // Safety:
+    // Created from valid Table for this object
+    // which contains a valid value in this slot
+    unsafe { self._tab.get::<::flatbuffers::ForwardsUOffset<&str>>(ShapeResult::VT_REASON, None)}
+  }
 }
 
 impl ::flatbuffers::Verifiable for ShapeResult<'_> {
@@ -152,16 +237,25 @@ impl ::flatbuffers::Verifiable for ShapeResult<'_> {
     v.visit_table(pos)?
      .visit_field::<::flatbuffers::ForwardsUOffset<Header>>("header", Self::VT_HEADER, true)?
      .visit_field::<u64>("object_id", Self::VT_OBJECT_ID, false)?
+     .visit_field::<u32>("revision", Self::VT_REVISION, false)?
+     .visit_field::<u32>("worker", Self::VT_WORKER, false)?
+     .visit_field::<ShapeConfig>("config", Self::VT_CONFIG, false)?
      .visit_field::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'_, f32>>>("code_w", Self::VT_CODE_W, false)?
      .visit_field::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'_, f32>>>("code_z", Self::VT_CODE_Z, false)?
      .visit_field::<Sim3Pose>("pose", Self::VT_POSE, false)?
+     .visit_field::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'_, f64>>>("information", Self::VT_INFORMATION, false)?
+     .visit_field::<Vec3>("dimensions", Self::VT_DIMENSIONS, false)?
+     .visit_field::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'_, Vec3f>>>("mesh_vertices", Self::VT_MESH_VERTICES, false)?
+     .visit_field::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'_, u32>>>("mesh_triangles", Self::VT_MESH_TRIANGLES, false)?
      .visit_field::<f64>("initial_cost", Self::VT_INITIAL_COST, false)?
      .visit_field::<f64>("final_cost", Self::VT_FINAL_COST, false)?
      .visit_field::<f64>("cost_surface", Self::VT_COST_SURFACE, false)?
      .visit_field::<f64>("cost_mask", Self::VT_COST_MASK, false)?
      .visit_field::<f64>("cost_depth", Self::VT_COST_DEPTH, false)?
+     .visit_field::<f64>("cost_prior", Self::VT_COST_PRIOR, false)?
      .visit_field::<u32>("iterations", Self::VT_ITERATIONS, false)?
      .visit_field::<ShapeStatus>("status", Self::VT_STATUS, false)?
+     .visit_field::<::flatbuffers::ForwardsUOffset<&str>>("reason", Self::VT_REASON, false)?
      .finish();
     Ok(())
   }
@@ -169,16 +263,25 @@ impl ::flatbuffers::Verifiable for ShapeResult<'_> {
 pub struct ShapeResultArgs<'a> {
     pub header: Option<::flatbuffers::WIPOffset<Header<'a>>>,
     pub object_id: u64,
+    pub revision: u32,
+    pub worker: u32,
+    pub config: ShapeConfig,
     pub code_w: Option<::flatbuffers::WIPOffset<::flatbuffers::Vector<'a, f32>>>,
     pub code_z: Option<::flatbuffers::WIPOffset<::flatbuffers::Vector<'a, f32>>>,
     pub pose: Option<&'a Sim3Pose>,
+    pub information: Option<::flatbuffers::WIPOffset<::flatbuffers::Vector<'a, f64>>>,
+    pub dimensions: Option<&'a Vec3>,
+    pub mesh_vertices: Option<::flatbuffers::WIPOffset<::flatbuffers::Vector<'a, Vec3f>>>,
+    pub mesh_triangles: Option<::flatbuffers::WIPOffset<::flatbuffers::Vector<'a, u32>>>,
     pub initial_cost: f64,
     pub final_cost: f64,
     pub cost_surface: f64,
     pub cost_mask: f64,
     pub cost_depth: f64,
+    pub cost_prior: f64,
     pub iterations: u32,
     pub status: ShapeStatus,
+    pub reason: Option<::flatbuffers::WIPOffset<&'a str>>,
 }
 impl<'a> Default for ShapeResultArgs<'a> {
   #[inline]
@@ -186,16 +289,25 @@ impl<'a> Default for ShapeResultArgs<'a> {
     ShapeResultArgs {
       header: None, // required field
       object_id: 0,
+      revision: 0,
+      worker: 0,
+      config: ShapeConfig::Nf,
       code_w: None,
       code_z: None,
       pose: None,
+      information: None,
+      dimensions: None,
+      mesh_vertices: None,
+      mesh_triangles: None,
       initial_cost: 0.0,
       final_cost: 0.0,
       cost_surface: 0.0,
       cost_mask: 0.0,
       cost_depth: 0.0,
+      cost_prior: 0.0,
       iterations: 0,
       status: ShapeStatus::Converged,
+      reason: None,
     }
   }
 }
@@ -214,6 +326,18 @@ impl<'a: 'b, 'b, A: ::flatbuffers::Allocator + 'a> ShapeResultBuilder<'a, 'b, A>
     self.fbb_.push_slot::<u64>(ShapeResult::VT_OBJECT_ID, object_id, 0);
   }
   #[inline]
+  pub fn add_revision(&mut self, revision: u32) {
+    self.fbb_.push_slot::<u32>(ShapeResult::VT_REVISION, revision, 0);
+  }
+  #[inline]
+  pub fn add_worker(&mut self, worker: u32) {
+    self.fbb_.push_slot::<u32>(ShapeResult::VT_WORKER, worker, 0);
+  }
+  #[inline]
+  pub fn add_config(&mut self, config: ShapeConfig) {
+    self.fbb_.push_slot::<ShapeConfig>(ShapeResult::VT_CONFIG, config, ShapeConfig::Nf);
+  }
+  #[inline]
   pub fn add_code_w(&mut self, code_w: ::flatbuffers::WIPOffset<::flatbuffers::Vector<'b , f32>>) {
     self.fbb_.push_slot_always::<::flatbuffers::WIPOffset<_>>(ShapeResult::VT_CODE_W, code_w);
   }
@@ -224,6 +348,22 @@ impl<'a: 'b, 'b, A: ::flatbuffers::Allocator + 'a> ShapeResultBuilder<'a, 'b, A>
   #[inline]
   pub fn add_pose(&mut self, pose: &Sim3Pose) {
     self.fbb_.push_slot_always::<&Sim3Pose>(ShapeResult::VT_POSE, pose);
+  }
+  #[inline]
+  pub fn add_information(&mut self, information: ::flatbuffers::WIPOffset<::flatbuffers::Vector<'b , f64>>) {
+    self.fbb_.push_slot_always::<::flatbuffers::WIPOffset<_>>(ShapeResult::VT_INFORMATION, information);
+  }
+  #[inline]
+  pub fn add_dimensions(&mut self, dimensions: &Vec3) {
+    self.fbb_.push_slot_always::<&Vec3>(ShapeResult::VT_DIMENSIONS, dimensions);
+  }
+  #[inline]
+  pub fn add_mesh_vertices(&mut self, mesh_vertices: ::flatbuffers::WIPOffset<::flatbuffers::Vector<'b , Vec3f>>) {
+    self.fbb_.push_slot_always::<::flatbuffers::WIPOffset<_>>(ShapeResult::VT_MESH_VERTICES, mesh_vertices);
+  }
+  #[inline]
+  pub fn add_mesh_triangles(&mut self, mesh_triangles: ::flatbuffers::WIPOffset<::flatbuffers::Vector<'b , u32>>) {
+    self.fbb_.push_slot_always::<::flatbuffers::WIPOffset<_>>(ShapeResult::VT_MESH_TRIANGLES, mesh_triangles);
   }
   #[inline]
   pub fn add_initial_cost(&mut self, initial_cost: f64) {
@@ -246,12 +386,20 @@ impl<'a: 'b, 'b, A: ::flatbuffers::Allocator + 'a> ShapeResultBuilder<'a, 'b, A>
     self.fbb_.push_slot::<f64>(ShapeResult::VT_COST_DEPTH, cost_depth, 0.0);
   }
   #[inline]
+  pub fn add_cost_prior(&mut self, cost_prior: f64) {
+    self.fbb_.push_slot::<f64>(ShapeResult::VT_COST_PRIOR, cost_prior, 0.0);
+  }
+  #[inline]
   pub fn add_iterations(&mut self, iterations: u32) {
     self.fbb_.push_slot::<u32>(ShapeResult::VT_ITERATIONS, iterations, 0);
   }
   #[inline]
   pub fn add_status(&mut self, status: ShapeStatus) {
     self.fbb_.push_slot::<ShapeStatus>(ShapeResult::VT_STATUS, status, ShapeStatus::Converged);
+  }
+  #[inline]
+  pub fn add_reason(&mut self, reason: ::flatbuffers::WIPOffset<&'b  str>) {
+    self.fbb_.push_slot_always::<::flatbuffers::WIPOffset<_>>(ShapeResult::VT_REASON, reason);
   }
   #[inline]
   pub fn new(_fbb: &'b mut ::flatbuffers::FlatBufferBuilder<'a, A>) -> ShapeResultBuilder<'a, 'b, A> {
@@ -274,16 +422,25 @@ impl ::core::fmt::Debug for ShapeResult<'_> {
     let mut ds = f.debug_struct("ShapeResult");
       ds.field("header", &self.header());
       ds.field("object_id", &self.object_id());
+      ds.field("revision", &self.revision());
+      ds.field("worker", &self.worker());
+      ds.field("config", &self.config());
       ds.field("code_w", &self.code_w());
       ds.field("code_z", &self.code_z());
       ds.field("pose", &self.pose());
+      ds.field("information", &self.information());
+      ds.field("dimensions", &self.dimensions());
+      ds.field("mesh_vertices", &self.mesh_vertices());
+      ds.field("mesh_triangles", &self.mesh_triangles());
       ds.field("initial_cost", &self.initial_cost());
       ds.field("final_cost", &self.final_cost());
       ds.field("cost_surface", &self.cost_surface());
       ds.field("cost_mask", &self.cost_mask());
       ds.field("cost_depth", &self.cost_depth());
+      ds.field("cost_prior", &self.cost_prior());
       ds.field("iterations", &self.iterations());
       ds.field("status", &self.status());
+      ds.field("reason", &self.reason());
       ds.finish()
   }
 }

@@ -5,7 +5,7 @@ use super::*;
 pub enum ShapeViewOffset {}
 #[derive(Copy, Clone, PartialEq)]
 
-/// One frame observing the object.
+/// One keyframe observing the object.
 pub struct ShapeView<'a> {
   pub _tab: ::flatbuffers::Table<'a>,
 }
@@ -23,7 +23,8 @@ impl<'a> ShapeView<'a> {
   pub const VT_POSE: ::flatbuffers::VOffsetT = 6;
   pub const VT_CALIBRATION: ::flatbuffers::VOffsetT = 8;
   pub const VT_BOX_: ::flatbuffers::VOffsetT = 10;
-  pub const VT_RAYS: ::flatbuffers::VOffsetT = 12;
+  pub const VT_MASK_RLE: ::flatbuffers::VOffsetT = 12;
+  pub const VT_DEPTHS: ::flatbuffers::VOffsetT = 14;
 
   #[inline]
   pub unsafe fn init_from_table(table: ::flatbuffers::Table<'a>) -> Self {
@@ -36,7 +37,8 @@ impl<'a> ShapeView<'a> {
   ) -> ::flatbuffers::WIPOffset<ShapeView<'bldr>> {
     let mut builder = ShapeViewBuilder::new(_fbb);
     builder.add_frame_id(args.frame_id);
-    if let Some(x) = args.rays { builder.add_rays(x); }
+    if let Some(x) = args.depths { builder.add_depths(x); }
+    if let Some(x) = args.mask_rle { builder.add_mask_rle(x); }
     if let Some(x) = args.box_ { builder.add_box_(x); }
     if let Some(x) = args.calibration { builder.add_calibration(x); }
     if let Some(x) = args.pose { builder.add_pose(x); }
@@ -72,12 +74,22 @@ impl<'a> ShapeView<'a> {
     // which contains a valid value in this slot
     unsafe { self._tab.get::<Box2>(ShapeView::VT_BOX_, None)}
   }
+  /// The object's instance mask over the whole left image, row-major RLE as in Detections
+  /// (empty: the box only).
   #[inline]
-  pub fn rays(&self) -> Option<::flatbuffers::Vector<'a, Ray>> {
+  pub fn mask_rle(&self) -> Option<::flatbuffers::Vector<'a, u32>> {
     // Safety:
     // Created from valid Table for this object
     // which contains a valid value in this slot
-    unsafe { self._tab.get::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'a, Ray>>>(ShapeView::VT_RAYS, None)}
+    unsafe { self._tab.get::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'a, u32>>>(ShapeView::VT_MASK_RLE, None)}
+  }
+  /// (u, v, depth) of the object's keypoints with stereo depth in this keyframe.
+  #[inline]
+  pub fn depths(&self) -> Option<::flatbuffers::Vector<'a, PixelDepth>> {
+    // Safety:
+    // Created from valid Table for this object
+    // which contains a valid value in this slot
+    unsafe { self._tab.get::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'a, PixelDepth>>>(ShapeView::VT_DEPTHS, None)}
   }
 }
 
@@ -91,7 +103,8 @@ impl ::flatbuffers::Verifiable for ShapeView<'_> {
      .visit_field::<Pose>("pose", Self::VT_POSE, false)?
      .visit_field::<StereoCalibration>("calibration", Self::VT_CALIBRATION, false)?
      .visit_field::<Box2>("box_", Self::VT_BOX_, false)?
-     .visit_field::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'_, Ray>>>("rays", Self::VT_RAYS, false)?
+     .visit_field::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'_, u32>>>("mask_rle", Self::VT_MASK_RLE, false)?
+     .visit_field::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'_, PixelDepth>>>("depths", Self::VT_DEPTHS, false)?
      .finish();
     Ok(())
   }
@@ -101,7 +114,8 @@ pub struct ShapeViewArgs<'a> {
     pub pose: Option<&'a Pose>,
     pub calibration: Option<&'a StereoCalibration>,
     pub box_: Option<&'a Box2>,
-    pub rays: Option<::flatbuffers::WIPOffset<::flatbuffers::Vector<'a, Ray>>>,
+    pub mask_rle: Option<::flatbuffers::WIPOffset<::flatbuffers::Vector<'a, u32>>>,
+    pub depths: Option<::flatbuffers::WIPOffset<::flatbuffers::Vector<'a, PixelDepth>>>,
 }
 impl<'a> Default for ShapeViewArgs<'a> {
   #[inline]
@@ -111,7 +125,8 @@ impl<'a> Default for ShapeViewArgs<'a> {
       pose: None,
       calibration: None,
       box_: None,
-      rays: None,
+      mask_rle: None,
+      depths: None,
     }
   }
 }
@@ -138,8 +153,12 @@ impl<'a: 'b, 'b, A: ::flatbuffers::Allocator + 'a> ShapeViewBuilder<'a, 'b, A> {
     self.fbb_.push_slot_always::<&Box2>(ShapeView::VT_BOX_, box_);
   }
   #[inline]
-  pub fn add_rays(&mut self, rays: ::flatbuffers::WIPOffset<::flatbuffers::Vector<'b , Ray>>) {
-    self.fbb_.push_slot_always::<::flatbuffers::WIPOffset<_>>(ShapeView::VT_RAYS, rays);
+  pub fn add_mask_rle(&mut self, mask_rle: ::flatbuffers::WIPOffset<::flatbuffers::Vector<'b , u32>>) {
+    self.fbb_.push_slot_always::<::flatbuffers::WIPOffset<_>>(ShapeView::VT_MASK_RLE, mask_rle);
+  }
+  #[inline]
+  pub fn add_depths(&mut self, depths: ::flatbuffers::WIPOffset<::flatbuffers::Vector<'b , PixelDepth>>) {
+    self.fbb_.push_slot_always::<::flatbuffers::WIPOffset<_>>(ShapeView::VT_DEPTHS, depths);
   }
   #[inline]
   pub fn new(_fbb: &'b mut ::flatbuffers::FlatBufferBuilder<'a, A>) -> ShapeViewBuilder<'a, 'b, A> {
@@ -163,7 +182,8 @@ impl ::core::fmt::Debug for ShapeView<'_> {
       ds.field("pose", &self.pose());
       ds.field("calibration", &self.calibration());
       ds.field("box_", &self.box_());
-      ds.field("rays", &self.rays());
+      ds.field("mask_rle", &self.mask_rle());
+      ds.field("depths", &self.depths());
       ds.finish()
   }
 }

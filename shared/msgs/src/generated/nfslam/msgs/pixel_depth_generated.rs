@@ -2,49 +2,46 @@
 // @generated
 extern crate alloc;
 use super::*;
-/// A pixel ray for the mask and depth terms: `mask` 0 inside the object mask (must hit the
-/// surface), 1 outside the mask but inside the box (must miss), as the paper's m_r;
-/// `depth` is the measured depth in metres or -1.
-// struct Ray, aligned to 4
+/// A measured depth at a left-image pixel (an object keypoint with a stereo match).
+// struct PixelDepth, aligned to 4
 #[repr(transparent)]
 #[derive(Clone, Copy, PartialEq)]
-pub struct Ray(pub [u8; 16]);
-impl Default for Ray { 
+pub struct PixelDepth(pub [u8; 12]);
+impl Default for PixelDepth { 
   fn default() -> Self { 
-    Self([0; 16])
+    Self([0; 12])
   }
 }
-impl ::core::fmt::Debug for Ray {
+impl ::core::fmt::Debug for PixelDepth {
   fn fmt(&self, f: &mut ::core::fmt::Formatter) -> ::core::fmt::Result {
-    f.debug_struct("Ray")
+    f.debug_struct("PixelDepth")
       .field("u", &self.u())
       .field("v", &self.v())
       .field("depth", &self.depth())
-      .field("mask", &self.mask())
       .finish()
   }
 }
 
-impl ::flatbuffers::SimpleToVerifyInSlice for Ray {}
-impl<'a> ::flatbuffers::Follow<'a> for Ray {
-  type Inner = &'a Ray;
+impl ::flatbuffers::SimpleToVerifyInSlice for PixelDepth {}
+impl<'a> ::flatbuffers::Follow<'a> for PixelDepth {
+  type Inner = &'a PixelDepth;
   #[inline]
   unsafe fn follow(buf: &'a [u8], loc: usize) -> Self::Inner {
-    unsafe { <&'a Ray>::follow(buf, loc) }
+    unsafe { <&'a PixelDepth>::follow(buf, loc) }
   }
 }
-impl<'a> ::flatbuffers::Follow<'a> for &'a Ray {
-  type Inner = &'a Ray;
+impl<'a> ::flatbuffers::Follow<'a> for &'a PixelDepth {
+  type Inner = &'a PixelDepth;
   #[inline]
   unsafe fn follow(buf: &'a [u8], loc: usize) -> Self::Inner {
-    unsafe { ::flatbuffers::follow_cast_ref::<Ray>(buf, loc) }
+    unsafe { ::flatbuffers::follow_cast_ref::<PixelDepth>(buf, loc) }
   }
 }
-impl<'b> ::flatbuffers::Push for Ray {
-    type Output = Ray;
+impl<'b> ::flatbuffers::Push for PixelDepth {
+    type Output = PixelDepth;
     #[inline]
     unsafe fn push(&self, dst: &mut [u8], _written_len: usize) {
-        let src = unsafe { ::core::slice::from_raw_parts(self as *const Ray as *const u8, <Self as ::flatbuffers::Push>::size()) };
+        let src = unsafe { ::core::slice::from_raw_parts(self as *const PixelDepth as *const u8, <Self as ::flatbuffers::Push>::size()) };
         dst.copy_from_slice(src);
     }
     #[inline]
@@ -53,7 +50,7 @@ impl<'b> ::flatbuffers::Push for Ray {
     }
 }
 
-impl<'a> ::flatbuffers::Verifiable for Ray {
+impl<'a> ::flatbuffers::Verifiable for PixelDepth {
   #[inline]
   fn run_verifier(
     v: &mut ::flatbuffers::Verifier, pos: usize
@@ -62,19 +59,17 @@ impl<'a> ::flatbuffers::Verifiable for Ray {
   }
 }
 
-impl<'a> Ray {
+impl<'a> PixelDepth {
   #[allow(clippy::too_many_arguments)]
   pub fn new(
     u: f32,
     v: f32,
     depth: f32,
-    mask: u8,
   ) -> Self {
-    let mut s = Self([0; 16]);
+    let mut s = Self([0; 12]);
     s.set_u(u);
     s.set_v(v);
     s.set_depth(depth);
-    s.set_mask(mask);
     s
   }
 
@@ -161,35 +156,6 @@ impl<'a> Ray {
         &x_le as *const _ as *const u8,
         self.0[8..].as_mut_ptr(),
         ::core::mem::size_of::<<f32 as ::flatbuffers::EndianScalar>::Scalar>(),
-      );
-    }
-  }
-
-  pub fn mask(&self) -> u8 {
-    let mut mem = ::core::mem::MaybeUninit::<<u8 as ::flatbuffers::EndianScalar>::Scalar>::uninit();
-    // Safety:
-    // Created from a valid Table for this object
-    // Which contains a valid value in this slot
-    ::flatbuffers::EndianScalar::from_little_endian(unsafe {
-      ::core::ptr::copy_nonoverlapping(
-        self.0[12..].as_ptr(),
-        mem.as_mut_ptr() as *mut u8,
-        ::core::mem::size_of::<<u8 as ::flatbuffers::EndianScalar>::Scalar>(),
-      );
-      mem.assume_init()
-    })
-  }
-
-  pub fn set_mask(&mut self, x: u8) {
-    let x_le = ::flatbuffers::EndianScalar::to_little_endian(x);
-    // Safety:
-    // Created from a valid Table for this object
-    // Which contains a valid value in this slot
-    unsafe {
-      ::core::ptr::copy_nonoverlapping(
-        &x_le as *const _ as *const u8,
-        self.0[12..].as_mut_ptr(),
-        ::core::mem::size_of::<<u8 as ::flatbuffers::EndianScalar>::Scalar>(),
       );
     }
   }
