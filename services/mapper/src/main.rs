@@ -139,8 +139,9 @@ fn run(args: Args) -> Result<()> {
         .tracker()
         .map_or((0, 0), |t| (t.map.keyframes.len(), t.map.points.len()));
     tracing::info!(
-        "processed {} frames: {} tracked, {} lost, {} with unusable features; {} keyframes made, map holds {kfs} keyframes and {points} points",
+        "processed {} frames ({} detector instances): {} tracked, {} lost, {} with unusable features; {} keyframes made, map holds {kfs} keyframes and {points} points",
         s.frames,
+        s.instances,
         s.tracked,
         s.lost,
         s.frame_errors,

@@ -127,6 +127,8 @@ pub struct Stats {
     pub frame_errors: u64,
     /// Keyframes created.
     pub keyframes: u64,
+    /// Detector instances received with the frames (FrameFeatures v2 `instances`).
+    pub instances: u64,
 }
 
 /// The ids the subscribers know, so that a removal is only announced for a point or
@@ -250,6 +252,7 @@ impl Mapper {
             .tracker
             .get_or_insert_with(|| Tracker::new(TrackerParams::new(input.camera)));
         self.stats.frames += 1;
+        self.stats.instances += input.instances.len() as u64;
         let mut out = Outputs {
             frame_id: frame,
             stamp_ns: input.stamp_ns,
