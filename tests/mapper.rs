@@ -215,6 +215,7 @@ fn publish_features(
                     calibration,
                     keypoints: Some(k),
                     descriptors: Some(d),
+                    instances: None,
                 },
             )
         })

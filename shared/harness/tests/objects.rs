@@ -196,6 +196,10 @@ fn write_run(path: &Path, gt: &Path, drift: Se3, shift: Vector3<f64>) {
                 dimensions: Some(&dims),
                 mesh_vertices: Some(verts),
                 mesh_triangles: Some(tris),
+                // ObjectUpdate v2 fields.
+                state: nfslam_msgs::ObjectState::Fitted,
+                fit_revision: 1,
+                ..Default::default()
             },
         );
         fbb.finish(root, None);
