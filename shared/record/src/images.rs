@@ -116,9 +116,12 @@ pub fn decode_png_into(
     Ok(())
 }
 
+/// The PNGs of a StereoFrame's images (left, right), `None` where an image is empty.
+pub type StereoPngs = [Option<Vec<u8>>; 2];
+
 /// The PNGs of a StereoFrame's non-empty images (left, right) and a copy of the message with
 /// those pixels set to zero.
-pub fn split_stereo_frame(bytes: &[u8]) -> Result<(Vec<u8>, [Option<Vec<u8>>; 2]), String> {
+pub fn split_stereo_frame(bytes: &[u8]) -> Result<(Vec<u8>, StereoPngs), String> {
     let m = flatbuffers::root::<msgs::StereoFrame>(bytes)
         .map_err(|e| format!("not a StereoFrame: {e}"))?;
     let ranges = pixel_ranges(bytes)?;
