@@ -166,7 +166,15 @@ struct Outcome {
 /// a [`Worker`] and its result applied in lockstep order (exactly the due results, before the
 /// next frame; the rest at the end, as the mapper drains at end of data).
 fn run(s: &Sequence, strip_track_ids: bool, fit: bool) -> Outcome {
-    let mut tracker = Tracker::new(TrackerParams::new(s.camera));
+    // The mapper's concurrent local mapping; NFSLAM_MAPPING_DELAY=0 compares the synchronous one.
+    let mut tracking = TrackerParams::new(s.camera);
+    if let Some(d) = std::env::var("NFSLAM_MAPPING_DELAY")
+        .ok()
+        .and_then(|v| v.parse().ok())
+    {
+        tracking.mapping_delay = d;
+    }
+    let mut tracker = Tracker::new(tracking);
     let mut objects = ObjectMap::new(ObjectParams::default());
     let mut worker =
         fit.then(|| Worker::new(ShapeModel::load(&ShapeModel::default_nf_path()).unwrap()));
@@ -176,13 +184,23 @@ fn run(s: &Sequence, strip_track_ids: bool, fit: bool) -> Outcome {
     let trace: Option<u32> = std::env::var("NFSLAM_TRACE_CAR")
         .ok()
         .and_then(|v| v.parse().ok());
-    for (i, o) in s.obs.iter().enumerate() {
+    // Keyframes go to the object map once their local mapping is in (as the mapper does);
+    // the last step is the tracker's finish.
+    let mut waiting: BTreeMap<u64, usize> = BTreeMap::new();
+    for step in 0..=s.obs.len() {
         for r in queue.take_ready(true, &objects.due()) {
             objects.apply_result(&mut tracker.map, &r).unwrap();
         }
-        let r = tracker.track(o).unwrap();
-        if let Some(kf) = r.keyframe {
-            keyframe_frames.push(i as u64);
+        if let Some(o) = s.obs.get(step) {
+            if let Some(kf) = tracker.track(o).unwrap().keyframe {
+                keyframe_frames.push(step as u64);
+                waiting.insert(kf, step);
+            }
+        } else {
+            tracker.finish().unwrap();
+        }
+        for kf in tracker.take_mapped_keyframes() {
+            let i = waiting.remove(&kf).expect("a made keyframe");
             let mut d = s.dets[i].clone();
             if strip_track_ids {
                 d.iter_mut().for_each(|x| x.track_id = 0);
@@ -397,6 +415,29 @@ fn evaluate(s: &Sequence, out: &Outcome, q: usize) -> Metrics {
                 ious_init.push(e.init_box.as_ref().map_or(0.0, iou));
                 if let Some(b) = &e.fitted_box {
                     ious_fit.push(iou(b));
+                }
+                if std::env::var_os("NFSLAM_BOX_ERRORS").is_some() {
+                    // Centre error (m), dimensions, yaw error (rad) of each box.
+                    let err = |b: &Box3| {
+                        let c = (to_gt_world * nalgebra::Point3::from(b.center)).coords;
+                        let x = to_gt_world.rotation * b.rotation * Vector3::x();
+                        let xt = g.pose.rotation * Vector3::x();
+                        let yaw = (x.z.atan2(x.x) - xt.z.atan2(xt.x) + std::f64::consts::PI)
+                            .rem_euclid(std::f64::consts::TAU)
+                            - std::f64::consts::PI;
+                        format!(
+                            "centre {:.2} m, dims {:.2?}, yaw {:+.2}",
+                            (c - g.pose.translation.vector).norm(),
+                            b.dimensions.as_slice(),
+                            yaw
+                        )
+                    };
+                    eprintln!(
+                        "car {car} (dims {:.2?}): init {} | fitted {}",
+                        g.dims.as_slice(),
+                        e.init_box.as_ref().map_or("-".into(), err),
+                        e.fitted_box.as_ref().map_or("-".into(), err)
+                    );
                 }
             }
         }

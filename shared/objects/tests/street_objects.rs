@@ -457,26 +457,65 @@ struct Outcome {
     ate: f64,
 }
 
+/// The object map's side of a run: keyframes wait for their local mapping, then go to the
+/// object map (as the mapper does).
+struct Objects {
+    map: ObjectMap,
+    queue: ResultQueue,
+    rng: Rng,
+    fit: bool,
+    /// Made keyframes waiting for their local mapping: frame and detections.
+    waiting: BTreeMap<u64, (u64, Vec<(Detection, u32)>)>,
+    /// Processed keyframes' detections by frame.
+    frame_dets: BTreeMap<u64, Vec<(Detection, u32)>>,
+}
+
+impl Objects {
+    /// Processes the keyframes whose local mapping is in.
+    fn on_mapped(&mut self, s: &Street, tracker: &mut Tracker) {
+        for kf in tracker.take_mapped_keyframes() {
+            let (frame, dets) = self.waiting.remove(&kf).expect("a made keyframe");
+            let instances: Vec<Detection> = dets.iter().map(|d| d.0.clone()).collect();
+            let rep = self
+                .map
+                .on_keyframe(&mut tracker.map, &s.cam, kf, &instances)
+                .unwrap();
+            assert!(
+                rep.invalid.is_empty(),
+                "invalid instances: {:?}",
+                rep.invalid
+            );
+            if self.fit {
+                for job in &rep.jobs {
+                    self.queue.push(oracle(s, job, &mut self.rng));
+                }
+            }
+            self.frame_dets.insert(frame, dets);
+        }
+    }
+}
+
 fn run(s: &Street, strip_track_ids: bool, fit: bool) -> Outcome {
-    // A keyframe at least every 4 frames (about 2 m), as the rendered KITTI-like drive makes
-    // them; concurrent local mapping as in the mapper.
-    let mut tracking = TrackerParams::new(s.cam);
-    tracking.max_frames = 4;
-    let mut tracker = Tracker::new(tracking);
-    let mut objects = ObjectMap::new(params());
-    let mut queue = ResultQueue::new();
-    let mut rng = Rng(99);
-    let mut frame_dets: BTreeMap<u64, Vec<(Detection, u32)>> = BTreeMap::new();
+    // Concurrent local mapping as in the mapper (mapping_delay 3).
+    let mut tracker = Tracker::new(TrackerParams::new(s.cam));
+    let mut om = Objects {
+        map: ObjectMap::new(params()),
+        queue: ResultQueue::new(),
+        rng: Rng(99),
+        fit,
+        waiting: BTreeMap::new(),
+        frame_dets: BTreeMap::new(),
+    };
     let mut seen: BTreeMap<u64, Vec<u32>> = BTreeMap::new();
     for i in 0..FRAMES {
         if fit {
-            let due = objects.due();
+            let due = om.map.due();
             assert!(
-                queue.has_all(&due),
+                om.queue.has_all(&due),
                 "lockstep: the oracle answered every due job"
             );
-            for r in queue.take_ready(true, &due) {
-                objects.apply_result(&mut tracker.map, &r).unwrap();
+            for r in om.queue.take_ready(true, &due) {
+                om.map.apply_result(&mut tracker.map, &r).unwrap();
             }
         }
         let (obs, mut dets, vis) = frame(s, i, strip_track_ids);
@@ -495,30 +534,19 @@ fn run(s: &Street, strip_track_ids: bool, fit: bool) -> Outcome {
                     .map(|((_, car), _)| *car)
                     .collect(),
             );
-            let instances: Vec<Detection> = dets.iter().map(|d| d.0.clone()).collect();
-            let rep = objects
-                .on_keyframe(&mut tracker.map, &s.cam, kf, &instances)
-                .unwrap();
-            assert!(
-                rep.invalid.is_empty(),
-                "invalid instances: {:?}",
-                rep.invalid
-            );
-            if fit {
-                for job in &rep.jobs {
-                    queue.push(oracle(s, job, &mut rng));
-                }
-            }
-            frame_dets.insert(i as u64, dets);
+            om.waiting.insert(kf, (i as u64, dets));
         }
-        let _ = objects.take_updates(&tracker.map);
+        om.on_mapped(s, &mut tracker);
+        let _ = om.map.take_updates(&tracker.map);
     }
     tracker.finish().unwrap();
+    om.on_mapped(s, &mut tracker);
     if fit {
-        for r in queue.take_ready(false, &[]) {
-            objects.apply_result(&mut tracker.map, &r).unwrap();
+        for r in om.queue.take_ready(false, &[]) {
+            om.map.apply_result(&mut tracker.map, &r).unwrap();
         }
     }
+    let (objects, frame_dets) = (&om.map, &om.frame_dets);
     let map = &tracker.map;
     let mut out = BTreeMap::new();
     let mut fitted = 0;

@@ -229,6 +229,8 @@ pub struct Tracker {
     /// Point counters raised by tracking since the last keyframe: (point, found); `false`
     /// counts a `visible`, `true` a `found`.
     counter_log: Vec<(PointId, bool)>,
+    /// Keyframes whose local mapping reached the map since [`Tracker::take_mapped_keyframes`].
+    mapped: Vec<KfId>,
 }
 
 fn check_input(obs: &FrameObservation) -> Result<(), TrackError> {
@@ -293,6 +295,7 @@ impl Tracker {
             consistent_groups: Vec::new(),
             pending: None,
             counter_log: Vec::new(),
+            mapped: Vec::new(),
         }
     }
 
@@ -303,6 +306,17 @@ impl Tracker {
         self.take_mapping()?;
         self.apply_counters();
         Ok(())
+    }
+
+    /// The keyframes whose local mapping (and loop closing) has reached the map since the last
+    /// call, in creation order: with `mapping_delay` D, a keyframe made at frame f is returned
+    /// by the call after the frame that took its result (f + D, earlier before a
+    /// relocalisation, or [`Tracker::finish`]); with D = 0 right after its own frame. The
+    /// first keyframe (nothing to map) is returned after its frame. This is when the object
+    /// map processes a keyframe (`nfslam_objects::ObjectMap::on_keyframe`): its local BA and
+    /// triangulated points are in.
+    pub fn take_mapped_keyframes(&mut self) -> Vec<KfId> {
+        std::mem::take(&mut self.mapped)
     }
 
     /// Whether a keyframe's local mapping is still to be applied.
@@ -345,6 +359,7 @@ impl Tracker {
             consistent_groups: std::mem::take(&mut self.consistent_groups),
             pending: None,
             counter_log: Vec::new(),
+            mapped: Vec::new(),
         }
     }
 
@@ -380,6 +395,7 @@ impl Tracker {
         };
         let done = *done;
         self.map.replace_with(done.map);
+        self.mapped.push(p.keyframe);
         self.recent_points = done.recent_points;
         self.database = done.database;
         self.bow = done.bow;
@@ -469,6 +485,8 @@ impl Tracker {
             let frame = Frame::new(&cam, obs.keypoints.clone(), Se3::identity());
             let kf = self.insert_keyframe(&frame, obs, true);
             self.add_to_database(kf);
+            // Nothing to map for the first keyframe.
+            self.mapped.push(kf);
             // The keyframe's points become the last frame's associations.
             let mut f = frame;
             f.points = self.map.keyframes[&kf].points.clone();
@@ -530,6 +548,7 @@ impl Tracker {
                 self.map.update_connections(kf);
                 if self.params.mapping_delay == 0 {
                     self.map_keyframe(kf)?;
+                    self.mapped.push(kf);
                     frame.t_cw = self.map.keyframes[&kf].t_cw;
                 } else {
                     let mut job = self.mapping_job();

@@ -306,3 +306,47 @@ fn concurrent_local_mapping_does_not_depend_on_timing() {
         assert!(a.rmse < 0.005 * a.path_length, "{name}: ATE {} m", a.rmse);
     }
 }
+
+/// `take_mapped_keyframes` reports each keyframe once, in creation order, once its local
+/// mapping is in the map: with mapping_delay D = 3 at the call after frame f + 3 (f the
+/// keyframe's frame; earlier only for a relocalisation), with D = 0 right after frame f.
+#[test]
+fn mapped_keyframes_are_reported_once_their_local_mapping_is_in() {
+    let cam = StereoCamera::kitti_00();
+    let gt = kitti00(60);
+    let world = street_world(&gt, 80, 1);
+    let noise = ObservationNoise::default();
+    for delay in [0u64, 3] {
+        let mut params = TrackerParams::new(cam);
+        params.mapping_delay = delay;
+        let mut t = Tracker::new(params);
+        let (mut made, mut mapped) = (Vec::new(), Vec::new());
+        for (i, pose) in gt.iter().enumerate() {
+            let r = t
+                .track(&observe(&world, &cam, pose, i as u64, &noise, 2))
+                .unwrap();
+            if let Some(kf) = r.keyframe {
+                made.push((kf, i as u64));
+            }
+            for kf in t.take_mapped_keyframes() {
+                let f = made.iter().find(|m| m.0 == kf).expect("a made keyframe").1;
+                let expected = if kf == made[0].0 { f } else { f + delay };
+                assert_eq!(
+                    i as u64, expected,
+                    "delay {delay}: keyframe {kf} of frame {f}"
+                );
+                assert!(!t.mapping_pending() || delay > 0);
+                mapped.push(kf);
+            }
+        }
+        t.finish().unwrap();
+        mapped.extend(t.take_mapped_keyframes());
+        assert!(made.len() >= 4, "keyframes made: {}", made.len());
+        assert_eq!(
+            mapped,
+            made.iter().map(|m| m.0).collect::<Vec<_>>(),
+            "delay {delay}: every keyframe once, in order"
+        );
+        assert!(t.take_mapped_keyframes().is_empty());
+    }
+}
