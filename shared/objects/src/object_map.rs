@@ -70,6 +70,10 @@ pub struct ObjectParams {
     pub merge_iou: f64,
     /// Margin around the box within which an object's points and depths are kept, metres.
     pub point_margin: f64,
+    /// A fit whose dimensions leave the class prior's mean by more than this many standard
+    /// deviations in any axis is rejected (implausible for the class: the fit's scale ran
+    /// off; the object keeps its previous box).
+    pub max_dimension_sigmas: f64,
     /// Segmentation.
     pub segment: SegmentParams,
     /// Association.
@@ -99,6 +103,7 @@ impl Default for ObjectParams {
             drop_after: 4,
             merge_iou: 0.25,
             point_margin: 0.4,
+            max_dimension_sigmas: 4.0,
             segment: SegmentParams::default(),
             association: AssociationParams::default(),
             ground: GroundParams::default(),
@@ -1047,6 +1052,25 @@ impl ObjectMap {
                 ),
             );
         }
+        let prior = ClassPrior::for_class(obj.class_id);
+        let k = self.params.max_dimension_sigmas;
+        if (0..3).any(|a| (r.dimensions[a] - prior.mean[a]).abs() > k * prior.sigma[a]) {
+            return reject(
+                &mut self.stats,
+                format!(
+                    "object {} revision {}: fitted dimensions {:.2} x {:.2} x {:.2} m leave the \
+                     class prior {:.2} x {:.2} x {:.2} m by more than {k} sigma",
+                    r.object_id,
+                    r.revision,
+                    r.dimensions.x,
+                    r.dimensions.y,
+                    r.dimensions.z,
+                    prior.mean.x,
+                    prior.mean.y,
+                    prior.mean.z
+                ),
+            );
+        }
         let Some(pending) = pending else {
             return reject(
                 &mut self.stats,
@@ -1514,10 +1538,20 @@ mod tests {
         );
         // The mesh is not sent again while unchanged.
         let (kf, d) = w.keyframe(5);
-        om.on_keyframe(&mut w.map, &cam, kf, &d).unwrap();
+        let r = om.on_keyframe(&mut w.map, &cam, kf, &d).unwrap();
         for u in om.take_updates(&w.map) {
             assert!(u.mesh_vertices.is_empty());
         }
+        // A fit whose scale ran off (an 8.6 m car) is rejected; the object keeps its fit.
+        assert_eq!(r.jobs.len(), 1);
+        let mut big = result_for(&r.jobs[0], &w.truth, FitStatus::Converged);
+        big.dimensions = Vector3::new(8.6, 2.6, 3.4);
+        match om.apply_result(&mut w.map, &big).unwrap() {
+            Applied::Rejected { reason } => assert!(reason.contains("class prior"), "{reason}"),
+            other => panic!("{other:?}"),
+        }
+        assert_eq!(om.objects()[&0].fit.as_ref().unwrap().revision, 0);
+        assert_eq!(om.stats().fits_rejected, 2);
         // Deterministic: a second run gives the same objects, jobs and updates.
         let mut w2 = world();
         let mut om2 = ObjectMap::new(ObjectParams::default());
