@@ -147,6 +147,10 @@ pub struct SourceSection {
     /// the sequence's `instance_0/` (the sim writes one).
     #[serde(default)]
     pub detections: Option<PathBuf>,
+    /// Frame rate assumed for a KITTI directory without a timestamp file (Hz; default 10,
+    /// KITTI's rate). The player says in its log when it is used.
+    #[serde(default)]
+    pub nominal_rate_hz: Option<f64>,
 }
 
 /// `[restart]`.
@@ -340,7 +344,7 @@ fn source_args(config: &LaunchConfig, run_dir: &Path) -> Result<PreparedSource> 
                 .clone()
                 .context("source kind kitti needs a path (--source-path DIR or [source] path)")?;
             let desc = format!("kitti:{}", dir.display());
-            kitti_layout(dir, src.frames, desc)
+            kitti_layout(dir, src.frames, src.nominal_rate_hz, desc)
         }
         SourceKind::Mcap => {
             let file = src
@@ -363,14 +367,23 @@ fn source_args(config: &LaunchConfig, run_dir: &Path) -> Result<PreparedSource> 
             let seed = src.seed.unwrap_or(1);
             let dir = run_dir.join(format!("sim-{preset}-{seed}"));
             crate::sim_source::generate(&dir, &preset, seed, src.frames)?;
-            kitti_layout(dir, src.frames, format!("sim:{preset}:seed={seed}"))
+            kitti_layout(dir, src.frames, None, format!("sim:{preset}:seed={seed}"))
         }
     }
 }
 
 /// A KITTI-layout sequence directory played by the player, at most `frames` of it.
-fn kitti_layout(dir: PathBuf, frames: Option<usize>, desc: String) -> Result<PreparedSource> {
-    let seq = nfslam_kitti::OdometrySequence::open(&dir)?;
+fn kitti_layout(
+    dir: PathBuf,
+    frames: Option<usize>,
+    nominal_rate_hz: Option<f64>,
+    desc: String,
+) -> Result<PreparedSource> {
+    let opts = nfslam_kitti::OpenOptions {
+        nominal_rate_hz: nominal_rate_hz
+            .unwrap_or(nfslam_kitti::OpenOptions::default().nominal_rate_hz),
+    };
+    let seq = nfslam_kitti::OdometrySequence::open_with(&dir, &opts)?;
     let n = frames.map_or(seq.len, |f| f.min(seq.len));
     Ok(PreparedSource {
         player_args: vec![
@@ -378,6 +391,8 @@ fn kitti_layout(dir: PathBuf, frames: Option<usize>, desc: String) -> Result<Pre
             dir.display().to_string(),
             "--frames".into(),
             n.to_string(),
+            "--nominal-rate-hz".into(),
+            opts.nominal_rate_hz.to_string(),
         ],
         frames: Some(n),
         desc,

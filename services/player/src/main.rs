@@ -1,5 +1,5 @@
 //! `nfslam-player`: the source of a run. Publishes StereoFrames read from a KITTI odometry
-//! directory (`image_0/`, `image_1/`, `calib.txt`, `times.txt`) or republishes the recorded
+//! directory (`image_0/`, `image_1/`, `calib.txt`, optional `times.txt`; or a raw drive) or republishes the recorded
 //! inputs of an MCAP file byte for byte, at real time, as fast as backpressure allows, or in
 //! lockstep (the next frame only after the recorder acknowledged the previous one).
 
@@ -7,7 +7,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Parser, ValueEnum};
 use nfslam_bus::runtime::{Counters, Heartbeat, Shutdown};
 use nfslam_bus::{AckSubscriber, Bus, BusError, MessageMeta, Publisher, TopicOptions};
-use nfslam_kitti::OdometrySequence;
+use nfslam_kitti::{OdometrySequence, OpenOptions, Timestamps};
 use nfslam_msgs::markers::StereoFrameTopic;
 use nfslam_msgs::{ServiceState, Topic, build};
 use std::path::PathBuf;
@@ -40,6 +40,9 @@ struct Args {
     /// Publishing rate.
     #[arg(long, value_enum, default_value_t = Rate::Max)]
     rate: Rate,
+    /// Frame rate assumed when the KITTI directory has no timestamp file (Hz).
+    #[arg(long, default_value_t = 10.0)]
+    nominal_rate_hz: f64,
     /// First frame to publish.
     #[arg(long, default_value_t = 0)]
     start: usize,
@@ -164,7 +167,18 @@ fn run(args: Args) -> Result<()> {
     let mut prof = nfslam_profile::Profiler::from_env("player");
     match (&args.kitti, &args.mcap) {
         (Some(dir), None) => {
-            let seq = OdometrySequence::open(dir)?;
+            let seq = OdometrySequence::open_with(
+                dir,
+                &OpenOptions {
+                    nominal_rate_hz: args.nominal_rate_hz,
+                },
+            )?;
+            if let Timestamps::Nominal { rate_hz } = seq.timestamps {
+                tracing::warn!(
+                    "{}: no timestamp file; frames are stamped at the nominal {rate_hz} Hz ([source] nominal_rate_hz)",
+                    seq.dir.display()
+                );
+            }
             let mut publisher = Publisher::<StereoFrameTopic>::new(
                 &bus,
                 "player",
@@ -199,11 +213,11 @@ fn run(args: Args) -> Result<()> {
                 let t = prof.now();
                 let (left, right) = seq.load_stereo(i)?;
                 prof.record("load_png", i as u64, t);
-                let stamp_ns = stamp_ns(seq.times[i]).with_context(|| {
-                    format!(
-                        "{}: bad time for frame {i}",
-                        seq.dir.join("times.txt").display()
-                    )
+                let stamp_ns = stamp_ns(seq.times[i]).with_context(|| match &seq.timestamps {
+                    Timestamps::File(p) => format!("{}: bad time for frame {i}", p.display()),
+                    Timestamps::Nominal { rate_hz } => {
+                        format!("bad nominal time for frame {i} at {rate_hz} Hz")
+                    }
                 })?;
                 pacer.before(stamp_ns);
                 let meta = MessageMeta {

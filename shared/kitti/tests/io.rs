@@ -360,3 +360,133 @@ fn sequence_wrong_size_and_truncated_frames_name_the_file() {
     std::fs::write(&cut, &bytes[..bytes.len() - 20]).unwrap();
     assert_names(&seq.load_stereo(2).unwrap_err(), &cut);
 }
+
+/// P0/P1 of KITTI odometry 04-12 (as `../shared/realdata/kitti-06-stereo/calib.txt`).
+const GREY_ONLY: &str = "P0: 7.070912000000e+02 0.000000000000e+00 6.018873000000e+02 0.000000000000e+00 0.000000000000e+00 7.070912000000e+02 1.831104000000e+02 0.000000000000e+00 0.000000000000e+00 0.000000000000e+00 1.000000000000e+00 0.000000000000e+00\nP1: 7.070912000000e+02 0.000000000000e+00 6.018873000000e+02 -3.798145000000e+02 0.000000000000e+00 7.070912000000e+02 1.831104000000e+02 0.000000000000e+00 0.000000000000e+00 0.000000000000e+00 1.000000000000e+00 0.000000000000e+00\n";
+
+#[test]
+fn grey_only_calib_with_and_without_tr() {
+    let dir = tmp("calib-grey");
+    let path = dir.join("calib.txt");
+    std::fs::write(&path, GREY_ONLY).unwrap();
+    let c = Calib::read(&path).unwrap();
+    assert!(c.p_colour.is_none() && c.tr.is_none());
+    let cam = c.stereo_camera(1226, 370).unwrap();
+    assert_eq!((cam.fx, cam.cx, cam.cy), (707.0912, 601.8873, 183.1104));
+    assert!((cam.bf() - 379.8145).abs() < 1e-9);
+    // With Tr and round trip through the writer: nothing invented, nothing lost.
+    let tr = "Tr: 1 0 0 0.1 0 1 0 0.2 0 0 1 0.3\n";
+    std::fs::write(&path, format!("{GREY_ONLY}{tr}")).unwrap();
+    let c = Calib::read(&path).unwrap();
+    assert_eq!(c.tr.unwrap()[3], 0.1);
+    let back = dir.join("back.txt");
+    c.write(&back).unwrap();
+    assert_eq!(Calib::read(&back).unwrap(), c);
+    assert!(!std::fs::read_to_string(&back).unwrap().contains("P2"));
+    // P2 without P3 is an error naming what is missing.
+    let p2 = GREY_ONLY.lines().next().unwrap().replace("P0", "P2");
+    std::fs::write(&path, format!("{GREY_ONLY}{p2}\n")).unwrap();
+    let e = Calib::read(&path).unwrap_err();
+    assert_names(&e, &path);
+    assert!(e.to_string().contains("P3"), "{e}");
+}
+
+#[test]
+fn real_grey_only_sequence_opens() {
+    let dir = Path::new(REAL).join("kitti-06-stereo");
+    let seq = OdometrySequence::open(&dir).unwrap();
+    assert_eq!(seq.len, 51);
+    assert_eq!((seq.camera.width, seq.camera.height), (1226, 370));
+    assert!((seq.camera.bf() - 379.8145).abs() < 1e-9);
+    assert_eq!(seq.timestamps, Timestamps::File(dir.join("times.txt")));
+    assert_eq!(seq.layout, Layout::Odometry);
+}
+
+#[test]
+fn missing_times_use_the_nominal_rate() {
+    let dir = tmp("seq-notimes");
+    write_sequence(&dir, 3, 16, 8);
+    std::fs::remove_file(dir.join("times.txt")).unwrap();
+    let seq = OdometrySequence::open_with(
+        &dir,
+        &OpenOptions {
+            nominal_rate_hz: 4.0,
+        },
+    )
+    .unwrap();
+    assert_eq!(seq.times, vec![0.0, 0.25, 0.5]);
+    assert_eq!(seq.timestamps, Timestamps::Nominal { rate_hz: 4.0 });
+    assert_eq!(OdometrySequence::open(&dir).unwrap().times[1], 0.1);
+    let e = OdometrySequence::open_with(
+        &dir,
+        &OpenOptions {
+            nominal_rate_hz: 0.0,
+        },
+    )
+    .unwrap_err();
+    assert_names(&e, &dir.join("times.txt"));
+}
+
+/// `calib_cam_to_cam.txt` of KITTI raw 2011_09_26 (the lines this reader uses and a few it
+/// must skip, among them the non-numeric `calib_time`).
+const CAM_TO_CAM: &str = "calib_time: 09-Jan-2012 13:57:47\ncorner_dist: 9.950000e-02\nS_00: 1.392000e+03 5.120000e+02\nK_00: 9.842439e+02 0.000000e+00 6.900000e+02 0.000000e+00 9.808141e+02 2.331966e+02 0.000000e+00 0.000000e+00 1.000000e+00\nS_rect_00: 1.242000e+03 3.750000e+02\nR_rect_00: 9.999239e-01 9.837760e-03 -7.445048e-03 -9.869795e-03 9.999421e-01 -4.278459e-03 7.402527e-03 4.351614e-03 9.999631e-01\nP_rect_00: 7.215377e+02 0.000000e+00 6.095593e+02 0.000000e+00 0.000000e+00 7.215377e+02 1.728540e+02 0.000000e+00 0.000000e+00 0.000000e+00 1.000000e+00 0.000000e+00\nS_rect_01: 1.242000e+03 3.750000e+02\nP_rect_01: 7.215377e+02 0.000000e+00 6.095593e+02 -3.875744e+02 0.000000e+00 7.215377e+02 1.728540e+02 0.000000e+00 0.000000e+00 0.000000e+00 1.000000e+00 0.000000e+00\n";
+
+#[test]
+fn raw_drive_opens_with_cam_to_cam_in_the_date_directory() {
+    let date = tmp("raw");
+    let drive = date.join("2011_09_26_drive_0001_sync");
+    for d in ["image_00/data", "image_01/data"] {
+        std::fs::create_dir_all(drive.join(d)).unwrap();
+    }
+    std::fs::write(date.join("calib_cam_to_cam.txt"), CAM_TO_CAM).unwrap();
+    std::fs::write(
+        date.join("calib_velo_to_cam.txt"),
+        "calib_time: 15-Mar-2012 11:37:16\nR: 7.533745e-03 -9.999714e-01 -6.166020e-04 1.480249e-02 7.280733e-04 -9.998902e-01 9.998621e-01 7.523790e-03 1.480755e-02\nT: -4.069766e-03 -7.631618e-02 -2.717806e-01\n",
+    )
+    .unwrap();
+    std::fs::write(
+        drive.join("image_00/timestamps.txt"),
+        "2011-09-26 13:02:25.964389445\n2011-09-26 13:02:26.068173006\n2011-09-26 23:59:59.990000000\n",
+    )
+    .unwrap();
+    for i in 0..3u32 {
+        for (d, s) in [("image_00", 0), ("image_01", 50)] {
+            let p = drive.join(format!("{d}/data/{i:010}.png"));
+            write_grey_png(&p, &test_image(1242, 375, i + s)).unwrap();
+        }
+    }
+    let seq = OdometrySequence::open(&drive).unwrap();
+    assert_eq!(seq.layout, Layout::Raw);
+    assert_eq!(seq.calib_path, date.join("calib_cam_to_cam.txt"));
+    assert_eq!(seq.len, 3);
+    assert!((seq.camera.fx - 721.5377).abs() < 1e-12);
+    assert!((seq.camera.bf() - 387.5744).abs() < 1e-9);
+    assert!((seq.times[1] - 0.103783561).abs() < 1e-9, "{:?}", seq.times);
+    assert!((seq.times[2] - (10.0 * 3600.0 + 57.0 * 60.0 + 34.025610555)).abs() < 1e-6);
+    // Tr = R_rect_00 [R|T]: its first row times the velodyne origin is row 0 of R_rect T.
+    let tr = seq.calib.tr.unwrap();
+    let t0 =
+        9.999239e-01 * -4.069766e-03 + 9.837760e-03 * -7.631618e-02 + -7.445048e-03 * -2.717806e-01;
+    assert!((tr[3] - t0).abs() < 1e-12);
+    let (l, _) = seq.load_stereo(2).unwrap();
+    assert_eq!(l, test_image(1242, 375, 2));
+    assert_eq!(
+        seq.right_path(1),
+        drive.join("image_01/data/0000000001.png")
+    );
+    // Wrong image size against S_rect_00, and a bad stamp, name their files.
+    std::fs::write(
+        date.join("calib_cam_to_cam.txt"),
+        CAM_TO_CAM.replace("S_rect_00: 1.242000e+03", "S_rect_00: 1.241000e+03"),
+    )
+    .unwrap();
+    let e = OdometrySequence::open(&drive).unwrap_err();
+    assert!(e.to_string().contains("1241x375"), "{e}");
+    std::fs::write(date.join("calib_cam_to_cam.txt"), CAM_TO_CAM).unwrap();
+    std::fs::write(drive.join("image_00/timestamps.txt"), "2011-09-26 13:02\n").unwrap();
+    let e = OdometrySequence::open(&drive).unwrap_err();
+    assert_names(&e, &drive.join("image_00/timestamps.txt"));
+    std::fs::remove_file(date.join("calib_cam_to_cam.txt")).unwrap();
+    let e = OdometrySequence::open(&drive).unwrap_err();
+    assert!(e.to_string().contains("calib_cam_to_cam.txt"), "{e}");
+}
