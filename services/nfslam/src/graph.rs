@@ -124,6 +124,10 @@ pub fn spawn(
                 .get()
                 .map(|d| (nfslam_profile::PROFILE_DIR_ENV, d)),
         )
+        .env(
+            nfslam_bus::runtime::LOG_FORMAT_ENV,
+            nfslam_bus::runtime::log_format().as_str(),
+        )
         .stdin(std::process::Stdio::null())
         .stdout(file.try_clone()?)
         .stderr(file);

@@ -14,8 +14,21 @@ use clap::{Parser, Subcommand};
 #[derive(Parser)]
 #[command(version, about)]
 struct Cli {
+    /// Log format on stderr and in the services' log files: plain text (colours only on a
+    /// terminal) or one JSON object per line. Default: $NFSLAM_LOG_FORMAT, else plain.
+    #[arg(long, global = true, value_enum)]
+    log_format: Option<LogFormatArg>,
     #[command(subcommand)]
     command: Command,
+}
+
+/// `--log-format`.
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum LogFormatArg {
+    /// Human-readable lines.
+    Plain,
+    /// One JSON object per line.
+    Json,
 }
 
 #[derive(Subcommand)]
@@ -26,6 +39,8 @@ enum Command {
     Replay(replay::ReplayArgs),
     /// Summarise a recording: topics, schemas, counts, gaps, time span.
     Inspect(nfslam_record::cli::InspectArgs),
+    /// Take results out of a recording: `--out DIR` for everything, or `traj` (KITTI, TUM).
+    Export(nfslam_record::export::cli::Args),
     /// Generate a synthetic street in KITTI layout (or, `sim shapes`, the shape dataset).
     Sim(nfslam_sim::cli::Args),
     /// Train models.
@@ -115,12 +130,16 @@ fn bench_render(a: RenderArgs) -> anyhow::Result<()> {
 }
 
 fn main() {
-    nfslam_bus::runtime::init_logging();
     let cli = Cli::parse();
+    nfslam_bus::runtime::init_logging_as(cli.log_format.map(|f| match f {
+        LogFormatArg::Plain => nfslam_bus::runtime::LogFormat::Plain,
+        LogFormatArg::Json => nfslam_bus::runtime::LogFormat::Json,
+    }));
     let result = match cli.command {
         Command::Run(a) => run::run(a),
         Command::Replay(a) => replay::run(a),
         Command::Inspect(a) => nfslam_record::cli::inspect(a),
+        Command::Export(a) => nfslam_record::export::cli::run(a),
         Command::Sim(a) => nfslam_sim::cli::run(a),
         Command::Train(TrainCommand::Shape(a)) => nfslam_shape::cli::run(a),
         Command::Train(TrainCommand::Vocab(a)) => nfslam_slam::vocab::cli::run(a),

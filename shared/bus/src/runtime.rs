@@ -10,16 +10,79 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-/// Logs to stderr with `tracing`, level from `RUST_LOG` (default `info`); every process calls
-/// this first.
+/// Environment variable selecting the log format of every process (`plain` or `json`); the
+/// launcher sets it for the services it starts, so a run logs in one format.
+pub const LOG_FORMAT_ENV: &str = "NFSLAM_LOG_FORMAT";
+
+/// How log lines are written.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum LogFormat {
+    /// Human-readable lines; ANSI colours only when stderr is a terminal (and `NO_COLOR` is
+    /// unset), so log files hold plain text.
+    #[default]
+    Plain,
+    /// One JSON object per line (`timestamp`, `level`, `target`, `fields`), for machines.
+    Json,
+}
+
+impl LogFormat {
+    /// The name used on the command line and in [`LOG_FORMAT_ENV`].
+    pub fn as_str(self) -> &'static str {
+        match self {
+            LogFormat::Plain => "plain",
+            LogFormat::Json => "json",
+        }
+    }
+
+    /// Parses `plain` or `json`.
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "plain" => Some(LogFormat::Plain),
+            "json" => Some(LogFormat::Json),
+            _ => None,
+        }
+    }
+}
+
+static LOG_FORMAT: std::sync::OnceLock<LogFormat> = std::sync::OnceLock::new();
+
+/// The format this process logs in (set by [`init_logging`]; plain before).
+pub fn log_format() -> LogFormat {
+    LOG_FORMAT.get().copied().unwrap_or_default()
+}
+
+/// Logs to stderr with `tracing`, level from `RUST_LOG` (default `info`), format from
+/// [`LOG_FORMAT_ENV`] (default plain); every process calls this (or [`init_logging_as`]) first.
 pub fn init_logging() {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    init_logging_as(None);
+}
+
+/// [`init_logging`] with an explicit format (a command-line flag), which wins over
+/// [`LOG_FORMAT_ENV`]; an unknown value of the variable is reported once and ignored.
+pub fn init_logging_as(format: Option<LogFormat>) {
+    use std::io::IsTerminal as _;
+    let env = std::env::var(LOG_FORMAT_ENV).ok();
+    let from_env = env.as_deref().and_then(LogFormat::parse);
+    let format = format.or(from_env).unwrap_or_default();
+    let _ = LOG_FORMAT.set(format);
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let ansi = std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none();
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    let _ = match format {
+        LogFormat::Plain => builder.with_ansi(ansi).try_init(),
+        LogFormat::Json => builder.json().with_ansi(false).try_init(),
+    };
+    if let Some(v) = env
+        && from_env.is_none()
+    {
+        tracing::warn!(
+            "{LOG_FORMAT_ENV}={v:?} is neither plain nor json; logging {}",
+            format.as_str()
+        );
+    }
 }
 
 /// Set once SIGINT or SIGTERM arrived: finish what is queued, then exit.

@@ -25,6 +25,7 @@
 pub mod bench;
 pub mod cli;
 mod error;
+pub mod export;
 pub mod foxglove_channels;
 mod gaps;
 pub mod images;
