@@ -24,7 +24,7 @@ pub struct Args {
     /// Output directory (KITTI odometry layout).
     #[arg(long, default_value = "sim-out")]
     pub out: PathBuf,
-    /// Preset: small (40 frames), kitti-like (300), loop (400, closed loop).
+    /// Preset: small (40 frames), kitti-like (300), loop (400, closed loop), highway (300, motorway at 25-30 m/s).
     #[arg(long, default_value = "small")]
     pub preset: String,
     /// Drive along the camera poses of a KITTI poses file instead of a procedural road.

@@ -4,7 +4,8 @@
 //!   partial views), the data the shape model is trained on. Its docs fix the project's object
 //!   frame (KITTI label convention) and the normalized frame of the decoder.
 //! - [`trajectory`]: procedural drives and KITTI pose-file drives with their road centreline.
-//! - [`world`]: the street (road, markings, kerbs, pavements, façades, poles, trees, parked cars).
+//! - [`world`]: the street (road, markings, kerbs, pavements, façades, poles, trees, parked cars);
+//!   [`highway`]: the motorway of the `highway` preset.
 //! - [`raster`], [`shade`], [`render`]: a z-buffer triangle rasteriser whose G-buffer gives the
 //!   grey image, depth and instance ids of both cameras in one pass each.
 //!
@@ -23,6 +24,7 @@
 
 pub mod bench;
 pub mod cli;
+pub mod highway;
 pub mod lidar;
 pub mod output;
 pub mod raster;

@@ -80,7 +80,7 @@ fn ray_triangle(
 
 fn intensity(world: &World, kind: &SurfaceKind, obj: &MeshObject, p_obj: [f64; 3]) -> f32 {
     match kind {
-        SurfaceKind::Road => 0.2,
+        SurfaceKind::Road | SurfaceKind::Motorway => 0.2,
         SurfaceKind::Pavement | SurfaceKind::Kerb => 0.3,
         SurfaceKind::Grass | SurfaceKind::Crown => 0.4,
         SurfaceKind::Facade(s) => 0.2 + 0.4 * s.albedo,

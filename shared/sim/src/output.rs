@@ -113,7 +113,8 @@ pub struct CarMeshReport {
 }
 
 impl SimConfig {
-    /// A preset: `small` (40 frames), `kitti-like` (300 frames), `loop` (400 frames, closed loop).
+    /// A preset: `small` (40 frames), `kitti-like` (300 frames), `loop` (400 frames, closed
+    /// loop), `highway` (300 frames on a motorway at 25-30 m/s, mostly far structure).
     pub fn preset(name: &str, seed: u64) -> Result<SimConfig, SimError> {
         let base = SimConfig {
             seed,
@@ -138,9 +139,22 @@ impl SimConfig {
                 drive: Drive::Procedural(DriveKind::Loop),
                 ..base
             }),
+            "highway" => Ok(SimConfig {
+                frames: 300,
+                drive: Drive::Procedural(DriveKind::Highway),
+                ..base
+            }),
             other => Err(SimError::Config(format!(
-                "unknown preset {other:?} (small, kitti-like, loop)"
+                "unknown preset {other:?} (small, kitti-like, loop, highway)"
             ))),
+        }
+    }
+
+    /// The world built along the trajectory: the motorway for highway drives, else the street.
+    pub fn world_layout(&self) -> crate::world::Layout {
+        match self.drive {
+            Drive::Procedural(DriveKind::Highway) => crate::world::Layout::Highway,
+            _ => crate::world::Layout::Street,
         }
     }
 
@@ -396,6 +410,7 @@ pub fn generate(
         &WorldConfig {
             seed: cfg.seed,
             car_resolution: cfg.car_resolution,
+            layout: cfg.world_layout(),
             ..Default::default()
         },
         &cad,

@@ -37,9 +37,11 @@ pub const CLASS_CAR: u8 = 4;
 
 fn class_of(kind: &SurfaceKind) -> u8 {
     match kind {
-        SurfaceKind::Road | SurfaceKind::Kerb | SurfaceKind::Pavement | SurfaceKind::Grass => {
-            CLASS_GROUND
-        }
+        SurfaceKind::Road
+        | SurfaceKind::Motorway
+        | SurfaceKind::Kerb
+        | SurfaceKind::Pavement
+        | SurfaceKind::Grass => CLASS_GROUND,
         SurfaceKind::Facade(_) | SurfaceKind::Wall { .. } => CLASS_BUILDING,
         SurfaceKind::Pole | SurfaceKind::Sign | SurfaceKind::Trunk | SurfaceKind::Crown => {
             CLASS_FURNITURE

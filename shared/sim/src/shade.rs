@@ -124,6 +124,7 @@ pub fn shade(kind: &SurfaceKind, cars: &[&CarModel], tex: [f64; 3], n: [f64; 3],
     let light = 0.5 + 0.55 * lambert(n);
     let v = match kind {
         SurfaceKind::Road => road(tex[0], tex[1], fp),
+        SurfaceKind::Motorway => motorway(tex[0], tex[1], fp),
         SurfaceKind::Kerb => {
             let joint = band(ffract(tex[0] / 0.9) - 0.5, 0.47, fp / 0.9);
             0.55 * (0.85 + 0.15 * joint) + fbm2([tex[0], tex[1]], 0.2, fp, 7) * 0.1
@@ -182,6 +183,22 @@ fn road(lat: f64, s: f64, fp: f64) -> f64 {
     let tick = band(lat.abs() - (super::world::ROAD_HALF - 1.2), 1.1, fp)
         * band(ffract(s / 5.5) - 0.5, 0.5 - 0.07 / 5.5, fp / 5.5).mul_add(-1.0, 1.0);
     let paint = centre.max(edge).max(tick * 0.8);
+    v * (1.0 - paint) + 0.8 * paint
+}
+
+/// Motorway asphalt: solid lines at the median strip and at the hard shoulder, dashed lines
+/// (6 m dash, 12 m gap, 15 cm) between the lanes, lateral positions from [`crate::highway`].
+fn motorway(lat: f64, s: f64, fp: f64) -> f64 {
+    use crate::highway::{LANE, LANES, MEDIAN_HALF, STRIP};
+    let mut v = 0.33 + fbm2([lat, s], 0.5, fp, 1) * 0.12;
+    v += 0.04 * (value_noise2([lat / 3.0, s / 7.0], 2) - 0.5);
+    let a = lat.abs();
+    let inner = MEDIAN_HALF + STRIP;
+    let mut paint = band(a - inner, 0.1, fp).max(band(a - (inner + LANES as f64 * LANE), 0.12, fp));
+    let dash = band(ffract(s / 18.0) * 18.0 - 3.0, 3.0, fp);
+    for k in 1..LANES {
+        paint = paint.max(band(a - (inner + k as f64 * LANE), 0.075, fp) * dash);
+    }
     v * (1.0 - paint) + 0.8 * paint
 }
 

@@ -162,6 +162,23 @@ pub enum DriveKind {
     Street,
     /// A closed rounded-rectangle loop, driven once and a bit further.
     Loop,
+    /// A motorway: long straights and very gentle curves (radius 1.5-4 km), 25-30 m/s, in
+    /// the middle lane of three ([`HIGHWAY_LANE_OFFSET`] right of the median).
+    Highway,
+}
+
+/// Lateral offset of the camera from the median of a [`DriveKind::Highway`] road: the middle
+/// of the three 3.75 m lanes beyond a 0.75 m median half-width and 0.5 m of hard strip.
+pub const HIGHWAY_LANE_OFFSET: f64 = 0.75 + 0.5 + 1.5 * 3.75;
+
+impl DriveKind {
+    /// Lateral offset of the camera from the road centreline.
+    pub fn lane_offset(self) -> f64 {
+        match self {
+            DriveKind::Street | DriveKind::Loop => LANE_OFFSET,
+            DriveKind::Highway => HIGHWAY_LANE_OFFSET,
+        }
+    }
 }
 
 /// Lateral offset of the camera from the road centre (right lane).
@@ -172,18 +189,28 @@ const EXTEND: f64 = 70.0;
 /// A seeded procedural drive of `frames` frames at 10 Hz.
 pub fn procedural(seed: u64, frames: usize, kind: DriveKind) -> Trajectory {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7a3e_c701);
-    // Speeds: a smooth random profile within 3-15 m/s (Street) or ~9 m/s (Loop).
+    // Speeds: a smooth random profile within 3-15 m/s (Street), 25-30 m/s (Highway), or
+    // ~9 m/s (Loop).
     let mut speeds = Vec::with_capacity(frames);
     let mut v: f64 = match kind {
         DriveKind::Street => rng.random_range(6.0..11.0),
         DriveKind::Loop => 9.0,
+        DriveKind::Highway => rng.random_range(25.0..30.0),
     };
     let mut target = v;
     for i in 0..frames {
-        if kind == DriveKind::Street && i % 40 == 0 {
-            target = rng.random_range(3.0..15.0);
+        match kind {
+            DriveKind::Street if i % 40 == 0 => target = rng.random_range(3.0..15.0),
+            DriveKind::Highway if i % 60 == 0 => target = rng.random_range(25.0..30.0),
+            _ => {}
         }
-        v += (target - v).clamp(-0.15, 0.15);
+        // Highway: at most 0.5 m/s^2 (0.05 m/s per frame).
+        let dv = if kind == DriveKind::Highway {
+            0.05
+        } else {
+            0.15
+        };
+        v += (target - v).clamp(-dv, dv);
         speeds.push(v);
     }
     let total: f64 = speeds.iter().sum::<f64>() * 0.1 + 1.0;
@@ -206,6 +233,18 @@ pub fn procedural(seed: u64, frames: usize, kind: DriveKind) -> Trajectory {
                 let sign = if rng.random::<bool>() { 1.0 } else { -1.0 };
                 segs.push((radius * angle, sign / radius));
                 len += straight + radius * angle;
+            }
+        }
+        DriveKind::Highway => {
+            let mut len = 0.0;
+            while len < total + EXTEND {
+                let straight = rng.random_range(300.0..900.0);
+                let radius: f64 = rng.random_range(1500.0..4000.0);
+                let arc = rng.random_range(150.0..500.0);
+                let sign = if rng.random::<bool>() { 1.0 } else { -1.0 };
+                segs.push((straight, 0.0));
+                segs.push((arc, sign / radius));
+                len += straight + arc;
             }
         }
         DriveKind::Loop => {
@@ -242,9 +281,10 @@ pub fn procedural(seed: u64, frames: usize, kind: DriveKind) -> Trajectory {
         }
     }
     // The ground is at y = CAMERA_HEIGHT (camera 0 at the origin, level road); shift the
-    // polyline so the first camera (at s = EXTEND, offset LANE_OFFSET right) is at the origin.
+    // polyline so the first camera (at s = EXTEND, offset lane_offset right) is at the origin.
+    let lane = kind.lane_offset();
     for p in &mut pts {
-        p[0] -= LANE_OFFSET;
+        p[0] -= lane;
         p[1] = CAMERA_HEIGHT;
     }
     let path = Path::from_polyline(&pts, 0.0);
@@ -253,7 +293,7 @@ pub fn procedural(seed: u64, frames: usize, kind: DriveKind) -> Trajectory {
     let mut si = EXTEND;
     for v in &speeds {
         s.push(si);
-        poses.push(pose_on_path(&path, si, LANE_OFFSET));
+        poses.push(pose_on_path(&path, si, lane));
         si += v * 0.1;
     }
     // Re-anchor exactly: make frame 0 the identity (the world frame is camera 0's).

@@ -23,6 +23,9 @@ pub const PAVEMENT: f64 = 3.0;
 pub enum SurfaceKind {
     /// Asphalt with lane markings; tex = (lateral offset, arc position, 0).
     Road,
+    /// Motorway asphalt with the lane markings of [`crate::highway`]; tex = (lateral offset
+    /// from the median, arc position, 0).
+    Motorway,
     /// Kerb stone face; tex = (arc position, height, 0).
     Kerb,
     /// Paving slabs; tex = (lateral, arc position, 0).
@@ -191,6 +194,18 @@ pub struct WorldConfig {
     pub car_resolution: usize,
     /// Fraction of parking slots holding a car.
     pub car_density: f64,
+    /// Street or motorway.
+    pub layout: Layout,
+}
+
+/// Which world is built along the path.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Layout {
+    /// The town street (buildings, parked cars, side streets).
+    #[default]
+    Street,
+    /// The motorway of [`crate::highway`] (no cars).
+    Highway,
 }
 
 impl Default for WorldConfig {
@@ -199,6 +214,7 @@ impl Default for WorldConfig {
             seed: 0,
             car_resolution: 64,
             car_density: 0.7,
+            layout: Layout::Street,
         }
     }
 }
@@ -207,8 +223,8 @@ fn v3(a: [f64; 3]) -> Vector3<f64> {
     Vector3::new(a[0], a[1], a[2])
 }
 
-struct Builder<'a> {
-    path: &'a Path,
+pub(crate) struct Builder<'a> {
+    pub(crate) path: &'a Path,
     objects: Vec<MeshObject>,
     surfaces: Vec<SurfaceKind>,
     /// For each path sample: whether it lies on a stretch the path already covered.
@@ -218,12 +234,12 @@ struct Builder<'a> {
 }
 
 impl Builder<'_> {
-    fn surface(&mut self, k: SurfaceKind) -> u32 {
+    pub(crate) fn surface(&mut self, k: SurfaceKind) -> u32 {
         self.surfaces.push(k);
         (self.surfaces.len() - 1) as u32
     }
 
-    fn push(&mut self, mut o: MeshObject) {
+    pub(crate) fn push(&mut self, mut o: MeshObject) {
         if !o.tris.is_empty() {
             o.finish();
             self.objects.push(o);
@@ -362,6 +378,14 @@ pub fn build_with_cad(path: &Path, cfg: &WorldConfig, cad: &CadCars) -> World {
             let ti = path.tangents[i];
             (p[0] - q[0]).hypot(p[2] - q[2]) < 2.5 && (ti[0] * tj[0] + ti[1] * tj[1]).abs() > 0.85
         });
+    }
+    if cfg.layout == Layout::Highway {
+        crate::highway::build(&mut b, &mut rng);
+        return World {
+            objects: b.objects,
+            surfaces: b.surfaces,
+            cars: Vec::new(),
+        };
     }
     road(&mut b);
     // Side streets every 70-160 m, alternating sides at random.
@@ -697,7 +721,7 @@ fn side_streets(b: &mut Builder, rng: &mut ChaCha8Rng, cars: &mut Vec<(CarModel,
 }
 
 /// A vertical prism (poles, trunks) of `sides` sides.
-fn prism(o: &mut MeshObject, base: [f64; 3], radius: f64, height: f64, sides: usize) {
+pub(crate) fn prism(o: &mut MeshObject, base: [f64; 3], radius: f64, height: f64, sides: usize) {
     for k in 0..sides {
         let a0 = k as f64 / sides as f64 * std::f64::consts::TAU;
         let a1 = (k + 1) as f64 / sides as f64 * std::f64::consts::TAU;
@@ -719,7 +743,7 @@ fn prism(o: &mut MeshObject, base: [f64; 3], radius: f64, height: f64, sides: us
 
 /// A lumpy sphere (tree crown) from a subdivided octahedron.
 #[allow(clippy::needless_range_loop)]
-fn crown(o: &mut MeshObject, c: [f64; 3], radius: f64, seed: u32) {
+pub(crate) fn crown(o: &mut MeshObject, c: [f64; 3], radius: f64, seed: u32) {
     let base: [[f64; 3]; 6] = [
         [1.0, 0.0, 0.0],
         [-1.0, 0.0, 0.0],

@@ -41,6 +41,7 @@ fn scene() -> &'static Scene {
                 seed: 5,
                 car_resolution: 32,
                 car_density: 0.9,
+                ..Default::default()
             },
         );
         let cam = half_kitti();

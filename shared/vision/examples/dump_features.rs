@@ -1,6 +1,8 @@
 //! Writes the front-end output on a stereo pair as JSON (for `scripts/check_frontend.py`).
 //!
 //! `cargo run --release -p nfslam-vision --example dump_features -- PAIR_DIR [--no-densify]`
+//! (a pair directory: `left.png`, `right.png`, `cars.json`, KITTI 00-02 calibration), or
+//! `... -- SEQUENCE_DIR --frame N` (a KITTI-layout sequence, its calibration, no boxes).
 use nfslam_geometry::StereoCamera;
 use nfslam_vision::{Frontend, FrontendConfig, io, read_box_json};
 
@@ -12,14 +14,30 @@ fn main() -> anyhow::Result<()> {
             .unwrap_or("../shared/realdata/kitti-stereo-pair"),
     );
     let densify = !args.iter().any(|a| a == "--no-densify");
-    let left = io::read_grey_png(&dir.join("left.png"))?;
-    let right = io::read_grey_png(&dir.join("right.png"))?;
-    let dets = read_box_json(&dir.join("cars.json"))?;
+    let frame = args
+        .iter()
+        .position(|a| a == "--frame")
+        .and_then(|i| args.get(i + 1))
+        .map(|s| s.parse::<usize>())
+        .transpose()?;
+    let (left, right, dets, camera) = match frame {
+        Some(i) => {
+            let seq = nfslam_kitti::OdometrySequence::open(&dir)?;
+            let (l, r) = seq.load_stereo(i)?;
+            (l, r, Vec::new(), seq.camera)
+        }
+        None => (
+            io::read_grey_png(&dir.join("left.png"))?,
+            io::read_grey_png(&dir.join("right.png"))?,
+            read_box_json(&dir.join("cars.json"))?,
+            StereoCamera::kitti_00(),
+        ),
+    };
     let config = FrontendConfig {
         densify,
         ..FrontendConfig::default()
     };
-    let mut fe = Frontend::new(config, StereoCamera::kitti_00())?;
+    let mut fe = Frontend::new(config, camera)?;
     let out = fe.process(0, &left, &right, &dets)?;
     let feats: Vec<serde_json::Value> = out
         .features

@@ -7,7 +7,8 @@ use std::path::PathBuf;
 use serde::Serialize;
 
 use super::{
-    RunReport, cached_observations, ensure_sequence, run_tracker_delayed, write_trajectory,
+    RunReport, cached_observations, cached_observations_in, ensure_sequence, run_tracker_with,
+    write_trajectory,
 };
 
 /// Arguments of `nfslam eval sim`.
@@ -32,6 +33,13 @@ pub struct Args {
     /// tracker's, 3).
     #[arg(long)]
     pub mapping_delay: Option<u64>,
+    /// Run on this KITTI-layout directory with a `poses.txt` ground truth (real or rendered)
+    /// instead of a preset; its features are cached in `--cache`.
+    #[arg(long)]
+    pub sequence: Option<PathBuf>,
+    /// Override the tracker's far stereo points per keyframe (`TrackerParams::min_new_points`).
+    #[arg(long)]
+    pub min_new_points: Option<usize>,
     /// Print JSON.
     #[arg(long)]
     pub json: bool,
@@ -62,32 +70,57 @@ fn bar(msg: &'static str) -> indicatif::ProgressBar {
 
 /// Runs `nfslam eval sim`.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let b = bar("render");
-    let dir = ensure_sequence(&args.preset, args.frames, args.seed, &args.cache, |i, n| {
+    let progress = |b: &indicatif::ProgressBar, i: usize, n: usize| {
         b.set_length(n as u64);
         b.set_position(i as u64);
-    })?;
-    b.finish_and_clear();
-    let b = bar("features");
-    let (seq, obs) = cached_observations(&dir, |i, n| {
-        b.set_length(n as u64);
-        b.set_position(i as u64);
-    })?;
-    b.finish_and_clear();
+    };
+    let (dir, out_dir, seq, obs) = match &args.sequence {
+        Some(dir) => {
+            let name = dir
+                .file_name()
+                .map_or("sequence".into(), |n| n.to_string_lossy().into_owned());
+            let out_dir = args.cache.join(format!("sequence-{name}"));
+            std::fs::create_dir_all(&out_dir)?;
+            let b = bar("features");
+            let (seq, obs) =
+                cached_observations_in(dir, &out_dir.join("observations.bin"), |i, n| {
+                    progress(&b, i, n)
+                })?;
+            b.finish_and_clear();
+            (dir.clone(), out_dir, seq, obs)
+        }
+        None => {
+            let b = bar("render");
+            let dir =
+                ensure_sequence(&args.preset, args.frames, args.seed, &args.cache, |i, n| {
+                    progress(&b, i, n)
+                })?;
+            b.finish_and_clear();
+            let b = bar("features");
+            let (seq, obs) = cached_observations(&dir, |i, n| progress(&b, i, n))?;
+            b.finish_and_clear();
+            (dir.clone(), dir, seq, obs)
+        }
+    };
     let gt = nfslam_kitti::read_poses(&dir.join("poses.txt"))?;
     let track = |lc: bool| -> anyhow::Result<RunReport> {
         let b = bar("tracking");
-        let r = run_tracker_delayed(seq.camera, &obs, &gt, lc, args.mapping_delay, |i, n| {
-            b.set_length(n as u64);
-            b.set_position(i as u64);
-        })?;
+        let mut params = crate::tracker::TrackerParams::new(seq.camera);
+        params.loop_closing = lc;
+        if let Some(d) = args.mapping_delay {
+            params.mapping_delay = d;
+        }
+        if let Some(n) = args.min_new_points {
+            params.min_new_points = n;
+        }
+        let r = run_tracker_with(params, &obs, &gt, |i, n| progress(&b, i, n))?;
         b.finish_and_clear();
         let name = if lc {
             "estimate.txt"
         } else {
             "estimate_no_loop.txt"
         };
-        write_trajectory(&dir.join(name), &r.estimate)?;
+        write_trajectory(&out_dir.join(name), &r.estimate)?;
         Ok(r)
     };
     let run = track(true)?;
@@ -97,7 +130,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         None
     };
     let out = Output {
-        preset: args.preset,
+        preset: if args.sequence.is_some() {
+            "sequence".into()
+        } else {
+            args.preset
+        },
         sequence: dir,
         run,
         without_loop_closing: without,
@@ -109,7 +146,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     println!("sequence {}", out.sequence.display());
     for r in std::iter::once(&out.run).chain(out.without_loop_closing.iter()) {
         println!(
-            "loop closing {}, mapping delay {}: frames {} lost {} keyframes {} points {} loops {} relocalisations {}; ATE {:.3} m over {:.1} m ({:.3} %), t_rel {} %, r_rel {} deg/100m, tracking median {:.1} ms p99 {:.1} ms, keyframe frames {} median {:.1} ms p90 {:.1} ms",
+            "loop closing {}, mapping delay {}: frames {} lost {} keyframes {} points {} loops {} relocalisations {}; ATE {:.3} m over {:.1} m ({:.3} %), length {:+.3} %, Sim3 scale {:.4}, t_rel {} %, r_rel {} deg/100m, tracking median {:.1} ms p99 {:.1} ms, keyframe frames {} median {:.1} ms p90 {:.1} ms",
             if r.loop_closing { "on" } else { "off" },
             r.mapping_delay,
             r.frames,
@@ -121,6 +158,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             r.ate_rmse_m,
             r.path_length_m,
             r.ate_percent_of_path,
+            r.length_error_percent,
+            r.sim3_scale,
             r.t_rel_percent.map_or("-".into(), |v| format!("{v:.3}")),
             r.r_rel_deg_per_100m
                 .map_or("-".into(), |v| format!("{v:.4}")),
@@ -129,6 +168,78 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             r.keyframe_frames,
             r.keyframe_median_ms,
             r.keyframe_p90_ms
+        );
+    }
+    Ok(())
+}
+
+/// Arguments of `nfslam eval disparity`.
+#[derive(Debug, clap::Args)]
+pub struct DisparityArgs {
+    /// Simulator preset (small, kitti-like, loop, highway).
+    #[arg(long, default_value = "highway")]
+    pub preset: String,
+    /// Frames to measure.
+    #[arg(long, default_value_t = 10)]
+    pub frames: usize,
+    /// Measure every `step`-th frame of the preset's trajectory.
+    #[arg(long, default_value_t = 10)]
+    pub step: usize,
+    /// Seed of the simulated world.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Also write every sample as CSV (frame,x,y,octave,d_est,d_true).
+    #[arg(long)]
+    pub samples: Option<PathBuf>,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Runs `nfslam eval disparity`: the front-end's stereo disparities against the rendered
+/// ground truth, binned by disparity ([`super::disparity`]).
+pub fn run_disparity(args: DisparityArgs) -> anyhow::Result<()> {
+    let b = bar("frames");
+    let r = super::disparity::measure_preset(
+        &args.preset,
+        args.seed,
+        args.frames,
+        args.step,
+        |i, n| {
+            b.set_length(n as u64);
+            b.set_position(i as u64);
+        },
+    )?;
+    b.finish_and_clear();
+    if let Some(p) = &args.samples {
+        super::disparity::write_samples(p, &r)?;
+    }
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+        return Ok(());
+    }
+    println!(
+        "{} frames of {} (seed {}): {} stereo matches, {} without one true disparity (depth edge, sky), {} below 1 px",
+        r.frames, args.preset, args.seed, r.matches, r.not_planar, r.below_bins
+    );
+    println!(
+        "true disparity   matches  inliers  bias mean  bias median   std     MAD   depth bias"
+    );
+    for b in &r.bins {
+        let range = if b.to_px.is_finite() {
+            format!("{:>4.0}-{:<4.0} px", b.from_px, b.to_px)
+        } else {
+            format!("  >{:<5.0} px", b.from_px)
+        };
+        println!(
+            "{range}  {:>8} {:>8}  {:>+9.4} {:>+11.4} {:>7.4} {:>7.4} {:>+9.3} %",
+            b.matches,
+            b.inliers,
+            b.bias_mean_px,
+            b.bias_median_px,
+            b.std_px,
+            b.mad_px,
+            b.depth_bias_percent
         );
     }
     Ok(())

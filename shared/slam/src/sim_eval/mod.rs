@@ -5,6 +5,7 @@
 //! The run is deterministic: the sequence, the features and the tracker are.
 
 pub mod cli;
+pub mod disparity;
 
 use std::path::{Path, PathBuf};
 
@@ -132,6 +133,11 @@ pub struct RunReport {
     pub ate_rmse_m: f64,
     /// ATE as a percentage of the path length.
     pub ate_percent_of_path: f64,
+    /// Length of the estimated path against the ground truth's, minus one, percent (the
+    /// scale error that accumulated: positive when the estimate is too long).
+    pub length_error_percent: f64,
+    /// Scale of the Sim3 alignment of the estimate onto the ground truth.
+    pub sim3_scale: f64,
     /// KITTI t_rel, percent (None when the path is shorter than 100 m).
     pub t_rel_percent: Option<f64>,
     /// KITTI r_rel, degrees per 100 m.
@@ -227,6 +233,8 @@ pub fn run_tracker_with(
     }
     let n = estimate.len().min(gt.len());
     let a = ate(&estimate[..n], &gt[..n], false)?;
+    let a_sim3 = ate(&estimate[..n], &gt[..n], true)?;
+    let est_len = nfslam_eval::metrics::path_length(&estimate[..n]);
     let k = kitti_odometry(&estimate[..n], &gt[..n]).ok();
     times.sort_by(f64::total_cmp);
     kf_times.sort_by(f64::total_cmp);
@@ -249,6 +257,8 @@ pub fn run_tracker_with(
         path_length_m: a.path_length,
         ate_rmse_m: a.rmse,
         ate_percent_of_path: 100.0 * a.rmse / a.path_length.max(1e-12),
+        length_error_percent: 100.0 * (est_len / a.path_length.max(1e-12) - 1.0),
+        sim3_scale: a_sim3.scale,
         t_rel_percent: k.as_ref().map(|k| k.t_rel_percent),
         r_rel_deg_per_100m: k.as_ref().map(|k| k.r_rel_deg_per_100m),
         tracking_median_ms: times.get(times.len() / 2).copied().unwrap_or(0.0),
@@ -356,8 +366,18 @@ pub fn cached_observations(
     dir: &Path,
     progress: impl FnMut(usize, usize),
 ) -> Result<(OdometrySequence, Vec<FrameObservation>), SimEvalError> {
+    cached_observations_in(dir, &dir.join("observations.bin"), progress)
+}
+
+/// [`cached_observations`] with the cache in the file `cache` (for sequences that must not be
+/// written to, such as shared real data).
+pub fn cached_observations_in(
+    dir: &Path,
+    cache: &Path,
+    progress: impl FnMut(usize, usize),
+) -> Result<(OdometrySequence, Vec<FrameObservation>), SimEvalError> {
     let seq = OdometrySequence::open(dir)?;
-    let cache = dir.join("observations.bin");
+    let cache = cache.to_path_buf();
     if cache.is_file()
         && let Ok(obs) = read_observations(&cache)
         && obs.len() == seq.len
