@@ -39,6 +39,9 @@ pub struct FramePose {
     pub pose_wc: Option<Se3>,
 }
 
+/// One tracked frame: (frame, stamp, online pose, anchor keyframe and T_keyframe_camera).
+type FrameRow = (u64, u64, Option<Se3>, Option<(KfKey, Se3)>);
+
 /// Which poses to take from a recording.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum PoseSource {
@@ -173,7 +176,7 @@ pub fn recorded_trajectory(
     // The newest keyframe of each incarnation so far.
     let mut newest: BTreeMap<u64, KfKey> = BTreeMap::new();
     // Frames: (frame, stamp, online pose, anchor and T_keyframe_camera).
-    let mut frames: Vec<(u64, u64, Option<Se3>, Option<(KfKey, Se3)>)> = Vec::new();
+    let mut frames: Vec<FrameRow> = Vec::new();
     for ((frame, _, seq), (topic, bytes)) in &msgs_by_order {
         let inc = seq >> 40;
         incarnations.insert(inc);
