@@ -39,6 +39,7 @@ fn worlds() -> &'static (nfslam_sim::trajectory::Trajectory, World, World) {
             seed: 11,
             car_resolution: 24,
             car_density: 0.9,
+            ..Default::default()
         };
         let plain = build(&traj.path, &cfg);
         let mixed = build_with_cad(&traj.path, &cfg, cad());
