@@ -9,12 +9,14 @@
 //!   counts).
 //! - [`tables`]: `nfslam eval tables` (sequences, runs of every configuration, the paper's
 //!   Tables III/IV analogues as Markdown/CSV/JSON).
+//! - [`inprocess`]: the object pipeline's libraries in one process (`eval tables --in-process`).
 //! - [`plot`]: top-view PNGs (ground-truth and estimated boxes, mesh silhouettes, trajectory).
 //! - [`cli`]: the command-line entry points.
 
 pub mod cli;
 pub mod estimates;
 pub mod evaluate;
+pub mod inprocess;
 pub mod plot;
 pub mod tables;
 pub mod truth;

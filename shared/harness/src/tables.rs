@@ -101,6 +101,10 @@ pub struct TablesArgs {
     /// Shape workers per run.
     #[arg(long, default_value_t = 2)]
     pub shape_workers: usize,
+    /// Run the object pipeline's libraries in this process (front-end, tracker, object map,
+    /// shape worker; no IPC) instead of `nfslam run`; `dsp` is not available this way.
+    #[arg(long)]
+    pub in_process: bool,
     /// The `nfslam` binary to run (default: this executable).
     #[arg(long)]
     pub nfslam: Option<PathBuf>,
@@ -438,8 +442,21 @@ pub fn tables(a: &TablesArgs) -> anyhow::Result<TablesReport> {
     for (name, dir) in &seqs {
         for config in &a.configs {
             pb.set_message(format!("{config} on {name}"));
-            let (rec, seconds, ok) = run_one(a, config, name, dir)?;
-            let est = Estimates::read(&rec)?;
+            let (rec, seconds, ok, est) = if a.in_process {
+                let t0 = Instant::now();
+                let est = crate::inprocess::run_in_process(dir, config)
+                    .with_context(|| format!("{config} on sequence {name} (in-process)"))?;
+                (
+                    PathBuf::from("(in-process)"),
+                    t0.elapsed().as_secs_f64(),
+                    true,
+                    est,
+                )
+            } else {
+                let (rec, seconds, ok) = run_one(a, config, name, dir)?;
+                let est = Estimates::read(&rec)?;
+                (rec, seconds, ok, est)
+            };
             let gt = GroundTruth::load(dir, &TruthOptions::default(), None)?;
             let opts = EvalOptions::default();
             let report = evaluate(rec.clone(), &est, &gt, &opts);

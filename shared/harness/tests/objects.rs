@@ -435,6 +435,7 @@ fn tables_of_recorded_runs_carry_each_runs_figures() {
         regenerate: false,
         reuse_runs: true,
         shape_workers: 2,
+        in_process: false,
         // Every run is recorded below: nothing may be launched.
         nfslam: Some(work.join("no-such-nfslam")),
     };
@@ -519,4 +520,18 @@ fn tables_of_recorded_runs_carry_each_runs_figures() {
         let info = dec.read_info().unwrap();
         assert!(info.info().width > 100 && info.info().height > 100);
     }
+}
+
+#[test]
+fn the_in_process_pipeline_tracks_the_sequence_and_refuses_dsp() {
+    let est = nfslam_harness::inprocess::run_in_process(sequence(), "nf").unwrap();
+    let gt = nfslam_kitti::read_poses(&sequence().join("poses.txt")).unwrap();
+    assert_eq!(est.camera_poses.len(), gt.len(), "every frame tracked");
+    assert!(!est.keyframes.is_empty());
+    for (f, p) in &est.camera_poses {
+        let d = (p.translation.vector - gt[*f as usize].translation.vector).norm();
+        assert!(d < 0.2, "frame {f}: {d} m from the ground truth");
+    }
+    let e = nfslam_harness::inprocess::run_in_process(sequence(), "dsp").unwrap_err();
+    assert!(e.to_string().contains("lidar"), "{e}");
 }
