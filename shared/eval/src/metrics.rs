@@ -31,7 +31,8 @@ pub struct AteStats {
     pub alignment: Option<Alignment>,
 }
 
-fn median(v: &mut [f64]) -> f64 {
+/// Median of `v` (sorted in place; mean of the two middle values for an even count; NaN when empty).
+pub fn median(v: &mut [f64]) -> f64 {
     if v.is_empty() {
         return f64::NAN;
     }

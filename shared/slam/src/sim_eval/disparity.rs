@@ -16,6 +16,7 @@
 
 use std::path::Path;
 
+use nfslam_eval::metrics::median;
 use nfslam_geometry::{Se3, StereoCamera};
 use nfslam_sim::output::SimConfig;
 use nfslam_sim::render::{RenderConfig, render_stereo};
@@ -90,19 +91,6 @@ pub struct DisparityReport {
     /// Every sample (for plots; not serialised).
     #[serde(skip)]
     pub samples: Vec<Sample>,
-}
-
-fn median(v: &mut [f64]) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    }
 }
 
 /// The true disparity at `(x, y)` from a plane fitted to the true disparities of the window,
