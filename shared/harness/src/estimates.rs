@@ -196,12 +196,14 @@ impl Estimates {
     }
 }
 
-/// Whether an update removes its object (ObjectUpdate v2 `state`; v1 has no removal).
-fn is_removed(_u: &nfslam_msgs::ObjectUpdate<'_>) -> bool {
-    false
+/// Whether an update removes its object (ObjectUpdate v2 `state` Removed).
+fn is_removed(u: &nfslam_msgs::ObjectUpdate<'_>) -> bool {
+    u.state() == nfslam_msgs::ObjectState::Removed
 }
 
-/// Keyframes observing the object (ObjectUpdate v2 `observations`; v1 has none).
-fn observations(_u: &nfslam_msgs::ObjectUpdate<'_>) -> Vec<u64> {
-    Vec::new()
+/// Keyframes observing the object (ObjectUpdate v2 `observations`, ascending ids).
+fn observations(u: &nfslam_msgs::ObjectUpdate<'_>) -> Vec<u64> {
+    u.observations()
+        .map(|v| v.iter().collect())
+        .unwrap_or_default()
 }
