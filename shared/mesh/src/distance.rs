@@ -13,12 +13,12 @@ use crate::{Mesh, dot, sub};
 const LEAF: usize = 4;
 
 #[derive(Clone, Debug)]
-struct Node {
-    lo: [f64; 3],
-    hi: [f64; 3],
+pub(crate) struct Node {
+    pub(crate) lo: [f64; 3],
+    pub(crate) hi: [f64; 3],
     /// Leaf: `first..first+count` in `order`; inner: `count == 0`, children at `first`, `first+1`.
-    first: u32,
-    count: u32,
+    pub(crate) first: u32,
+    pub(crate) count: u32,
 }
 
 /// A query structure for the exact distance from points to a triangle mesh's surface.
@@ -27,9 +27,9 @@ struct Node {
 /// distance over all triangles (ties do not change the distance).
 #[derive(Clone, Debug)]
 pub struct SurfaceDistance {
-    tris: Vec<[[f64; 3]; 3]>,
-    order: Vec<u32>,
-    nodes: Vec<Node>,
+    pub(crate) tris: Vec<[[f64; 3]; 3]>,
+    pub(crate) order: Vec<u32>,
+    pub(crate) nodes: Vec<Node>,
 }
 
 fn tri_bounds(t: &[[f64; 3]; 3]) -> ([f64; 3], [f64; 3]) {

@@ -12,20 +12,26 @@
 //! * Car CAD meshes as users bring them: [`orient`] (up, length and front axes and the metric
 //!   scale found automatically), [`overrides`] (corrections for the meshes it gets wrong),
 //!   [`prep`] ([`prep::load_oriented_car`], the one loader for training, benchmarks and the
-//!   synthetic world).
+//!   synthetic world; [`prep::prepare_car`] adds the outer surface for SDF sampling: [`solid`]
+//!   (voxel flood fill with closing, [`edt`]) and [`outer`]), and the first hit of a ray on
+//!   the triangles ([`SurfaceDistance::first_hit`]).
 //!
 //! Architecture invariant: pure and deterministic, no I/O beyond the explicit file functions.
 
 mod chamfer;
 mod distance;
+pub mod edt;
 mod error;
 mod inside;
 pub mod io;
 mod marching;
 pub mod orient;
+pub mod outer;
 pub mod overrides;
 pub mod prep;
+mod ray;
 mod sample;
+pub mod solid;
 
 pub use chamfer::{chamfer_bidirectional, chamfer_unidirectional, nearest_sq_distances};
 pub use distance::{SurfaceDistance, closest_point_on_triangle};
