@@ -1,7 +1,10 @@
-//! `nfslam bench shapes`: the paper's Tables I and II on held-out procedural shapes.
+//! `nfslam bench shapes`: the paper's Tables I and II on held-out procedural shapes, or on a
+//! directory of real car meshes (`--meshes DIR`, [`mesh_shape_inputs`]).
 //!
 //! Protocol: shapes from the Test split of the procedural family (never used in training),
-//! everything in each shape's normalized frame. Cases: complete (1000 area-uniform surface
+//! everything in each shape's normalized frame. For meshes: prepared by
+//! [`nfslam_mesh::prep::prepare_car`] (object frame, made solid), ground truth and complete
+//! points from the outer surface, partial views ray cast against the mesh. Cases: complete (1000 area-uniform surface
 //! points) and partial (50 points visible from each of 10 viewpoints evenly spread around the
 //! vehicle at 20 degrees elevation, one fit per view, chamfer averaged over the views), each
 //! clean and with isotropic Gaussian noise of sigma 1 % and 2 % of the object size (the
@@ -82,7 +85,8 @@ pub struct Row {
     pub median_iterations: f64,
     /// Fits whose mesh was empty.
     pub failures: usize,
-    /// Chamfer x 1000 of every shape (Test-split order), to see what drives mean and std.
+    /// Chamfer x 1000 of every shape (the report's `names` order), to see what drives mean
+    /// and std.
     pub per_shape: Vec<f64>,
 }
 
@@ -102,6 +106,12 @@ pub struct Table {
 pub struct BenchReport {
     /// Settings.
     pub config: BenchConfig,
+    /// Where the shapes came from.
+    pub source: String,
+    /// Shape names, in the order of every row's `per_shape`.
+    pub names: Vec<String>,
+    /// Meshes left out, with why.
+    pub left_out: Vec<String>,
     /// Tables.
     pub tables: Vec<Table>,
     /// Fit times pooled over the cases of each point count (same run).
@@ -157,6 +167,10 @@ pub const CASES: [(&str, bool, f64); 6] = [
 /// The inputs of one held-out shape, all in its normalized frame.
 #[derive(Debug, Clone)]
 pub struct ShapeInputs {
+    /// Name (the procedural seed, or the mesh file name).
+    pub name: String,
+    /// Seed of the shape's random draws (fitted mesh sampling).
+    pub seed: u64,
     /// Dense ground-truth surface samples (the chamfer reference).
     pub gt: Vec<[f64; 3]>,
     /// Per case of [`CASES`], the point sets fitted (one for complete, one per view for
@@ -164,34 +178,29 @@ pub struct ShapeInputs {
     pub cases: Vec<Vec<Vec<[f64; 3]>>>,
 }
 
-/// The bench's deterministic inputs for the shape of `seed` (Test split seeds).
-pub fn shape_inputs(seed: u64, chamfer_samples: usize) -> ShapeInputs {
-    let v = Vehicle::new(VehicleParams::sample(seed));
-    let norm = v.normalization();
-    let gt: Vec<[f64; 3]> = v
-        .surface_points(chamfer_samples, seed ^ 0x67)
-        .iter()
-        .map(|p| norm.to_normalized(*p))
-        .collect();
-    let (lo, hi) = bounds(&gt);
-    let size = ((hi[0] - lo[0]).powi(2) + (hi[1] - lo[1]).powi(2) + (hi[2] - lo[2]).powi(2)).sqrt();
-    let complete: Vec<[f64; 3]> = v
-        .surface_points(1000, seed ^ 0xc0)
-        .iter()
-        .map(|p| norm.to_normalized(*p))
-        .collect();
-    let views: Vec<Vec<[f64; 3]>> = (0..10)
+/// The 10 viewing directions of the partial case: evenly spread around the vehicle at 20
+/// degrees elevation (object frame: x forward, y down, z left; viewpoints above the ground).
+pub fn view_directions() -> Vec<[f64; 3]> {
+    (0..10)
         .map(|k| {
             let a = 2.0 * std::f64::consts::PI * k as f64 / 10.0;
             let el = 20f64.to_radians();
-            // Object frame: x forward, y down, z left; viewpoints above the ground (y < 0).
-            let dir = [a.cos() * el.cos(), -el.sin(), a.sin() * el.cos()];
-            v.partial_points(dir, 50, seed ^ (0x9a + k))
-                .iter()
-                .map(|p| norm.to_normalized(*p))
-                .collect()
+            [a.cos() * el.cos(), -el.sin(), a.sin() * el.cos()]
         })
-        .collect();
+        .collect()
+}
+
+/// The cases of [`CASES`] from a shape's ground truth, complete points and views (all
+/// normalized): noise of each case's sigma times the ground truth's bounding-box diagonal.
+fn make_inputs(
+    name: String,
+    seed: u64,
+    gt: Vec<[f64; 3]>,
+    complete: Vec<[f64; 3]>,
+    views: Vec<Vec<[f64; 3]>>,
+) -> ShapeInputs {
+    let (lo, hi) = bounds(&gt);
+    let size = ((hi[0] - lo[0]).powi(2) + (hi[1] - lo[1]).powi(2) + (hi[2] - lo[2]).powi(2)).sqrt();
     let cases = CASES
         .iter()
         .enumerate()
@@ -218,14 +227,78 @@ pub fn shape_inputs(seed: u64, chamfer_samples: usize) -> ShapeInputs {
                 .collect()
         })
         .collect();
-    ShapeInputs { gt, cases }
+    ShapeInputs {
+        name,
+        seed,
+        gt,
+        cases,
+    }
 }
 
-/// Runs the bench with the NF and DeepSDF models; `progress(done, total)` after each shape.
+/// The bench's deterministic inputs for the shape of `seed` (Test split seeds).
+pub fn shape_inputs(seed: u64, chamfer_samples: usize) -> ShapeInputs {
+    let v = Vehicle::new(VehicleParams::sample(seed));
+    let norm = v.normalization();
+    let normalized = |pts: Vec<[f64; 3]>| -> Vec<[f64; 3]> {
+        pts.iter().map(|p| norm.to_normalized(*p)).collect()
+    };
+    let gt = normalized(v.surface_points(chamfer_samples, seed ^ 0x67));
+    let complete = normalized(v.surface_points(1000, seed ^ 0xc0));
+    let views = view_directions()
+        .into_iter()
+        .enumerate()
+        .map(|(k, dir)| normalized(v.partial_points(dir, 50, seed ^ (0x9a + k as u64))))
+        .collect();
+    make_inputs(format!("{seed:#x}"), seed, gt, complete, views)
+}
+
+/// The bench's deterministic inputs for a prepared real car: the same protocol, with the
+/// ground truth and the complete points drawn from its outer surface and the partial views
+/// ray cast against its mesh (hits on interior parts through open windows dropped, see
+/// [`nfslam_mesh::prep::PreparedCar::partial_points`]).
+pub fn mesh_shape_inputs(
+    p: &nfslam_mesh::prep::PreparedCar,
+    chamfer_samples: usize,
+    seed: u64,
+) -> ShapeInputs {
+    let norm = crate::data::car_normalization(p);
+    let normalized = |pts: Vec<[f64; 3]>| -> Vec<[f64; 3]> {
+        pts.iter().map(|q| norm.to_normalized(*q)).collect()
+    };
+    let gt = normalized(p.surface_points(chamfer_samples, seed ^ 0x67));
+    let complete = normalized(p.surface_points(1000, seed ^ 0xc0));
+    let views = view_directions()
+        .into_iter()
+        .enumerate()
+        .map(|(k, dir)| normalized(p.partial_points(dir, 50, seed ^ (0x9a + k as u64))))
+        .collect();
+    make_inputs(p.car.name.clone(), seed, gt, complete, views)
+}
+
+/// Runs the bench on the first `cfg.shapes` held-out procedural shapes (Test split) with the
+/// NF and DeepSDF models; `progress(done, total)` after each shape.
 pub fn run_shapes_bench(
     nf: &ShapeModel,
     deepsdf: &ShapeModel,
     cfg: &BenchConfig,
+    progress: impl FnMut(usize, usize),
+) -> BenchReport {
+    let inputs: Vec<ShapeInputs> = split_seeds(Split::Test, cfg.shapes)
+        .into_iter()
+        .map(|s| shape_inputs(s, cfg.chamfer_samples))
+        .collect();
+    let mut r = run_shapes_bench_on(nf, deepsdf, cfg, &inputs, progress);
+    r.source = format!("procedural family, Test split, first {} shapes", cfg.shapes);
+    r
+}
+
+/// Runs the bench on given shape inputs (any source); `cfg.shapes` is ignored (the report's
+/// config gets the number of inputs).
+pub fn run_shapes_bench_on(
+    nf: &ShapeModel,
+    deepsdf: &ShapeModel,
+    cfg: &BenchConfig,
+    inputs: &[ShapeInputs],
     mut progress: impl FnMut(usize, usize),
 ) -> BenchReport {
     let all_methods: [(&str, &ShapeModel, bool); 4] = [
@@ -249,11 +322,13 @@ pub fn run_shapes_bench(
         map_prior: cfg.map_prior,
         ..Default::default()
     };
-    let seeds = split_seeds(Split::Test, cfg.shapes);
     // Per shape: [case][method] -> (chamfer, fit times, iterations, failures).
     type ShapeOut = Vec<Vec<(f64, Vec<f64>, Vec<f64>, usize)>>;
-    let eval_shape = |seed: u64, fitter_nf: &mut Fitter, fitter_ds: &mut Fitter| -> ShapeOut {
-        let inputs = shape_inputs(seed, cfg.chamfer_samples);
+    let eval_shape = |inputs: &ShapeInputs,
+                      fitter_nf: &mut Fitter,
+                      fitter_ds: &mut Fitter|
+     -> ShapeOut {
+        let seed = inputs.seed;
         let gt = &inputs.gt;
         let mut out: ShapeOut = Vec::new();
         for sets in &inputs.cases {
@@ -308,15 +383,14 @@ pub fn run_shapes_bench(
     let per_shape: Vec<(usize, ShapeOut)> = std::thread::scope(|sc| {
         let handles: Vec<_> = (0..threads)
             .map(|t| {
-                let seeds = &seeds;
                 let eval_shape = &eval_shape;
                 let done = &done;
                 sc.spawn(move || {
                     let mut fnf = Fitter::new(nf, 1000);
                     let mut fds = Fitter::new(deepsdf, 1000);
                     let mut res = Vec::new();
-                    for si in (t..seeds.len()).step_by(threads) {
-                        res.push((si, eval_shape(seeds[si], &mut fnf, &mut fds)));
+                    for si in (t..inputs.len()).step_by(threads) {
+                        res.push((si, eval_shape(&inputs[si], &mut fnf, &mut fds)));
                         done.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                     }
                     res
@@ -326,7 +400,10 @@ pub fn run_shapes_bench(
         let mut all: Vec<(usize, ShapeOut)> = Vec::new();
         for h in handles {
             while !h.is_finished() {
-                progress(done.load(std::sync::atomic::Ordering::Relaxed), seeds.len());
+                progress(
+                    done.load(std::sync::atomic::Ordering::Relaxed),
+                    inputs.len(),
+                );
                 std::thread::sleep(std::time::Duration::from_millis(200));
             }
             all.extend(h.join().expect("bench thread panicked"));
@@ -334,7 +411,7 @@ pub fn run_shapes_bench(
         all.sort_by_key(|r| r.0);
         all
     });
-    progress(seeds.len(), seeds.len());
+    progress(inputs.len(), inputs.len());
     let mut ch = vec![vec![Vec::new(); nm]; cases.len()];
     let mut times = vec![vec![Vec::new(); nm]; cases.len()];
     let mut iters = vec![vec![Vec::new(); nm]; cases.len()];
@@ -406,7 +483,13 @@ pub fn run_shapes_bench(
         })
         .collect();
     BenchReport {
-        config: cfg.clone(),
+        config: BenchConfig {
+            shapes: inputs.len(),
+            ..cfg.clone()
+        },
+        source: String::new(),
+        names: inputs.iter().map(|i| i.name.clone()).collect(),
+        left_out: Vec::new(),
         tables,
         timing,
     }
@@ -427,9 +510,14 @@ fn bounds(p: &[[f64; 3]]) -> ([f64; 3], [f64; 3]) {
 impl BenchReport {
     /// Markdown tables (chamfer x 1000; best median/mean/std of each table in bold).
     pub fn markdown(&self) -> String {
-        let mut s = String::from(
-            "\n**Fit time** (median per fit over the clean, 1 % and 2 % cases, one run)\n\n",
-        );
+        let mut s = format!("\nShapes: {} ({}).\n", self.source, self.names.len());
+        if !self.left_out.is_empty() {
+            s += &format!("Left out ({}):\n", self.left_out.len());
+            for w in &self.left_out {
+                s += &format!("- {w}\n");
+            }
+        }
+        s += "\n**Fit time** (median per fit over the clean, 1 % and 2 % cases, one run)\n\n";
         s += "| Points | Fits | Method | Median fit (ms) | Median iterations | vs DeepSDF-Adam |\n";
         s += "|---|---|---|---|---|---|\n";
         for t in &self.timing {

@@ -19,12 +19,23 @@ pub struct TrainArgs {
     /// `recorded*.json`).
     #[arg(long, default_value = "target/shape-model")]
     pub out: PathBuf,
-    /// Train on a directory of user meshes (.obj/.ply) instead of the procedural family.
+    /// Car CAD meshes to train on (`.ply` / `.obj`, repeatable): each directory's meshes are
+    /// oriented, scaled, made solid and their outer surface sampled
+    /// (`nfslam_mesh::prep::prepare_car`); meshes that cannot be used are skipped with their
+    /// name and why (`OUT/manifest.json`).
     #[arg(long)]
-    pub meshes: Option<PathBuf>,
-    /// Procedural training shapes (first N of the Train split).
-    #[arg(long, default_value_t = 200)]
-    pub shapes: usize,
+    pub meshes: Vec<PathBuf>,
+    /// `--meshes` are generic closed meshes used as they are (bounding-box normalization, ray
+    /// parity), not car CAD meshes.
+    #[arg(long)]
+    pub generic_meshes: bool,
+    /// Procedural training shapes (first N of the Train split); default 200 without
+    /// `--meshes`, 0 with them (give both to mix).
+    #[arg(long)]
+    pub shapes: Option<usize>,
+    /// Worker threads of the mesh preparation (the samples do not depend on it).
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
     /// Samples per shape generated up front.
     #[arg(long, default_value_t = 8192)]
     pub samples: usize,
@@ -90,45 +101,73 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let clock = std::time::Instant::now();
-    // Data.
-    let data: Vec<ShapeSamples> = match &args.meshes {
-        Some(dir) => {
-            let files = data::mesh_files(dir)?;
-            anyhow::ensure!(
-                !files.is_empty(),
-                "{}: no .obj or .ply files",
-                dir.display()
-            );
-            let pb = bar(files.len() as u64, "meshes");
-            let mut out = Vec::new();
-            for (i, f) in files.iter().enumerate() {
-                let m = nfslam_mesh::Mesh::read(f)?;
-                anyhow::ensure!(
-                    !m.triangles.is_empty(),
-                    "{}: mesh has no triangles",
-                    f.display()
-                );
-                out.push(data::mesh_samples(&m, args.samples, args.seed ^ i as u64));
-                pb.inc(1);
-            }
-            pb.finish();
-            out
+    // Data: the procedural shapes first, then the meshes of each directory in file order.
+    let shapes = args
+        .shapes
+        .unwrap_or(if args.meshes.is_empty() { 200 } else { 0 });
+    let mut data: Vec<ShapeSamples> = Vec::new();
+    if shapes > 0 {
+        let pb = bar(shapes as u64, "shapes");
+        for s in nfslam_sim::vehicle::split_seeds(Split::Train, shapes) {
+            data.push(data::procedural_shape_samples(s, args.samples, args.seed));
+            pb.inc(1);
         }
-        None => {
-            let pb = bar(args.shapes as u64, "shapes");
-            let seeds = nfslam_sim::vehicle::split_seeds(Split::Train, args.shapes);
-            let out = seeds
-                .iter()
-                .map(|&s| {
-                    let r = data::procedural_shape_samples(s, args.samples, args.seed);
-                    pb.inc(1);
-                    r
-                })
-                .collect();
+        pb.finish();
+    }
+    let mut manifest = Vec::new();
+    let mut skipped: Vec<String> = Vec::new();
+    let mut mesh_count = 0;
+    for (di, dir) in args.meshes.iter().enumerate() {
+        let seed = args.seed ^ (0x6d65_7368 + di as u64);
+        let (mut s, m, left) = if args.generic_meshes {
+            generic_mesh_samples(dir, args.samples, seed)?
+        } else {
+            let spec = data::MeshDirSpec {
+                dir: dir.clone(),
+                threads: args.threads,
+                ..Default::default()
+            };
+            let pb = bar(0, "meshes");
+            let r = data::mesh_dir_samples(&spec, args.samples, seed, |d, n| {
+                pb.set_length(n as u64);
+                pb.set_position(d as u64);
+            })?;
             pb.finish();
-            out
-        }
-    };
+            r
+        };
+        mesh_count += s.len();
+        data.append(&mut s);
+        manifest.extend(m);
+        skipped.extend(left);
+    }
+    for why in &skipped {
+        eprintln!("warning: {why}");
+    }
+    if !args.meshes.is_empty() {
+        let json = serde_json::json!({
+            "directories": args.meshes.iter().map(|d| d.display().to_string()).collect::<Vec<_>>(),
+            "used": mesh_count,
+            "meshes": manifest,
+            "skipped": skipped,
+        });
+        std::fs::write(
+            args.out.join("manifest.json"),
+            serde_json::to_string_pretty(&json)? + "\n",
+        )
+        .with_context(|| format!("writing {}", args.out.join("manifest.json").display()))?;
+    }
+    anyhow::ensure!(
+        !data.is_empty(),
+        "nothing to train on: {} procedural shapes and no usable mesh in {} ({} skipped: {})",
+        shapes,
+        args.meshes
+            .iter()
+            .map(|d| d.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", "),
+        skipped.len(),
+        skipped.join("; ")
+    );
     let data_secs = clock.elapsed().as_secs_f64();
     anyhow::ensure!(
         !args.code_dims.is_empty()
@@ -140,16 +179,35 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         args.code_dims,
         crate::decoder::MAX_CODE_DIM
     );
-    let source = match &args.meshes {
-        Some(d) => format!("meshes in {}", d.display()),
-        None => format!(
-            "procedural family (nfslam-sim), Train split, first {} shapes",
-            args.shapes
-        ),
-    };
+    let mut parts = Vec::new();
+    if shapes > 0 {
+        parts.push(format!(
+            "procedural family (nfslam-sim), Train split, first {shapes} shapes"
+        ));
+    }
+    for d in &args.meshes {
+        parts.push(format!("meshes in {}", d.display()));
+    }
+    let source = format!(
+        "{}{}",
+        parts.join(" + "),
+        if args.meshes.is_empty() {
+            String::new()
+        } else {
+            format!(" ({mesh_count} meshes used, {} skipped)", skipped.len())
+        }
+    );
     let command = format!(
-        "nfslam train shape --shapes {} --samples {} --steps {} --width {} --batch-shapes {} --batch-samples {} --flow-steps {} --seed {} --code-dims {}",
-        args.shapes,
+        "nfslam train shape --shapes {shapes}{} --samples {} --steps {} --width {} --batch-shapes {} --batch-samples {} --flow-steps {} --seed {} --code-dims {}",
+        args.meshes
+            .iter()
+            .map(|d| format!(" --meshes {}", d.display()))
+            .collect::<String>()
+            + if args.generic_meshes {
+                " --generic-meshes"
+            } else {
+                ""
+            },
         args.samples,
         args.steps,
         args.width,
@@ -302,6 +360,32 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Samples of generic meshes (`--generic-meshes`): every readable mesh with triangles, in file
+/// order; the others are skipped with their name and why.
+fn generic_mesh_samples(
+    dir: &std::path::Path,
+    samples: usize,
+    seed: u64,
+) -> anyhow::Result<(
+    Vec<ShapeSamples>,
+    Vec<nfslam_mesh::prep::ManifestEntry>,
+    Vec<String>,
+)> {
+    let files = data::mesh_files(dir)?;
+    let mut out = Vec::new();
+    let mut skipped = Vec::new();
+    for (i, f) in files.iter().enumerate() {
+        match nfslam_mesh::Mesh::read(f) {
+            Ok(m) if m.triangles.is_empty() || m.area().is_nan() || m.area() <= 0.0 => {
+                skipped.push(format!("{}: skipped: no triangles with area", f.display()))
+            }
+            Ok(m) => out.push(data::mesh_samples(&m, samples, seed ^ i as u64)),
+            Err(e) => skipped.push(format!("{}: skipped: {e}", f.display())),
+        }
+    }
+    Ok((out, Vec::new(), skipped))
+}
+
 /// Stage 1 at code dimension `cd` (resuming from `OUT/checkpoint[cd].*` with `--resume`):
 /// the trained state and its configuration.
 fn train_decoder(
@@ -356,7 +440,7 @@ fn train_decoder(
     Ok((tr, config))
 }
 
-/// `nfslam bench shapes`: Tables I/II analogues on held-out procedural shapes.
+/// `nfslam bench shapes`: Tables I/II analogues on held-out procedural shapes or car meshes.
 #[derive(Debug, Clone, clap::Args)]
 pub struct BenchArgs {
     /// NF model base path (default: the shipped `shared/shape/weights/nf`).
@@ -414,6 +498,12 @@ pub struct BenchArgs {
     /// `--views`: skip the speed comparison of the sampling modes.
     #[arg(long)]
     pub no_speed: bool,
+    /// Car CAD meshes to bench on instead of the procedural Test split (all meshes of each
+    /// directory, repeatable; held out from training): prepared as for training, ground truth
+    /// and complete points on the outer surface, partial views ray cast against the mesh.
+    /// Meshes that cannot be used are left out with their name and why.
+    #[arg(long)]
+    pub meshes: Vec<PathBuf>,
     /// Write Markdown and CSV here (`shapes.md`, `shapes.csv`).
     #[arg(long, default_value = "target/bench-shapes")]
     pub out: PathBuf,
@@ -474,9 +564,76 @@ pub fn run_bench(args: BenchArgs) -> anyhow::Result<()> {
         map_prior: !args.fixed_prior,
         ..Default::default()
     };
-    let pb = bar(args.shapes as u64, "shapes");
-    let report = crate::bench::run_shapes_bench(&nf, &ds, &cfg, |d, _| pb.set_position(d as u64));
-    pb.finish();
+    let report = if args.meshes.is_empty() {
+        let pb = bar(args.shapes as u64, "shapes");
+        let r = crate::bench::run_shapes_bench(&nf, &ds, &cfg, |d, _| pb.set_position(d as u64));
+        pb.finish();
+        r
+    } else {
+        let mut inputs = Vec::new();
+        let mut left_out = Vec::new();
+        for dir in &args.meshes {
+            let spec = data::MeshDirSpec {
+                dir: dir.clone(),
+                threads: args.threads.max(2),
+                ..Default::default()
+            };
+            let pb = bar(0, "meshes");
+            let prepared = data::map_mesh_dir(
+                &spec,
+                |i, p| {
+                    crate::bench::mesh_shape_inputs(
+                        p,
+                        cfg.chamfer_samples,
+                        0x6d65_7368 ^ (i as u64).wrapping_mul(0x9e37_79b9),
+                    )
+                },
+                |d, n| {
+                    pb.set_length(n as u64);
+                    pb.set_position(d as u64);
+                },
+            )?;
+            pb.finish();
+            for r in prepared {
+                match r {
+                    data::Prepared::Used(v, _) => inputs.push(v),
+                    data::Prepared::NotSolid(e) => {
+                        left_out.push(format!("{}: left out: {}", e.file, e.warnings.join("; ")))
+                    }
+                    data::Prepared::Skipped(why) => left_out.push(format!("left out: {why}")),
+                }
+            }
+        }
+        for why in &left_out {
+            eprintln!("warning: {why}");
+        }
+        anyhow::ensure!(
+            !inputs.is_empty(),
+            "no usable mesh in {} ({} left out: {})",
+            args.meshes
+                .iter()
+                .map(|d| d.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", "),
+            left_out.len(),
+            left_out.join("; ")
+        );
+        let pb = bar(inputs.len() as u64, "shapes");
+        let mut r = crate::bench::run_shapes_bench_on(&nf, &ds, &cfg, &inputs, |d, _| {
+            pb.set_position(d as u64)
+        });
+        pb.finish();
+        r.source = format!(
+            "car meshes in {} (outer surface; partial views ray cast)",
+            args.meshes
+                .iter()
+                .map(|d| d.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+        r.left_out = left_out;
+        r
+    };
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     std::fs::write(args.out.join("shapes.md"), report.markdown())?;

@@ -1,7 +1,8 @@
-//! The user-mesh training path (`nfslam train shape --meshes DIR`): a directory of OBJ / PLY
-//! meshes written here (a box, an off-centre sphere, and a box with a hole, i.e. not
-//! watertight) gives training samples whose signs and distances match the analytic shapes, a
-//! tiny auto-decoder trained on them lowers its loss, and the command itself runs end to end.
+//! The generic-mesh training path (`nfslam train shape --meshes DIR --generic-meshes`): a
+//! directory of OBJ / PLY meshes written here (a box, an off-centre sphere, and a box with a
+//! hole, i.e. not watertight) gives training samples whose signs and distances match the
+//! analytic shapes, a tiny auto-decoder trained on them lowers its loss, and the command itself
+//! runs end to end, skipping a corrupt file with its name.
 
 use nfslam_mesh::Mesh;
 use nfslam_shape::data;
@@ -220,8 +221,10 @@ fn train_command_runs_on_a_mesh_directory_and_names_bad_files() {
     let out = dir.join("out");
     let args = nfslam_shape::cli::TrainArgs {
         out: out.clone(),
-        meshes: Some(dir.clone()),
-        shapes: 0,
+        meshes: vec![dir.clone()],
+        generic_meshes: true,
+        shapes: None,
+        threads: 1,
         samples: 512,
         steps: 40,
         width: 8,
@@ -256,10 +259,33 @@ fn train_command_runs_on_a_mesh_directory_and_names_bad_files() {
     }
     let src = nf.config.training["source"].as_str().unwrap().to_string();
     assert!(src.starts_with("meshes in"), "{src}");
-    // A corrupt mesh file: the error names it.
+    // A corrupt mesh file is skipped, named in the manifest with why; the others still train.
     std::fs::write(dir.join("d_bad.obj"), "v 0 0 0\nf 1 2 3\n").unwrap();
-    let e = nfslam_shape::cli::run(args).unwrap_err();
+    nfslam_shape::cli::run(args.clone()).unwrap();
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["used"], 3, "{manifest}");
+    let skipped = manifest["skipped"].as_array().unwrap();
+    assert_eq!(skipped.len(), 1, "{manifest}");
+    assert!(
+        skipped[0].as_str().unwrap().contains("d_bad.obj"),
+        "{manifest}"
+    );
+    let nf = nfslam_shape::ShapeModel::load(&out.join("nf")).unwrap();
+    assert_eq!(nf.codes.len(), 3);
+    // Nothing usable left: a clear error naming the directory and the skipped file.
+    let bad = dir.join("only-bad");
+    std::fs::create_dir_all(&bad).unwrap();
+    std::fs::write(bad.join("e_bad.obj"), "v 0 0 0\nf 1 2 3\n").unwrap();
+    let e = nfslam_shape::cli::run(nfslam_shape::cli::TrainArgs {
+        meshes: vec![bad.clone()],
+        ..args
+    })
+    .unwrap_err();
     let msg = format!("{e:#}");
-    assert!(msg.contains("d_bad.obj"), "{msg}");
+    assert!(
+        msg.contains("nothing to train on") && msg.contains("e_bad.obj"),
+        "{msg}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
