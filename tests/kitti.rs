@@ -125,6 +125,22 @@ fn grey_only_sequence_runs_exports_and_evaluates() {
     // About 6 m of driving: the tracker is within a few centimetres.
     assert!(r["ate_se3"]["rmse"].as_f64().unwrap() < 0.1, "{r}");
 
+    // Into a pipe whose reader has gone (`| head`): quiet, successful exits.
+    for args in [vec!["export", m, "traj"], vec!["eval", "traj", m]] {
+        let (reader, writer) = std::io::pipe().unwrap();
+        drop(reader);
+        let o = std::process::Command::new(bin("nfslam"))
+            .args(&args)
+            .env("RUST_LOG", "warn")
+            .stdout(writer)
+            .stderr(std::process::Stdio::piped())
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.success(), "{args:?} into a closed pipe: {err}");
+        assert!(!err.contains("panicked"), "{args:?}: {err}");
+    }
+
     // JSON logs on request, in every service's file.
     let out2 = dir.join("runs-json");
     run(&seq, &out2, &["--frames", "2", "--log-format", "json"]);

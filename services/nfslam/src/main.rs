@@ -160,7 +160,19 @@ fn main() {
         Command::BenchIpcPeer(a) => bench_ipc::peer(a),
     };
     if let Err(e) = result {
+        if is_broken_pipe(&e) {
+            // The reader went away (`| head`): what it wanted is written; exit quietly.
+            std::process::exit(0);
+        }
         eprintln!("nfslam: error: {e:#}");
         std::process::exit(1);
     }
+}
+
+/// Whether an error comes from writing to a closed pipe.
+fn is_broken_pipe(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+    })
 }

@@ -3,6 +3,7 @@
 //! a recording) against ground truth (a file; for a recording of a KITTI directory, its
 //! `poses.txt` by default).
 
+use std::io::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context as _;
@@ -186,15 +187,20 @@ pub fn evaluate(args: &Args) -> anyhow::Result<Report> {
 /// Runs `nfslam eval traj`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let r = evaluate(&args)?;
+    // Written through a checked writer: a closed pipe (`| head`) is an error the caller sees
+    // (`nfslam` exits quietly on it), never a panic of `println!`.
+    let mut out = std::io::stdout().lock();
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&r)?);
+        writeln!(out, "{}", serde_json::to_string_pretty(&r)?)?;
         return Ok(());
     }
-    println!(
+    writeln!(
+        out,
         "pairs            {} ({:?}; {} estimated and {} ground-truth poses left out)",
         r.pairs, r.association, r.unmatched_est, r.unmatched_gt
-    );
-    println!(
+    )?;
+    writeln!(
+        out,
         "ATE (SE3)        rmse {:.4} m  mean {:.4}  median {:.4}  max {:.4}  ({:.3} % of {:.1} m)",
         r.ate_se3.rmse,
         r.ate_se3.mean,
@@ -202,34 +208,38 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         r.ate_se3.max,
         100.0 * r.ate_se3.rmse / r.ate_se3.path_length.max(1e-12),
         r.ate_se3.path_length
-    );
-    println!(
+    )?;
+    writeln!(
+        out,
         "ATE (Sim3)       rmse {:.4} m  scale {:.6}  ({:.3} % of the path)",
         r.ate_sim3.rmse,
         r.ate_sim3.scale,
         100.0 * r.ate_sim3.rmse / r.ate_sim3.path_length.max(1e-12)
-    );
+    )?;
     let align = match r.align {
         Align::Se3 => "SE3",
         Align::Sim3 => "Sim3",
     };
-    println!(
+    writeln!(
+        out,
         "length           {:+.3} % ({align}-aligned estimate against the ground truth)",
         r.length_error_percent
-    );
-    println!(
+    )?;
+    writeln!(
+        out,
         "RPE (d={}, {align})  trans rmse {:.4} m  rot rmse {:.4} deg",
         r.rpe.delta, r.rpe.trans_rmse, r.rpe.rot_rmse_deg
-    );
+    )?;
     match &r.kitti {
-        Some(k) => println!(
+        Some(k) => writeln!(
+            out,
             "KITTI ({align})     t_rel {:.4} %  r_rel {:.4} deg/100m  ({} sub-sequences)",
             k.t_rel_percent, k.r_rel_deg_per_100m, k.count
-        ),
-        None => println!("KITTI            n/a (path shorter than 100 m)"),
+        )?,
+        None => writeln!(out, "KITTI            n/a (path shorter than 100 m)")?,
     }
     if let Some(p) = &r.plot {
-        println!("plot             {}", p.display());
+        writeln!(out, "plot             {}", p.display())?;
     }
     Ok(())
 }

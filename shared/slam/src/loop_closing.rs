@@ -6,7 +6,11 @@
 //! covisible neighbour, not connected to it; covisibility consistency over 3 consecutive
 //! keyframes; descriptor matches between the two keyframes' map points and an SE3 RANSAC on
 //! their 3D positions (stereo, so the scale is known), refined by pose optimisation against the
-//! loop keyframe's neighbourhood; correction of the current neighbourhood, point fusion, an
+//! loop keyframe's neighbourhood; a plausibility gate: the correction the loop implies for the
+//! current keyframe must be one the stereo odometry can have drifted over the distance
+//! travelled since the loop keyframe ([`plausible_correction`]: a repetitive motorway passes
+//! every check above with places hundreds of metres apart), and no detection in the 10
+//! keyframes after a closed loop (ORB-SLAM2); correction of the current neighbourhood, point fusion, an
 //! essential-graph optimisation ([`crate::pose_graph`]) and a global bundle adjustment. Object
 //! nodes of the joint graph move with their anchor keyframes at both corrections and join the
 //! global BA with their camera-object factors.
@@ -36,6 +40,31 @@ use crate::vocab::{BowVector, score};
 const CONSISTENCY: u32 = 3;
 /// Frames between a keyframe and a loop candidate at least.
 const MIN_LOOP_FRAME_GAP: u64 = 100;
+/// Keyframes after a closed loop before the next detection (ORB-SLAM2: 10).
+const MIN_KEYFRAMES_AFTER_LOOP: u64 = 10;
+
+/// Plausibility of a loop correction: stereo odometry has metric scale, so the position error
+/// accumulated between the loop keyframe and the current one grows at most by a small
+/// fraction of the distance travelled between them (ORB-SLAM2 stereo on KITTI drifts about
+/// 1 %). A verified loop whose correction moves the current keyframe by more than
+/// `LOOP_MAX_DRIFT_FRACTION * travelled + LOOP_MAX_DRIFT_M`, or turns it by more than
+/// `LOOP_MAX_TURN_DEG + LOOP_MAX_TURN_DEG_PER_M * travelled`, is a place that merely looks
+/// the same (a repetitive motorway: guard-rail posts every 4 m, dashes every 18 m) and is
+/// rejected.
+pub const LOOP_MAX_DRIFT_FRACTION: f64 = 0.05;
+/// Position correction always allowed, metres (see [`LOOP_MAX_DRIFT_FRACTION`]).
+pub const LOOP_MAX_DRIFT_M: f64 = 1.0;
+/// Rotation correction always allowed, degrees (see [`LOOP_MAX_DRIFT_FRACTION`]).
+pub const LOOP_MAX_TURN_DEG: f64 = 3.0;
+/// Rotation correction allowed per metre travelled, degrees (3 degrees per 100 m).
+pub const LOOP_MAX_TURN_DEG_PER_M: f64 = 0.03;
+
+/// Whether a loop correction of `drift_m` metres and `turn_deg` degrees is plausible after
+/// `travelled_m` metres of odometry (see [`LOOP_MAX_DRIFT_FRACTION`]).
+pub fn plausible_correction(drift_m: f64, turn_deg: f64, travelled_m: f64) -> bool {
+    drift_m <= LOOP_MAX_DRIFT_FRACTION * travelled_m + LOOP_MAX_DRIFT_M
+        && turn_deg <= LOOP_MAX_TURN_DEG + LOOP_MAX_TURN_DEG_PER_M * travelled_m
+}
 
 /// Descriptor matches between keypoints `a` and keypoints `b` that share a direct-index node:
 /// best below [`TH_LOW`], ratio 0.75; each `b` keypoint at most once. Returns `(ia, ib)` pairs.
@@ -268,17 +297,52 @@ impl Tracker {
 
     /// Loop closing for a new keyframe; returns whether a loop was closed.
     pub(crate) fn close_loops(&mut self, kf: KfId) -> Result<bool, TrackError> {
+        if self
+            .last_loop_kf
+            .is_some_and(|l| kf < l + MIN_KEYFRAMES_AFTER_LOOP)
+        {
+            return Ok(false);
+        }
         let cands = self.detect_loop(kf);
         for c in cands {
-            if let Some((t_cw, matches)) = self.verify_loop(kf, c) {
-                self.correct_loop(kf, c, t_cw, &matches)?;
-                self.consistent_groups.clear();
-                self.stats.loops_closed += 1;
-                self.map.mark_loop_closed();
-                return Ok(true);
+            let Some((t_cw, matches)) = self.verify_loop(kf, c) else {
+                continue;
+            };
+            let (drift, turn, travelled) = self.loop_correction(kf, c, &t_cw);
+            if !plausible_correction(drift, turn, travelled) {
+                self.stats.loops_rejected += 1;
+                continue;
             }
+            self.correct_loop(kf, c, t_cw, &matches)?;
+            self.consistent_groups.clear();
+            self.stats.loops_closed += 1;
+            self.last_loop_kf = Some(kf);
+            self.map.mark_loop_closed();
+            return Ok(true);
         }
         Ok(false)
+    }
+
+    /// The correction a verified loop implies for keyframe `kf`: how far (metres) and how much
+    /// (degrees) `t_cw_corrected` moves and turns it, and the distance travelled along the
+    /// keyframes from `cand` to `kf` (metres, current estimates).
+    fn loop_correction(&self, kf: KfId, cand: KfId, t_cw_corrected: &Se3) -> (f64, f64, f64) {
+        let a = &self.map.keyframes[&kf];
+        let corrected_center = t_cw_corrected.inverse().translation.vector;
+        let drift = (corrected_center - a.center()).norm();
+        let turn = t_cw_corrected
+            .rotation
+            .angle_to(&a.t_cw.rotation)
+            .to_degrees();
+        let (lo, hi) = (cand.min(kf), cand.max(kf));
+        let centers: Vec<Vector3<f64>> = self
+            .map
+            .keyframes
+            .range(lo..=hi)
+            .map(|(_, k)| k.center())
+            .collect();
+        let travelled = centers.windows(2).map(|w| (w[1] - w[0]).norm()).sum();
+        (drift, turn, travelled)
     }
 
     /// Geometric verification: returns the corrected `T_cw` of `kf` and its matches
@@ -755,6 +819,18 @@ impl Tracker {
 mod tests {
     use super::*;
     use nfslam_geometry::lie::se3_exp;
+
+    #[test]
+    fn a_correction_as_long_as_the_path_is_implausible() {
+        // A motorway place 280 m back that looks the same: the correction is the distance.
+        assert!(!plausible_correction(280.0, 0.2, 280.0));
+        // 1 % drift over 350 m, and a few degrees over a long loop: plausible.
+        assert!(plausible_correction(3.5, 1.0, 350.0));
+        assert!(plausible_correction(0.5, 2.5, 10.0));
+        assert!(plausible_correction(20.0, 20.0, 1000.0));
+        // Turned by 10 degrees after 100 m of straight odometry: implausible.
+        assert!(!plausible_correction(0.5, 10.0, 100.0));
+    }
 
     #[test]
     fn ransac_recovers_a_rigid_motion_among_outliers() {

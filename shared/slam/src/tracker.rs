@@ -92,6 +92,9 @@ pub struct TrackerParams {
 pub struct TrackerStats {
     /// Loops closed.
     pub loops_closed: usize,
+    /// Verified loops rejected because their correction is larger than the odometry can
+    /// have drifted ([`crate::loop_closing::plausible_correction`]).
+    pub loops_rejected: usize,
     /// Successful relocalisations.
     pub relocalisations: usize,
     /// Frames lost.
@@ -224,6 +227,8 @@ pub struct Tracker {
     pub(crate) bow: BTreeMap<KfId, (BowVector, Vec<u32>)>,
     /// Loop candidate groups of the previous keyframe and their consistency.
     pub(crate) consistent_groups: Vec<(BTreeSet<KfId>, u32)>,
+    /// The keyframe of the last closed loop.
+    pub(crate) last_loop_kf: Option<KfId>,
     /// The keyframe being mapped on its thread.
     pending: Option<PendingMapping>,
     /// Point counters raised by tracking since the last keyframe: (point, found); `false`
@@ -293,6 +298,7 @@ impl Tracker {
             database: KeyframeDatabase::default(),
             bow: BTreeMap::new(),
             consistent_groups: Vec::new(),
+            last_loop_kf: None,
             pending: None,
             counter_log: Vec::new(),
             mapped: Vec::new(),
@@ -357,6 +363,7 @@ impl Tracker {
             database: std::mem::take(&mut self.database),
             bow: std::mem::take(&mut self.bow),
             consistent_groups: std::mem::take(&mut self.consistent_groups),
+            last_loop_kf: self.last_loop_kf,
             pending: None,
             counter_log: Vec::new(),
             mapped: Vec::new(),
@@ -400,7 +407,9 @@ impl Tracker {
         self.database = done.database;
         self.bow = done.bow;
         self.consistent_groups = done.consistent_groups;
+        self.last_loop_kf = done.last_loop_kf;
         self.stats.loops_closed += done.stats.loops_closed;
+        self.stats.loops_rejected += done.stats.loops_rejected;
         self.stats.triangulated_points += done.stats.triangulated_points;
         self.stats.fused_points += done.stats.fused_points;
         self.stats.fusion_observations += done.stats.fusion_observations;

@@ -146,7 +146,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     println!("sequence {}", out.sequence.display());
     for r in std::iter::once(&out.run).chain(out.without_loop_closing.iter()) {
         println!(
-            "loop closing {}, mapping delay {}: frames {} lost {} keyframes {} points {} loops {} relocalisations {}; ATE {:.3} m over {:.1} m ({:.3} %), length {:+.3} %, Sim3 scale {:.4}, t_rel {} %, r_rel {} deg/100m, tracking median {:.1} ms p99 {:.1} ms, keyframe frames {} median {:.1} ms p90 {:.1} ms",
+            "loop closing {}, mapping delay {}: frames {} lost {} keyframes {} points {} loops {} (implausible rejected {}) relocalisations {}; ATE {:.3} m over {:.1} m ({:.3} %), length {:+.3} %, Sim3 scale {:.4}, t_rel {} %, r_rel {} deg/100m, tracking median {:.1} ms p99 {:.1} ms, keyframe frames {} median {:.1} ms p90 {:.1} ms",
             if r.loop_closing { "on" } else { "off" },
             r.mapping_delay,
             r.frames,
@@ -154,6 +154,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             r.keyframes,
             r.map_points,
             r.loops_closed,
+            r.stats.loops_rejected,
             r.relocalisations,
             r.ate_rmse_m,
             r.path_length_m,
