@@ -109,3 +109,38 @@ fn highway_closes_no_false_loop() {
         assert!(r.ate_percent_of_path < 0.5);
     }
 }
+
+/// The front-end's stereo disparities against the rendered truth: the signed bias (median of
+/// the matches within 1 px) is at most 0.05 px in every bin with enough matches, on the
+/// highway and the street (30 frames each, every 10th: fewer frames leave the bias of the near
+/// bins to a few surfaces; with 10 frames it read +0.06 / +0.09 px, with 30 +0.04 / +0.04).
+#[test]
+#[ignore]
+fn disparity_bias_is_at_most_005_px_in_every_bin() {
+    for preset in ["highway", "kitti-like"] {
+        let r =
+            nfslam_slam::sim_eval::disparity::measure_preset(preset, 1, 30, 10, |_, _| {}).unwrap();
+        for b in &r.bins {
+            eprintln!(
+                "{preset} {}-{} px: {} inliers, bias median {:+.4} mean {:+.4} px, MAD {:.3}",
+                b.from_px, b.to_px, b.inliers, b.bias_median_px, b.bias_mean_px, b.mad_px
+            );
+        }
+        let mut measured = 0;
+        for b in r.bins.iter().filter(|b| b.inliers >= 100) {
+            measured += 1;
+            assert!(
+                b.bias_median_px.abs() <= 0.05,
+                "{preset}: bias {:+.4} px in the {}-{} px bin",
+                b.bias_median_px,
+                b.from_px,
+                b.to_px
+            );
+        }
+        // The street has no 1-3 px matches to speak of; the motorway has all four bins.
+        assert!(
+            measured >= 3,
+            "{preset}: only {measured} bins with 100 matches"
+        );
+    }
+}
