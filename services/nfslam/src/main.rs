@@ -84,6 +84,9 @@ enum EvalCommand {
     Objects(nfslam_harness::cli::ObjectsArgs),
     /// The paper's Tables III/IV on synthetic sequences: generate, run every configuration, evaluate.
     Tables(nfslam_harness::tables::TablesArgs),
+    /// Where the object IoU of an in-process run on a sim sequence is lost (box init, fits,
+    /// oracle re-fits with the true box / cameras, data conditions).
+    Diagnose(nfslam_harness::diagnose::DiagnoseArgs),
     /// Stereo disparity accuracy against the synthetic world's ground truth, by disparity bin.
     Disparity(nfslam_slam::sim_eval::cli::DisparityArgs),
 }
@@ -149,6 +152,7 @@ fn main() {
         Command::Eval(EvalCommand::Sim(a)) => nfslam_slam::sim_eval::cli::run(a),
         Command::Eval(EvalCommand::Objects(a)) => nfslam_harness::cli::run_objects(a),
         Command::Eval(EvalCommand::Tables(a)) => nfslam_harness::tables::run(a),
+        Command::Eval(EvalCommand::Diagnose(a)) => nfslam_harness::diagnose::run(a),
         Command::Eval(EvalCommand::Disparity(a)) => nfslam_slam::sim_eval::cli::run_disparity(a),
         Command::Bench(BenchCommand::Ipc(a)) => bench_ipc::run(a),
         Command::Bench(BenchCommand::Frontend(a)) => nfslam_vision::cli::run(a),

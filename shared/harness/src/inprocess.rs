@@ -7,7 +7,7 @@
 //!
 //! The estimates are what a recorder would have kept: the last update of every object (mesh
 //! carried over from earlier updates), every keyframe with its final pose, every frame's pose.
-//! `dsp` is not available in-process (the shape worker service reads its lidar).
+//! `dsp` reads the sequence's velodyne scans inside each job's box (`nfslam_objects::lidar`).
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -23,15 +23,13 @@ use nfslam_vision::frontend::{Frontend, FrontendConfig};
 
 use crate::estimates::{EstObject, Estimates};
 
-/// The fit configuration of a name (`nf`, `nf-mask`, `dsp-stereo`); `dsp` is refused here.
+/// The fit configuration of a name (`nf`, `nf-mask`, `dsp`, `dsp-stereo`).
 pub fn fit_config(name: &str) -> anyhow::Result<FitConfig> {
     Ok(match name {
         "nf" => FitConfig::Nf,
         "nf-mask" => FitConfig::NfMask,
         "dsp-stereo" => FitConfig::DspStereo,
-        "dsp" => {
-            bail!("the dsp configuration reads lidar in the shape-worker service: not in-process")
-        }
+        "dsp" => FitConfig::Dsp,
         other => bail!("unknown configuration {other:?}"),
     })
 }
@@ -45,6 +43,69 @@ fn model_for(name: &str) -> anyhow::Result<ShapeModel> {
         ShapeModel::default_nf_path()
     };
     ShapeModel::load(&path).with_context(|| format!("loading the shape model {}", path.display()))
+}
+
+/// A shape worker with the model of configuration `name`.
+pub fn worker_for(name: &str) -> anyhow::Result<nfslam_objects::worker::Worker> {
+    Ok(nfslam_objects::worker::Worker::new(model_for(name)?))
+}
+
+/// A shape worker of configuration `name` over the sequence in `dir`: `dsp` fits read the
+/// sequence's `velodyne/` scans inside each job's box ([`nfslam_objects::lidar`]), as DSP-SLAM
+/// with lidar; the other configurations fit the job alone.
+pub struct SequenceWorker {
+    worker: nfslam_objects::worker::Worker,
+    lidar: Option<nfslam_objects::lidar::LidarScans>,
+}
+
+impl std::fmt::Debug for SequenceWorker {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SequenceWorker")
+            .field("lidar", &self.lidar.is_some())
+            .finish()
+    }
+}
+
+impl SequenceWorker {
+    /// The worker of `config` for the sequence in `dir`.
+    pub fn new(dir: &Path, config: &str) -> anyhow::Result<Self> {
+        let lidar = if config == "dsp" {
+            let v = dir.join("velodyne");
+            Some(
+                nfslam_objects::lidar::LidarScans::open(&v)
+                    .map_err(|e| anyhow::anyhow!("the dsp configuration's lidar: {e}"))?,
+            )
+        } else {
+            None
+        };
+        Ok(SequenceWorker {
+            worker: worker_for(config)?,
+            lidar,
+        })
+    }
+
+    /// Whether an object's first job is fitted from both headings
+    /// (`nfslam_objects::worker::Worker::both_headings`, default true).
+    pub fn set_both_headings(&mut self, on: bool) {
+        self.worker.both_headings = on;
+    }
+
+    /// Fits one job (a `dsp` job whose scans cannot be read answers `InvalidInput` naming the
+    /// file).
+    pub fn run(&mut self, job: &nfslam_objects::ShapeJob) -> nfslam_objects::ShapeResult {
+        match &mut self.lidar {
+            None => self.worker.run(job),
+            Some(l) => match l.job_points(job) {
+                Ok(p) => self.worker.run_with_lidar(job, p),
+                Err(e) => {
+                    let mut r = self.worker.run_with_lidar(job, Vec::new());
+                    r.status = nfslam_objects::FitStatus::InvalidInput;
+                    r.reason = e;
+                    r
+                }
+            },
+        }
+    }
 }
 
 /// Front-end observations and detections of a sequence (observations cached in the sequence
@@ -99,9 +160,24 @@ fn observations(
 
 /// Runs the object pipeline of configuration `config` over the sequence in `dir`.
 pub fn run_in_process(dir: &Path, config: &str) -> anyhow::Result<Estimates> {
+    Ok(run_in_process_traced(dir, config, true)?.0)
+}
+
+/// Every shape job of a run with the result the worker gave it, in issue order.
+pub type JobTrace = Vec<(nfslam_objects::ShapeJob, nfslam_objects::ShapeResult)>;
+
+/// [`run_in_process`], also returning every job and its result (what `nfslam eval diagnose`
+/// re-fits with oracle inputs); `both_headings`: [`SequenceWorker::set_both_headings`].
+pub fn run_in_process_traced(
+    dir: &Path,
+    config: &str,
+    both_headings: bool,
+) -> anyhow::Result<(Estimates, JobTrace)> {
     let fit = fit_config(config)?;
+    let mut trace = JobTrace::new();
     let (camera, obs, dets) = observations(dir)?;
-    let mut worker = nfslam_objects::worker::Worker::new(model_for(config)?);
+    let mut worker = SequenceWorker::new(dir, config)?;
+    worker.set_both_headings(both_headings);
     let mut tracker = Tracker::new(TrackerParams::new(camera));
     let mut objects = ObjectMap::new(ObjectParams {
         config: fit,
@@ -144,7 +220,9 @@ pub fn run_in_process(dir: &Path, config: &str) -> anyhow::Result<Estimates> {
             };
             let rep = objects.on_keyframe(&mut tracker.map, &camera, kf, &dets[i])?;
             for job in &rep.jobs {
-                queue.push(worker.run(job));
+                let r = worker.run(job);
+                trace.push((job.clone(), r.clone()));
+                queue.push(r);
             }
         }
         keep(objects.take_updates(&tracker.map), &mut last);
@@ -183,5 +261,5 @@ pub fn run_in_process(dir: &Path, config: &str) -> anyhow::Result<Estimates> {
             updates: 1,
         });
     }
-    Ok(est)
+    Ok((est, trace))
 }

@@ -10,10 +10,13 @@
 //! - [`tables`]: `nfslam eval tables` (sequences, runs of every configuration, the paper's
 //!   Tables III/IV analogues as Markdown/CSV/JSON).
 //! - [`inprocess`]: the object pipeline's libraries in one process (`eval tables --in-process`).
+//! - [`diagnose`]: `nfslam eval diagnose` (where the object IoU is lost: box initialisation,
+//!   fits, oracle re-fits with the true box and cameras, data conditions).
 //! - [`plot`]: top-view PNGs (ground-truth and estimated boxes, mesh silhouettes, trajectory).
 //! - [`cli`]: the command-line entry points.
 
 pub mod cli;
+pub mod diagnose;
 pub mod estimates;
 pub mod evaluate;
 pub mod inprocess;

@@ -102,7 +102,7 @@ pub struct TablesArgs {
     #[arg(long, default_value_t = 2)]
     pub shape_workers: usize,
     /// Run the object pipeline's libraries in this process (front-end, tracker, object map,
-    /// shape worker; no IPC) instead of `nfslam run`; `dsp` is not available this way.
+    /// shape worker; no IPC) instead of `nfslam run`; `dsp` reads the sequence's scans.
     #[arg(long)]
     pub in_process: bool,
     /// The `nfslam` binary to run (default: this executable).

@@ -523,7 +523,7 @@ fn tables_of_recorded_runs_carry_each_runs_figures() {
 }
 
 #[test]
-fn the_in_process_pipeline_tracks_the_sequence_and_refuses_dsp() {
+fn the_in_process_pipeline_tracks_the_sequence_and_dsp_needs_lidar() {
     let est = nfslam_harness::inprocess::run_in_process(sequence(), "nf").unwrap();
     let gt = nfslam_kitti::read_poses(&sequence().join("poses.txt")).unwrap();
     assert_eq!(est.camera_poses.len(), gt.len(), "every frame tracked");
@@ -532,6 +532,140 @@ fn the_in_process_pipeline_tracks_the_sequence_and_refuses_dsp() {
         let d = (p.translation.vector - gt[*f as usize].translation.vector).norm();
         assert!(d < 0.2, "frame {f}: {d} m from the ground truth");
     }
-    let e = nfslam_harness::inprocess::run_in_process(sequence(), "dsp").unwrap_err();
-    assert!(e.to_string().contains("lidar"), "{e}");
+    // dsp reads the sequence's scans: a directory without velodyne/ is refused naming it.
+    let empty = std::env::temp_dir().join(format!("nfslam-harness-nolidar-{}", std::process::id()));
+    std::fs::create_dir_all(&empty).unwrap();
+    let e = nfslam_harness::inprocess::SequenceWorker::new(&empty, "dsp").unwrap_err();
+    assert!(
+        e.to_string().contains("lidar") && e.to_string().contains("velodyne"),
+        "{e}"
+    );
+    std::fs::remove_dir_all(&empty).unwrap();
+    assert!(nfslam_harness::inprocess::SequenceWorker::new(sequence(), "dsp").is_ok());
+}
+
+/// `nfslam eval diagnose` on a constructed trace: every car's job starts 0.6 m ahead of the car
+/// and its fit is the car itself, the estimated world drifted by a rigid motion. Each object
+/// follows its car, the initial box scores the closed-form (L - d) / (L + d), the fit and the
+/// final estimate 1, the views show no camera drift (the drift is undone through the newest
+/// view), and oracle re-fits that return the car score 1.
+#[test]
+fn diagnose_follows_each_car_from_its_initial_box_to_its_fit() {
+    use nfslam_geometry::{Sim3, StereoCamera};
+    use nfslam_harness::diagnose::diagnose_trace;
+    use nfslam_harness::{EstObject, Estimates, GroundTruth, TruthOptions};
+    use nfslam_objects::{FitConfig, FitStatus, ShapeJob, ShapeResult, ShapeView};
+    let dir = sequence();
+    let gt = GroundTruth::load(dir, &TruthOptions::default(), None).unwrap();
+    let drift = Se3::from_parts(
+        Translation3::new(0.7, -0.1, 1.3),
+        UnitQuaternion::from_axis_angle(&Vector3::y_axis(), 0.2),
+    );
+    let frame = 2u64;
+    let pose_wc = drift * gt.poses[&(frame as u32)];
+    let d = 0.6;
+    let mut est = Estimates::default();
+    est.keyframes.insert(0, (frame, pose_wc));
+    let mut trace = Vec::new();
+    let mut results = std::collections::BTreeMap::new();
+    for (i, g) in gt.objects.iter().enumerate() {
+        let mesh = g.mesh.clone().unwrap();
+        let pose = drift * g.pose;
+        let b = &g.bbox;
+        let centre = Vector3::new(b.center[0], b.center[1], b.center[2]);
+        let ahead = centre + d * (g.pose.rotation * Vector3::x());
+        let init = drift * Se3::from_parts(Translation3::from(ahead), g.pose.rotation);
+        let job = ShapeJob {
+            object_id: i as u64,
+            revision: 0,
+            worker: 0,
+            config: FitConfig::Nf,
+            class_id: 1,
+            init_pose: Sim3::from_isometry(init, 2.5),
+            dimensions: Vector3::new(b.dimensions[0], b.dimensions[1], b.dimensions[2]),
+            init_code: Vec::new(),
+            points: Vec::new(),
+            views: vec![ShapeView {
+                frame_id: frame,
+                pose_wc,
+                camera: StereoCamera::kitti_00(),
+                bbox: [400.0, 150.0, 600.0, 250.0],
+                mask: None,
+                depths: Vec::new(),
+            }],
+            max_iterations: 20,
+            seed: 0,
+        };
+        let result = ShapeResult {
+            object_id: i as u64,
+            revision: 0,
+            worker: 0,
+            config: FitConfig::Nf,
+            code_w: Vec::new(),
+            code_z: Vec::new(),
+            pose: Sim3::from_isometry(pose, 2.5),
+            information: [0.0; 49],
+            dimensions: job.dimensions,
+            mesh_vertices: mesh
+                .vertices
+                .iter()
+                .map(|v| [v[0] as f32, v[1] as f32, v[2] as f32])
+                .collect(),
+            mesh_triangles: mesh.triangles.clone(),
+            initial_cost: 2.0,
+            final_cost: 1.0,
+            cost_surface: 0.0,
+            cost_mask: 0.0,
+            cost_depth: 0.0,
+            cost_prior: 0.0,
+            iterations: 5,
+            status: FitStatus::Converged,
+            reason: String::new(),
+        };
+        results.insert(i as u64, result.clone());
+        trace.push((job, result));
+        est.objects.push(EstObject {
+            id: i as u64,
+            class_id: 1,
+            pose,
+            scale: 2.5,
+            dimensions: b.dimensions,
+            mesh,
+            observations: vec![0],
+            last_frame: frame,
+            updates: 1,
+        });
+    }
+    assert!(trace.len() >= 3, "the sequence has cars");
+    let mut oracle = |j: &ShapeJob| results[&j.object_id].clone();
+    let r = diagnose_trace(dir, "nf", &est, &trace, &gt, Some(&mut oracle));
+    assert_eq!(r.objects.len(), gt.objects.len());
+    assert!(
+        r.missed
+            .iter()
+            .all(|m| !gt.objects.iter().any(|g| g.id == m.truth && g.in_range))
+    );
+    for (o, g) in r.objects.iter().zip(&gt.objects) {
+        assert_eq!(o.truth, Some(g.id));
+        assert!(o.matched);
+        let l = g.bbox.dimensions[0];
+        let want = (l - d) / (l + d);
+        assert!(
+            (o.iou_first_init - want).abs() < 1e-6,
+            "{} vs {want}",
+            o.iou_first_init
+        );
+        assert!((o.init_center_error_m - d).abs() < 1e-6);
+        assert!(o.init_yaw_error_deg < 1e-6);
+        for v in [o.iou_last_fit, o.iou_best_fit, o.iou_final.unwrap()] {
+            assert!((v - 1.0).abs() < 1e-5, "{v}");
+        }
+        for v in [o.iou_oracle_init, o.iou_oracle_cameras, o.iou_oracle_both] {
+            assert!((v.unwrap() - 1.0).abs() < 1e-5, "{v:?}");
+        }
+        assert!(o.camera_drift_m < 1e-9, "{}", o.camera_drift_m);
+        assert_eq!(o.jobs, 1);
+    }
+    let text = r.to_text();
+    assert!(text.contains("| all matched |"), "{text}");
 }

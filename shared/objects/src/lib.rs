@@ -19,7 +19,8 @@
 //!   jobs out, results in, object updates out; object nodes of the joint graph written to the
 //!   SLAM map (`nfslam_slam::object_nodes`).
 //! - [`worker`]: the shape worker's computation (ShapeJob -> `nfslam_shape` fit -> mesh ->
-//!   ShapeResult), for the shape-worker process and the end-to-end test.
+//!   ShapeResult), for the shape-worker process and the end-to-end test; [`lidar`]: the
+//!   `dsp` configuration's lidar points (a sequence's scans inside the job's box).
 //!
 //! Architecture invariant: a pure, deterministic library (no IPC, no wall clock, ordered
 //! containers only); the same keyframes and results in the same order give the same objects.
@@ -29,6 +30,7 @@ pub mod box3d;
 pub mod ground;
 pub mod information;
 pub mod init;
+pub mod lidar;
 pub mod messages;
 pub mod object_map;
 pub mod schedule;

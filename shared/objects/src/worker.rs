@@ -4,9 +4,12 @@
 //! box window, depths, warm-start latent), `fit_object` fits code and 7-DoF pose, and the fitted
 //! code is meshed by marching cubes at [`Worker::mesh_resolution`] cells per axis over the
 //! decoder's unit cube (default [`MESH_RESOLUTION`]), scaled into the object frame (metres);
-//! the result's dimensions are the mesh's tight box. Input the fit rejects, or a job that
-//! cannot even be converted, gives status `InvalidInput` with the reason; a fit whose mesh
-//! is empty keeps the job's dimensions. Deterministic: the same job gives the same bytes.
+//! the result's dimensions are the mesh's tight box. An object's first job (no warm-start
+//! code) is fitted from its initial heading and from the opposite one ([`turned_round`]), and
+//! the lower final cost wins: the box initialisation cannot tell front from back. Input the
+//! fit rejects, or a job that cannot even be converted, gives status `InvalidInput` with the
+//! reason; a fit whose mesh is empty keeps the job's dimensions. Deterministic: the same job
+//! gives the same bytes.
 
 use nfslam_geometry::Sim3;
 use nfslam_shape::ShapeModel;
@@ -116,18 +119,34 @@ pub fn problem_of(job: &ShapeJob) -> ObjectProblem {
     }
 }
 
+/// A pose turned by 180 degrees about its own vertical axis (object y, down): the same box
+/// facing the other way.
+pub fn turned_round(t: &Sim3) -> Sim3 {
+    let turn = nalgebra::UnitQuaternion::from_axis_angle(
+        &nalgebra::Vector3::y_axis(),
+        std::f64::consts::PI,
+    );
+    let mut out = *t;
+    out.isometry.rotation = t.isometry.rotation * turn;
+    out
+}
+
 /// A shape worker: the model, reusable fit buffers, the mesh resolution.
 pub struct Worker {
     model: ShapeModel,
     fitter: ObjectFitter,
     /// Marching-cubes cells per axis.
     pub mesh_resolution: usize,
+    /// Fit an object's first job (empty `init_code`) from both headings and keep the lower
+    /// final cost (default true; twice the time of a first job).
+    pub both_headings: bool,
 }
 
 impl std::fmt::Debug for Worker {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Worker")
             .field("mesh_resolution", &self.mesh_resolution)
+            .field("both_headings", &self.both_headings)
             .finish()
     }
 }
@@ -140,11 +159,18 @@ impl Worker {
             model,
             fitter,
             mesh_resolution: MESH_RESOLUTION,
+            both_headings: true,
         }
     }
 
     /// Fits one job.
     pub fn run(&mut self, job: &ShapeJob) -> ShapeResult {
+        self.run_with_lidar(job, Vec::new())
+    }
+
+    /// Fits one job with lidar points (world frame; the `dsp` configuration's SDF term reads
+    /// them, [`crate::lidar`] selects them from a sequence's scans).
+    pub fn run_with_lidar(&mut self, job: &ShapeJob, lidar_points: Vec<[f64; 3]>) -> ShapeResult {
         let mut out = ShapeResult {
             object_id: job.object_id,
             revision: job.revision,
@@ -169,13 +195,31 @@ impl Worker {
         };
         let mut opts = ObjectFitOptions::for_config(config_of(job.config));
         opts.max_iterations = job.max_iterations.max(1) as usize;
-        let fit = match self.fitter.fit(&self.model, &problem_of(job), &opts) {
+        let mut problem = problem_of(job);
+        problem.lidar_points = lidar_points;
+        let mut fit = match self.fitter.fit(&self.model, &problem, &opts) {
             Ok(f) => f,
             Err(e) => {
                 out.reason = format!("object {} revision {}: {e}", job.object_id, job.revision);
                 return out;
             }
         };
+        // A first fit (no warm start) also starts from the opposite heading: the box
+        // initialisation cannot tell a car's front from its back (it takes the direction of
+        // travel) and a local fit never turns a car round. The lower final cost wins.
+        if self.both_headings && job.init_code.is_empty() {
+            problem.t_world_object = similarity(&turned_round(&job.init_pose));
+            if let Ok(other) = self.fitter.fit(&self.model, &problem, &opts) {
+                let usable = |s: ShapeStatus| {
+                    matches!(s, ShapeStatus::Converged | ShapeStatus::MaxIterations)
+                };
+                if usable(other.status)
+                    && (!usable(fit.status) || other.final_cost < fit.final_cost)
+                {
+                    fit = other;
+                }
+            }
+        }
         let Some(pose) = sim3(&fit.t_world_object) else {
             out.status = FitStatus::Diverged;
             out.reason = "fitted pose is not a valid similarity".into();
@@ -370,6 +414,37 @@ mod tests {
             r.status,
             r.reason
         );
+    }
+
+    /// Heading error (radians, 0..pi) of a pose's object x axis against the truth's.
+    fn heading_error(a: &Sim3, b: &Sim3) -> f64 {
+        let xa = a.isometry.rotation * Vector3::x();
+        let xb = b.isometry.rotation * Vector3::x();
+        xa.dot(&xb).clamp(-1.0, 1.0).acos()
+    }
+
+    #[test]
+    fn a_first_fit_started_facing_backwards_is_turned_round() {
+        let model = model();
+        let (mut job, truth) = car_job(&model);
+        job.init_pose = turned_round(&job.init_pose);
+        let mut w = Worker::new(model);
+        let r = w.run(&job);
+        assert!(r.status.usable(), "{:?}: {}", r.status, r.reason);
+        let e = heading_error(&r.pose, &truth);
+        assert!(e < 0.2, "heading {e} rad off with both headings");
+        // One heading only: the local fit keeps facing backwards, at a higher cost.
+        w.both_headings = false;
+        let one = w.run(&job);
+        let e1 = heading_error(&one.pose, &truth);
+        assert!(e1 > 2.5, "heading {e1} rad off from the backward start");
+        assert!(r.final_cost < one.final_cost);
+        // A warm-started job (a later revision) is fitted from its own heading only.
+        w.both_headings = true;
+        let mut warm = job.clone();
+        warm.init_code = r.code_w.clone();
+        let rw = w.run(&warm);
+        assert!(heading_error(&rw.pose, &truth) > 2.5);
     }
 
     #[test]
