@@ -66,11 +66,13 @@ pub struct TrackerParams {
     pub local_map_keyframes: usize,
     /// Inliers needed for local-map tracking to succeed.
     pub min_local_map_inliers: usize,
-    /// New stereo points per keyframe beyond the close ones (ORB-SLAM2: 100). Kept at 1000 from
-    /// before two-view triangulation: with 100 (and triangulation) the odometry drifts less on
-    /// the rendered loop (ATE 0.068 m instead of 0.165 m over 349 m without loop closing) but
-    /// the loop-closed ATE stays near 0.04 m, so closing lowers it only 1.6x, below the 2x of
-    /// the acceptance figures (both figures measured on the rendered loop, seed 1).
+    /// New stereo points per keyframe beyond the close ones (ORB-SLAM2: 100, counting the
+    /// keyframe's already tracked points too). 1000: scenes with few close points need the far
+    /// ones (highway sim, no loop closing, ATE / length error: 100 gives 2.48 % / -6.0 %, 300
+    /// 0.86 % / -2.5 %, 1000 0.49 % / -1.7 %, all 0.52 % / -1.8 %), while street scenes drift
+    /// less with 100 (rendered loop without loop closing 0.051 m instead of 0.156 m, with it
+    /// 0.078 m instead of 0.087 m; kitti-06 0.031 m instead of 0.053 m). A rule adapting to
+    /// the close points (ORB-SLAM2 counts tracked points in the 100) is open.
     pub min_new_points: usize,
     /// Whether loop closing runs after each keyframe.
     pub loop_closing: bool,
