@@ -275,7 +275,7 @@ fn a_detector_killed_mid_run_is_restarted_and_the_run_completes() {
             .any(|r| r["producer"] == "detector" && r["incarnation"] == 1),
         "{j}"
     );
-    let _ = nfslam_bus::cleanup_dead_nodes();
+    let _ = nfslam_bus::cleanup_dead_nodes_of(&prefix);
     let _ = std::fs::remove_dir_all(&dir);
 }
 

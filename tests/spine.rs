@@ -5,11 +5,7 @@ use nfslam_msgs::TopicId;
 use nfslam_record::Recording;
 use nfslam_tests::*;
 use std::process::{Command, Stdio};
-use std::sync::Mutex;
 use std::time::Duration;
-
-/// Tests that kill processes or count dead nodes must not overlap.
-static KILLS: Mutex<()> = Mutex::new(());
 
 fn run_json(
     config: &std::path::Path,
@@ -220,26 +216,42 @@ fn bad_inputs_name_the_file() {
     let bytes = std::fs::read(&mcap).unwrap();
     let cut = dir.join("truncated.mcap");
     std::fs::write(&cut, &bytes[..bytes.len() * 2 / 3]).unwrap();
+    // Read up to its last complete chunk, with a warning naming the file.
     for args in [
         vec!["inspect", cut.to_str().unwrap()],
         vec!["replay", cut.to_str().unwrap(), "--service", "recorder"],
     ] {
         let out = nfslam(&args);
-        assert!(!out.status.success(), "{args:?} accepted a truncated file");
-        assert!(text(&out).contains("truncated.mcap"), "{}", text(&out));
+        assert!(out.status.success(), "{args:?}: {}", text(&out));
+        let all = text(&out);
+        assert!(
+            all.contains("warning")
+                && all.contains("truncated.mcap")
+                && all.contains("did not finish"),
+            "{args:?}: {all}"
+        );
     }
+    // Not a recording at all: an error naming the file.
+    let not = dir.join("not.mcap");
+    std::fs::write(&not, b"this is not an MCAP file").unwrap();
+    let out = nfslam(&["inspect", not.to_str().unwrap()]);
+    assert!(!out.status.success(), "accepted a file that is not MCAP");
+    assert!(text(&out).contains("not.mcap"), "{}", text(&out));
     let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// A reader killed mid-run is survived (the run completes, every frame is recorded) and
-/// reported (undelivered messages in the run summary and the player's log).
+/// reported (undelivered messages in the run summary and the player's log). The extra reader
+/// joins while the player is stopped (SIGSTOP), so it is there before the run can end
+/// however slow the machine; once dead, its full buffer makes the player notice it.
 #[test]
 fn a_killed_subscriber_is_survived_and_reported() {
-    let _guard = KILLS.lock().unwrap_or_else(|e| e.into_inner());
+    use nix::sys::signal::{Signal, kill};
+    use nix::unistd::Pid;
     let dir = temp_dir("kill");
     let seq = dir.join("seq");
     make_kitti_dir(&seq, 40);
-    let config = write_config(&dir, "kill", "realtime", false);
+    let config = write_config(&dir, "kill", "lockstep", false);
     let prefix = format!("nfslam-it-kill-{}", std::process::id());
     let run = Command::new(bin("nfslam"))
         .args([
@@ -257,20 +269,32 @@ fn a_killed_subscriber_is_survived_and_reported() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    // An extra reader of stereo_frame (a front-end process), killed with SIGKILL after 1.5 s.
+    // Once the player publishes (every reader of the graph is ready).
+    let player = wait_for_health(
+        &prefix,
+        "player",
+        |h| h.published() >= 1,
+        Duration::from_secs(60),
+    );
+    let player = Pid::from_raw(player as i32);
+    kill(player, Signal::SIGSTOP).unwrap();
+    // An extra reader of stereo_frame (a front-end process), killed with SIGKILL once it
+    // reads (it beats after subscribing).
     let mut extra = Command::new(bin("nfslam-frontend"))
         .args(["--prefix", &prefix])
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
-    // Kill it once it is reading (it beats after subscribing) and the player publishes (it
-    // beats once it starts, after every reader is ready), a few frames into the run.
-    wait_for_heartbeat(&prefix, "frontend", Duration::from_secs(30));
-    wait_for_heartbeat(&prefix, "player", Duration::from_secs(60));
-    std::thread::sleep(Duration::from_millis(800));
+    wait_for_heartbeat_of(
+        &prefix,
+        "frontend",
+        Some(extra.id()),
+        Duration::from_secs(60),
+    );
     extra.kill().unwrap();
     extra.wait().unwrap();
+    kill(player, Signal::SIGCONT).unwrap();
     let out = run.wait_with_output().unwrap();
     let all = text(&out);
     assert!(
@@ -293,14 +317,15 @@ fn a_killed_subscriber_is_survived_and_reported() {
     );
     let log = std::fs::read_to_string(dir.join("kill/logs/player.log")).unwrap();
     assert!(log.contains("not delivered"), "{log}");
-    let _ = nfslam_bus::cleanup_dead_nodes();
+    let _ = nfslam_bus::cleanup_dead_nodes_of(&prefix);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// Shared memory left by a `kill -9`ed process is removed by the next start.
+/// Shared memory left by a run whose processes were all `kill -9`ed is removed by the next
+/// start, whichever run starts next (this test's or a concurrent one's): the assertion is on
+/// the killed run's nodes, never on counts that other tests change.
 #[test]
 fn stale_shared_memory_of_a_killed_run_is_cleaned_at_start() {
-    let _guard = KILLS.lock().unwrap_or_else(|e| e.into_inner());
     let dir = temp_dir("stale");
     let prefix = format!("nfslam-it-stale-{}", std::process::id());
     let mut victim = Command::new(bin("nfslam-recorder"))
@@ -310,24 +335,32 @@ fn stale_shared_memory_of_a_killed_run_is_cleaned_at_start() {
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
-    // Wait until it has joined the bus (its heartbeat topic has a publisher).
+    // Wait until it has joined the bus (it beats once subscribed).
     wait_for_heartbeat(&prefix, "recorder", Duration::from_secs(30));
     victim.kill().unwrap(); // SIGKILL: no cleanup
     victim.wait().unwrap();
+    let of_victim = || {
+        nfslam_bus::nodes()
+            .into_iter()
+            .filter(|n| n.name.starts_with(&format!("{prefix}/")))
+            .collect::<Vec<_>>()
+    };
+    let left = of_victim();
     assert!(
-        nfslam_bus::dead_node_count() >= 1,
-        "a SIGKILLed process leaves a dead node"
+        left.iter().any(|n| !n.alive),
+        "a SIGKILLed process leaves a dead node: {left:?}"
     );
+    assert!(left.iter().all(|n| !n.alive), "{left:?}");
 
     let seq = dir.join("seq");
     make_kitti_dir(&seq, 1);
     let config = write_config(&dir, "stale", "max", false);
     let (json, all) = run_json(&config, &seq, &[]);
-    assert!(json["stale_nodes_removed"].as_u64().unwrap() >= 1, "{all}");
-    assert_eq!(
-        nfslam_bus::dead_node_count(),
-        0,
-        "no stale resources remain"
+    assert!(json["stale_nodes_removed"].as_u64().is_some(), "{all}");
+    let left = of_victim();
+    assert!(
+        left.is_empty(),
+        "stale resources of the killed run remain: {left:?}"
     );
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -201,10 +201,39 @@ fn run(args: Args) -> Result<()> {
     let mut heartbeat = Heartbeat::new(&bus, "detector")?;
     let mut counters = Counters::default();
     let mut prof = nfslam_profile::Profiler::from_env("detector");
+    // A restarted detector skips the frames its predecessors' recorded detections answer.
+    let mut skip_failed = false;
+    let mut last_frame: Option<u64> = match nfslam_bus::runtime::ResumeFrom::from_env() {
+        Some(r) => {
+            skip_failed = r.skip_failed;
+            let plan = nfslam_record::resume::plan(
+                &r.recording,
+                "detector",
+                TopicId::Detections,
+                bus.incarnation(),
+                r.outputs,
+            )?;
+            heartbeat.set_resumed_outputs(plan.outputs);
+            plan.last_frame
+        }
+        None => None,
+    };
     heartbeat.beat(ServiceState::Running, counters, "")?;
     loop {
         let stopping = shutdown.requested();
         while let Some((msg, header)) = frames.try_recv()? {
+            if last_frame.is_some_and(|f| header.frame_id <= f) {
+                continue; // done already (a restarted player's second copy, or resumed)
+            }
+            last_frame = Some(header.frame_id);
+            if std::mem::take(&mut skip_failed) {
+                tracing::warn!(
+                    "frame {}: skipped, it made the previous incarnation fail",
+                    header.frame_id
+                );
+                counters.dropped += 1;
+                continue;
+            }
             let t = prof.now();
             let root = msg.root();
             let (width, height) = (root.left().width(), root.left().height());

@@ -1,14 +1,22 @@
 //! `nfslam-frontend`: wires the bus to `nfslam-vision`. Reads StereoFrame and Detections,
-//! matches them by frame id (a frame waits at most `--detections-wait-frames` newer frames
-//! for its detections, or `--detections-timeout-s` seconds, then is processed without
-//! densification and counted), and publishes
-//! one FrameFeatures per frame naming the inputs it consumed, with the frame's detections
-//! forwarded as `instances` (v2; `Keypoint.instance` is 1 + an index into them).
+//! matches them by frame id and publishes one FrameFeatures per frame, in frame order, whose
+//! header names exactly the inputs it was computed from (the stereo frame, and the detections
+//! when it had them).
+//!
+//! While a detector is part of the run, a frame waits for its detections (the detector
+//! publishes one per frame), however long the detector takes: what a frame is given does not
+//! depend on speed. It goes without them only when the source declares the frame's inputs
+//! complete (`control/complete`, an MCAP source or `nfslam replay`), or, when no source does,
+//! after `--detections-timeout-s` of a detector that is alive but silent (stalled); the wait
+//! clock stops while no detector exists (a killed detector is restarted and resends). Frames
+//! that went without are counted and named in their outputs, so replay is exact either way.
+//! The frame's detections are forwarded in FrameFeatures v2 `instances` (`Keypoint.instance` is
+//! 1 + an index into them).
 
 use anyhow::{Context, Result};
 use clap::Parser;
 use nfslam_bus::runtime::{Counters, Heartbeat, Shutdown};
-use nfslam_bus::{Bus, MessageMeta, Publisher, Received, RunWaiter, Subscriber};
+use nfslam_bus::{AckSubscriber, Bus, MessageMeta, Publisher, Received, RunWaiter, Subscriber};
 use nfslam_msgs::markers::{DetectionsTopic, FrameFeaturesTopic, StereoFrameTopic};
 use nfslam_msgs::{
     FrameFeatures, FrameFeaturesArgs, InputRef, Keypoint, ServiceState, TopicId, build,
@@ -24,15 +32,16 @@ struct Args {
     /// Run prefix shared by every process of the run.
     #[arg(long)]
     prefix: String,
-    /// Frames a stereo frame may wait for its detections when a detector publishes.
-    #[arg(long, default_value_t = 2)]
-    detections_wait_frames: u64,
-    /// Seconds a stereo frame may wait for its detections before it is processed without
-    /// them (a detector that died or stalls; in lockstep no newer frame arrives to end the
-    /// wait). Which frames went without is recorded (the consumed inputs), so replay stays
-    /// exact.
+    /// Seconds a stereo frame may wait for its detections from a detector that is alive but
+    /// publishes nothing (stalled) before it is processed without them; unused when the source
+    /// declares each frame's inputs complete. Which frames went without is recorded (the
+    /// consumed inputs), so replay stays exact.
     #[arg(long, default_value_t = 5.0)]
     detections_timeout_s: f64,
+    /// Stereo frames held while they wait for their detections (more stay queued in the bus,
+    /// which holds the player back).
+    #[arg(long, default_value_t = 4)]
+    max_pending: usize,
     /// Worker threads for left/right extraction (results never depend on it).
     #[arg(long, default_value_t = 2)]
     threads: usize,
@@ -52,12 +61,19 @@ fn main() {
 struct Pending {
     frame_id: u64,
     stamp_ns: u64,
+    /// Sequence number of the stereo frame (named in the output).
+    seq: u64,
     calibration: nfslam_msgs::StereoCalibration,
     left: nfslam_geometry::GreyImage,
     right: nfslam_geometry::GreyImage,
 }
 
-fn pending_of(msg: &Received<StereoFrameTopic>, frame_id: u64, stamp_ns: u64) -> Result<Pending> {
+fn pending_of(
+    msg: &Received<StereoFrameTopic>,
+    frame_id: u64,
+    stamp_ns: u64,
+    seq: u64,
+) -> Result<Pending> {
     let root = msg.root();
     let calibration = *root
         .calibration()
@@ -69,6 +85,7 @@ fn pending_of(msg: &Received<StereoFrameTopic>, frame_id: u64, stamp_ns: u64) ->
     Ok(Pending {
         frame_id,
         stamp_ns,
+        seq,
         calibration,
         left,
         right,
@@ -184,50 +201,107 @@ fn run(args: Args) -> Result<()> {
     let dets = Subscriber::<DetectionsTopic>::with_defaults(&bus)?;
     let mut publisher = Publisher::<FrameFeaturesTopic>::with_defaults(&bus, "frontend")?;
     let waiter = RunWaiter::new(&bus)?;
+    // Frames whose inputs the source declared complete (no wall-clock timeout then).
+    let mut complete = if nfslam_bus::runtime::complete_inputs_declared() {
+        Some(AckSubscriber::new(&bus, "complete")?)
+    } else {
+        None
+    };
     let mut heartbeat = Heartbeat::new(&bus, "frontend")?;
+    // A restarted front-end skips the frames its predecessors' recorded outputs answer (it
+    // holds no state across frames, so there is nothing to rebuild).
+    let done = match nfslam_bus::runtime::ResumeFrom::from_env() {
+        Some(r) => {
+            let plan = nfslam_record::resume::plan(
+                &r.recording,
+                "frontend",
+                TopicId::FrameFeatures,
+                bus.incarnation(),
+                r.outputs,
+            )?;
+            heartbeat.set_resumed_outputs(plan.outputs);
+            tracing::warn!(
+                "restarted (incarnation {}): frames up to {:?} are done ({} recorded outputs)",
+                bus.incarnation(),
+                plan.last_frame,
+                plan.outputs
+            );
+            plan.last_frame
+        }
+        None => None,
+    };
     let mut frontend: Option<(Frontend, nfslam_msgs::StereoCalibration)> = None;
     let mut pending: VecDeque<Pending> = VecDeque::new();
-    let mut detections: BTreeMap<u64, Vec<Detection>> = BTreeMap::new();
-    let mut consumed: Vec<InputRef> = Vec::new();
+    let mut detections: BTreeMap<u64, (u64, Vec<Detection>)> = BTreeMap::new();
     let mut counters = Counters::default();
-    let mut newest = 0u64;
-    // Since when the oldest pending frame waits for its detections (a wall-clock bound on
-    // the wait only: it never enters the results except by what the frame was given).
+    // The last frame processed: later copies of it or of earlier frames (a restarted player
+    // or detector sends its predecessor's last frames again) are dropped.
+    let mut last_done: Option<u64> = done;
+    let mut seen_detector = false;
+    // Since when the oldest pending frame waits for the detections of a living detector (a
+    // wall-clock bound only: it never enters the results except by what the frame was given).
     let mut waiting_since: Option<(u64, Instant)> = None;
     let timeout = Duration::from_secs_f64(args.detections_timeout_s.max(0.0));
     let mut prof = nfslam_profile::Profiler::from_env("frontend");
     heartbeat.beat(ServiceState::Running, counters, "")?;
     loop {
         let stopping = shutdown.requested();
-        // Take everything queued, in a fixed order: frames, then detections.
-        while let Some((msg, header)) = frames.try_recv()? {
+        // First what the source declared complete, then the inputs it covers (sent before).
+        let complete_up_to = match complete.as_mut() {
+            Some(c) => c.latest()?,
+            None => None,
+        };
+        // Take what is queued, in a fixed order: frames (while few wait), then detections.
+        while pending.len() < args.max_pending.max(1)
+            && let Some((msg, header)) = frames.try_recv()?
+        {
+            if last_done.is_some_and(|d| header.frame_id <= d)
+                || pending.iter().any(|p| p.frame_id == header.frame_id)
+            {
+                continue; // a copy of a frame already taken
+            }
             let t = prof.now();
-            consumed.push(InputRef::new(TopicId::StereoFrame, header.seq));
-            newest = newest.max(header.frame_id);
-            pending.push_back(pending_of(&msg, header.frame_id, header.stamp_ns)?);
+            pending.push_back(pending_of(
+                &msg,
+                header.frame_id,
+                header.stamp_ns,
+                header.seq,
+            )?);
             prof.record("copy_images", header.frame_id, t);
         }
         while let Some((msg, header)) = dets.try_recv()? {
-            consumed.push(InputRef::new(TopicId::Detections, header.seq));
-            detections.insert(header.frame_id, detections_of(&msg)?);
+            if last_done.is_some_and(|d| header.frame_id <= d) {
+                continue; // too late for its frame, or a copy
+            }
+            detections
+                .entry(header.frame_id)
+                .or_insert((header.seq, detections_of(&msg)?));
         }
-        let detector = dets.publishers() > 0;
+        let detector_now = dets.publishers() > 0;
+        seen_detector |= detector_now;
         while let Some(p) = pending.front() {
             let have = detections.contains_key(&p.frame_id);
-            let waited_enough = newest.saturating_sub(p.frame_id) >= args.detections_wait_frames;
-            let since = match waiting_since {
-                Some((id, t)) if id == p.frame_id => t,
-                _ => {
-                    let now = Instant::now();
-                    waiting_since = Some((p.frame_id, now));
-                    now
-                }
+            let declared = complete_up_to.is_some_and(|c| c >= p.frame_id);
+            // The wall clock runs only while a detector exists and no source declares frames
+            // complete: a dead detector is restarted and sends what it missed.
+            let timed_out = if complete.is_none() && detector_now {
+                let since = match waiting_since {
+                    Some((id, t)) if id == p.frame_id => t,
+                    _ => {
+                        let now = Instant::now();
+                        waiting_since = Some((p.frame_id, now));
+                        now
+                    }
+                };
+                since.elapsed() >= timeout
+            } else {
+                waiting_since = None;
+                false
             };
-            let timed_out = since.elapsed() >= timeout;
-            if detector && !have && !waited_enough && !timed_out && !stopping {
+            if seen_detector && !have && !declared && !timed_out && !stopping {
                 break;
             }
-            if detector && !have && timed_out {
+            if seen_detector && !have && timed_out {
                 tracing::warn!(
                     "frame {}: no detections after {:.1} s; processing it without them",
                     p.frame_id,
@@ -244,10 +318,14 @@ fn run(args: Args) -> Result<()> {
                 frontend = Some((f, p.calibration));
             }
             let (f, calib) = frontend.as_mut().expect("created");
+            let mut inputs = vec![InputRef::new(TopicId::StereoFrame, p.seq)];
             let given = detections.remove(&p.frame_id);
             let features = match &given {
-                Some(d) => f.process(p.frame_id, left, right, d)?,
-                None if detector => {
+                Some((seq, d)) => {
+                    inputs.push(InputRef::new(TopicId::Detections, *seq));
+                    f.process(p.frame_id, left, right, d)?
+                }
+                None if seen_detector => {
                     counters.dropped += 1;
                     f.process_without_detections(p.frame_id, left, right)?
                 }
@@ -256,11 +334,11 @@ fn run(args: Args) -> Result<()> {
             // Detections of frames already processed can no longer be used.
             detections.retain(|&k, _| k > p.frame_id);
             let t = prof.record("features", p.frame_id, t);
-            let given = given.unwrap_or_default();
-            publish(&mut publisher, &p, &features, &given, calib, &consumed)?;
+            let given = given.map(|(_, d)| d).unwrap_or_default();
+            publish(&mut publisher, &p, &features, &given, calib, &inputs)?;
             prof.record("publish", p.frame_id, t);
             prof.frame_done();
-            consumed.clear();
+            last_done = Some(p.frame_id);
             counters.processed += 1;
             counters.published += 1;
         }

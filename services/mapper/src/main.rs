@@ -92,11 +92,47 @@ fn run(args: Args) -> Result<()> {
     let mut mapper = mapper::Mapper::new();
     let mut counters = Counters::default();
     let mut prof = nfslam_profile::Profiler::from_env("mapper");
+    // A restarted mapper rebuilds its map by re-running, without publishing, the frames its
+    // predecessors finished (their recorded camera poses), then takes over: the camera poses
+    // are those of an uninterrupted run.
+    let mut last_frame: Option<u64> = None;
+    if let Some(r) = nfslam_bus::runtime::ResumeFrom::from_env() {
+        let plan = nfslam_record::resume::plan(
+            &r.recording,
+            "mapper",
+            TopicId::CameraPose,
+            bus.incarnation(),
+            r.outputs,
+        )?;
+        for m in plan
+            .rebuild
+            .iter()
+            .filter(|m| m.topic.id == TopicId::FrameFeatures)
+        {
+            let root = nfslam_msgs::root_as_frame_features(&m.bytes)?;
+            let decoded = convert::decode(&root, &m.header);
+            mapper.process(decoded?)?;
+            bus.activity().step();
+        }
+        heartbeat.set_resumed_outputs(plan.outputs);
+        last_frame = plan.last_frame;
+        tracing::warn!(
+            "restarted (incarnation {}): rebuilt the map from {} recorded frames (up to frame {:?})",
+            bus.incarnation(),
+            plan.outputs,
+            plan.last_frame
+        );
+    }
     heartbeat.beat(ServiceState::Running, counters, "")?;
     let mut waited = prof.now();
     loop {
         let stopping = shutdown.requested();
         while let Some((msg, header)) = features.try_recv()? {
+            if last_frame.is_some_and(|f| header.frame_id <= f) {
+                // A frame already done (rebuilt, or a restarted front-end's second copy).
+                continue;
+            }
+            last_frame = Some(header.frame_id);
             let t = prof.record("wait", header.frame_id, waited);
             let decoded = convert::decode(&msg.root(), &header);
             // The features are copied out: return the sample before tracking.

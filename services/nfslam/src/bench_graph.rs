@@ -308,13 +308,13 @@ mod tests {
             json: false,
         };
         let t = config_text(&a, "plain", false);
-        let c: crate::run::LaunchConfig = toml::from_str(&t).unwrap();
+        let c: crate::config::LaunchConfig = toml::from_str(&t).unwrap();
         assert_eq!(c.run.name, "plain");
         assert_eq!(c.run.shape_workers, 0);
         assert_eq!(c.source.preset.as_deref(), Some("kitti-like"));
         assert_eq!(c.source.seed, Some(4));
         let t = config_text(&a, "objects", true);
-        let c: crate::run::LaunchConfig = toml::from_str(&t).unwrap();
+        let c: crate::config::LaunchConfig = toml::from_str(&t).unwrap();
         assert_eq!(c.run.shape_workers, 2);
     }
 }

@@ -89,6 +89,10 @@ pub fn binary_path(spec: &ServiceSpec) -> anyhow::Result<std::path::PathBuf> {
     Ok(path)
 }
 
+/// Exit status of a service whose failure a restart cannot cure (the recorder on a full disk):
+/// the launcher does not restart it and stops the run with its error.
+pub const EXIT_FATAL: i32 = 3;
+
 /// Starts a service with its output appended to `log`, in its own process group: a terminal
 /// Ctrl-C reaches only the launcher, which then stops the graph in order. `incarnation` is 0
 /// for the first start and the restart count after that (`NFSLAM_INCARNATION`: the service's
@@ -109,6 +113,17 @@ pub fn spawn(
     log: &std::path::Path,
     incarnation: u64,
 ) -> anyhow::Result<std::process::Child> {
+    spawn_with(spec, args, log, incarnation, &[])
+}
+
+/// [`spawn`] with extra environment variables (resume, input completion).
+pub fn spawn_with(
+    spec: &ServiceSpec,
+    args: &[String],
+    log: &std::path::Path,
+    incarnation: u64,
+    env: &[(String, String)],
+) -> anyhow::Result<std::process::Child> {
     use anyhow::Context;
     let bin = binary_path(spec)?;
     let file = std::fs::OpenOptions::new()
@@ -118,6 +133,7 @@ pub fn spawn(
         .with_context(|| format!("cannot open log {}", log.display()))?;
     let mut cmd = std::process::Command::new(&bin);
     cmd.args(args)
+        .envs(env.iter().map(|(k, v)| (k.as_str(), v.as_str())))
         .env(nfslam_msgs::INCARNATION_ENV, incarnation.to_string())
         .envs(
             PROFILE_DIR

@@ -3,10 +3,12 @@
 
 mod bench_graph;
 mod bench_ipc;
+mod config;
 mod graph;
 mod replay;
 mod run;
 mod sim_source;
+mod watchdog;
 
 use clap::{Parser, Subcommand};
 
@@ -41,6 +43,8 @@ enum Command {
     Inspect(nfslam_record::cli::InspectArgs),
     /// Take results out of a recording: `--out DIR` for everything, or `traj` (KITTI, TUM).
     Export(nfslam_record::export::cli::Args),
+    /// Write a finished copy of a recording the recorder did not finish (crash, full disk).
+    Recover(nfslam_record::cli::RecoverArgs),
     /// Generate a synthetic street in KITTI layout (or, `sim shapes`, the shape dataset).
     Sim(nfslam_sim::cli::Args),
     /// Train models.
@@ -145,6 +149,7 @@ fn main() {
         Command::Replay(a) => replay::run(a),
         Command::Inspect(a) => nfslam_record::cli::inspect(a),
         Command::Export(a) => nfslam_record::export::cli::run(a),
+        Command::Recover(a) => nfslam_record::cli::recover(a),
         Command::Sim(a) => nfslam_sim::cli::run(a),
         Command::Train(TrainCommand::Shape(a)) => nfslam_shape::cli::run(a),
         Command::Train(TrainCommand::Vocab(a)) => nfslam_slam::vocab::cli::run(a),

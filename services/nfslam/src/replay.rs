@@ -285,7 +285,29 @@ fn replay_recorder(
     })
 }
 
-/// Replays a processing service from the input references of its recorded outputs.
+/// How many of its predecessors' final outputs incarnation `k` of `service` rebuilt its state
+/// from, as its recorded heartbeats say (`None`: it started fresh, or the recording predates
+/// restarts that resume).
+fn resumed_outputs(messages: &[RecordedMessage], service: &str, k: u64) -> Option<u64> {
+    messages
+        .iter()
+        .filter(|m| {
+            m.topic.id == TopicId::Health
+                && m.header.producer == service
+                && nfslam_msgs::incarnation_of(m.header.seq) == k
+        })
+        .find_map(|m| {
+            let h = nfslam_msgs::flatbuffers::root::<nfslam_msgs::Health>(&m.bytes).ok()?;
+            u64::try_from(h.resumed_outputs()).ok()
+        })
+}
+
+/// Replays a processing service from the input references of its recorded outputs, one
+/// process per recorded incarnation: a service restarted during the run is restarted at the
+/// same output, with the same incarnation and the same resume point (from its heartbeats), so
+/// its later outputs are compared too. After each output's inputs the replay declares that
+/// frame's inputs complete (`control/complete`): a service that would have waited for an
+/// optional input (the front-end for detections) decides as it did in the run.
 fn replay_service(
     args: &ReplayArgs,
     spec: &'static ServiceSpec,
@@ -311,9 +333,9 @@ fn replay_service(
         );
     }
     // Recorded inputs by (topic, producer sequence number).
-    let mut by_ref: BTreeMap<(u8, u64), &RecordedMessage> = BTreeMap::new();
+    let mut all_inputs: BTreeMap<(u8, u64), &RecordedMessage> = BTreeMap::new();
     for m in messages.iter().filter(|m| inputs.contains(&m.topic.id)) {
-        if by_ref.insert((m.topic.id.0, m.header.seq), m).is_some() {
+        if all_inputs.insert((m.topic.id.0, m.header.seq), m).is_some() {
             bail!(
                 "{}: two {} messages carry seq {}: input references are ambiguous",
                 args.recording.display(),
@@ -322,69 +344,112 @@ fn replay_service(
             );
         }
     }
-    let prefix = format!("nfslam-replay-{}", std::process::id());
-    let bus = Bus::new(&prefix, "replay")?;
-    // Only the topics the service actually consumed: a publisher on a topic that had none
-    // during the run (e.g. detections without a detector) would change its behaviour.
-    let consumed: std::collections::BTreeSet<u8> = outputs
-        .iter()
-        .flat_map(|o| o.header.inputs.iter().map(|(t, _)| t.0))
-        .collect();
-    let input_topics: Vec<&'static TopicInfo> = inputs
-        .iter()
-        .filter(|id| consumed.contains(&id.0))
-        .filter_map(|id| nfslam_msgs::topic_by_id(*id))
-        .collect();
-    let mut pubs = publishers(&bus, &input_topics)?;
-    let mut subs = BTreeMap::new();
-    for id in spec.outputs {
-        let info = nfslam_msgs::topic_by_id(*id).expect("registered");
-        subs.insert(
-            id.0,
-            RawSubscriber::new(&bus, info, &TopicOptions::for_topic(info))?,
-        );
+    // Outputs by incarnation, in recording order.
+    let mut lives: Vec<(u64, Vec<&RecordedMessage>)> = Vec::new();
+    for o in &outputs {
+        let k = nfslam_msgs::incarnation_of(o.header.seq);
+        match lives.last_mut() {
+            Some((last, v)) if *last == k => v.push(o),
+            _ => lives.push((k, vec![o])),
+        }
     }
-    let log = dir.join(format!("{}.log", spec.name));
-    let mut service_args = vec!["--prefix".to_string(), prefix.clone()];
-    service_args.extend(args.service_args.iter().cloned());
-    let mut child = graph::spawn(spec, &service_args, &log, 0)?;
     let timeout = Duration::from_secs_f64(args.timeout_s);
-    wait_subscribed(&pubs, timeout, spec.name, &mut child, &log)?;
     let mut published = 0;
-    let mut first = None;
     let mut compared = 0;
+    let mut first = None;
     let mut index_per_topic: BTreeMap<u8, usize> = BTreeMap::new();
     let bar = indicatif::ProgressBar::new(outputs.len() as u64);
-    for out in &outputs {
-        for (topic, seq) in &out.header.inputs {
-            let Some(input) = by_ref.remove(&(topic.0, *seq)) else {
-                continue; // already published (an input may be named once only)
-            };
-            pubs.get_mut(&topic.0)
-                .with_context(|| format!("{} consumed a topic it does not declare", spec.name))?
-                .publish(&input.bytes)?;
-            published += 1;
+    'lives: for (life, (k, outs)) in lives.iter().enumerate() {
+        // A fresh bus per incarnation: its publishers keep nothing of the previous one.
+        let prefix = format!("nfslam-replay-{}-{life}", std::process::id());
+        let bus = Bus::new(&prefix, "replay")?;
+        // Only the topics the service actually consumed: a publisher on a topic that had none
+        // during the run (e.g. detections without a detector) would change its behaviour.
+        let consumed: std::collections::BTreeSet<u8> = outs
+            .iter()
+            .flat_map(|o| o.header.inputs.iter().map(|(t, _)| t.0))
+            .collect();
+        let input_topics: Vec<&'static TopicInfo> = inputs
+            .iter()
+            .filter(|id| consumed.contains(&id.0))
+            .filter_map(|id| nfslam_msgs::topic_by_id(*id))
+            .collect();
+        let mut pubs = publishers(&bus, &input_topics)?;
+        let complete = nfslam_bus::AckPublisher::new(&bus, "complete")?;
+        let mut subs = BTreeMap::new();
+        for id in spec.outputs {
+            let info = nfslam_msgs::topic_by_id(*id).expect("registered");
+            subs.insert(
+                id.0,
+                RawSubscriber::new(&bus, info, &TopicOptions::for_topic(info))?,
+            );
         }
-        let index = index_per_topic.entry(out.topic.id.0).or_default();
-        let sub = &subs[&out.topic.id.0];
-        let got = sub.recv_timeout(timeout)?;
-        compared += 1;
-        match got {
-            Some((msg, _)) if msg.bytes() == out.bytes.as_slice() => {}
-            Some((msg, _)) => {
-                first = Some(mismatch(out.topic.name, *index, out, Some(msg.bytes())));
-                break;
+        let log = dir.join(format!("{}-{life}.log", spec.name));
+        let mut service_args = vec!["--prefix".to_string(), prefix.clone()];
+        service_args.extend(args.service_args.iter().cloned());
+        let mut env = vec![(
+            nfslam_bus::runtime::COMPLETE_INPUTS_ENV.to_string(),
+            "1".to_string(),
+        )];
+        if *k > 0
+            && let Some(n) = resumed_outputs(messages, spec.name, *k)
+        {
+            env.push((
+                nfslam_bus::runtime::RESUME_RECORDING_ENV.into(),
+                args.recording.display().to_string(),
+            ));
+            env.push((
+                nfslam_bus::runtime::RESUME_OUTPUTS_ENV.into(),
+                n.to_string(),
+            ));
+        }
+        let mut child = graph::spawn_with(spec, &service_args, &log, *k, &env)?;
+        wait_subscribed(&pubs, timeout, spec.name, &mut child, &log)?;
+        let mut sent = std::collections::BTreeSet::new();
+        for out in outs {
+            for (topic, seq) in &out.header.inputs {
+                if !sent.insert((topic.0, *seq)) {
+                    continue; // already published (an input may be named once only)
+                }
+                let Some(input) = all_inputs.get(&(topic.0, *seq)) else {
+                    continue;
+                };
+                pubs.get_mut(&topic.0)
+                    .with_context(|| format!("{} consumed a topic it does not declare", spec.name))?
+                    .publish(&input.bytes)?;
+                published += 1;
             }
-            None => {
-                first = Some(mismatch(out.topic.name, *index, out, None));
-                break;
+            complete.ack(out.header.frame_id)?;
+            let index = index_per_topic.entry(out.topic.id.0).or_default();
+            let sub = &subs[&out.topic.id.0];
+            let got = sub.recv_timeout(timeout)?;
+            compared += 1;
+            match got {
+                Some((msg, _)) if msg.bytes() == out.bytes.as_slice() => {}
+                Some((msg, _)) => {
+                    first = Some(mismatch(out.topic.name, *index, out, Some(msg.bytes())));
+                }
+                None => {
+                    first = Some(mismatch(out.topic.name, *index, out, None));
+                }
+            }
+            *index += 1;
+            bar.inc(1);
+            if first.is_some() {
+                let _ = stop(&mut child, Duration::from_secs(10))?;
+                break 'lives;
             }
         }
-        *index += 1;
-        bar.inc(1);
+        if life + 1 < lives.len() {
+            // The recorded process died here: so does the replayed one (what it would still
+            // have published was not recorded).
+            let _ = child.kill();
+            let _ = child.wait();
+        } else {
+            let _ = stop(&mut child, Duration::from_secs(10))?;
+        }
     }
     bar.finish_and_clear();
-    let _ = stop(&mut child, Duration::from_secs(10))?;
     Ok(ReplayReport {
         recording: args.recording.display().to_string(),
         service: spec.name.into(),
@@ -409,6 +474,9 @@ pub fn run(args: ReplayArgs) -> Result<()> {
         )
     })?;
     let recording = Recording::open(&args.recording)?;
+    for w in recording.warnings() {
+        eprintln!("warning: {w}");
+    }
     let messages = recording.messages()?;
     let dir = std::env::temp_dir().join(format!("nfslam-replay-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;

@@ -2,20 +2,21 @@
 //! children, restarts by policy, watches heartbeats) and stops it in order: at end of data,
 //! on SIGINT/SIGTERM, or when a service fails for good.
 
+use crate::config::{
+    LaunchConfig, RestartPolicy, ServiceSection, SourceKind, SourceSection, load_config,
+};
 use crate::graph::{self, ServiceSpec};
+use crate::watchdog::Liveness;
 use anyhow::{Context, Result, bail};
 use nfslam_bus::runtime::Shutdown;
 use nfslam_bus::{Bus, Subscriber};
 use nfslam_msgs::markers::HealthTopic;
 use nfslam_msgs::{ServiceState, TopicId};
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
 use std::process::{Child, ExitStatus};
 use std::time::{Duration, Instant};
-
-/// The launch config shipped as `deploy/default.toml`, used when no config file is found.
-const DEFAULT_CONFIG: &str = include_str!("../../../deploy/default.toml");
 
 /// Arguments of `nfslam run`.
 #[derive(clap::Args, Debug)]
@@ -46,160 +47,6 @@ pub struct RunArgs {
     pub json: bool,
 }
 
-/// Where the frames come from.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum SourceKind {
-    /// A synthetic street generated on the fly.
-    Sim,
-    /// A KITTI odometry sequence directory.
-    Kitti,
-    /// The recorded inputs of an MCAP file.
-    Mcap,
-}
-
-/// A launch config (`deploy/*.toml`).
-#[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct LaunchConfig {
-    /// Run-wide settings.
-    pub run: RunSection,
-    /// The source of frames.
-    pub source: SourceSection,
-    /// Restart limits.
-    #[serde(default)]
-    pub restart: RestartSection,
-    /// The services to run.
-    pub service: Vec<ServiceSection>,
-}
-
-/// `[run]`.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct RunSection {
-    /// Run name (output subdirectory).
-    pub name: String,
-    /// Topic prefix, or "auto".
-    #[serde(default = "auto")]
-    pub prefix: String,
-    /// Output directory.
-    pub out_dir: PathBuf,
-    /// realtime | max | lockstep.
-    #[serde(default = "lockstep")]
-    pub rate: String,
-    /// Topic whose recording the player waits for in lockstep.
-    #[serde(default = "stereo_frame")]
-    pub lockstep_topic: String,
-    /// Seconds without heartbeat before a service counts as hung.
-    #[serde(default = "fifteen")]
-    pub heartbeat_timeout_s: f64,
-    /// Shape workers (object pipeline).
-    #[serde(default)]
-    pub shape_workers: usize,
-    /// Seconds a publisher waits for a reader with a full buffer before dropping its copy.
-    #[serde(default = "ten")]
-    pub delivery_timeout_s: f64,
-    /// Hold a CPU wake-up latency request (Linux PM QoS, µs) for the run: idle CPUs answer a
-    /// reader's wake-up within this bound (0: they poll instead of halting). Lowers the bus
-    /// latency several-fold on virtual machines and deep C-states at the cost of idle power;
-    /// needs write access to /dev/cpu_dma_latency (a warning, not an error, without it).
-    #[serde(default)]
-    pub cpu_latency_us: Option<u32>,
-}
-
-fn ten() -> f64 {
-    10.0
-}
-
-fn auto() -> String {
-    "auto".into()
-}
-fn lockstep() -> String {
-    "lockstep".into()
-}
-fn stereo_frame() -> String {
-    "stereo_frame".into()
-}
-fn fifteen() -> f64 {
-    15.0
-}
-
-/// `[source]`.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct SourceSection {
-    /// sim | kitti | mcap.
-    pub kind: SourceKind,
-    /// Sim preset.
-    #[serde(default)]
-    pub preset: Option<String>,
-    /// Sim seed.
-    #[serde(default)]
-    pub seed: Option<u64>,
-    /// KITTI directory or MCAP file.
-    #[serde(default)]
-    pub path: Option<PathBuf>,
-    /// Publish at most this many frames.
-    #[serde(default)]
-    pub frames: Option<usize>,
-    /// Detections for the detector service: a directory of instance PNGs (KITTI-MOTS
-    /// layout), a KITTI-MOTS txt file, or a directory of per-frame JSON box files. Default:
-    /// the sequence's `instance_0/` (the sim writes one).
-    #[serde(default)]
-    pub detections: Option<PathBuf>,
-    /// Frame rate assumed for a KITTI directory without a timestamp file (Hz; default 10,
-    /// KITTI's rate). The player says in its log when it is used.
-    #[serde(default)]
-    pub nominal_rate_hz: Option<f64>,
-}
-
-/// `[restart]`.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct RestartSection {
-    /// Restarts allowed per window.
-    pub max_restarts: usize,
-    /// Window in seconds.
-    pub window_s: f64,
-}
-
-impl Default for RestartSection {
-    fn default() -> Self {
-        Self {
-            max_restarts: 3,
-            window_s: 60.0,
-        }
-    }
-}
-
-/// Restart policy of one service.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum RestartPolicy {
-    /// A failure ends the run.
-    Never,
-    /// Restart after a failure, within the `[restart]` limits.
-    OnFailure,
-}
-
-/// `[[service]]`.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ServiceSection {
-    /// Service name (see `graph::SERVICES`).
-    pub name: String,
-    /// Restart policy.
-    #[serde(default = "never")]
-    pub restart: RestartPolicy,
-    /// Extra command-line arguments.
-    #[serde(default)]
-    pub args: Vec<String>,
-}
-
-fn never() -> RestartPolicy {
-    RestartPolicy::Never
-}
-
 /// What a run reports at the end.
 #[derive(Debug, Serialize)]
 pub struct RunSummary {
@@ -227,78 +74,6 @@ pub struct RunSummary {
     pub profile: Option<nfslam_profile::RunProfile>,
 }
 
-/// Reads a launch config, naming the file in errors.
-pub fn load_config(path: Option<&Path>) -> Result<(LaunchConfig, String)> {
-    let (text, origin) = match path {
-        Some(p) => (
-            std::fs::read_to_string(p)
-                .with_context(|| format!("cannot read launch config {}", p.display()))?,
-            p.display().to_string(),
-        ),
-        None => {
-            let p = Path::new("deploy/default.toml");
-            match std::fs::read_to_string(p) {
-                Ok(t) => (t, p.display().to_string()),
-                Err(_) => (
-                    DEFAULT_CONFIG.to_string(),
-                    "built-in deploy/default.toml".to_string(),
-                ),
-            }
-        }
-    };
-    let config: LaunchConfig =
-        toml::from_str(&text).with_context(|| format!("invalid launch config {origin}"))?;
-    for s in &config.service {
-        if graph::spec(&s.name).is_none() {
-            bail!(
-                "launch config {origin}: unknown service {:?} (known: {})",
-                s.name,
-                graph::SERVICES
-                    .iter()
-                    .map(|s| s.name)
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            );
-        }
-    }
-    if !config.service.iter().any(|s| s.name == "player") {
-        bail!("launch config {origin}: the graph needs a player (the source)");
-    }
-    if !["realtime", "max", "lockstep"].contains(&config.run.rate.as_str()) {
-        bail!(
-            "launch config {origin}: rate must be realtime, max or lockstep, not {:?}",
-            config.run.rate
-        );
-    }
-    check_lockstep_topic(&config, &origin)?;
-    Ok((config, text))
-}
-
-/// The acknowledged topic must be one a service of the graph publishes, or the player would
-/// wait for acknowledgements that never come.
-fn check_lockstep_topic(config: &LaunchConfig, origin: &str) -> Result<()> {
-    let name = &config.run.lockstep_topic;
-    let Some(info) = nfslam_msgs::topic_by_name(name) else {
-        bail!("launch config {origin}: lockstep_topic {name:?} is not a topic");
-    };
-    let produced = config
-        .service
-        .iter()
-        .any(|s| graph::spec(&s.name).is_some_and(|spec| spec.outputs.contains(&info.id)));
-    if !produced {
-        bail!(
-            "launch config {origin}: lockstep_topic {name:?} is published by no service of the graph ({})",
-            config
-                .service
-                .iter()
-                .map(|s| s.name.as_str())
-                .collect::<Vec<_>>()
-                .join(", ")
-        );
-    }
-    Ok(())
-}
-
 struct Running {
     section: ServiceSection,
     spec: &'static ServiceSpec,
@@ -308,7 +83,7 @@ struct Running {
     status: Option<ExitStatus>,
     restarts: VecDeque<Instant>,
     total_restarts: usize,
-    last_beat: Instant,
+    liveness: Liveness,
     stopping: bool,
 }
 
@@ -481,11 +256,22 @@ pub fn run(args: RunArgs) -> Result<()> {
         }
     });
 
-    // Stale shared memory of processes that died without cleaning up (e.g. kill -9).
-    let (stale, failed) = nfslam_bus::cleanup_dead_nodes();
+    // Stale shared memory of runs whose processes all died without cleaning up (kill -9).
+    // Runs still going are left alone, even their dead nodes (their launchers handle them).
+    let (removed, failed) = nfslam_bus::cleanup_dead_runs();
+    let stale = removed.len() as u64;
     if stale > 0 || failed > 0 {
         tracing::info!(
-            "removed stale iceoryx2 resources of {stale} dead node(s) ({failed} could not be removed)"
+            "removed stale iceoryx2 resources of {stale} dead node(s) of dead runs ({failed} could not be removed): {}",
+            removed
+                .iter()
+                .map(|n| if n.is_empty() {
+                    "(unnamed)"
+                } else {
+                    n.as_str()
+                })
+                .collect::<Vec<_>>()
+                .join(", ")
         );
     }
 
@@ -511,7 +297,26 @@ pub fn run(args: RunArgs) -> Result<()> {
     graph::set_profile_dir(profile_dir.clone());
     // The launcher's own CPU from here on (preparing a sim source renders it first).
     let launcher_cpu_start = nfslam_profile::process_cpu_seconds().map_or(0.0, |(u, s)| u + s);
+    // An MCAP source declares each frame's inputs complete (it knows what the recording holds):
+    // services then never decide by a wall-clock timeout.
+    let mut base_env: Vec<(String, String)> = Vec::new();
+    if config.source.kind == SourceKind::Mcap {
+        base_env.push((nfslam_bus::runtime::COMPLETE_INPUTS_ENV.into(), "1".into()));
+    }
+    // A restarted service rebuilds its state from the run's recording.
+    let mut resume_env = base_env.clone();
+    if has_recorder {
+        resume_env.push((
+            nfslam_bus::runtime::RESUME_RECORDING_ENV.into(),
+            recording.display().to_string(),
+        ));
+    }
 
+    if nfslam_bus::run_is_alive(&prefix) {
+        bail!(
+            "prefix {prefix} is in use by a run that is still going: two runs with one prefix would see each other's topics; use prefix = \"auto\" or another prefix"
+        );
+    }
     let bus = Bus::new(&prefix, "launcher")?;
     let health = Subscriber::<HealthTopic>::with_defaults(&bus)?;
 
@@ -572,7 +377,7 @@ pub fn run(args: RunArgs) -> Result<()> {
             status: None,
             restarts: VecDeque::new(),
             total_restarts: 0,
-            last_beat: Instant::now(),
+            liveness: Liveness::new(Instant::now()),
             stopping: false,
         });
     }
@@ -602,7 +407,7 @@ pub fn run(args: RunArgs) -> Result<()> {
             .iter_mut()
             .filter(|s| s.spec.stage == stage && s.spec.name != "player")
         {
-            s.child = Some(graph::spawn(s.spec, &s.args, &s.log, 0)?);
+            s.child = Some(graph::spawn_with(s.spec, &s.args, &s.log, 0, &base_env)?);
             tracing::debug!("started {} ({})", s.spec.name, s.args.join(" "));
         }
         let mut waiting: Vec<&str> = services
@@ -613,8 +418,11 @@ pub fn run(args: RunArgs) -> Result<()> {
         let since = Instant::now();
         while !waiting.is_empty() {
             if let Some((msg, _)) = health.recv_timeout(Duration::from_millis(200))? {
-                let name = msg.root().service().unwrap_or_default().to_string();
-                waiting.retain(|w| *w != name);
+                // Ready: its first beat after start-up (it beats Running once subscribed).
+                if msg.root().state() != ServiceState::Starting {
+                    let name = msg.root().service().unwrap_or_default().to_string();
+                    waiting.retain(|w| *w != name);
+                }
             }
             for s in services.iter_mut() {
                 if let Some(st) = s.child.as_mut().and_then(|c| c.try_wait().ok().flatten()) {
@@ -640,11 +448,11 @@ pub fn run(args: RunArgs) -> Result<()> {
         }
     }
     for s in services.iter_mut().filter(|s| s.spec.name == "player") {
-        s.child = Some(graph::spawn(s.spec, &s.args, &s.log, 0)?);
+        s.child = Some(graph::spawn_with(s.spec, &s.args, &s.log, 0, &base_env)?);
         tracing::debug!("started {} ({})", s.spec.name, s.args.join(" "));
     }
     for s in services.iter_mut() {
-        s.last_beat = Instant::now();
+        s.liveness.reset(Instant::now());
     }
 
     let bar = indicatif::ProgressBar::new(total_frames.unwrap_or(0) as u64);
@@ -657,6 +465,7 @@ pub fn run(args: RunArgs) -> Result<()> {
     );
     bar.set_message(format!("{} ", config.run.name));
     let heartbeat_timeout = Duration::from_secs_f64(config.run.heartbeat_timeout_s);
+    let stall_timeout = Duration::from_secs_f64(config.run.stall_timeout_s);
     let window = Duration::from_secs_f64(config.restart.window_s);
     let mut frames_published = 0u64;
     let mut undelivered = 0u64;
@@ -670,11 +479,15 @@ pub fn run(args: RunArgs) -> Result<()> {
             let root = msg.root();
             let name = root.service().unwrap_or_default().to_string();
             if let Some(s) = services.iter_mut().find(|s| s.spec.name == name) {
-                s.last_beat = Instant::now();
+                // A beat of the current incarnation (a killed one's last beats may be queued).
+                let current = root.pid() == s.child.as_ref().map_or(0, |c| c.id());
+                if current {
+                    s.liveness.beat(&root, Instant::now());
+                }
             }
             if name == "player" {
                 frames_published = root.published();
-                undelivered = root.dropped();
+                undelivered = root.dropped() + root.undelivered();
                 bar.set_position(frames_published);
                 if root.state() == ServiceState::Stopped && !draining {
                     tracing::debug!("player reported end of data");
@@ -695,13 +508,15 @@ pub fn run(args: RunArgs) -> Result<()> {
             match child.try_wait()? {
                 None => {
                     any_running = true;
-                    if !s.stopping && s.last_beat.elapsed() > heartbeat_timeout {
-                        tracing::error!(
-                            "{} sent no heartbeat for {:.0} s: killing it",
-                            s.spec.name,
-                            heartbeat_timeout.as_secs_f64()
-                        );
+                    let now = Instant::now();
+                    if !s.stopping
+                        && let Some(why) = s.liveness.verdict(now, heartbeat_timeout, stall_timeout)
+                    {
+                        tracing::error!("{} {why}: killing it", s.spec.name);
                         let _ = child.kill();
+                        s.liveness.reset(now);
+                    } else if let Some(w) = s.liveness.blocked_warning(now) {
+                        tracing::warn!("{} {w}", s.spec.name);
                     }
                 }
                 Some(status) => {
@@ -726,8 +541,12 @@ pub fn run(args: RunArgs) -> Result<()> {
                         s.restarts.pop_front();
                     }
                     let why = describe(&status);
+                    // Exit status 3: a failure a restart cannot cure (e.g. the recorder's disk
+                    // is full); the run stops with the service's error.
+                    let fatal = status.code() == Some(graph::EXIT_FATAL);
                     if s.section.restart == RestartPolicy::OnFailure
                         && !draining
+                        && !fatal
                         && s.restarts.len() < config.restart.max_restarts
                     {
                         tracing::warn!(
@@ -741,13 +560,23 @@ pub fn run(args: RunArgs) -> Result<()> {
                         );
                         s.restarts.push_back(now);
                         s.total_restarts += 1;
-                        s.child = Some(graph::spawn(
+                        // Killed (a signal): the unfinished input is retried. Failed with an
+                        // error: that input made it fail, the new incarnation skips it.
+                        let mut env = resume_env.clone();
+                        if status.code().is_some() {
+                            env.push((
+                                nfslam_bus::runtime::RESUME_SKIP_FAILED_ENV.into(),
+                                "1".into(),
+                            ));
+                        }
+                        s.child = Some(graph::spawn_with(
                             s.spec,
                             &s.args,
                             &s.log,
                             s.total_restarts as u64,
+                            &env,
                         )?);
-                        s.last_beat = Instant::now();
+                        s.liveness.reset(Instant::now());
                         any_running = true;
                     } else {
                         let msg = format!(
@@ -791,7 +620,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         let root = msg.root();
         if root.service() == Some("player") {
             frames_published = root.published();
-            undelivered = root.dropped();
+            undelivered = root.dropped() + root.undelivered();
         }
     }
 

@@ -6,7 +6,7 @@
 use anyhow::{Context, Result, bail};
 use clap::{Parser, ValueEnum};
 use nfslam_bus::runtime::{Counters, Heartbeat, Shutdown};
-use nfslam_bus::{AckSubscriber, Bus, BusError, MessageMeta, Publisher, TopicOptions};
+use nfslam_bus::{AckSubscriber, Bus, MessageMeta, Publisher, TopicOptions};
 use nfslam_kitti::{OdometrySequence, OpenOptions, Timestamps};
 use nfslam_msgs::markers::StereoFrameTopic;
 use nfslam_msgs::{ServiceState, Topic, build};
@@ -55,8 +55,9 @@ struct Args {
     /// Give up waiting for subscribers after this many seconds.
     #[arg(long, default_value_t = 30.0)]
     wait_timeout_s: f64,
-    /// A reader whose buffer stays full this long is dropped from that message (and reported).
-    #[arg(long, default_value_t = 10.0)]
+    /// A living reader whose buffer stays full this long is dropped from that message (and
+    /// counted); 0: wait as long as it takes (a dead reader is removed at once).
+    #[arg(long, default_value_t = 0.0)]
     delivery_timeout_s: f64,
     /// Lockstep: acknowledgement channel to wait on.
     #[arg(long, default_value = "recorded")]
@@ -87,6 +88,7 @@ fn main() {
 
 /// Pacing and acknowledgements shared by both sources.
 struct Pacer {
+    activity: std::sync::Arc<nfslam_bus::Activity>,
     rate: Rate,
     start: Instant,
     first_stamp_ns: Option<u64>,
@@ -105,6 +107,7 @@ impl Pacer {
         let due = self.start + Duration::from_nanos(stamp_ns.saturating_sub(first));
         let now = Instant::now();
         if due > now {
+            let _waiting = self.activity.wait_guard();
             std::thread::sleep(due - now);
         }
     }
@@ -154,7 +157,24 @@ fn run(args: Args) -> Result<()> {
     } else {
         None
     };
+    // A restarted player takes over after the last frame the recorder acknowledged (on disk):
+    // later frames its predecessor may have sent are sent again, and readers drop the copies
+    // of frames they already have.
+    let resume_after = match acks.as_ref() {
+        Some(_) if bus.incarnation() > 0 => {
+            let mut a = AckSubscriber::new(&bus, &args.ack_channel)?;
+            let last = a.last_sent(Duration::from_secs(5))?;
+            tracing::warn!(
+                "restarted (incarnation {}): continuing after frame {}",
+                bus.incarnation(),
+                last.map_or("-".to_string(), |f| f.to_string())
+            );
+            last
+        }
+        _ => None,
+    };
     let mut pacer = Pacer {
+        activity: std::sync::Arc::clone(bus.activity()),
         rate: args.rate,
         start: Instant::now(),
         first_stamp_ns: None,
@@ -195,6 +215,7 @@ fn run(args: Args) -> Result<()> {
             let end = args
                 .frames
                 .map_or(seq.len, |n| (args.start + n).min(seq.len));
+            let first = resume_after.map_or(args.start, |f| (f as usize + 1).max(args.start));
             tracing::info!(
                 "publishing frames {}..{end} of {} ({}x{}) at {:?}",
                 args.start,
@@ -205,7 +226,7 @@ fn run(args: Args) -> Result<()> {
             );
             heartbeat.beat(ServiceState::Running, counters, "")?;
             let mut readers = Readers(publisher.subscribers());
-            for i in args.start..end {
+            for i in first..end {
                 if shutdown.requested() {
                     tracing::warn!("stopped by signal after {} frames", counters.published);
                     break;
@@ -226,11 +247,10 @@ fn run(args: Args) -> Result<()> {
                     inputs: &[],
                 };
                 let t = prof.now();
-                let sent = publisher.publish(&meta, |fbb, h| {
+                publisher.publish(&meta, |fbb, h| {
                     build::stereo_frame(fbb, h, &seq.camera, &left, &right)
-                });
+                })?;
                 let t = prof.record("publish", i as u64, t);
-                delivered(sent.map(|_| ()), &mut counters)?;
                 readers.check(publisher.subscribers(), i as u64, &mut counters);
                 counters.published += 1;
                 pacer.after(i as u64)?;
@@ -242,9 +262,15 @@ fn run(args: Args) -> Result<()> {
             // lose the last frames if it disappeared now.
             pacer.finish(&shutdown)?;
         }
-        (None, Some(path)) => {
-            mcap_source::play(&bus, path, &args, &mut pacer, &shutdown, &mut counters)?
-        }
+        (None, Some(path)) => mcap_source::play(
+            &bus,
+            path,
+            &args,
+            &mut pacer,
+            &shutdown,
+            &mut counters,
+            resume_after,
+        )?,
         _ => bail!("give exactly one source: --kitti DIR or --mcap FILE"),
     }
     heartbeat.beat(ServiceState::Stopped, counters, "end of data")?;
@@ -260,12 +286,13 @@ fn run(args: Args) -> Result<()> {
     Ok(())
 }
 
-/// Topic options with the configured delivery timeout.
+/// Topic options with the configured delivery timeout (0: as long as it takes).
 fn topic_options(args: &Args, info: &'static nfslam_msgs::TopicInfo) -> TopicOptions {
-    TopicOptions {
-        delivery_timeout: Duration::from_secs_f64(args.delivery_timeout_s),
-        ..TopicOptions::for_topic(info)
+    let mut o = TopicOptions::for_topic(info);
+    if args.delivery_timeout_s > 0.0 {
+        o.delivery_timeout = Duration::from_secs_f64(args.delivery_timeout_s);
     }
+    o
 }
 
 /// Watches the number of readers: one that disappears mid-run (crashed, killed) misses every
@@ -286,23 +313,6 @@ impl Readers {
     }
 }
 
-/// A message one reader did not take within the delivery timeout is reported and counted;
-/// the dead reader's resources are removed so that later messages do not wait for it.
-fn delivered(result: Result<(), BusError>, counters: &mut Counters) -> Result<()> {
-    match result {
-        Ok(()) => Ok(()),
-        Err(e @ BusError::Undelivered { .. }) => {
-            counters.dropped += 1;
-            let (cleaned, _) = nfslam_bus::cleanup_dead_nodes();
-            tracing::error!(
-                "{e}; removed {cleaned} dead reader node(s), continuing with the others"
-            );
-            Ok(())
-        }
-        Err(e) => Err(e.into()),
-    }
-}
-
 /// Seconds (times.txt) to nanoseconds.
 fn stamp_ns(seconds: f64) -> Result<u64> {
     if !seconds.is_finite() || seconds < 0.0 {
@@ -312,13 +322,82 @@ fn stamp_ns(seconds: f64) -> Result<u64> {
 }
 
 mod mcap_source {
-    //! Republishing the recorded inputs of an MCAP file, byte for byte.
+    //! Republishing the recorded inputs of an MCAP file, byte for byte, frame by frame: each
+    //! frame's stereo frame, then the detections the recorded front-end used for it (all of
+    //! the frame's detections when the recording has no front-end output), then the frame's
+    //! inputs are declared complete (`control/complete`), so that the services decide exactly
+    //! as they did in the recorded run, whatever the timing.
     use super::*;
-    use nfslam_bus::RawPublisher;
+    use nfslam_bus::{AckPublisher, RawPublisher};
     use nfslam_msgs::TopicId;
+    use nfslam_record::RecordedMessage;
+    use std::collections::{BTreeMap, BTreeSet};
 
     /// The topics a player publishes, and so republishes from a recording.
     const INPUTS: [TopicId; 2] = [TopicId::StereoFrame, TopicId::Detections];
+
+    /// One frame to republish: its stereo frame and detections, in order.
+    struct Frame {
+        id: u64,
+        stamp_ns: u64,
+        messages: Vec<RecordedMessage>,
+    }
+
+    /// Groups the recorded inputs by frame, in the order of the recorded stereo frames; a
+    /// frame recorded twice (a restarted player) is played once, with the copy the front-end
+    /// used.
+    fn frames(all: Vec<RecordedMessage>) -> Vec<Frame> {
+        // What the recorded front-end consumed, per frame.
+        let mut used: BTreeMap<u64, BTreeSet<(u8, u64)>> = BTreeMap::new();
+        let mut have_features = false;
+        for m in all.iter().filter(|m| m.topic.id == TopicId::FrameFeatures) {
+            have_features = true;
+            let e = used.entry(m.header.frame_id).or_default();
+            e.extend(m.header.inputs.iter().map(|(t, s)| (t.0, *s)));
+        }
+        let mut dets: BTreeMap<u64, Vec<RecordedMessage>> = BTreeMap::new();
+        let mut stereo: Vec<RecordedMessage> = Vec::new();
+        for m in all {
+            match m.topic.id {
+                TopicId::StereoFrame => stereo.push(m),
+                TopicId::Detections => dets.entry(m.header.frame_id).or_default().push(m),
+                _ => {}
+            }
+        }
+        let mut out: Vec<Frame> = Vec::new();
+        let mut seen = BTreeSet::new();
+        for m in &stereo {
+            let k = m.header.frame_id;
+            if seen.contains(&k) {
+                continue;
+            }
+            let consumed = used.get(&k);
+            // The copy the front-end consumed, else the first.
+            let chosen = stereo
+                .iter()
+                .filter(|s| s.header.frame_id == k)
+                .find(|s| consumed.is_some_and(|c| c.contains(&(s.topic.id.0, s.header.seq))))
+                .unwrap_or(m);
+            seen.insert(k);
+            let mut messages = vec![chosen.clone()];
+            for d in dets.get(&k).into_iter().flatten() {
+                let take = if have_features {
+                    consumed.is_some_and(|c| c.contains(&(d.topic.id.0, d.header.seq)))
+                } else {
+                    messages.iter().all(|x| x.topic.id != TopicId::Detections)
+                };
+                if take {
+                    messages.push(d.clone());
+                }
+            }
+            out.push(Frame {
+                id: k,
+                stamp_ns: chosen.header.stamp_ns,
+                messages,
+            });
+        }
+        out
+    }
 
     pub(super) fn play(
         bus: &Bus,
@@ -327,14 +406,19 @@ mod mcap_source {
         pacer: &mut Pacer,
         shutdown: &Shutdown,
         counters: &mut Counters,
+        resume_after: Option<u64>,
     ) -> Result<()> {
         let recording = nfslam_record::Recording::open(path)?;
-        let messages: Vec<_> = recording
+        for w in recording.warnings() {
+            tracing::warn!("{w}");
+        }
+        let all: Vec<_> = recording
             .messages()?
             .into_iter()
-            .filter(|m| INPUTS.contains(&m.topic.id))
+            .filter(|m| INPUTS.contains(&m.topic.id) || m.topic.id == TopicId::FrameFeatures)
             .collect();
-        if !messages.iter().any(|m| m.topic.id == TopicId::StereoFrame) {
+        let frames = frames(all);
+        if frames.is_empty() {
             bail!(
                 "{}: the recording holds no stereo_frame messages to replay",
                 path.display()
@@ -342,7 +426,10 @@ mod mcap_source {
         }
         let mut publishers: Vec<(TopicId, RawPublisher)> = Vec::new();
         for id in INPUTS {
-            if messages.iter().any(|m| m.topic.id == id) {
+            if frames
+                .iter()
+                .any(|f| f.messages.iter().any(|m| m.topic.id == id))
+            {
                 let info = nfslam_msgs::topic_by_id(id).expect("registered topic");
                 publishers.push((
                     id,
@@ -350,6 +437,7 @@ mod mcap_source {
                 ));
             }
         }
+        let complete = AckPublisher::new(bus, "complete")?;
         let wait = Duration::from_secs_f64(args.wait_timeout_s);
         let frames_pub = &publishers
             .iter()
@@ -365,37 +453,36 @@ mod mcap_source {
             );
         }
         tracing::info!(
-            "republishing {} recorded input messages of {}",
-            messages.len(),
+            "republishing the recorded inputs of {} frames of {}",
+            frames.len(),
             path.display()
         );
-        let mut frames = 0usize;
-        for m in &messages {
+        let mut played = 0usize;
+        for f in &frames {
             if shutdown.requested() {
-                tracing::warn!("stopped by signal after {frames} frames");
+                tracing::warn!("stopped by signal after {played} frames");
                 break;
             }
-            let is_frame = m.topic.id == TopicId::StereoFrame;
-            if is_frame {
-                if (m.header.frame_id as usize) < args.start {
-                    continue;
-                }
-                if args.frames.is_some_and(|n| frames >= n) {
-                    break;
-                }
-                pacer.before(m.header.stamp_ns);
+            if (f.id as usize) < args.start || resume_after.is_some_and(|r| f.id <= r) {
+                continue;
             }
-            let publisher = &mut publishers
-                .iter_mut()
-                .find(|(id, _)| *id == m.topic.id)
-                .expect("present")
-                .1;
-            delivered(publisher.publish(&m.bytes), counters)?;
-            if is_frame {
-                frames += 1;
-                counters.published += 1;
-                pacer.after(m.header.frame_id)?;
+            if args.frames.is_some_and(|n| played >= n) {
+                break;
             }
+            pacer.before(f.stamp_ns);
+            for m in &f.messages {
+                let publisher = &mut publishers
+                    .iter_mut()
+                    .find(|(id, _)| *id == m.topic.id)
+                    .expect("present")
+                    .1;
+                publisher.publish(&m.bytes)?;
+            }
+            // Everything the recorded run consumed for this frame is out.
+            complete.ack(f.id)?;
+            played += 1;
+            counters.published += 1;
+            pacer.after(f.id)?;
         }
         // Before the publishers drop (see the KITTI source).
         pacer.finish(shutdown)

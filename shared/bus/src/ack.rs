@@ -1,7 +1,8 @@
 //! Acknowledgements: a tiny control channel carrying frame ids (lockstep playback). It is
 //! not a data topic and is not recorded.
 
-use crate::bus::{Bus, Ipc};
+use crate::activity::Activity;
+use crate::bus::{Bus, Ipc, Registry, update_all};
 use crate::error::{BusError, ipc};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -9,6 +10,7 @@ use iceoryx2::port::publisher::Publisher as IoxPublisher;
 use iceoryx2::port::subscriber::Subscriber as IoxSubscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 struct AckService {
@@ -51,7 +53,7 @@ fn open(bus: &Bus, channel: &str) -> Result<AckService, BusError> {
 /// Sends acknowledgements (e.g. "frame k recorded").
 pub struct AckPublisher {
     service: AckService,
-    publisher: IoxPublisher<Ipc, u64, ()>,
+    publisher: std::rc::Rc<IoxPublisher<Ipc, u64, ()>>,
     notifier: Notifier<Ipc>,
 }
 
@@ -77,6 +79,12 @@ impl AckPublisher {
             .notifier_builder()
             .create()
             .map_err(|e| ipc("create ack notifier", &service.name, e))?;
+        // The channel keeps the last acknowledgement for a reader that joins late (a restarted
+        // player): the process's idle loop hands it over (see `Bus::update_connections`).
+        let publisher = std::rc::Rc::new(publisher);
+        let weak: std::rc::Weak<dyn iceoryx2::port::update_connections::UpdateConnections> =
+            std::rc::Rc::downgrade(&publisher) as _;
+        bus.registry().borrow_mut().push(weak);
         Ok(Self {
             service,
             publisher,
@@ -102,6 +110,8 @@ pub struct AckSubscriber {
     subscriber: IoxSubscriber<Ipc, u64, ()>,
     listener: Listener<Ipc>,
     latest: Option<u64>,
+    activity: Arc<Activity>,
+    publishers: Registry,
 }
 
 impl std::fmt::Debug for AckSubscriber {
@@ -131,6 +141,8 @@ impl AckSubscriber {
             subscriber,
             listener,
             latest: None,
+            activity: Arc::clone(bus.activity()),
+            publishers: bus.registry(),
         })
     }
 
@@ -146,6 +158,27 @@ impl AckSubscriber {
         Ok(())
     }
 
+    /// The highest acknowledgement received so far.
+    pub fn latest(&mut self) -> Result<Option<u64>, BusError> {
+        self.drain()?;
+        Ok(self.latest)
+    }
+
+    /// The last acknowledgement sent on the channel, also one sent before this subscriber
+    /// existed (the channel keeps it; the publisher's process hands it over within its next
+    /// idle loop): waits up to `timeout` for it, `None` if none was ever sent.
+    pub fn last_sent(&mut self, timeout: Duration) -> Result<Option<u64>, BusError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            self.drain()?;
+            if self.latest.is_some() || Instant::now() >= deadline {
+                return Ok(self.latest);
+            }
+            let _waiting = self.activity.wait_guard();
+            let _ = self.listener.timed_wait(|_| {}, Duration::from_millis(20));
+        }
+    }
+
     /// Sleeps until an acknowledgement of at least `value` arrived; false on timeout.
     pub fn wait_for(&mut self, value: u64, timeout: Duration) -> Result<bool, BusError> {
         let deadline = Instant::now() + timeout;
@@ -158,9 +191,13 @@ impl AckSubscriber {
             if now >= deadline {
                 return Ok(false);
             }
-            if let Err(e) = self
-                .listener
-                .timed_wait(|_| {}, (deadline - now).min(Duration::from_millis(100)))
+            update_all(&self.publishers);
+            let waited = {
+                let _waiting = self.activity.wait_guard();
+                self.listener
+                    .timed_wait(|_| {}, (deadline - now).min(Duration::from_millis(100)))
+            };
+            if let Err(e) = waited
                 && !crate::subscriber::interrupted(&e)
             {
                 return Err(ipc("wait ack", &self.service.name, e));

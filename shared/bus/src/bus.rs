@@ -1,22 +1,49 @@
 //! The per-process bus handle: an iceoryx2 node plus the run prefix.
 
+use crate::activity::Activity;
+use crate::domain;
 use crate::error::{BusError, ipc};
+use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::service::attribute::{AttributeKey, AttributeValue, AttributeVerifier};
 use iceoryx2::service::port_factory::{event, publish_subscribe};
 use nfslam_msgs::TopicInfo;
+use std::cell::RefCell;
 use std::path::PathBuf;
+use std::rc::{Rc, Weak};
+use std::sync::Arc;
 use std::time::Duration;
 
-/// iceoryx2 service flavour used everywhere: inter-process, shared memory.
-pub(crate) type Ipc = ipc::Service;
+pub(crate) use crate::domain::Ipc;
 /// The iceoryx2 payload marker of a topic.
 pub(crate) type Fb<T> = iceoryx2::prelude::Flatbuffer<T>;
+/// The publishers of a process, so that an idle loop can hand their kept messages to readers
+/// that joined since their last send (see [`TopicOptions::history`]).
+pub(crate) type Registry = Rc<RefCell<Vec<Weak<dyn UpdateConnections>>>>;
+
+/// Lets every living publisher of `reg` connect readers that joined since its last send.
+pub(crate) fn update_all(reg: &Registry) {
+    reg.borrow_mut().retain(|w| match w.upgrade() {
+        Some(p) => {
+            let _ = p.update_connections();
+            true
+        }
+        None => false,
+    });
+}
+
 /// Opened pub/sub service of a topic.
 pub(crate) type PubSubService<T> = publish_subscribe::PortFactory<Ipc, Fb<T>, ()>;
 
 /// Largest buffer a reader may ask for (the recorder asks for it; services use less).
 pub const MAX_READER_BUFFER: usize = 16;
+
+/// Most messages a publisher keeps for late readers ([`TopicOptions::history`]).
+pub const MAX_HISTORY: usize = 16;
+
+/// How often a publisher waiting for a full reader buffer looks for dead readers of its run
+/// (and removes them, which ends the wait).
+pub const DEAD_READER_CHECK: Duration = Duration::from_millis(100);
 
 /// Attribute key holding the schema version of a topic's service.
 const VERSION_KEY: &str = "nfslam.schema_version";
@@ -30,8 +57,15 @@ pub struct TopicOptions {
     pub subscriber_buffer: usize,
     /// Initial shared-memory size reserved for one message (grows by powers of two).
     pub initial_message_bytes: usize,
-    /// How long a publisher waits for a full subscriber buffer before dropping that copy.
+    /// How long a publisher waits for a living reader's full buffer before dropping that
+    /// reader's copy (counted, never an error); `Duration::MAX`: as long as it takes. A dead
+    /// reader (its process gone) is removed from delivery within [`DEAD_READER_CHECK`] of the
+    /// publisher finding its buffer full, whatever this says.
     pub delivery_timeout: Duration,
+    /// Messages a reader asks for, per publisher, of those the publisher kept from before the
+    /// reader joined (every publisher keeps its last [`MAX_HISTORY`]): a restarted service or
+    /// recorder takes over what its predecessor may have been sent but not processed.
+    pub history: usize,
     /// Maximum subscribers of the topic (recorder, replay, services).
     pub max_subscribers: usize,
     /// Maximum publishers of the topic.
@@ -51,7 +85,14 @@ impl TopicOptions {
         Self {
             subscriber_buffer: 8,
             initial_message_bytes,
-            delivery_timeout: Duration::from_secs(10),
+            // Backpressure from a living reader is waited out (the watchdog kills a reader that
+            // is stuck); heartbeats are not worth waiting for.
+            delivery_timeout: if info.name == "health" {
+                Duration::from_secs(1)
+            } else {
+                Duration::MAX
+            },
+            history: 0,
             max_subscribers: 8,
             // Every process of a run publishes heartbeats (services, shape workers,
             // launcher tools); data topics have one producer, two during a handover.
@@ -66,6 +107,8 @@ pub struct Bus {
     prefix: String,
     schema_dir: PathBuf,
     incarnation: u64,
+    activity: Arc<Activity>,
+    publishers: Registry,
 }
 
 impl std::fmt::Debug for Bus {
@@ -83,8 +126,9 @@ impl Bus {
                 reason: "a run prefix must be non-empty and without spaces".into(),
             });
         }
-        let name = NodeName::new(node_name).map_err(|e| BusError::InvalidName {
-            name: node_name.into(),
+        let full = domain::node_name(prefix, node_name);
+        let name = NodeName::new(&full).map_err(|e| BusError::InvalidName {
+            name: full.clone(),
             reason: format!("{e:?}"),
         })?;
         let incarnation = match std::env::var(nfslam_msgs::INCARNATION_ENV) {
@@ -99,18 +143,40 @@ impl Bus {
                 })?,
         };
         set_log_level_from_env_or(LogLevel::Error);
+        let config = domain::config().map_err(|reason| BusError::Domain { reason })?;
         let node = NodeBuilder::new()
             .name(&name)
+            .config(config)
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<Ipc>()
             .map_err(|e| ipc("create node", node_name, e))?;
-        let schema_dir = std::env::temp_dir().join("nfslam-schemas");
+        let schema_dir = domain::ipc_dir()
+            .map_err(|reason| BusError::Domain { reason })?
+            .join("schemas");
         Ok(Self {
             node,
             prefix: prefix.to_string(),
             schema_dir,
             incarnation,
+            activity: Arc::new(Activity::default()),
+            publishers: Registry::default(),
         })
+    }
+
+    /// Hands the kept messages of this process's idle publishers to readers that joined since
+    /// their last send (the bus's waits do it; call it from a loop that waits otherwise).
+    pub fn update_connections(&self) {
+        update_all(&self.publishers);
+    }
+
+    pub(crate) fn registry(&self) -> Registry {
+        Rc::clone(&self.publishers)
+    }
+
+    /// What this process's main loop is doing (set by the bus operations that wait; read by
+    /// the heartbeat).
+    pub fn activity(&self) -> &Arc<Activity> {
+        &self.activity
     }
 
     /// This process's incarnation in the run (0, or the restart count the launcher passed in
@@ -137,15 +203,34 @@ impl Bus {
             info.version,
             nfslam_msgs::fingerprint(info.bfbs)
         ));
+        let err = |source| BusError::SchemaFile {
+            path: path.clone(),
+            source,
+        };
         if std::fs::read(&path).ok().as_deref() != Some(info.bfbs) {
-            let err = |source| BusError::SchemaFile {
-                path: path.clone(),
-                source,
-            };
+            use std::io::Write;
+            use std::os::unix::fs::OpenOptionsExt;
             std::fs::create_dir_all(&self.schema_dir).map_err(err)?;
             let tmp = path.with_extension(format!("tmp{}", std::process::id()));
-            std::fs::write(&tmp, info.bfbs).map_err(err)?;
+            // Owner-only, like every resource of the domain.
+            let mut file = std::fs::OpenOptions::new()
+                .write(true)
+                .create(true)
+                .truncate(true)
+                .mode(0o600)
+                .open(&tmp)
+                .map_err(err)?;
+            file.write_all(info.bfbs).map_err(err)?;
+            drop(file);
             std::fs::rename(&tmp, &path).map_err(err)?;
+        } else {
+            // A file an older build wrote with the umask's mode.
+            use std::os::unix::fs::PermissionsExt;
+            let mode = std::fs::metadata(&path).map_err(err)?.permissions().mode();
+            if mode & 0o077 != 0 {
+                std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600))
+                    .map_err(err)?;
+            }
         }
         FilePath::new(path.as_os_str().as_encoded_bytes()).map_err(|e| BusError::InvalidName {
             name: path.display().to_string(),
@@ -179,7 +264,7 @@ impl Bus {
             .flatbuffer_schema_path(&schema)
             .enable_safe_overflow(false)
             .subscriber_max_buffer_size(opts.subscriber_buffer.max(MAX_READER_BUFFER))
-            .history_size(0)
+            .history_size(MAX_HISTORY)
             .max_subscribers(opts.max_subscribers)
             .max_publishers(opts.max_publishers)
             .max_nodes(opts.max_subscribers + opts.max_publishers + 2);
@@ -229,37 +314,4 @@ impl Bus {
             .open_or_create()
             .map_err(|e| ipc("open event service", &name, e))
     }
-}
-
-/// Removes the shared-memory resources left behind by dead processes (e.g. after `kill -9`).
-/// Returns (cleaned, failed) node counts.
-pub fn cleanup_dead_nodes() -> (u64, u64) {
-    set_log_level_from_env_or(LogLevel::Error);
-    let config = iceoryx2::config::Config::global_config();
-    let mut cleaned = 0;
-    let mut failed = 0;
-    let _ = Node::<Ipc>::list(config, |state| {
-        if let NodeState::Dead(view) = state {
-            match view.blocking_remove_stale_resources(Duration::from_secs(1)) {
-                Ok(()) => cleaned += 1,
-                Err(_) => failed += 1,
-            }
-        }
-        CallbackProgression::Continue
-    });
-    (cleaned, failed)
-}
-
-/// Number of iceoryx2 nodes whose process died without cleaning up.
-pub fn dead_node_count() -> usize {
-    set_log_level_from_env_or(LogLevel::Error);
-    let config = iceoryx2::config::Config::global_config();
-    let mut dead = 0;
-    let _ = Node::<Ipc>::list(config, |state| {
-        if matches!(state, NodeState::Dead(_)) {
-            dead += 1;
-        }
-        CallbackProgression::Continue
-    });
-    dead
 }

@@ -67,6 +67,12 @@ pub enum BusError {
         /// Why.
         reason: String,
     },
+    /// The private shared-memory domain of this user cannot be set up.
+    #[error("shared memory: {reason}")]
+    Domain {
+        /// What is wrong.
+        reason: String,
+    },
     /// Writing the binary schema file failed.
     #[error("cannot write schema file {path}: {source}")]
     SchemaFile {

@@ -8,19 +8,26 @@
 //! - Each topic's service carries its schema version as an attribute and its binary schema as
 //!   the iceoryx2 type definition; a process built against another version gets
 //!   [`BusError::SchemaVersion`] on connect.
-//! - Backpressure: no overflow; a publisher waits for a full subscriber buffer up to a
-//!   configurable timeout, then drops that subscriber's copy and reports it
-//!   ([`BusError::Undelivered`]) instead of blocking forever on a dead reader.
+//! - Backpressure: no overflow; a publisher waits for a living reader with a full buffer (up to
+//!   [`TopicOptions::delivery_timeout`], then that reader's copy is dropped and counted, never
+//!   an error), and removes a dead reader (its process gone) within [`DEAD_READER_CHECK`].
+//! - Liveness: the bus operations that wait record it in the process's [`Activity`], which the
+//!   heartbeat thread ([`runtime::Heartbeat`]) reports.
+//! - Private shared memory and run-scoped cleanup: see [`domain`].
 
 mod ack;
+mod activity;
 mod bus;
+pub mod domain;
 mod error;
 mod publisher;
 pub mod runtime;
 mod subscriber;
 
 pub use ack::{AckPublisher, AckSubscriber};
-pub use bus::{Bus, MAX_READER_BUFFER, TopicOptions, cleanup_dead_nodes, dead_node_count};
+pub use activity::{Activity, ActivitySnapshot, WaitGuard};
+pub use bus::{Bus, DEAD_READER_CHECK, MAX_HISTORY, MAX_READER_BUFFER, TopicOptions};
+pub use domain::{cleanup_dead_nodes_of, cleanup_dead_runs, nodes, run_is_alive};
 pub use error::BusError;
 pub use publisher::{
     MessageMeta, Prepared, Publisher, RawMarker, RawPublisher, ShmBuilder, build_header,

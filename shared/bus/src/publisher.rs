@@ -1,6 +1,7 @@
 //! Publishers: typed (build in shared memory) and raw (republish recorded bytes verbatim).
 
-use crate::bus::{Bus, Fb, Ipc, PubSubService, TopicOptions};
+use crate::activity::Activity;
+use crate::bus::{Bus, DEAD_READER_CHECK, Fb, Ipc, PubSubService, TopicOptions};
 use crate::error::{BusError, ipc};
 use flatbuffers::{FlatBufferBuilder, WIPOffset};
 use iceoryx2::port::notifier::Notifier;
@@ -10,6 +11,7 @@ use iceoryx2::prelude::*;
 use iceoryx2::sample_mut_uninit::FlatbufferMemory;
 use iceoryx2::service::port_factory::event;
 use nfslam_msgs::{Header, HeaderArgs, InputRef, Topic, TopicInfo};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 /// The FlatBuffers builder a publisher hands out: it writes straight into shared memory.
@@ -35,12 +37,12 @@ struct Port<M: std::fmt::Debug + 'static> {
     info: &'static TopicInfo,
     service_name: String,
     service: PubSubService<M>,
-    publisher: IoxPublisher<Ipc, Fb<M>, ()>,
+    publisher: std::rc::Rc<IoxPublisher<Ipc, Fb<M>, ()>>,
     _event: event::PortFactory<Ipc>,
     notifier: Notifier<Ipc>,
     _wake_event: event::PortFactory<Ipc>,
     wake: Notifier<Ipc>,
-    timeout: Duration,
+    activity: Arc<Activity>,
     /// Bytes zeroed at the end of every loaned builder before a message is built.
     zero_len: usize,
     zeros: Vec<u8>,
@@ -51,13 +53,41 @@ impl<M: std::fmt::Debug + 'static> Port<M> {
         let service_name = bus.service_name(info.name);
         let service = bus.pubsub::<M>(info, opts)?;
         let timeout = opts.delivery_timeout;
+        let activity = Arc::clone(bus.activity());
+        let handler_activity = Arc::clone(&activity);
+        let run = bus.prefix().to_string();
+        let topic = info.name;
+        let last_check = Mutex::new(Instant::now());
         let publisher = service
             .publisher_builder()
             .initial_reserved_memory(opts.initial_message_bytes)
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .set_backpressure_handler(move |b: &BackpressureInfo| {
+                if b.retries == 0 {
+                    handler_activity.blocked(topic);
+                }
+                // A reader whose process died never empties its buffer: look for dead nodes of
+                // this run every DEAD_READER_CHECK and remove them (that disconnects the reader
+                // and ends the wait). A living reader is waited for (backpressure).
+                if let Ok(mut last) = last_check.lock()
+                    && last.elapsed() >= DEAD_READER_CHECK
+                {
+                    let (removed, _) = crate::domain::cleanup_dead_nodes_of(&run);
+                    if !removed.is_empty() {
+                        tracing::warn!(
+                            "topic {topic}: removed dead reader node(s) {} of the run",
+                            removed.join(", ")
+                        );
+                    }
+                    *last = Instant::now();
+                }
                 if b.elapsed_time >= timeout {
-                    BackpressureAction::DiscardDataAndFail
+                    tracing::warn!(
+                        "topic {topic}: a reader took no message for {:.1} s; its copy is dropped",
+                        b.elapsed_time.as_secs_f64()
+                    );
+                    handler_activity.undelivered();
+                    BackpressureAction::DiscardData
                 } else {
                     // A full reader buffer: back off instead of spinning.
                     std::thread::sleep(Duration::from_micros(100));
@@ -66,6 +96,10 @@ impl<M: std::fmt::Debug + 'static> Port<M> {
             })
             .create()
             .map_err(|e| ipc("create publisher", &service_name, e))?;
+        let publisher = std::rc::Rc::new(publisher);
+        let weak: std::rc::Weak<dyn iceoryx2::port::update_connections::UpdateConnections> =
+            std::rc::Rc::downgrade(&publisher) as _;
+        bus.registry().borrow_mut().push(weak);
         let event = bus.event(info)?;
         let notifier = event
             .notifier_builder()
@@ -85,7 +119,7 @@ impl<M: std::fmt::Debug + 'static> Port<M> {
             notifier,
             _wake_event: wake_event,
             wake,
-            timeout,
+            activity,
             zero_len: opts.initial_message_bytes.saturating_sub(4096).max(1024),
             zeros: Vec::new(),
         })
@@ -114,22 +148,12 @@ impl<M: std::fmt::Debug + 'static> Port<M> {
     fn send(
         &self,
         sample: iceoryx2::sample_mut::SampleMut<Ipc, Fb<M>, ()>,
-        seq: u64,
+        _seq: u64,
     ) -> Result<(), BusError> {
-        match sample.send() {
-            Ok(_) => {}
-            Err(e) => {
-                let detail = format!("{e:?}");
-                if detail.contains("Deliver") || detail.contains("Backpressure") {
-                    return Err(BusError::Undelivered {
-                        topic: self.info.name.into(),
-                        seq,
-                        timeout_ms: self.timeout.as_millis() as u64,
-                    });
-                }
-                return Err(ipc("send", &self.service_name, e));
-            }
-        }
+        let sent = sample.send();
+        self.activity.busy();
+        sent.map_err(|e| ipc("send", &self.service_name, e))?;
+        self.activity.step();
         self.notifier
             .notify()
             .map_err(|e| ipc("notify", &self.service_name, e))?;
@@ -144,6 +168,7 @@ impl<M: std::fmt::Debug + 'static> Port<M> {
     }
 
     fn wait_for_subscribers(&self, n: usize, timeout: Duration) -> bool {
+        let _waiting = self.activity.wait_guard();
         let start = Instant::now();
         while self.subscribers() < n {
             if start.elapsed() >= timeout {

@@ -1,13 +1,15 @@
 //! What every service process needs around the bus: a shutdown flag set by SIGINT/SIGTERM
-//! and a once-per-second Health heartbeat for the supervisor.
+//! and a once-per-second Health heartbeat for the supervisor, sent by a thread of its own.
 
+use crate::activity::Activity;
 use crate::bus::Bus;
 use crate::error::BusError;
 use crate::publisher::{MessageMeta, Publisher};
 use nfslam_msgs::markers::HealthTopic;
 use nfslam_msgs::{Health, HealthArgs, ServiceState};
-use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 /// Environment variable selecting the log format of every process (`plain` or `json`); the
@@ -49,6 +51,68 @@ static LOG_FORMAT: std::sync::OnceLock<LogFormat> = std::sync::OnceLock::new();
 /// The format this process logs in (set by [`init_logging`]; plain before).
 pub fn log_format() -> LogFormat {
     LOG_FORMAT.get().copied().unwrap_or_default()
+}
+
+/// Environment variable the launcher sets for a restarted service: the run's recording
+/// (first segment), from which a stateful service rebuilds its state (see `nfslam_record::
+/// resume`).
+pub const RESUME_RECORDING_ENV: &str = "NFSLAM_RESUME_RECORDING";
+
+/// Environment variable `nfslam replay` sets with [`RESUME_RECORDING_ENV`]: rebuild from
+/// exactly this many of the predecessors' recorded final outputs (what the restarted service
+/// used in the run, from its heartbeats), not from whatever the recording holds.
+pub const RESUME_OUTPUTS_ENV: &str = "NFSLAM_RESUME_OUTPUTS";
+
+/// Environment variable the launcher sets (to `1`) for a service restarted after its
+/// predecessor exited with an error (not killed by a signal): the input it was working on made
+/// it fail, so a service whose outputs are optional for its readers (the detector) skips that
+/// one input instead of failing on it again. Services every frame depends on (front-end,
+/// mapper) retry it, and fail for good if it fails again.
+pub const RESUME_SKIP_FAILED_ENV: &str = "NFSLAM_RESUME_SKIP_FAILED";
+
+/// Environment variable set (to `1`) when the source declares each frame's inputs complete
+/// (`control/complete`: an MCAP source, `nfslam replay`): a service waiting for an optional
+/// input of a frame then waits for that declaration instead of a wall-clock timeout, so what
+/// it decides does not depend on timing.
+pub const COMPLETE_INPUTS_ENV: &str = "NFSLAM_COMPLETE_INPUTS";
+
+/// How a restarted service resumes (read from the environment the launcher or replay set).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ResumeFrom {
+    /// The run's recording (first segment).
+    pub recording: std::path::PathBuf,
+    /// Rebuild from exactly this many predecessor final outputs (replay); `None`: from every
+    /// one the recording holds now (a live restart).
+    pub outputs: Option<u64>,
+    /// Skip the first input the predecessor had not finished: it made the predecessor fail.
+    pub skip_failed: bool,
+}
+
+impl ResumeFrom {
+    /// The resume instructions of this process, if it is a restarted incarnation.
+    pub fn from_env() -> Option<Self> {
+        let incarnation = std::env::var(nfslam_msgs::INCARNATION_ENV)
+            .ok()
+            .and_then(|v| v.parse::<u64>().ok())
+            .unwrap_or(0);
+        if incarnation == 0 {
+            return None;
+        }
+        let recording = std::env::var_os(RESUME_RECORDING_ENV)?;
+        let outputs = std::env::var(RESUME_OUTPUTS_ENV)
+            .ok()
+            .and_then(|v| v.parse::<u64>().ok());
+        Some(Self {
+            recording: recording.into(),
+            outputs,
+            skip_failed: std::env::var(RESUME_SKIP_FAILED_ENV).is_ok_and(|v| v == "1"),
+        })
+    }
+}
+
+/// Whether the source declares each frame's inputs complete ([`COMPLETE_INPUTS_ENV`]).
+pub fn complete_inputs_declared() -> bool {
+    std::env::var(COMPLETE_INPUTS_ENV).is_ok_and(|v| v == "1")
 }
 
 /// Logs to stderr with `tracing`, level from `RUST_LOG` (default `info`), format from
@@ -147,12 +211,31 @@ pub struct Counters {
     pub dropped: u64,
 }
 
-/// Publishes a Health message at most once per period.
+/// What the next heartbeat says, set by the main loop.
+#[derive(Clone, Debug)]
+struct Beat {
+    state: ServiceState,
+    counters: Counters,
+    message: String,
+    resumed_outputs: i64,
+}
+
+enum Request {
+    /// Publish now, then answer.
+    Now(mpsc::Sender<Result<(), String>>),
+    Stop,
+}
+
+/// Publishes a Health message once per second from a thread of its own, so that a service
+/// keeps beating while its main loop waits for input or for a reader (backpressure). The
+/// heartbeat carries the main loop's [`Activity`] and progress: the launcher's watchdog kills
+/// a service whose beats stop (frozen process) or that stays busy without progress, never one
+/// that waits (ARCHITECTURE.md, "Liveness").
 pub struct Heartbeat {
-    publisher: Publisher<HealthTopic>,
     service: String,
-    period: Duration,
-    last: Option<Instant>,
+    beat: Arc<Mutex<Beat>>,
+    requests: mpsc::Sender<Request>,
+    thread: Option<std::thread::JoinHandle<()>>,
 }
 
 impl std::fmt::Debug for Heartbeat {
@@ -163,52 +246,189 @@ impl std::fmt::Debug for Heartbeat {
     }
 }
 
+/// The beating thread: its own node (`<prefix>/<service>.heartbeat`) and Health publisher.
+fn beat_loop(
+    publisher: &mut Publisher<HealthTopic>,
+    service: &str,
+    beat: &Mutex<Beat>,
+    activity: &Activity,
+    requests: &mpsc::Receiver<Request>,
+    period: Duration,
+) {
+    let started = Instant::now();
+    let publish = |publisher: &mut Publisher<HealthTopic>| -> Result<(), BusError> {
+        let b = beat
+            .lock()
+            .map(|b| b.clone())
+            .map_err(|_| BusError::Domain {
+                reason: "heartbeat state poisoned".into(),
+            })?;
+        let a = activity.snapshot();
+        let meta = MessageMeta {
+            frame_id: 0,
+            // Stamps of heartbeats: monotonic time since the heartbeat started.
+            stamp_ns: started.elapsed().as_nanos() as u64,
+            inputs: &[],
+        };
+        publisher.publish(&meta, |fbb, header| {
+            let service = fbb.create_string(service);
+            let message = fbb.create_string(&b.message);
+            let blocked_on = fbb.create_string(a.blocked_on);
+            Health::create(
+                fbb,
+                &HealthArgs {
+                    header: Some(header),
+                    service: Some(service),
+                    pid: std::process::id(),
+                    state: b.state,
+                    processed: b.counters.processed,
+                    published: b.counters.published,
+                    dropped: b.counters.dropped,
+                    message: Some(message),
+                    activity: a.kind,
+                    activity_ms: a.for_ms,
+                    progress: a.progress,
+                    blocked_on: Some(blocked_on),
+                    undelivered: a.undelivered,
+                    resumed_outputs: b.resumed_outputs,
+                },
+            )
+        })?;
+        Ok(())
+    };
+    let mut next = Instant::now();
+    loop {
+        let wait = next.saturating_duration_since(Instant::now());
+        match requests.recv_timeout(wait) {
+            Ok(Request::Now(answer)) => {
+                let _ = answer.send(publish(publisher).map_err(|e| e.to_string()));
+                next = Instant::now() + period;
+            }
+            Ok(Request::Stop) | Err(mpsc::RecvTimeoutError::Disconnected) => return,
+            Err(mpsc::RecvTimeoutError::Timeout) => {
+                if let Err(e) = publish(publisher) {
+                    tracing::warn!("heartbeat not sent: {e}");
+                }
+                next = Instant::now() + period;
+            }
+        }
+    }
+}
+
 impl Heartbeat {
-    /// Heartbeat of `service`, once per second.
+    /// Heartbeat of `service` in the run of `bus`, once per second, reporting `bus`'s activity.
     pub fn new(bus: &Bus, service: &str) -> Result<Self, BusError> {
+        let beat = Arc::new(Mutex::new(Beat {
+            state: ServiceState::Starting,
+            counters: Counters::default(),
+            message: String::new(),
+            resumed_outputs: -1,
+        }));
+        let (tx, rx) = mpsc::channel();
+        let (ready_tx, ready_rx) = mpsc::channel();
+        let prefix = bus.prefix().to_string();
+        let name = service.to_string();
+        let activity = Arc::clone(bus.activity());
+        let shared = Arc::clone(&beat);
+        let thread = std::thread::Builder::new()
+            .name("heartbeat".into())
+            .spawn(move || {
+                let setup = Bus::new(&prefix, &format!("{name}.heartbeat")).and_then(|b| {
+                    Publisher::<HealthTopic>::with_defaults(&b, &name).map(|p| (b, p))
+                });
+                let (_bus, mut publisher) = match setup {
+                    Ok(x) => {
+                        let _ = ready_tx.send(Ok(()));
+                        x
+                    }
+                    Err(e) => {
+                        let _ = ready_tx.send(Err(e));
+                        return;
+                    }
+                };
+                beat_loop(
+                    &mut publisher,
+                    &name,
+                    &shared,
+                    &activity,
+                    &rx,
+                    Duration::from_secs(1),
+                );
+            })
+            .map_err(|e| BusError::Domain {
+                reason: format!("cannot start the heartbeat thread: {e}"),
+            })?;
+        match ready_rx.recv() {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => return Err(e),
+            Err(_) => {
+                return Err(BusError::Domain {
+                    reason: "the heartbeat thread ended during start-up".into(),
+                });
+            }
+        }
         Ok(Self {
-            publisher: Publisher::with_defaults(bus, service)?,
             service: service.to_string(),
-            period: Duration::from_secs(1),
-            last: None,
+            beat,
+            requests: tx,
+            thread: Some(thread),
         })
     }
 
-    /// Publishes when a period has passed since the last beat.
-    pub fn tick(&mut self, state: ServiceState, c: Counters) -> Result<(), BusError> {
-        if self.last.is_some_and(|t| t.elapsed() < self.period) {
-            return Ok(());
+    fn set(&self, state: ServiceState, c: Counters, message: Option<&str>) {
+        if let Ok(mut b) = self.beat.lock() {
+            b.state = state;
+            b.counters = c;
+            if let Some(m) = message {
+                b.message = m.to_string();
+            }
         }
-        self.beat(state, c, "")
     }
 
-    /// Publishes now (state changes, final counters).
+    /// Updates what the next beat reports (the thread beats once per second).
+    pub fn tick(&mut self, state: ServiceState, c: Counters) -> Result<(), BusError> {
+        self.set(state, c, None);
+        Ok(())
+    }
+
+    /// Records that this incarnation rebuilt its state by re-running the inputs of the first
+    /// `outputs` recorded final outputs of its predecessors (reported in every later beat and
+    /// so recorded: replay restarts the service the same way).
+    pub fn set_resumed_outputs(&mut self, outputs: u64) {
+        if let Ok(mut b) = self.beat.lock() {
+            b.resumed_outputs = outputs as i64;
+        }
+    }
+
+    /// Publishes now (state changes, final counters) and waits until the beat is sent.
     pub fn beat(
         &mut self,
         state: ServiceState,
         c: Counters,
         message: &str,
     ) -> Result<(), BusError> {
-        self.last = Some(Instant::now());
-        let service = self.service.clone();
-        self.publisher
-            .publish(&MessageMeta::default(), |fbb, header| {
-                let service = fbb.create_string(&service);
-                let message = fbb.create_string(message);
-                Health::create(
-                    fbb,
-                    &HealthArgs {
-                        header: Some(header),
-                        service: Some(service),
-                        pid: std::process::id(),
-                        state,
-                        processed: c.processed,
-                        published: c.published,
-                        dropped: c.dropped,
-                        message: Some(message),
-                    },
-                )
-            })?;
-        Ok(())
+        self.set(state, c, Some(message));
+        let (tx, rx) = mpsc::channel();
+        let gone = || BusError::Domain {
+            reason: "the heartbeat thread is gone".into(),
+        };
+        self.requests.send(Request::Now(tx)).map_err(|_| gone())?;
+        match rx.recv_timeout(Duration::from_secs(5)) {
+            Ok(Ok(())) => Ok(()),
+            Ok(Err(reason)) => {
+                tracing::warn!("heartbeat not sent: {reason}");
+                Ok(())
+            }
+            Err(_) => Err(gone()),
+        }
+    }
+}
+
+impl Drop for Heartbeat {
+    fn drop(&mut self) {
+        let _ = self.requests.send(Request::Stop);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
     }
 }

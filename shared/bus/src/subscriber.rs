@@ -1,6 +1,7 @@
 //! Subscribers: typed (verified root read in place) and raw (bytes of any topic).
 
-use crate::bus::{Bus, Fb, Ipc, PubSubService, TopicOptions};
+use crate::activity::Activity;
+use crate::bus::{Bus, Fb, Ipc, PubSubService, Registry, TopicOptions, update_all};
 use crate::error::{BusError, ipc};
 use crate::publisher::RawMarker;
 use iceoryx2::port::listener::Listener;
@@ -10,6 +11,7 @@ use iceoryx2::service::port_factory::PortFactory as _;
 use iceoryx2::service::port_factory::event;
 use nfslam_msgs::{HeaderView, Topic, TopicInfo};
 use std::marker::PhantomData;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// A received message, still in shared memory.
@@ -46,15 +48,19 @@ struct Port<M: std::fmt::Debug + 'static> {
     subscriber: IoxSubscriber<Ipc, Fb<M>, ()>,
     _event: event::PortFactory<Ipc>,
     listener: Listener<Ipc>,
+    activity: Arc<Activity>,
+    publishers: Registry,
 }
 
 impl<M: std::fmt::Debug + 'static> Port<M> {
     fn new(bus: &Bus, info: &'static TopicInfo, opts: &TopicOptions) -> Result<Self, BusError> {
         let service_name = bus.service_name(info.name);
         let service = bus.pubsub::<M>(info, opts)?;
+        // Without an explicit request iceoryx2 hands a new reader every kept message.
         let subscriber = service
             .subscriber_builder()
             .buffer_size(opts.subscriber_buffer)
+            .history_request(opts.history.min(opts.subscriber_buffer))
             .create()
             .map_err(|e| ipc("create subscriber", &service_name, e))?;
         let event = bus.event(info)?;
@@ -69,6 +75,8 @@ impl<M: std::fmt::Debug + 'static> Port<M> {
             subscriber,
             _event: event,
             listener,
+            activity: Arc::clone(bus.activity()),
+            publishers: bus.registry(),
         })
     }
 
@@ -81,6 +89,7 @@ impl<M: std::fmt::Debug + 'static> Port<M> {
         else {
             return Ok(None);
         };
+        self.activity.step();
         let received = Received { sample };
         let header =
             (self.info.header_of)(received.bytes()).map_err(|e| BusError::InvalidPayload {
@@ -104,7 +113,12 @@ impl<M: std::fmt::Debug + 'static> Port<M> {
             if now >= deadline {
                 return Ok(None);
             }
-            if let Err(e) = self.listener.timed_wait(|_| {}, deadline - now) {
+            update_all(&self.publishers);
+            let waited = {
+                let _waiting = self.activity.wait_guard();
+                self.listener.timed_wait(|_| {}, deadline - now)
+            };
+            if let Err(e) = waited {
                 // A signal (e.g. SIGTERM asking us to drain) interrupts the wait: not an error.
                 if !interrupted(&e) {
                     return Err(ipc("wait", &self.service_name, e));
@@ -138,9 +152,16 @@ impl<T: Topic> Subscriber<T> {
         })
     }
 
-    /// Subscribes with the topic's default options.
+    /// Subscribes with the topic's default options; a restarted service (incarnation > 0)
+    /// also asks every publisher for the messages it kept (its predecessor may have held them
+    /// unfinished).
     pub fn with_defaults(bus: &Bus) -> Result<Self, BusError> {
-        Self::new(bus, &TopicOptions::for_topic(T::INFO))
+        let mut opts = TopicOptions::for_topic(T::INFO);
+        if bus.incarnation() > 0 {
+            opts.subscriber_buffer = crate::bus::MAX_READER_BUFFER;
+            opts.history = crate::bus::MAX_HISTORY.min(opts.subscriber_buffer);
+        }
+        Self::new(bus, &opts)
     }
 
     /// The next message if one is waiting.
@@ -203,9 +224,13 @@ impl RawSubscriber {
 }
 
 /// Sleeps until anything is published in the run, or `timeout` passes (multi-topic readers).
+/// While it sleeps the process counts as waiting (not stuck), and before it sleeps the
+/// process's idle publishers hand their kept messages to readers that joined meanwhile.
 pub struct RunWaiter {
     _event: event::PortFactory<Ipc>,
     listener: Listener<Ipc>,
+    activity: Arc<Activity>,
+    publishers: Registry,
 }
 
 impl std::fmt::Debug for RunWaiter {
@@ -225,11 +250,15 @@ impl RunWaiter {
         Ok(Self {
             _event: event,
             listener,
+            activity: Arc::clone(bus.activity()),
+            publishers: bus.registry(),
         })
     }
 
     /// Sleeps until a publish happens in the run or `timeout` passes; true when woken.
     pub fn wait(&self, timeout: Duration) -> Result<bool, BusError> {
+        update_all(&self.publishers);
+        let _waiting = self.activity.wait_guard();
         match self.listener.timed_wait(|_| {}, timeout) {
             Ok(n) => Ok(n > 0),
             // A signal (e.g. SIGTERM asking us to drain) interrupts the wait: not an error.

@@ -140,7 +140,7 @@ pub mod markers {
         ShapeJobTopic => ShapeJob, ShapeJob, "shape_job", "shape_job", v 2, 0x5dbc713613a18fd8;
         ShapeResultTopic => ShapeResult, ShapeResult, "shape_result", "shape_result", v 2, 0x554770d2698d0e6c;
         ObjectUpdateTopic => ObjectUpdate, ObjectUpdate, "object_update", "object_update", v 2, 0xa931ebba369b9ffc;
-        HealthTopic => Health, Health, "health", "health", v 1, 0x633e31af9b2b48ad;
+        HealthTopic => Health, Health, "health", "health", v 2, 0x476772aa9dff5681;
     }
 }
 

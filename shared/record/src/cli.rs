@@ -1,4 +1,5 @@
-//! `nfslam inspect RUN.mcap [--json]`: summarise a recording.
+//! `nfslam inspect RUN.mcap [--json]`: summarise a recording; `nfslam recover IN OUT`: a
+//! finished copy of a recording the recorder did not finish.
 
 use crate::{InspectSummary, Recording};
 use std::fmt::Write as _;
@@ -7,7 +8,8 @@ use std::path::PathBuf;
 /// Arguments of `nfslam inspect`.
 #[derive(Debug, clap::Args)]
 pub struct InspectArgs {
-    /// The recording (MCAP file written by the recorder).
+    /// The recording (MCAP file written by the recorder; its later segments `run.1.mcap`, ...
+    /// are read with it).
     pub recording: PathBuf,
     /// Print the summary as JSON instead of a table.
     #[arg(long)]
@@ -19,6 +21,9 @@ pub struct InspectArgs {
 /// stderr); they do not make the command fail.
 pub fn inspect(args: InspectArgs) -> anyhow::Result<()> {
     let rec = Recording::open(&args.recording)?;
+    for w in rec.warnings() {
+        eprintln!("warning: {w}");
+    }
     let summary = rec.summary()?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
@@ -30,6 +35,46 @@ pub fn inspect(args: InspectArgs) -> anyhow::Result<()> {
             "warning: {}: {} sequence gap(s) in the recording",
             args.recording.display(),
             summary.gaps.len()
+        );
+    }
+    Ok(())
+}
+
+/// Arguments of `nfslam recover`.
+#[derive(Debug, clap::Args)]
+pub struct RecoverArgs {
+    /// The recording to recover (one file, e.g. cut by a crash or a full disk).
+    pub input: PathBuf,
+    /// The finished copy to write.
+    pub output: PathBuf,
+    /// Print the report as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Runs `nfslam recover`: writes a finished copy of every complete chunk of the input.
+pub fn recover(args: RecoverArgs) -> anyhow::Result<()> {
+    let r = crate::recover::recover(&args.input, &args.output)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+    } else {
+        if let Some(w) = &r.warning {
+            eprintln!("warning: {w}");
+        }
+        println!(
+            "{} -> {}: {} messages ({} bytes read{})",
+            r.input.display(),
+            r.output.display(),
+            r.messages,
+            r.bytes_read,
+            if r.input_finished {
+                ", the input was finished".to_string()
+            } else {
+                format!(
+                    ", {} bytes after the last complete chunk dropped",
+                    r.bytes_dropped
+                )
+            }
         );
     }
     Ok(())
@@ -51,6 +96,18 @@ pub fn render(s: &InspectSummary) -> String {
     let mut o = String::new();
     let mb = |b: u64| b as f64 / (1 << 20) as f64;
     let _ = writeln!(o, "file      {} ({:.1} MiB)", s.file, mb(s.file_bytes));
+    if s.segments.len() > 1 || s.segments.iter().any(|g| !g.finished) {
+        for g in &s.segments {
+            let _ = writeln!(
+                o,
+                "segment   {} ({:.1} MiB, {} messages{})",
+                g.file,
+                mb(g.bytes),
+                g.messages,
+                if g.finished { "" } else { ", not finished" }
+            );
+        }
+    }
     if let Some(run) = &s.run {
         let _ = writeln!(o, "source    {}", run.source);
         let first_line = run.config.lines().next().unwrap_or("");

@@ -35,8 +35,7 @@ pub enum RecordError {
     },
     /// The file was cut short (no footer / end magic): the recorder did not finish it.
     #[error(
-        "{}: truncated MCAP file ({len} bytes): {detail}; the recorder did not finish it \
-         (`mcap recover` may salvage the complete chunks)",
+        "{}: truncated MCAP file ({len} bytes): {detail}; the recorder did not finish it",
         path.display()
     )]
     Truncated {
@@ -115,10 +114,23 @@ impl RecordError {
         what: impl Into<String>,
         e: mcap::McapError,
     ) -> Self {
-        RecordError::Mcap {
-            path: path.to_path_buf(),
-            what: what.into(),
-            source: e,
+        match e {
+            // An I/O error (a full disk) stays one, so that callers can tell it apart.
+            mcap::McapError::Io(source) => RecordError::Io {
+                path: path.to_path_buf(),
+                op: "write recording",
+                source,
+            },
+            e => RecordError::Mcap {
+                path: path.to_path_buf(),
+                what: what.into(),
+                source: e,
+            },
         }
+    }
+
+    /// Whether this is a write that failed because the disk (or quota) is full.
+    pub fn is_disk_full(&self) -> bool {
+        matches!(self, RecordError::Io { source, .. } if crate::writer::is_disk_full(source))
     }
 }

@@ -18,6 +18,13 @@
 //!   (channel metadata `nfslam.pixels`), put back by the reader: see [`images`].
 //! - Zstd chunks of ~4 MB (single-threaded compression at a fixed level, so the bytes do not
 //!   depend on the machine), message indexes, chunk indexes, statistics, summary offsets.
+//!   The recorder also closes a chunk once it is a second old and whenever it owes an
+//!   acknowledgement, syncing it to disk: a crash loses at most the open chunk, and the reader
+//!   recovers every closed one ([`Recording::warnings`], `nfslam recover`).
+//! - A restarted recorder writes a new *segment* of the same recording ([`segment_path`]);
+//!   opening the first segment reads them all.
+//! - Limits: no record or chunk over [`MAX_CHUNK_BYTES`], no message over
+//!   [`MAX_MESSAGE_BYTES`] (a crafted file cannot exhaust memory).
 //!
 //! Messages are kept in recording order; the writer detects sequence gaps per
 //! (topic, producer) and so does the reader, from the recorded sequence numbers.
@@ -30,12 +37,19 @@ pub mod foxglove_channels;
 mod gaps;
 pub mod images;
 mod reader;
+pub mod recover;
+pub mod resume;
+mod segment;
 mod writer;
 
 pub use error::RecordError;
 pub use gaps::{Gap, GapTracker, Restart};
-pub use reader::{ChannelSummary, InspectSummary, RecordedMessage, Recording, TopicSummary};
-pub use writer::{RecordingStats, RecordingWriter, WriterOptions};
+pub use reader::{
+    ChannelSummary, InspectSummary, RecordedMessage, Recording, SegmentSummary, TopicSummary,
+    run_segments, segment_path,
+};
+pub use segment::{MAX_CHUNK_BYTES, MAX_MESSAGE_BYTES};
+pub use writer::{RecordingStats, RecordingWriter, WriterOptions, is_disk_full};
 
 /// Name of the MCAP metadata record holding [`RunInfo`].
 pub const RUN_METADATA: &str = "nfslam.run";

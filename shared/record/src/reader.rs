@@ -1,11 +1,17 @@
 //! Reading a recording back: checked open, messages in recording order, inspect summary.
+//!
+//! A recording is one MCAP file, or several *segments* when the recorder was restarted during
+//! the run (`run.mcap`, `run.1.mcap`, `run.2.mcap`, ...: [`segment_path`]). Opening the first
+//! opens the run: its later segments are found next to it and read after it, as one sequence
+//! of messages. A segment the recorder did not finish is read up to its last complete chunk,
+//! with a warning ([`Recording::warnings`]).
 
 use crate::error::RecordError;
 use crate::gaps::{Gap, GapTracker};
+use crate::segment::Segment;
 use crate::{FLATBUFFER, META_SCHEMA_VERSION, META_TOPIC_ID, RUN_METADATA, RunInfo};
 use nfslam_msgs::{HeaderView, TopicInfo, topic_by_name};
 use std::collections::BTreeMap;
-use std::io::{Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 
 /// One NF-SLAM message of a recording.
@@ -19,14 +25,48 @@ pub struct RecordedMessage {
     pub bytes: Vec<u8>,
 }
 
-/// An opened, checked recording. Only the summary section is held in memory; messages are
-/// streamed from the file and decompressed chunk by chunk as they are visited, so a recording of
-/// a long test drive costs one chunk of memory, not its size.
-pub struct Recording {
-    path: PathBuf,
-    /// File size in bytes.
-    len: u64,
-    summary: mcap::Summary,
+/// Path of segment `k` of the recording whose first segment is `first` (`run.mcap` ->
+/// `run.1.mcap`, `run.2.mcap`, ...); `k = 0` is `first` itself.
+pub fn segment_path(first: &Path, k: u32) -> PathBuf {
+    if k == 0 {
+        return first.to_path_buf();
+    }
+    let stem = first
+        .file_stem()
+        .map_or_else(String::new, |s| s.to_string_lossy().into_owned());
+    first.with_file_name(format!("{stem}.{k}.mcap"))
+}
+
+/// The segments of the run starting at `path`: `path` and every later segment next to it.
+/// `path` may itself be a later segment (`run.2.mcap`): the run is then read from it on.
+pub fn run_segments(path: &Path) -> Vec<PathBuf> {
+    let name = path
+        .file_name()
+        .map_or_else(String::new, |s| s.to_string_lossy().into_owned());
+    // `run.2.mcap` is segment 2 of `run.mcap`.
+    let (first, from) = match name.strip_suffix(".mcap").and_then(|s| s.rsplit_once('.')) {
+        Some((stem, k)) if !stem.is_empty() && k.parse::<u32>().is_ok_and(|k| k > 0) => (
+            path.with_file_name(format!("{stem}.mcap")),
+            k.parse::<u32>().expect("checked"),
+        ),
+        _ => (path.to_path_buf(), 0),
+    };
+    let mut out = vec![path.to_path_buf()];
+    let mut k = from + 1;
+    loop {
+        let next = segment_path(&first, k);
+        if !next.is_file() {
+            break;
+        }
+        out.push(next);
+        k += 1;
+    }
+    out
+}
+
+/// One file of a recording, as opened.
+struct OpenSegment {
+    segment: Segment,
     run: Option<RunInfo>,
     /// NF-SLAM channels by MCAP channel id.
     nfslam: BTreeMap<u16, &'static TopicInfo>,
@@ -44,13 +84,34 @@ struct PendingFrame {
     missing: [bool; 2],
 }
 
+/// An opened, checked recording (one or several segments). Only the summaries are held in
+/// memory; messages are streamed from the files and decompressed chunk by chunk as they are
+/// visited, so a recording of a long test drive costs one chunk of memory, not its size.
+pub struct Recording {
+    path: PathBuf,
+    segments: Vec<OpenSegment>,
+}
+
 impl std::fmt::Debug for Recording {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Recording")
             .field("path", &self.path)
-            .field("bytes", &self.len)
+            .field("segments", &self.segments.len())
             .finish()
     }
+}
+
+/// One segment in an inspect summary.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct SegmentSummary {
+    /// The file.
+    pub file: String,
+    /// Its size in bytes.
+    pub bytes: u64,
+    /// Whether the recorder finished it (else it was read up to its last complete chunk).
+    pub finished: bool,
+    /// Messages it holds (NF-SLAM and Foxglove).
+    pub messages: u64,
 }
 
 /// One NF-SLAM topic of a recording.
@@ -135,6 +196,10 @@ pub struct InspectSummary {
     pub gaps: Vec<Gap>,
     /// Producers that were restarted during the run (a new incarnation, not a loss).
     pub restarts: Vec<crate::gaps::Restart>,
+    /// The files of the recording, in order (several when the recorder was restarted).
+    pub segments: Vec<SegmentSummary>,
+    /// What could be read only in part (unfinished segments).
+    pub warnings: Vec<String>,
 }
 
 fn min_opt(a: Option<u64>, b: u64) -> Option<u64> {
@@ -144,54 +209,127 @@ fn max_opt(a: Option<u64>, b: u64) -> Option<u64> {
     Some(a.map_or(b, |a| a.max(b)))
 }
 
-/// Reads into `buf` until it is full or the file ends; the number of bytes read.
-fn read_up_to(r: &mut impl Read, buf: &mut [u8]) -> std::io::Result<usize> {
-    let mut n = 0;
-    while n < buf.len() {
-        match r.read(&mut buf[n..]) {
-            Ok(0) => break,
-            Ok(k) => n += k,
-            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
-            Err(e) => return Err(e),
+/// Checks the channels of one segment against this build's registry and reads its run
+/// metadata.
+fn check_segment(segment: Segment) -> Result<OpenSegment, RecordError> {
+    let p = || segment.path.clone();
+    let summary = &segment.summary;
+    let mut run = None;
+    for idx in &summary.metadata_indexes {
+        if idx.name != RUN_METADATA {
+            continue;
         }
+        let m = read_metadata(&segment, idx).map_err(|detail| RecordError::Corrupt {
+            path: p(),
+            detail: format!("metadata record {RUN_METADATA}: {detail}"),
+        })?;
+        let get = |k: &str| m.metadata.get(k).cloned().unwrap_or_default();
+        run = Some(RunInfo {
+            source: get("source"),
+            config: get("config"),
+        });
     }
-    Ok(n)
-}
-
-/// The summary section, read from the end of the file with the mcap crate's sans-io reader.
-fn read_summary(file: &mut std::fs::File, len: u64) -> Result<Option<mcap::Summary>, String> {
-    use mcap::sans_io::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
-    let opts = SummaryReaderOptions::default().with_file_size(len);
-    let mut reader = SummaryReader::new_with_options(opts);
-    while let Some(event) = reader.next_event() {
-        match event.map_err(|e| e.to_string())? {
-            SummaryReadEvent::ReadRequest(n) => {
-                let got = read_up_to(file, reader.insert(n)).map_err(|e| e.to_string())?;
-                reader.notify_read(got);
-            }
-            SummaryReadEvent::SeekRequest(to) => {
-                let at = file.seek(to).map_err(|e| e.to_string())?;
-                reader.notify_seeked(at);
-            }
+    let mut nfslam = BTreeMap::new();
+    let mut channels: Vec<_> = summary.channels.values().collect();
+    channels.sort_by_key(|c| c.id);
+    for c in channels {
+        let is_nfslam = c.message_encoding == FLATBUFFER
+            || c.metadata.contains_key(META_TOPIC_ID)
+            || c.metadata.contains_key(META_SCHEMA_VERSION);
+        if !is_nfslam {
+            continue;
         }
+        let bad = |detail: String| RecordError::BadChannel {
+            path: p(),
+            channel: c.topic.clone(),
+            detail,
+        };
+        let name = c.topic.strip_prefix('/').unwrap_or(&c.topic);
+        let info =
+            topic_by_name(name).ok_or_else(|| bad("not an NF-SLAM topic of this build".into()))?;
+        let schema = c
+            .schema
+            .as_ref()
+            .ok_or_else(|| bad("flatbuffer channel without a schema".into()))?;
+        if schema.name != info.schema_name || schema.encoding != FLATBUFFER {
+            return Err(bad(format!(
+                "schema is {} ({}), expected {} ({FLATBUFFER})",
+                schema.name, schema.encoding, info.schema_name
+            )));
+        }
+        let recorded = c
+            .metadata
+            .get(META_SCHEMA_VERSION)
+            .ok_or_else(|| bad(format!("channel metadata lacks {META_SCHEMA_VERSION}")))?;
+        // A channel without messages holds nothing to misread: its version only matters
+        // when it carries data (a recording made before a topic's schema changed, in which
+        // the topic never published, stays readable).
+        let messages = summary.stats.as_ref().map_or(1, |s| {
+            s.channel_message_counts.get(&c.id).copied().unwrap_or(0)
+        });
+        if messages > 0 && recorded.parse::<u32>().ok() != Some(info.version) {
+            return Err(RecordError::SchemaVersion {
+                path: p(),
+                topic: info.name.into(),
+                schema: info.schema_name.into(),
+                recorded: recorded.clone(),
+                ours: info.version,
+            });
+        }
+        nfslam.insert(c.id, info);
     }
-    Ok(reader.finish())
+    let pixels = summary
+        .channels
+        .values()
+        .find(|c| {
+            c.topic == "/stereo_frame"
+                && c.metadata
+                    .get(crate::images::PIXELS_META)
+                    .map(String::as_str)
+                    == Some(crate::images::PIXELS_PNG)
+        })
+        .map(|c| {
+            let id_of = |topic: &str| {
+                summary
+                    .channels
+                    .values()
+                    .find(|x| x.topic == topic)
+                    .map(|x| x.id)
+            };
+            (
+                c.id,
+                [
+                    id_of(crate::foxglove_channels::LEFT_IMAGE),
+                    id_of(crate::foxglove_channels::RIGHT_IMAGE),
+                ],
+            )
+        });
+    Ok(OpenSegment {
+        segment,
+        run,
+        nfslam,
+        pixels,
+    })
 }
 
 /// One metadata record, read at the offset its index gives.
 fn read_metadata(
-    file: &mut std::fs::File,
-    len: u64,
+    segment: &Segment,
     idx: &mcap::records::MetadataIndex,
 ) -> Result<mcap::records::Metadata, String> {
     const PREFIX: u64 = 9; // opcode + u64 length
-    if idx.length < PREFIX || idx.offset.saturating_add(idx.length) > len {
+    if idx.length < PREFIX
+        || idx.length > crate::segment::MAX_CHUNK_BYTES
+        || idx.offset.saturating_add(idx.length) > segment.len
+    {
         return Err(format!(
-            "index points outside the file (offset {}, length {}, file {len} bytes)",
-            idx.offset, idx.length
+            "index points outside the file (offset {}, length {}, file {} bytes)",
+            idx.offset, idx.length, segment.len
         ));
     }
+    let mut file = std::fs::File::open(&segment.path).map_err(|e| e.to_string())?;
     let mut buf = vec![0u8; idx.length as usize];
+    use std::io::{Read, Seek, SeekFrom};
     file.seek(SeekFrom::Start(idx.offset))
         .and_then(|_| file.read_exact(&mut buf))
         .map_err(|e| e.to_string())?;
@@ -205,240 +343,109 @@ fn read_metadata(
 }
 
 impl Recording {
-    /// Reads and checks a recording: MCAP magic at both ends, footer, summary, run metadata,
-    /// and every NF-SLAM channel against this build's registry (schema name and version).
+    /// Opens the run whose (first) segment is `path`, with its later segments
+    /// ([`run_segments`]): MCAP magic, summary (or, for a file the recorder did not finish, a
+    /// scan up to its last complete chunk, with a warning), run metadata, and every NF-SLAM
+    /// channel against this build's registry (schema name and version).
     pub fn open(path: &Path) -> Result<Recording, RecordError> {
-        let p = || path.to_path_buf();
-        let io = |op: &'static str| {
-            move |source| RecordError::Io {
-                path: path.to_path_buf(),
-                op,
-                source,
-            }
+        Self::open_files(&run_segments(path))
+    }
+
+    /// Opens exactly one file (no later segments).
+    pub fn open_file(path: &Path) -> Result<Recording, RecordError> {
+        Self::open_files(&[path.to_path_buf()])
+    }
+
+    /// Opens these files as the segments of one recording, in this order.
+    pub fn open_files(paths: &[PathBuf]) -> Result<Recording, RecordError> {
+        let Some(first) = paths.first() else {
+            return Err(RecordError::Io {
+                path: PathBuf::new(),
+                op: "open recording",
+                source: std::io::Error::new(std::io::ErrorKind::InvalidInput, "no file given"),
+            });
         };
-        let mut file = std::fs::File::open(path).map_err(io("open recording"))?;
-        let len64 = file.metadata().map_err(io("stat recording"))?.len();
-        let len = usize::try_from(len64).unwrap_or(usize::MAX);
-        let magic = mcap::MAGIC.len();
-        let mut head = vec![0u8; magic.min(len)];
-        file.read_exact(&mut head).map_err(io("read recording"))?;
-        if !head.starts_with(mcap::MAGIC) {
-            if len < magic && mcap::MAGIC.starts_with(&head) && len > 0 {
-                return Err(RecordError::Truncated {
-                    path: p(),
-                    len,
-                    detail: "the file ends inside the leading magic".into(),
-                });
-            }
-            return Err(RecordError::NotMcap { path: p(), len });
+        let mut segments = Vec::with_capacity(paths.len());
+        for p in paths {
+            segments.push(check_segment(Segment::open(p)?)?);
         }
-        let mut tail = vec![0u8; magic];
-        file.seek(SeekFrom::End(-(magic as i64)))
-            .and_then(|_| file.read_exact(&mut tail))
-            .map_err(io("read recording"))?;
-        if tail != mcap::MAGIC || len < 2 * magic + 29 {
-            return Err(RecordError::Truncated {
-                path: p(),
-                len,
-                detail: "no footer and end magic".into(),
-            });
-        }
-        let summary = match read_summary(&mut file, len64) {
-            Ok(Some(s)) => s,
-            Ok(None) => {
-                return Err(RecordError::Corrupt {
-                    path: p(),
-                    detail: "no summary section (not written by nfslam-record?)".into(),
-                });
-            }
-            Err(e) => {
-                return Err(RecordError::Corrupt {
-                    path: p(),
-                    detail: format!("cannot read the summary section: {e}"),
-                });
-            }
-        };
-        let mut run = None;
-        for idx in &summary.metadata_indexes {
-            if idx.name != RUN_METADATA {
-                continue;
-            }
-            let m =
-                read_metadata(&mut file, len64, idx).map_err(|detail| RecordError::Corrupt {
-                    path: p(),
-                    detail: format!("metadata record {RUN_METADATA}: {detail}"),
-                })?;
-            let get = |k: &str| m.metadata.get(k).cloned().unwrap_or_default();
-            run = Some(RunInfo {
-                source: get("source"),
-                config: get("config"),
-            });
-        }
-        let mut nfslam = BTreeMap::new();
-        let mut channels: Vec<_> = summary.channels.values().collect();
-        channels.sort_by_key(|c| c.id);
-        for c in channels {
-            let is_nfslam = c.message_encoding == FLATBUFFER
-                || c.metadata.contains_key(META_TOPIC_ID)
-                || c.metadata.contains_key(META_SCHEMA_VERSION);
-            if !is_nfslam {
-                continue;
-            }
-            let bad = |detail: String| RecordError::BadChannel {
-                path: p(),
-                channel: c.topic.clone(),
-                detail,
-            };
-            let name = c.topic.strip_prefix('/').unwrap_or(&c.topic);
-            let info = topic_by_name(name)
-                .ok_or_else(|| bad("not an NF-SLAM topic of this build".into()))?;
-            let schema = c
-                .schema
-                .as_ref()
-                .ok_or_else(|| bad("flatbuffer channel without a schema".into()))?;
-            if schema.name != info.schema_name || schema.encoding != FLATBUFFER {
-                return Err(bad(format!(
-                    "schema is {} ({}), expected {} ({FLATBUFFER})",
-                    schema.name, schema.encoding, info.schema_name
-                )));
-            }
-            let recorded = c
-                .metadata
-                .get(META_SCHEMA_VERSION)
-                .ok_or_else(|| bad(format!("channel metadata lacks {META_SCHEMA_VERSION}")))?;
-            // A channel without messages holds nothing to misread: its version only matters
-            // when it carries data (a recording made before a topic's schema changed, in which
-            // the topic never published, stays readable).
-            let messages = summary.stats.as_ref().map_or(1, |s| {
-                s.channel_message_counts.get(&c.id).copied().unwrap_or(0)
-            });
-            if messages > 0 && recorded.parse::<u32>().ok() != Some(info.version) {
-                return Err(RecordError::SchemaVersion {
-                    path: p(),
-                    topic: info.name.into(),
-                    schema: info.schema_name.into(),
-                    recorded: recorded.clone(),
-                    ours: info.version,
-                });
-            }
-            nfslam.insert(c.id, info);
-        }
-        let pixels = summary
-            .channels
-            .values()
-            .find(|c| {
-                c.topic == "/stereo_frame"
-                    && c.metadata
-                        .get(crate::images::PIXELS_META)
-                        .map(String::as_str)
-                        == Some(crate::images::PIXELS_PNG)
-            })
-            .map(|c| {
-                let id_of = |topic: &str| {
-                    summary
-                        .channels
-                        .values()
-                        .find(|x| x.topic == topic)
-                        .map(|x| x.id)
-                };
-                (
-                    c.id,
-                    [
-                        id_of(crate::foxglove_channels::LEFT_IMAGE),
-                        id_of(crate::foxglove_channels::RIGHT_IMAGE),
-                    ],
-                )
-            });
         Ok(Recording {
-            path: path.to_path_buf(),
-            len: len64,
-            summary,
-            run,
-            nfslam,
-            pixels,
+            path: first.clone(),
+            segments,
         })
     }
 
-    /// The file.
+    /// The (first) file.
     pub fn path(&self) -> &Path {
         &self.path
     }
 
-    /// The run metadata, if the file has it.
+    /// The files of the recording, in order.
+    pub fn files(&self) -> Vec<&Path> {
+        self.segments
+            .iter()
+            .map(|s| s.segment.path.as_path())
+            .collect()
+    }
+
+    /// Whether every segment was finished by the recorder.
+    pub fn finished(&self) -> bool {
+        self.segments.iter().all(|s| s.segment.finished)
+    }
+
+    /// What could be read only in part: one line per segment the recorder did not finish.
+    pub fn warnings(&self) -> Vec<String> {
+        self.segments
+            .iter()
+            .filter_map(|s| s.segment.warning.clone())
+            .collect()
+    }
+
+    /// The run metadata, if the file has it (from the first segment that has it).
     pub fn run_info(&self) -> Option<RunInfo> {
-        self.run.clone()
+        self.segments.iter().find_map(|s| s.run.clone())
     }
 
-    /// The mcap crate's summary (statistics, channels, chunk indexes).
+    /// The mcap crate's summary of the first segment (statistics, channels, chunk indexes; for
+    /// an unfinished file rebuilt from its data section).
     pub fn mcap_summary(&self) -> &mcap::Summary {
-        &self.summary
+        &self.segments[0].segment.summary
     }
 
-    /// Visits every message of the file in file order: `f(index, nfslam topic or None,
-    /// channel id, payload)`. Reads with chunk CRCs checked before any record of a chunk is
-    /// parsed, data/summary CRCs checked, and record lengths bounded by the file, so a corrupt
-    /// file is an error, never a huge allocation.
+    /// Visits every message of every segment in file order: `f(index, nfslam topic or None,
+    /// (segment, channel id), payload)`. Chunk CRCs are checked before any record of a chunk is
+    /// parsed and record lengths are bounded, so a corrupt file is an error, never a huge
+    /// allocation.
     fn for_each(
         &self,
-        mut f: impl FnMut(u64, Option<&'static TopicInfo>, u16, &[u8]) -> Result<(), RecordError>,
+        mut f: impl FnMut(
+            u64,
+            Option<&'static TopicInfo>,
+            (usize, u16),
+            &[u8],
+        ) -> Result<(), RecordError>,
     ) -> Result<u64, RecordError> {
-        use mcap::records::Record;
-        use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
-        let max_chunk = self
-            .summary
-            .chunk_indexes
-            .iter()
-            .map(|c| c.uncompressed_size as usize)
-            .max()
-            .unwrap_or(0);
-        let file_len = usize::try_from(self.len).unwrap_or(usize::MAX);
-        let limit = file_len.max(max_chunk).saturating_add(1);
-        let file = std::fs::File::open(&self.path).map_err(|source| RecordError::Io {
-            path: self.path.clone(),
-            op: "open recording",
-            source,
-        })?;
-        let mut file = std::io::BufReader::with_capacity(1 << 20, file);
-        let opts = LinearReaderOptions::default()
-            .with_prevalidate_chunk_crcs(true)
-            .with_validate_data_section_crc(true)
-            .with_validate_summary_section_crc(true)
-            .with_record_length_limit(limit);
-        let mut reader = LinearReader::new_with_options(opts);
-        let mut pos = 0usize;
+        use mcap::records::{Record, op};
         let mut n = 0u64;
-        let corrupt = |n: u64, e: &dyn std::fmt::Display| RecordError::Corrupt {
-            path: self.path.clone(),
-            detail: format!("after {n} messages: {e}"),
-        };
-        while let Some(event) = reader.next_event() {
-            match event.map_err(|e| corrupt(n, &e))? {
-                LinearReadEvent::ReadRequest(want) => {
-                    let k = want.min(file_len - pos);
-                    let got = read_up_to(&mut file, reader.insert(k)).map_err(|source| {
-                        RecordError::Io {
-                            path: self.path.clone(),
-                            op: "read recording",
-                            source,
-                        }
-                    })?;
-                    reader.notify_read(got);
-                    pos += got;
+        for (k, seg) in self.segments.iter().enumerate() {
+            let path = &seg.segment.path;
+            seg.segment.for_each_record(|opcode, data| {
+                if opcode != op::MESSAGE {
+                    return Ok(());
                 }
-                LinearReadEvent::Record { data, opcode } => {
-                    if opcode != mcap::records::op::MESSAGE {
-                        continue;
+                match mcap::parse_record(opcode, data).map_err(|e| RecordError::Corrupt {
+                    path: path.clone(),
+                    detail: format!("after {n} messages: {e}"),
+                })? {
+                    Record::Message { header, data } => {
+                        let id = header.channel_id;
+                        f(n, seg.nfslam.get(&id).copied(), (k, id), &data)?;
+                        n += 1;
+                        Ok(())
                     }
-                    match mcap::parse_record(opcode, data).map_err(|e| corrupt(n, &e))? {
-                        Record::Message { header, data } => {
-                            let id = header.channel_id;
-                            f(n, self.nfslam.get(&id).copied(), id, &data)?;
-                            n += 1;
-                        }
-                        _ => unreachable!("opcode checked"),
-                    }
+                    _ => unreachable!("opcode checked"),
                 }
-            }
+            })?;
         }
         Ok(n)
     }
@@ -476,8 +483,9 @@ impl Recording {
                 if p.missing[0] { "left" } else { "right" }
             ),
         };
-        self.for_each(|i, info, channel, data| {
-            if let (Some(p), Some((_, sides))) = (pending.as_mut(), self.pixels)
+        self.for_each(|i, info, (k, channel), data| {
+            let pixels = self.segments[k].pixels;
+            if let (Some(p), Some((_, sides))) = (pending.as_mut(), pixels)
                 && let Some(side) = (0..2).find(|&s| sides[s] == Some(channel) && p.missing[s])
             {
                 let png_bytes = crate::images::compressed_image_data(data).map_err(|detail| {
@@ -511,7 +519,7 @@ impl Recording {
             if let Some(p) = &pending {
                 return Err(missing_png(p));
             }
-            if self.pixels.is_some_and(|(c, _)| c == channel) {
+            if pixels.is_some_and(|(c, _)| c == channel) {
                 let ranges =
                     crate::images::pixel_ranges(data).map_err(|detail| RecordError::Corrupt {
                         path: self.path.clone(),
@@ -552,17 +560,17 @@ impl Recording {
     }
 
     /// Topics, schemas and versions, counts, bytes, gaps, stamp and frame-id spans, Foxglove
-    /// channels; checks the statistics record against the data section.
+    /// channels, segments; checks each segment's statistics record against its data section.
     pub fn summary(&self) -> Result<InspectSummary, RecordError> {
-        let mut topics: BTreeMap<u16, TopicSummary> = BTreeMap::new();
-        let mut others: BTreeMap<u16, ChannelSummary> = BTreeMap::new();
-        let mut channels: Vec<_> = self.summary.channels.values().collect();
-        channels.sort_by_key(|c| c.id);
-        for c in channels {
-            if let Some(info) = self.nfslam.get(&c.id) {
-                topics.insert(
-                    c.id,
-                    TopicSummary {
+        // Topics by NF-SLAM topic name (registry order), Foxglove channels by channel topic.
+        let mut topics: BTreeMap<u8, TopicSummary> = BTreeMap::new();
+        let mut others: BTreeMap<String, ChannelSummary> = BTreeMap::new();
+        for seg in &self.segments {
+            let mut channels: Vec<_> = seg.segment.summary.channels.values().collect();
+            channels.sort_by_key(|c| c.id);
+            for c in channels {
+                if let Some(info) = seg.nfslam.get(&c.id) {
+                    topics.entry(info.id.0).or_insert_with(|| TopicSummary {
                         topic: info.name.into(),
                         channel: c.topic.clone(),
                         schema: info.schema_name.into(),
@@ -574,33 +582,32 @@ impl Recording {
                         last_stamp_ns: None,
                         first_frame_id: None,
                         last_frame_id: None,
-                    },
-                );
-            } else {
-                others.insert(
-                    c.id,
-                    ChannelSummary {
-                        channel: c.topic.clone(),
-                        schema: c
-                            .schema
-                            .as_ref()
-                            .map(|s| s.name.clone())
-                            .unwrap_or_default(),
-                        encoding: c.message_encoding.clone(),
-                        messages: 0,
-                        bytes: 0,
-                    },
-                );
+                    });
+                } else {
+                    others
+                        .entry(c.topic.clone())
+                        .or_insert_with(|| ChannelSummary {
+                            channel: c.topic.clone(),
+                            schema: c
+                                .schema
+                                .as_ref()
+                                .map(|s| s.name.clone())
+                                .unwrap_or_default(),
+                            encoding: c.message_encoding.clone(),
+                            messages: 0,
+                            bytes: 0,
+                        });
+                }
             }
         }
         let mut gaps = GapTracker::new();
-        let mut counts: BTreeMap<u16, u64> = BTreeMap::new();
-        let total = self.for_each(|i, info, id, data| {
-            *counts.entry(id).or_insert(0) += 1;
+        let mut counts: Vec<BTreeMap<u16, u64>> = vec![BTreeMap::new(); self.segments.len()];
+        let total = self.for_each(|i, info, (k, id), data| {
+            *counts[k].entry(id).or_insert(0) += 1;
             if let Some(info) = info {
                 let h = self.header(i, info, data)?;
                 gaps.observe(info.name, &h.producer, h.seq);
-                let t = topics.get_mut(&id).expect("nfslam channel listed");
+                let t = topics.get_mut(&info.id.0).expect("nfslam channel listed");
                 t.messages += 1;
                 t.bytes += data.len() as u64;
                 if !t.producers.contains(&h.producer) {
@@ -610,22 +617,41 @@ impl Recording {
                 t.last_stamp_ns = max_opt(t.last_stamp_ns, h.stamp_ns);
                 t.first_frame_id = min_opt(t.first_frame_id, h.frame_id);
                 t.last_frame_id = max_opt(t.last_frame_id, h.frame_id);
-            } else if let Some(c) = others.get_mut(&id) {
+            } else if let Some(topic) = self.segments[k]
+                .segment
+                .summary
+                .channels
+                .get(&id)
+                .map(|c| c.topic.clone())
+                && let Some(c) = others.get_mut(&topic)
+            {
                 c.messages += 1;
                 c.bytes += data.len() as u64;
             }
             Ok(())
         })?;
-        if let Some(stats) = &self.summary.stats
-            && (stats.message_count != total || stats.channel_message_counts != counts)
-        {
-            return Err(RecordError::Corrupt {
-                path: self.path.clone(),
-                detail: format!(
-                    "the statistics record counts {} messages ({:?} per channel), the data \
-                         section holds {total} ({counts:?})",
-                    stats.message_count, stats.channel_message_counts
-                ),
+        let mut segments = Vec::new();
+        for (seg, counts) in self.segments.iter().zip(&counts) {
+            let s = &seg.segment;
+            let held: u64 = counts.values().sum();
+            if s.finished
+                && let Some(stats) = &s.summary.stats
+                && (stats.message_count != held || stats.channel_message_counts != *counts)
+            {
+                return Err(RecordError::Corrupt {
+                    path: s.path.clone(),
+                    detail: format!(
+                        "the statistics record counts {} messages ({:?} per channel), the data \
+                         section holds {held} ({counts:?})",
+                        stats.message_count, stats.channel_message_counts
+                    ),
+                });
+            }
+            segments.push(SegmentSummary {
+                file: s.path.display().to_string(),
+                bytes: s.len,
+                finished: s.finished,
+                messages: held,
             });
         }
         let topics: Vec<TopicSummary> = topics
@@ -643,34 +669,24 @@ impl Recording {
         };
         let first_stamp_ns = fold(|t| t.first_stamp_ns, true);
         let last_stamp_ns = fold(|t| t.last_stamp_ns, false);
-        let mut compression: Vec<String> = self
-            .summary
-            .chunk_indexes
-            .iter()
-            .map(|c| c.compression.clone())
-            .collect();
+        let chunk_indexes = || {
+            self.segments
+                .iter()
+                .flat_map(|s| s.segment.summary.chunk_indexes.iter())
+        };
+        let mut compression: Vec<String> = chunk_indexes().map(|c| c.compression.clone()).collect();
         compression.sort();
         compression.dedup();
         Ok(InspectSummary {
             file: self.path.display().to_string(),
-            file_bytes: self.len,
-            run: self.run.clone(),
+            file_bytes: self.segments.iter().map(|s| s.segment.len).sum(),
+            run: self.run_info(),
             messages: total,
             nfslam_messages: topics.iter().map(|t| t.messages).sum(),
-            chunks: self.summary.chunk_indexes.len() as u32,
+            chunks: chunk_indexes().count() as u32,
             compression,
-            chunk_bytes_compressed: self
-                .summary
-                .chunk_indexes
-                .iter()
-                .map(|c| c.compressed_size)
-                .sum(),
-            chunk_bytes_uncompressed: self
-                .summary
-                .chunk_indexes
-                .iter()
-                .map(|c| c.uncompressed_size)
-                .sum(),
+            chunk_bytes_compressed: chunk_indexes().map(|c| c.compressed_size).sum(),
+            chunk_bytes_uncompressed: chunk_indexes().map(|c| c.uncompressed_size).sum(),
             first_stamp_ns,
             last_stamp_ns,
             duration_s: match (first_stamp_ns, last_stamp_ns) {
@@ -683,6 +699,8 @@ impl Recording {
             foxglove: others.into_values().collect(),
             gaps: gaps.gaps().to_vec(),
             restarts: gaps.restarts().to_vec(),
+            segments,
+            warnings: self.warnings(),
         })
     }
 }

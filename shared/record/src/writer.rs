@@ -11,8 +11,11 @@ use mcap::records::{MessageHeader, Metadata};
 use nfslam_msgs::{TOPICS, TopicInfo};
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::{BufWriter, Write};
+use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
 
 /// How a recording is written. The defaults are what the recorder uses.
 #[derive(Clone, Debug)]
@@ -32,6 +35,16 @@ pub struct WriterOptions {
     /// the reader puts back: [`crate::images`]). False: no image channels, and
     /// `/stereo_frame` holds the pixels. Calibration, tf and trajectory stay either way.
     pub foxglove_images: bool,
+    /// Close the open chunk once its first message is this old, at the next write or
+    /// [`RecordingWriter::flush_if_due`] (the recorder: 1 s, so a crash loses at most about a
+    /// second). `None`: chunks close by size only, so the file's bytes depend on the messages
+    /// alone.
+    pub max_chunk_age: Option<Duration>,
+    /// `fsync` the file after every closed chunk (what is acknowledged survives a power loss).
+    pub sync: bool,
+    /// Keep this many bytes of disk space in reserve (a side file `<path>.reserve`), released
+    /// to close the file cleanly when the disk fills up.
+    pub reserve_bytes: u64,
 }
 
 impl Default for WriterOptions {
@@ -42,8 +55,45 @@ impl Default for WriterOptions {
             chunk_size: 4 << 20,
             foxglove: true,
             foxglove_images: true,
+            max_chunk_age: None,
+            sync: false,
+            reserve_bytes: 0,
         }
     }
+}
+
+/// The file under the MCAP writer: counts the bytes that reached the OS.
+#[derive(Debug)]
+struct Sink {
+    file: File,
+    pos: Arc<AtomicU64>,
+}
+
+impl Write for Sink {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let n = self.file.write(buf)?;
+        self.pos.fetch_add(n as u64, Ordering::Relaxed);
+        Ok(n)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.file.flush()
+    }
+}
+
+impl Seek for Sink {
+    fn seek(&mut self, to: SeekFrom) -> std::io::Result<u64> {
+        if to == SeekFrom::Current(0) {
+            return Ok(self.pos.load(Ordering::Relaxed));
+        }
+        let at = self.file.seek(to)?;
+        self.pos.store(at, Ordering::Relaxed);
+        Ok(at)
+    }
+}
+
+/// Whether an I/O error means the disk (or quota) is full.
+pub fn is_disk_full(e: &std::io::Error) -> bool {
+    e.kind() == std::io::ErrorKind::StorageFull || e.raw_os_error() == Some(28)
 }
 
 /// What a finished recording holds.
@@ -69,9 +119,28 @@ pub struct RecordingStats {
 type ChannelKey = (&'static str, u32, u64);
 
 /// One MCAP file being written.
+///
+/// Crash safety: chunks are written whole (buffered, then one write), closed by size, by age
+/// ([`WriterOptions::max_chunk_age`]) or on [`RecordingWriter::flush_chunk`], and synced when
+/// [`WriterOptions::sync`] is set; [`RecordingWriter::durable_len`] is the length of the file up
+/// to its last closed chunk, which a reader recovers after a crash. After a write error (a
+/// full disk) [`RecordingWriter::close_after_failure`] cuts the file back to that length and
+/// ends it with a footer, so it is a finished MCAP of every closed chunk.
 pub struct RecordingWriter {
     path: PathBuf,
-    writer: mcap::Writer<BufWriter<File>>,
+    writer: mcap::Writer<BufWriter<Sink>>,
+    opts: WriterOptions,
+    /// When the first message of the open chunk was written.
+    chunk_opened: Option<Instant>,
+    /// File length up to the end of the last closed chunk (and its indexes).
+    durable_len: u64,
+    /// NF-SLAM messages in closed chunks.
+    durable_messages: u64,
+    reserve: Option<PathBuf>,
+    /// A second handle of the file (sync, cut after a failure).
+    file: File,
+    /// Bytes handed to the OS.
+    pos: Arc<AtomicU64>,
     channels: BTreeMap<ChannelKey, u16>,
     foxglove: Option<FoxgloveDeriver>,
     foxglove_channels: BTreeMap<&'static str, u16>,
@@ -106,24 +175,60 @@ impl RecordingWriter {
         run: &RunInfo,
         opts: &WriterOptions,
     ) -> Result<RecordingWriter, RecordError> {
-        let file = File::create(path).map_err(|source| RecordError::Io {
-            path: path.to_path_buf(),
-            op: "create recording",
-            source,
-        })?;
+        let io = |op: &'static str| {
+            move |source| RecordError::Io {
+                path: path.to_path_buf(),
+                op,
+                source,
+            }
+        };
+        let reserve = if opts.reserve_bytes > 0 {
+            let r = path.with_extension("mcap.reserve");
+            let mut f = File::create(&r).map_err(io("create disk reserve"))?;
+            let block = vec![0u8; 64 << 10];
+            let mut left = opts.reserve_bytes;
+            while left > 0 {
+                let n = left.min(block.len() as u64) as usize;
+                f.write_all(&block[..n]).map_err(io("write disk reserve"))?;
+                left -= n as u64;
+            }
+            f.sync_all().map_err(io("sync disk reserve"))?;
+            Some(r)
+        } else {
+            None
+        };
+        let file = File::create(path).map_err(io("create recording"))?;
+        let handle = file.try_clone().map_err(io("open recording"))?;
+        let pos = Arc::new(AtomicU64::new(0));
         let options = mcap::WriteOptions::new()
             .profile("nfslam")
             .library("nfslam-record")
             .compression(opts.compress.then_some(mcap::Compression::Zstd))
             .compression_level(opts.zstd_level)
             .compression_threads(0)
-            .chunk_size(Some(opts.chunk_size));
+            .chunk_size(Some(opts.chunk_size))
+            // Chunks are built in memory and written whole: a crash never leaves half a chunk
+            // with placeholder lengths, only a whole chunk or a cut one.
+            .disable_seeking(true);
         let writer = options
-            .create(BufWriter::with_capacity(1 << 20, file))
+            .create(BufWriter::with_capacity(
+                1 << 20,
+                Sink {
+                    file,
+                    pos: Arc::clone(&pos),
+                },
+            ))
             .map_err(|e| RecordError::mcap(path, "start MCAP file", e))?;
         let mut w = RecordingWriter {
             path: path.to_path_buf(),
             writer,
+            opts: opts.clone(),
+            chunk_opened: None,
+            durable_len: 0,
+            durable_messages: 0,
+            reserve,
+            file: handle,
+            pos,
             channels: BTreeMap::new(),
             // The writer itself writes the images, as PNG (once).
             foxglove: opts.foxglove.then(|| FoxgloveDeriver::with_images(false)),
@@ -146,10 +251,102 @@ impl RecordingWriter {
                 metadata,
             })
             .map_err(|e| RecordError::mcap(path, "write run metadata", e))?;
+        // The header and run metadata are durable before any message (no chunk is open yet:
+        // the channels go into the first chunk, with the first messages, so that every chunk
+        // holds messages and has a message index).
+        w.flush_chunk()?;
         for info in TOPICS {
             w.channel_for(info)?;
         }
         Ok(w)
+    }
+
+    /// File length up to the end of the last closed chunk: what survives a crash now.
+    pub fn durable_len(&self) -> u64 {
+        self.durable_len
+    }
+
+    /// NF-SLAM messages in closed chunks.
+    pub fn durable_messages(&self) -> u64 {
+        self.durable_messages
+    }
+
+    /// Closes the open chunk (if any), hands the bytes to the OS and, with
+    /// [`WriterOptions::sync`], syncs them: every message written so far survives a crash.
+    pub fn flush_chunk(&mut self) -> Result<(), RecordError> {
+        if self.chunk_opened.is_none() && self.durable_len > 0 {
+            // Nothing written since the last close: no chunk without messages.
+            return Ok(());
+        }
+        let path = self.path.clone();
+        // Closes the chunk and flushes the buffer into the file.
+        self.writer
+            .flush()
+            .map_err(|e| RecordError::mcap(&path, "close chunk", e))?;
+        if self.opts.sync {
+            self.file.sync_data().map_err(|source| RecordError::Io {
+                path: path.clone(),
+                op: "sync recording",
+                source,
+            })?;
+        }
+        self.durable_len = self.pos.load(Ordering::Relaxed);
+        self.durable_messages = self.messages;
+        self.chunk_opened = None;
+        Ok(())
+    }
+
+    /// Closes the open chunk when it is older than [`WriterOptions::max_chunk_age`]; true when
+    /// it did.
+    pub fn flush_if_due(&mut self) -> Result<bool, RecordError> {
+        match (self.opts.max_chunk_age, self.chunk_opened) {
+            (Some(age), Some(t)) if t.elapsed() >= age => {
+                self.flush_chunk()?;
+                Ok(true)
+            }
+            _ => Ok(false),
+        }
+    }
+
+    /// Whether messages were written since the last closed chunk.
+    pub fn has_open_chunk(&self) -> bool {
+        self.chunk_opened.is_some()
+    }
+
+    /// After a failed write (e.g. a full disk): releases the disk reserve, cuts the file back
+    /// to its last closed chunk and ends it with a data-end record, a footer without summary
+    /// and the end magic, so it is a finished MCAP that any reader opens (summary rebuilt from
+    /// the data section). Returns the length of the closed file.
+    pub fn close_after_failure(self) -> Result<u64, RecordError> {
+        let path = self.path.clone();
+        let io = |op: &'static str| {
+            let path = path.clone();
+            move |source| RecordError::Io { path, op, source }
+        };
+        if let Some(r) = &self.reserve {
+            let _ = std::fs::remove_file(r);
+        }
+        let durable = self.durable_len;
+        let mut file = self.file;
+        // The mcap writer failed mid-write: drop it without flushing its buffers.
+        let (_sink, _unflushed) = self.writer.into_inner().into_parts();
+        file.set_len(durable).map_err(io("cut recording"))?;
+        file.seek(SeekFrom::Start(durable))
+            .map_err(io("cut recording"))?;
+        let mut tail = Vec::with_capacity(64);
+        // Data end (CRC 0: not computed), footer (no summary), end magic.
+        tail.push(mcap::records::op::DATA_END);
+        tail.extend_from_slice(&4u64.to_le_bytes());
+        tail.extend_from_slice(&0u32.to_le_bytes());
+        tail.push(mcap::records::op::FOOTER);
+        tail.extend_from_slice(&20u64.to_le_bytes());
+        tail.extend_from_slice(&0u64.to_le_bytes());
+        tail.extend_from_slice(&0u64.to_le_bytes());
+        tail.extend_from_slice(&0u32.to_le_bytes());
+        tail.extend_from_slice(mcap::MAGIC);
+        file.write_all(&tail).map_err(io("close recording"))?;
+        file.sync_all().map_err(io("sync recording"))?;
+        Ok(durable + tail.len() as u64)
     }
 
     /// The file being written.
@@ -209,6 +406,19 @@ impl RecordingWriter {
     /// (MCAP sequence = header seq mod 2^32, log/publish time = header stamp), tracks the
     /// producer's sequence, then writes the derived Foxglove messages.
     pub fn write(&mut self, info: &'static TopicInfo, bytes: &[u8]) -> Result<(), RecordError> {
+        if bytes.len() as u64 > crate::segment::MAX_MESSAGE_BYTES {
+            return Err(RecordError::InvalidMessage {
+                path: self.path.clone(),
+                topic: info.name.into(),
+                schema: info.schema_name.into(),
+                what: format!("message {} handed to the writer", self.messages),
+                detail: format!(
+                    "{} bytes, more than the limit of {} bytes",
+                    bytes.len(),
+                    crate::segment::MAX_MESSAGE_BYTES
+                ),
+            });
+        }
         let header = (info.header_of)(bytes).map_err(|e| RecordError::InvalidMessage {
             path: self.path.clone(),
             topic: info.name.into(),
@@ -296,6 +506,8 @@ impl RecordingWriter {
             }
             self.scratch = scratch;
         }
+        self.chunk_opened.get_or_insert_with(Instant::now);
+        self.flush_if_due()?;
         Ok(())
     }
 
@@ -329,12 +541,16 @@ impl RecordingWriter {
         };
         let mut buf = self.writer.into_inner();
         buf.flush().map_err(io("flush recording"))?;
-        let file = buf.into_inner().map_err(|e| RecordError::Io {
+        let sink = buf.into_inner().map_err(|e| RecordError::Io {
             path: path.clone(),
             op: "flush recording",
             source: e.into_error(),
         })?;
+        let file = sink.file;
         file.sync_all().map_err(io("sync recording"))?;
+        if let Some(r) = &self.reserve {
+            let _ = std::fs::remove_file(r);
+        }
         let file_bytes = file.metadata().map_err(io("stat recording"))?.len();
         Ok(RecordingStats {
             path,

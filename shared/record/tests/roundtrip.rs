@@ -381,24 +381,16 @@ fn plain_mcap_reader_sees_indexes_statistics_and_schemas() {
 }
 
 #[test]
-fn truncated_file_is_a_clear_error_naming_the_file() {
+fn files_that_are_not_recordings_are_clear_errors_naming_the_file() {
     let path = tmp("full.mcap");
     write(&path, &run_messages(5));
     let data = std::fs::read(&path).unwrap();
-    for cut in [data.len() - 1, data.len() / 2, 20, 3] {
-        let short = tmp(&format!("truncated-{cut}.mcap"));
-        std::fs::write(&short, &data[..cut]).unwrap();
-        let err = Recording::open(&short).unwrap_err();
-        assert!(
-            matches!(err, RecordError::Truncated { .. }),
-            "cut {cut}: {err}"
-        );
-        let text = err.to_string();
-        assert!(
-            text.contains(&short.display().to_string()) && text.contains("truncated"),
-            "{text}"
-        );
-    }
+    // Cut inside the leading magic: not even an unfinished recording.
+    let short = tmp("truncated-3.mcap");
+    std::fs::write(&short, &data[..3]).unwrap();
+    let err = Recording::open(&short).unwrap_err();
+    assert!(matches!(err, RecordError::Truncated { .. }), "{err}");
+    assert!(err.to_string().contains("truncated-3.mcap"), "{err}");
     let not = tmp("not.mcap");
     std::fs::write(&not, b"hello, this is not an mcap file at all").unwrap();
     let err = Recording::open(&not).unwrap_err();

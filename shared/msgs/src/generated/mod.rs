@@ -4,6 +4,8 @@ pub mod nfslam {
   use super::*;
   pub mod msgs {
     use super::*;
+    mod activity_generated;
+    pub use self::activity_generated::*;
     mod box_2_generated;
     pub use self::box_2_generated::*;
     mod camera_pose_generated;

@@ -5,7 +5,8 @@ use super::*;
 pub enum HealthOffset {}
 #[derive(Copy, Clone, PartialEq)]
 
-/// Heartbeat and counters of one service process.
+/// Heartbeat and counters of one service process, published once per second by a thread of
+/// its own (so a service that waits or is blocked keeps beating).
 pub struct Health<'a> {
   pub _tab: ::flatbuffers::Table<'a>,
 }
@@ -27,6 +28,12 @@ impl<'a> Health<'a> {
   pub const VT_PUBLISHED: ::flatbuffers::VOffsetT = 14;
   pub const VT_DROPPED: ::flatbuffers::VOffsetT = 16;
   pub const VT_MESSAGE: ::flatbuffers::VOffsetT = 18;
+  pub const VT_ACTIVITY: ::flatbuffers::VOffsetT = 20;
+  pub const VT_ACTIVITY_MS: ::flatbuffers::VOffsetT = 22;
+  pub const VT_PROGRESS: ::flatbuffers::VOffsetT = 24;
+  pub const VT_BLOCKED_ON: ::flatbuffers::VOffsetT = 26;
+  pub const VT_UNDELIVERED: ::flatbuffers::VOffsetT = 28;
+  pub const VT_RESUMED_OUTPUTS: ::flatbuffers::VOffsetT = 30;
 
   #[inline]
   pub unsafe fn init_from_table(table: ::flatbuffers::Table<'a>) -> Self {
@@ -38,13 +45,19 @@ impl<'a> Health<'a> {
     args: &'args HealthArgs<'args>
   ) -> ::flatbuffers::WIPOffset<Health<'bldr>> {
     let mut builder = HealthBuilder::new(_fbb);
+    builder.add_resumed_outputs(args.resumed_outputs);
+    builder.add_undelivered(args.undelivered);
+    builder.add_progress(args.progress);
+    builder.add_activity_ms(args.activity_ms);
     builder.add_dropped(args.dropped);
     builder.add_published(args.published);
     builder.add_processed(args.processed);
+    if let Some(x) = args.blocked_on { builder.add_blocked_on(x); }
     if let Some(x) = args.message { builder.add_message(x); }
     builder.add_pid(args.pid);
     if let Some(x) = args.service { builder.add_service(x); }
     if let Some(x) = args.header { builder.add_header(x); }
+    builder.add_activity(args.activity);
     builder.add_state(args.state);
     builder.finish()
   }
@@ -106,6 +119,56 @@ impl<'a> Health<'a> {
     // which contains a valid value in this slot
     unsafe { self._tab.get::<::flatbuffers::ForwardsUOffset<&str>>(Health::VT_MESSAGE, None)}
   }
+  /// What the main loop is doing now.
+  #[inline]
+  pub fn activity(&self) -> Activity {
+    // Safety:
+    // Created from valid Table for this object
+    // which contains a valid value in this slot
+    unsafe { self._tab.get::<Activity>(Health::VT_ACTIVITY, Some(Activity::Busy)).unwrap()}
+  }
+  /// Milliseconds since the main loop entered `activity`.
+  #[inline]
+  pub fn activity_ms(&self) -> u64 {
+    // Safety:
+    // Created from valid Table for this object
+    // which contains a valid value in this slot
+    unsafe { self._tab.get::<u64>(Health::VT_ACTIVITY_MS, Some(0)).unwrap()}
+  }
+  /// Monotonic count of work done (inputs taken, messages sent, recovery steps).
+  #[inline]
+  pub fn progress(&self) -> u64 {
+    // Safety:
+    // Created from valid Table for this object
+    // which contains a valid value in this slot
+    unsafe { self._tab.get::<u64>(Health::VT_PROGRESS, Some(0)).unwrap()}
+  }
+  /// The topic whose reader keeps a publish waiting (when `activity` is Blocked).
+  #[inline]
+  pub fn blocked_on(&self) -> Option<&'a str> {
+    // Safety:
+    // Created from valid Table for this object
+    // which contains a valid value in this slot
+    unsafe { self._tab.get::<::flatbuffers::ForwardsUOffset<&str>>(Health::VT_BLOCKED_ON, None)}
+  }
+  /// Message copies dropped for readers that took none within the delivery timeout.
+  #[inline]
+  pub fn undelivered(&self) -> u64 {
+    // Safety:
+    // Created from valid Table for this object
+    // which contains a valid value in this slot
+    unsafe { self._tab.get::<u64>(Health::VT_UNDELIVERED, Some(0)).unwrap()}
+  }
+  /// A restarted service: how many of its predecessors' recorded final outputs it re-ran the
+  /// inputs of (from the run's recording) to rebuild its state before taking over; -1 for a
+  /// fresh start. Replay restarts the service the same way.
+  #[inline]
+  pub fn resumed_outputs(&self) -> i64 {
+    // Safety:
+    // Created from valid Table for this object
+    // which contains a valid value in this slot
+    unsafe { self._tab.get::<i64>(Health::VT_RESUMED_OUTPUTS, Some(-1)).unwrap()}
+  }
 }
 
 impl ::flatbuffers::Verifiable for Health<'_> {
@@ -122,6 +185,12 @@ impl ::flatbuffers::Verifiable for Health<'_> {
      .visit_field::<u64>("published", Self::VT_PUBLISHED, false)?
      .visit_field::<u64>("dropped", Self::VT_DROPPED, false)?
      .visit_field::<::flatbuffers::ForwardsUOffset<&str>>("message", Self::VT_MESSAGE, false)?
+     .visit_field::<Activity>("activity", Self::VT_ACTIVITY, false)?
+     .visit_field::<u64>("activity_ms", Self::VT_ACTIVITY_MS, false)?
+     .visit_field::<u64>("progress", Self::VT_PROGRESS, false)?
+     .visit_field::<::flatbuffers::ForwardsUOffset<&str>>("blocked_on", Self::VT_BLOCKED_ON, false)?
+     .visit_field::<u64>("undelivered", Self::VT_UNDELIVERED, false)?
+     .visit_field::<i64>("resumed_outputs", Self::VT_RESUMED_OUTPUTS, false)?
      .finish();
     Ok(())
   }
@@ -135,6 +204,12 @@ pub struct HealthArgs<'a> {
     pub published: u64,
     pub dropped: u64,
     pub message: Option<::flatbuffers::WIPOffset<&'a str>>,
+    pub activity: Activity,
+    pub activity_ms: u64,
+    pub progress: u64,
+    pub blocked_on: Option<::flatbuffers::WIPOffset<&'a str>>,
+    pub undelivered: u64,
+    pub resumed_outputs: i64,
 }
 impl<'a> Default for HealthArgs<'a> {
   #[inline]
@@ -148,6 +223,12 @@ impl<'a> Default for HealthArgs<'a> {
       published: 0,
       dropped: 0,
       message: None,
+      activity: Activity::Busy,
+      activity_ms: 0,
+      progress: 0,
+      blocked_on: None,
+      undelivered: 0,
+      resumed_outputs: -1,
     }
   }
 }
@@ -190,6 +271,30 @@ impl<'a: 'b, 'b, A: ::flatbuffers::Allocator + 'a> HealthBuilder<'a, 'b, A> {
     self.fbb_.push_slot_always::<::flatbuffers::WIPOffset<_>>(Health::VT_MESSAGE, message);
   }
   #[inline]
+  pub fn add_activity(&mut self, activity: Activity) {
+    self.fbb_.push_slot::<Activity>(Health::VT_ACTIVITY, activity, Activity::Busy);
+  }
+  #[inline]
+  pub fn add_activity_ms(&mut self, activity_ms: u64) {
+    self.fbb_.push_slot::<u64>(Health::VT_ACTIVITY_MS, activity_ms, 0);
+  }
+  #[inline]
+  pub fn add_progress(&mut self, progress: u64) {
+    self.fbb_.push_slot::<u64>(Health::VT_PROGRESS, progress, 0);
+  }
+  #[inline]
+  pub fn add_blocked_on(&mut self, blocked_on: ::flatbuffers::WIPOffset<&'b  str>) {
+    self.fbb_.push_slot_always::<::flatbuffers::WIPOffset<_>>(Health::VT_BLOCKED_ON, blocked_on);
+  }
+  #[inline]
+  pub fn add_undelivered(&mut self, undelivered: u64) {
+    self.fbb_.push_slot::<u64>(Health::VT_UNDELIVERED, undelivered, 0);
+  }
+  #[inline]
+  pub fn add_resumed_outputs(&mut self, resumed_outputs: i64) {
+    self.fbb_.push_slot::<i64>(Health::VT_RESUMED_OUTPUTS, resumed_outputs, -1);
+  }
+  #[inline]
   pub fn new(_fbb: &'b mut ::flatbuffers::FlatBufferBuilder<'a, A>) -> HealthBuilder<'a, 'b, A> {
     let start = _fbb.start_table();
     HealthBuilder {
@@ -216,6 +321,12 @@ impl ::core::fmt::Debug for Health<'_> {
       ds.field("published", &self.published());
       ds.field("dropped", &self.dropped());
       ds.field("message", &self.message());
+      ds.field("activity", &self.activity());
+      ds.field("activity_ms", &self.activity_ms());
+      ds.field("progress", &self.progress());
+      ds.field("blocked_on", &self.blocked_on());
+      ds.field("undelivered", &self.undelivered());
+      ds.field("resumed_outputs", &self.resumed_outputs());
       ds.finish()
   }
 }

@@ -1,0 +1,5 @@
+//! KITTI velodyne scans (.bin, little-endian float quadruples).
+#![no_main]
+#[path = "../src/bodies.rs"]
+mod bodies;
+libfuzzer_sys::fuzz_target!(|data: &[u8]| bodies::velodyne(data));

@@ -1,0 +1,177 @@
+//! The launcher's watchdog: which service is really stuck.
+//!
+//! Every service beats once per second from a thread of its own (`nfslam_bus::runtime::
+//! Heartbeat`), reporting what its main loop does (`Activity`: busy, waiting for input, or
+//! blocked in a publish on a reader's full buffer) and a progress counter (inputs taken,
+//! messages sent). A service is killed (and restarted by policy) only when
+//! - no heartbeat came for `heartbeat_timeout_s`: the process is frozen (stopped, or every
+//!   thread hung), since a living process beats whatever its main loop does; or
+//! - it reported itself busy, without progress, for `stall_timeout_s`: its main loop is stuck
+//!   in its own work.
+//!
+//! Waiting for input and waiting for a reader are never held against a service: the reader it
+//! waits for is judged on its own heartbeats, and a reader whose process died is removed from
+//! delivery by the publisher within `nfslam_bus::DEAD_READER_CHECK`.
+
+use nfslam_msgs::{Activity, Health};
+use std::time::{Duration, Instant};
+
+/// What the watchdog knows about one service.
+#[derive(Clone, Debug)]
+pub struct Liveness {
+    last_beat: Instant,
+    progress: u64,
+    /// Since when the service has been busy without progress.
+    stalled_since: Instant,
+    activity: Activity,
+    activity_ms: u64,
+    blocked_on: String,
+    last_warning: Option<Instant>,
+}
+
+impl Liveness {
+    /// A service started at `now` (it has until `now + heartbeat_timeout` to beat).
+    pub fn new(now: Instant) -> Self {
+        Self {
+            last_beat: now,
+            progress: 0,
+            stalled_since: now,
+            activity: Activity::Waiting,
+            activity_ms: 0,
+            blocked_on: String::new(),
+            last_warning: None,
+        }
+    }
+
+    /// Restarts the clocks (the service was just started or restarted).
+    pub fn reset(&mut self, now: Instant) {
+        *self = Self::new(now);
+    }
+
+    /// A heartbeat arrived at `now`.
+    pub fn beat(&mut self, h: &Health<'_>, now: Instant) {
+        self.last_beat = now;
+        if h.progress() != self.progress || h.activity() != Activity::Busy {
+            self.stalled_since = now;
+        }
+        self.progress = h.progress();
+        self.activity = h.activity();
+        self.activity_ms = h.activity_ms();
+        self.blocked_on = h.blocked_on().unwrap_or_default().to_string();
+    }
+
+    /// Why the service must be killed now, if it must.
+    pub fn verdict(&self, now: Instant, heartbeat: Duration, stall: Duration) -> Option<String> {
+        let silent = now.saturating_duration_since(self.last_beat);
+        if silent > heartbeat {
+            return Some(format!(
+                "sent no heartbeat for {:.0} s (the process is frozen or hung)",
+                silent.as_secs_f64()
+            ));
+        }
+        let stalled = now.saturating_duration_since(self.stalled_since);
+        if self.activity == Activity::Busy && stalled > stall {
+            return Some(format!(
+                "was busy for {:.0} s without taking an input or sending a message (stuck)",
+                stalled.as_secs_f64()
+            ));
+        }
+        None
+    }
+
+    /// A service blocked on a reader for a long time: a warning naming the topic, at most every
+    /// 30 s (a reader outside the graph, e.g. a stopped external tool, holds the run up).
+    pub fn blocked_warning(&mut self, now: Instant) -> Option<String> {
+        let long = Duration::from_secs(30);
+        if self.activity != Activity::Blocked || Duration::from_millis(self.activity_ms) < long {
+            return None;
+        }
+        if self
+            .last_warning
+            .is_some_and(|t| now.duration_since(t) < long)
+        {
+            return None;
+        }
+        self.last_warning = Some(now);
+        Some(format!(
+            "has waited {:.0} s for a reader of {} whose buffer is full (a reader outside the graph that stopped reading holds the run up; set delivery_timeout_s to drop its copies)",
+            self.activity_ms as f64 * 1e-3,
+            self.blocked_on
+        ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nfslam_msgs::{HealthArgs, flatbuffers};
+
+    fn health(activity: Activity, progress: u64, activity_ms: u64) -> Vec<u8> {
+        let mut fbb = flatbuffers::FlatBufferBuilder::new();
+        let header = nfslam_msgs::Header::create(&mut fbb, &Default::default());
+        let topic = fbb.create_string("stereo_frame");
+        let root = Health::create(
+            &mut fbb,
+            &HealthArgs {
+                header: Some(header),
+                activity,
+                progress,
+                activity_ms,
+                blocked_on: Some(topic),
+                ..Default::default()
+            },
+        );
+        fbb.finish(root, None);
+        fbb.finished_data().to_vec()
+    }
+
+    fn beat(l: &mut Liveness, a: Activity, p: u64, ms: u64, at: Instant) {
+        let b = health(a, p, ms);
+        l.beat(&flatbuffers::root::<Health>(&b).unwrap(), at);
+    }
+
+    #[test]
+    fn waiting_and_blocked_services_are_alive_silent_or_stalled_ones_are_not() {
+        let t0 = Instant::now();
+        let s = |x| t0 + Duration::from_secs(x);
+        let (hb, stall) = (Duration::from_secs(15), Duration::from_secs(120));
+        let mut l = Liveness::new(t0);
+        // Blocked on a reader or waiting for input for a long time, beating: alive.
+        for k in 1..300 {
+            let a = if k % 2 == 0 {
+                Activity::Blocked
+            } else {
+                Activity::Waiting
+            };
+            beat(&mut l, a, 5, k * 1000, s(k));
+            assert_eq!(l.verdict(s(k), hb, stall), None, "second {k}");
+        }
+        // Busy with progress: alive.
+        for k in 300..600 {
+            beat(&mut l, Activity::Busy, k, 0, s(k));
+            assert_eq!(l.verdict(s(k), hb, stall), None);
+        }
+        // Busy without progress past the stall timeout: stuck.
+        for k in 600..=721 {
+            beat(&mut l, Activity::Busy, 599, 0, s(k));
+        }
+        assert!(l.verdict(s(721), hb, stall).unwrap().contains("stuck"));
+        // No heartbeat at all: frozen.
+        let mut l = Liveness::new(t0);
+        beat(&mut l, Activity::Waiting, 1, 0, s(1));
+        assert_eq!(l.verdict(s(16), hb, stall), None);
+        assert!(l.verdict(s(17), hb, stall).unwrap().contains("frozen"));
+    }
+
+    #[test]
+    fn a_long_block_is_warned_about_naming_the_topic() {
+        let t0 = Instant::now();
+        let mut l = Liveness::new(t0);
+        beat(&mut l, Activity::Blocked, 1, 10_000, t0);
+        assert!(l.blocked_warning(t0).is_none());
+        beat(&mut l, Activity::Blocked, 1, 31_000, t0);
+        let w = l.blocked_warning(t0).unwrap();
+        assert!(w.contains("stereo_frame"), "{w}");
+        assert!(l.blocked_warning(t0).is_none(), "at most every 30 s");
+    }
+}

@@ -1,0 +1,122 @@
+//! `nfslam recover IN OUT`: a finished copy of a recording the recorder did not finish.
+//!
+//! Reads every complete chunk of `IN` (a file cut by a crash, a power loss or a full disk) and
+//! writes its schemas, channels (same ids), run metadata and messages (same bytes, sequence
+//! numbers and times) into `OUT` with a full summary, so that any MCAP tool opens it fast.
+
+use crate::error::RecordError;
+use crate::segment::Segment;
+use mcap::records::{MessageHeader, Record, op};
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+/// What `recover` did.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct RecoverReport {
+    /// The input.
+    pub input: PathBuf,
+    /// The finished copy.
+    pub output: PathBuf,
+    /// Whether the input was already finished.
+    pub input_finished: bool,
+    /// Bytes of the input that were read (complete records).
+    pub bytes_read: u64,
+    /// Bytes of the input past the last complete chunk (lost).
+    pub bytes_dropped: u64,
+    /// Messages written (NF-SLAM and Foxglove).
+    pub messages: u64,
+    /// Why the input was read in part.
+    pub warning: Option<String>,
+}
+
+/// Writes a finished copy of `input` to `output` (which must differ from it).
+pub fn recover(input: &Path, output: &Path) -> Result<RecoverReport, RecordError> {
+    let same = std::fs::canonicalize(input)
+        .ok()
+        .is_some_and(|a| std::fs::canonicalize(output).ok().is_some_and(|b| a == b));
+    if same {
+        return Err(RecordError::Io {
+            path: output.to_path_buf(),
+            op: "recover into",
+            source: std::io::Error::new(
+                std::io::ErrorKind::InvalidInput,
+                "the output is the input; give another file",
+            ),
+        });
+    }
+    let seg = Segment::open(input)?;
+    let file = std::fs::File::create(output).map_err(|source| RecordError::Io {
+        path: output.to_path_buf(),
+        op: "create recording",
+        source,
+    })?;
+    let mcap_err = |what: &str, e| RecordError::mcap(output, what.to_string(), e);
+    let mut w = mcap::WriteOptions::new()
+        .profile("nfslam")
+        .library("nfslam-record")
+        .compression(Some(mcap::Compression::Zstd))
+        .compression_level(1)
+        .compression_threads(0)
+        .chunk_size(Some(4 << 20))
+        .create(BufWriter::with_capacity(1 << 20, file))
+        .map_err(|e| mcap_err("start MCAP file", e))?;
+    let mut schemas: Vec<_> = seg.summary.schemas.values().collect();
+    schemas.sort_by_key(|s| s.id);
+    for s in schemas {
+        w.add_schema_with_id(s.id, &s.name, &s.encoding, &s.data)
+            .map_err(|e| mcap_err("add schema", e))?;
+    }
+    let mut channels: Vec<_> = seg.summary.channels.values().collect();
+    channels.sort_by_key(|c| c.id);
+    for c in channels {
+        let schema_id = c.schema.as_ref().map_or(0, |s| s.id);
+        w.add_channel_with_id(c.id, schema_id, &c.topic, &c.message_encoding, &c.metadata)
+            .map_err(|e| mcap_err("add channel", e))?;
+    }
+    let mut messages = 0u64;
+    seg.for_each_record(|opcode, data| {
+        if opcode != op::MESSAGE && opcode != op::METADATA {
+            return Ok(());
+        }
+        match mcap::parse_record(opcode, data).map_err(|e| RecordError::Corrupt {
+            path: input.to_path_buf(),
+            detail: format!("after {messages} messages: {e}"),
+        })? {
+            Record::Message { header, data } => {
+                let h = MessageHeader { ..header };
+                w.write_to_known_channel(&h, &data)
+                    .map_err(|e| mcap_err("write message", e))?;
+                messages += 1;
+            }
+            Record::Metadata(m) => w
+                .write_metadata(&m)
+                .map_err(|e| mcap_err("write metadata", e))?,
+            _ => {}
+        }
+        Ok(())
+    })?;
+    w.finish().map_err(|e| mcap_err("finish MCAP file", e))?;
+    let mut buf = w.into_inner();
+    buf.flush().map_err(|source| RecordError::Io {
+        path: output.to_path_buf(),
+        op: "write recording",
+        source,
+    })?;
+    let bytes_read = seg
+        .records
+        .last()
+        .map_or(mcap::MAGIC.len() as u64, |r| r.offset + 9 + r.len);
+    Ok(RecoverReport {
+        input: input.to_path_buf(),
+        output: output.to_path_buf(),
+        input_finished: seg.finished,
+        bytes_read,
+        bytes_dropped: if seg.finished {
+            0
+        } else {
+            seg.len.saturating_sub(bytes_read)
+        },
+        messages,
+        warning: seg.warning.clone(),
+    })
+}
