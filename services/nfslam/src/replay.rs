@@ -201,6 +201,9 @@ fn replay_recorder(
     topics.sort_by_key(|t| t.id.0);
     topics.dedup_by_key(|t| t.id.0);
     let mut pubs = publishers(&bus, &topics)?;
+    // The recorder's first heartbeat says it is ready (its signal handlers are installed):
+    // a recording without messages (cut before its first chunk) publishes nothing to wait on.
+    let health = nfslam_bus::Subscriber::<nfslam_msgs::markers::HealthTopic>::with_defaults(&bus)?;
     let mut child = graph::spawn(
         spec,
         &[
@@ -214,6 +217,23 @@ fn replay_recorder(
     )?;
     let timeout = Duration::from_secs_f64(args.timeout_s);
     wait_subscribed(&pubs, timeout, "the recorder", &mut child, &log)?;
+    let start = std::time::Instant::now();
+    while health.recv_timeout(Duration::from_millis(50))?.is_none() {
+        if let Some(status) = child.try_wait()? {
+            bail!(
+                "the recorder exited ({status}) before it was ready; last log lines ({}):\n{}",
+                log.display(),
+                graph::log_tail(&log, 5)
+            );
+        }
+        if start.elapsed() >= timeout {
+            bail!(
+                "the recorder sent no heartbeat within {:.0} s",
+                timeout.as_secs_f64()
+            );
+        }
+    }
+    drop(health); // unread heartbeats would make the recorder wait on a full buffer
     let bar = indicatif::ProgressBar::new(data.len() as u64);
     for m in &data {
         pubs.get_mut(&m.topic.id.0)
