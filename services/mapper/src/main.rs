@@ -8,6 +8,18 @@
 //! number of frames later (`TrackerParams::mapping_delay`), so the outputs still depend on the
 //! inputs only; the local mapping of the last keyframe of a run is not published.
 //!
+//! **Objects** (`--shape-workers N`, N > 0): at each keyframe the object map
+//! (`nfslam_objects`) associates the frame's forwarded instances and issues ShapeJobs (worker
+//! `object_id mod N`), published after the frame's MapUpdate; ShapeResults are applied between
+//! frames: with `--rate lockstep` exactly the due ones (the mapper holds the next frame until
+//! they arrived, so a lockstep run depends on the sensor inputs only), at other rates whatever
+//! has arrived (tracking never waits for a fit). The applied results are named, before the
+//! FrameFeatures, in the `inputs` of the next frame's outputs, so `nfslam replay --service
+//! mapper` feeds them at the same point. Changed objects go out as ObjectUpdates before the
+//! frame's CameraPose. A job unanswered for `--resend-after-s` (a worker killed and restarted
+//! by the launcher) is sent again, once per period, with the same revision; a duplicate result
+//! is rejected as stale and named nowhere.
+//!
 //! A frame with unusable features (NaN, bad octave, descriptor size) is logged with its frame
 //! id, counted (`dropped` in the heartbeat) and reported as not tracked; an error that leaves
 //! the map unusable (failed local BA, no or changed calibration) ends the process with a
@@ -15,6 +27,7 @@
 
 mod convert;
 mod mapper;
+mod objects_wire;
 mod publish;
 
 use anyhow::{Context, Result};
@@ -22,10 +35,13 @@ use clap::Parser;
 use nfslam_bus::runtime::{Counters, Heartbeat, Shutdown};
 use nfslam_bus::{Bus, MessageMeta, Publisher, RunWaiter, Subscriber};
 use nfslam_msgs::markers::{
-    CameraPoseTopic, FrameFeaturesTopic, KeyframeUpdateTopic, MapUpdateTopic,
+    CameraPoseTopic, FrameFeaturesTopic, KeyframeUpdateTopic, MapUpdateTopic, ObjectUpdateTopic,
+    ShapeJobTopic, ShapeResultTopic,
 };
 use nfslam_msgs::{InputRef, ServiceState, TopicId};
-use std::time::Duration;
+use nfslam_objects::{Applied, FitConfig, JobKey, ObjectParams, ResultQueue};
+use std::collections::{BTreeMap, VecDeque};
+use std::time::{Duration, Instant};
 
 /// The mapper process.
 #[derive(Parser, Debug)]
@@ -34,6 +50,20 @@ struct Args {
     /// Run prefix shared by every process of the run.
     #[arg(long)]
     prefix: String,
+    /// Shape workers of the run (jobs go to `object_id mod N`); 0 = no object pipeline.
+    #[arg(long, default_value_t = 0)]
+    shape_workers: u32,
+    /// Shape-fit configuration of the jobs: nf, nf-mask, dsp, dsp-stereo or surface.
+    #[arg(long, default_value = "nf")]
+    shape_config: FitConfig,
+    /// The run's rate (realtime, max, lockstep): lockstep applies exactly the due shape
+    /// results before each frame, waiting for them; the others never wait.
+    #[arg(long, default_value = "max")]
+    rate: String,
+    /// Seconds after which an unanswered shape job is sent again (a worker drops a job it
+    /// already holds or answered, so a slow worker does not fit it twice).
+    #[arg(long, default_value_t = 30.0)]
+    resend_after_s: f64,
 }
 
 fn main() {
@@ -50,16 +80,17 @@ struct Outputs {
     poses: Publisher<CameraPoseTopic>,
     keyframes: Publisher<KeyframeUpdateTopic>,
     maps: Publisher<MapUpdateTopic>,
+    jobs: Publisher<ShapeJobTopic>,
+    objects: Publisher<ObjectUpdateTopic>,
 }
 
 impl Outputs {
     /// Publishes what one frame produced; returns the number of messages.
-    fn publish(&mut self, out: &mapper::Outputs, input: InputRef) -> Result<u64> {
-        let inputs = [input];
+    fn publish(&mut self, out: &mapper::Outputs, inputs: &[InputRef]) -> Result<u64> {
         let meta = MessageMeta {
             frame_id: out.frame_id,
             stamp_ns: out.stamp_ns,
-            inputs: &inputs,
+            inputs,
         };
         let mut n = 0;
         if let Some(k) = &out.keyframe {
@@ -72,26 +103,75 @@ impl Outputs {
                 .publish(&meta, |fbb, h| publish::map_update(fbb, h, m))?;
             n += 1;
         }
+        for j in &out.jobs {
+            self.jobs
+                .publish(&meta, |fbb, h| objects_wire::shape_job(fbb, h, j))?;
+            n += 1;
+        }
+        for u in &out.objects {
+            self.objects
+                .publish(&meta, |fbb, h| objects_wire::object_update(fbb, h, u))?;
+            n += 1;
+        }
         self.poses
             .publish(&meta, |fbb, h| publish::camera_pose(fbb, h, &out.pose))?;
         Ok(n + 1)
     }
 }
 
+/// A frame waiting to be processed (in lockstep, for its due shape results).
+struct PendingFrame {
+    decoded: Result<convert::Decoded, convert::InputError>,
+    seq: u64,
+    frame_id: u64,
+}
+
+/// Shape results received and not yet applied, with their producer sequence numbers.
+#[derive(Default)]
+struct Results {
+    queue: ResultQueue,
+    seq: BTreeMap<JobKey, u64>,
+}
+
 fn run(args: Args) -> Result<()> {
     let shutdown = Shutdown::install().context("installing signal handlers")?;
+    if !["realtime", "max", "lockstep"].contains(&args.rate.as_str()) {
+        anyhow::bail!(
+            "--rate must be realtime, max or lockstep, not {:?}",
+            args.rate
+        );
+    }
+    let lockstep = args.rate == "lockstep";
     let bus = Bus::new(&args.prefix, "mapper")?;
     let features = Subscriber::<FrameFeaturesTopic>::with_defaults(&bus)?;
+    let results_sub = if args.shape_workers > 0 {
+        Some(Subscriber::<ShapeResultTopic>::with_defaults(&bus)?)
+    } else {
+        None
+    };
     let mut outputs = Outputs {
         poses: Publisher::with_defaults(&bus, "mapper")?,
         keyframes: Publisher::with_defaults(&bus, "mapper")?,
         maps: Publisher::with_defaults(&bus, "mapper")?,
+        jobs: Publisher::with_defaults(&bus, "mapper")?,
+        objects: Publisher::with_defaults(&bus, "mapper")?,
     };
     let waiter = RunWaiter::new(&bus)?;
     let mut heartbeat = Heartbeat::new(&bus, "mapper")?;
-    let mut mapper = mapper::Mapper::new();
+    let params = (args.shape_workers > 0).then(|| ObjectParams {
+        n_workers: args.shape_workers,
+        config: args.shape_config,
+        ..ObjectParams::default()
+    });
+    let mut mapper = mapper::Mapper::with_objects(params);
     let mut counters = Counters::default();
     let mut prof = nfslam_profile::Profiler::from_env("mapper");
+    let mut pending: VecDeque<PendingFrame> = VecDeque::new();
+    let mut results = Results::default();
+    // Wall clock of the last sending of each outstanding job (only for re-sending).
+    let mut sent: BTreeMap<JobKey, Instant> = BTreeMap::new();
+    let resend_after = Duration::from_secs_f64(args.resend_after_s.max(0.1));
+    let (mut applied, mut rejected, mut stale, mut resent) = (0u64, 0u64, 0u64, 0u64);
     heartbeat.beat(ServiceState::Running, counters, "")?;
     let mut waited = prof.now();
     loop {
@@ -101,8 +181,77 @@ fn run(args: Args) -> Result<()> {
             let decoded = convert::decode(&msg.root(), &header);
             // The features are copied out: return the sample before tracking.
             drop(msg);
-            let t = prof.record("decode", header.frame_id, t);
-            let out = match decoded
+            waited = prof.record("decode", header.frame_id, t);
+            pending.push_back(PendingFrame {
+                decoded,
+                seq: header.seq,
+                frame_id: header.frame_id,
+            });
+        }
+        loop {
+            // Results published before a frame are visible once it is: read them again
+            // right before deciding on the frame.
+            if let Some(sub) = &results_sub {
+                while let Some((msg, header)) = sub.try_recv()? {
+                    match objects_wire::shape_result(&msg.root()) {
+                        Ok(r) => {
+                            results.seq.insert(r.key(), header.seq);
+                            results.queue.push(r);
+                        }
+                        Err(e) => {
+                            tracing::warn!("{e}: rejected");
+                            counters.dropped += 1;
+                        }
+                    }
+                }
+            }
+            let Some(front) = pending.front() else {
+                break;
+            };
+            let due = mapper.due();
+            if lockstep && !results.queue.has_all(&due) {
+                break; // wait for the due results (the loop below re-sends lost jobs)
+            }
+            let frame_id = front.frame_id;
+            let mut inputs = Vec::new();
+            for r in results.queue.take_ready(lockstep, &due) {
+                let key = r.key();
+                match mapper.apply_result(&r) {
+                    Ok(a) => {
+                        if let Some(seq) = results.seq.remove(&key) {
+                            inputs.push(InputRef::new(TopicId::ShapeResult, seq));
+                        }
+                        sent.remove(&key);
+                        match a {
+                            Applied::Fitted { measurements } => {
+                                applied += 1;
+                                tracing::debug!(
+                                    "object {} revision {}: fit applied before frame {frame_id} ({measurements} camera-object measurements)",
+                                    key.object_id,
+                                    key.revision
+                                );
+                            }
+                            Applied::Rejected { reason } => {
+                                rejected += 1;
+                                tracing::warn!(
+                                    "object {} revision {}: fit not used: {reason}",
+                                    key.object_id,
+                                    key.revision
+                                );
+                            }
+                        }
+                    }
+                    Err(e) => {
+                        results.seq.remove(&key);
+                        stale += 1;
+                        tracing::debug!("{e} (a duplicate after a re-sent job): ignored");
+                    }
+                }
+            }
+            let f = pending.pop_front().expect("front exists");
+            let t = prof.now();
+            let out = match f
+                .decoded
                 .map_err(mapper::FatalError::from)
                 .and_then(|d| mapper.process(d))
             {
@@ -118,11 +267,51 @@ fn run(args: Args) -> Result<()> {
                 counters.dropped += 1;
             }
             counters.processed += 1;
-            let t = prof.record("track", header.frame_id, t);
-            counters.published +=
-                outputs.publish(&out, InputRef::new(TopicId::FrameFeatures, header.seq))?;
-            waited = prof.record("publish", header.frame_id, t);
+            let t = prof.record("track", f.frame_id, t);
+            inputs.push(InputRef::new(TopicId::FrameFeatures, f.seq));
+            for j in &out.jobs {
+                sent.insert(j.key(), Instant::now());
+            }
+            counters.published += outputs.publish(&out, &inputs)?;
+            waited = prof.record("publish", f.frame_id, t);
             prof.frame_done();
+        }
+        // Jobs unanswered for too long (their worker died): send them again.
+        if let Some(objects) = mapper.objects() {
+            let late: Vec<JobKey> = sent
+                .iter()
+                .filter(|(_, at)| at.elapsed() >= resend_after)
+                .map(|(k, _)| *k)
+                .collect();
+            if !late.is_empty() {
+                let workers: std::collections::BTreeSet<u32> = late
+                    .iter()
+                    .map(|k| (k.object_id % u64::from(args.shape_workers)) as u32)
+                    .collect();
+                for w in workers {
+                    for job in objects.resend(w) {
+                        if !late.contains(&job.key()) {
+                            continue;
+                        }
+                        tracing::warn!(
+                            "object {} revision {}: no result from shape-worker-{w} after {:.0} s: sending the job again",
+                            job.object_id,
+                            job.revision,
+                            resend_after.as_secs_f64()
+                        );
+                        let meta = MessageMeta {
+                            frame_id: 0,
+                            stamp_ns: 0,
+                            inputs: &[],
+                        };
+                        outputs
+                            .jobs
+                            .publish(&meta, |fbb, h| objects_wire::shape_job(fbb, h, &job))?;
+                        sent.insert(job.key(), Instant::now());
+                        resent += 1;
+                    }
+                }
+            }
         }
         heartbeat.tick(ServiceState::Running, counters)?;
         if stopping {
@@ -139,13 +328,26 @@ fn run(args: Args) -> Result<()> {
         .tracker()
         .map_or((0, 0), |t| (t.map.keyframes.len(), t.map.points.len()));
     tracing::info!(
-        "processed {} frames ({} detector instances): {} tracked, {} lost, {} with unusable features; {} keyframes made, map holds {kfs} keyframes and {points} points",
+        "processed {} frames ({} detector instances, {} unusable): {} tracked, {} lost, {} with unusable features; {} keyframes made, map holds {kfs} keyframes and {points} points",
         s.frames,
         s.instances,
+        s.invalid_instances,
         s.tracked,
         s.lost,
         s.frame_errors,
         s.keyframes
     );
+    if let Some(o) = mapper.objects() {
+        let st = o.stats();
+        tracing::info!(
+            "objects: {} created, {} confirmed, {} merged, {} dropped; {} shape jobs ({resent} re-sent), {applied} fits applied, {rejected} not used, {stale} stale results; {} live objects",
+            st.created,
+            st.confirmed,
+            st.merged,
+            st.dropped,
+            st.jobs,
+            o.objects().len()
+        );
+    }
     Ok(())
 }

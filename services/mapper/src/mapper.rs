@@ -1,6 +1,9 @@
-//! The mapper's state machine over its inputs: decoded FrameFeatures in, the contents of
-//! CameraPose, KeyframeUpdate and MapUpdate out. No IPC here (see `main.rs`), no clock: the
-//! same inputs in the same order give the same outputs.
+//! The mapper's state machine over its inputs: decoded FrameFeatures (and shape results) in,
+//! the contents of CameraPose, KeyframeUpdate, MapUpdate, ShapeJob and ObjectUpdate out. No
+//! IPC here (see `main.rs`), no clock: the same inputs in the same order give the same
+//! outputs. The object pipeline is `nfslam_objects::ObjectMap`, driven per keyframe (after
+//! tracking made it) with the frame's forwarded instances; results are applied between frames
+//! ([`Mapper::apply_result`]), when `main.rs` decides (see `nfslam_objects::schedule`).
 
 use std::collections::BTreeSet;
 
@@ -11,6 +14,9 @@ use nfslam_slam::tracker::TrackError;
 use nfslam_slam::{Tracker, TrackerParams, TrackingState};
 
 use crate::convert::{Decoded, InputError};
+use nfslam_objects::{
+    Applied, JobKey, ObjectError, ObjectMap, ObjectParams, ObjectUpdate, ShapeJob, ShapeResult,
+};
 
 /// Errors after which the mapper cannot go on (the process exits non-zero and the launcher's
 /// restart policy decides).
@@ -108,6 +114,10 @@ pub struct Outputs {
     pub keyframe: Option<KeyframeOut>,
     /// Map changes.
     pub map: Option<MapOut>,
+    /// Shape jobs issued at this frame's keyframe.
+    pub jobs: Vec<ShapeJob>,
+    /// Objects that changed with this frame (or with the results applied before it).
+    pub objects: Vec<ObjectUpdate>,
     /// The frame's pose.
     pub pose: PoseOut,
     /// Why the frame was not tracked, when its features were unusable.
@@ -129,6 +139,8 @@ pub struct Stats {
     pub keyframes: u64,
     /// Detector instances received with the frames (FrameFeatures v2 `instances`).
     pub instances: u64,
+    /// Instances the object map found unusable (bad box or mask).
+    pub invalid_instances: u64,
 }
 
 /// The ids the subscribers know, so that a removal is only announced for a point or
@@ -200,6 +212,8 @@ impl Published {
 #[derive(Default)]
 pub struct Mapper {
     tracker: Option<Tracker>,
+    /// The object map (None: no shape workers, no object pipeline).
+    objects: Option<ObjectMap>,
     published: Published,
     stats: Stats,
 }
@@ -221,9 +235,41 @@ fn state_msg(s: TrackingState) -> msgs::TrackingState {
 }
 
 impl Mapper {
-    /// A mapper before its first frame.
+    /// A mapper before its first frame, without object pipeline.
+    #[cfg(test)]
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// A mapper with the object pipeline (`None`: without).
+    pub fn with_objects(params: Option<ObjectParams>) -> Self {
+        Self {
+            objects: params.map(ObjectMap::new),
+            ..Self::default()
+        }
+    }
+
+    /// The object map, when the pipeline runs.
+    pub fn objects(&self) -> Option<&ObjectMap> {
+        self.objects.as_ref()
+    }
+
+    /// Outstanding jobs that are due before the next frame (empty without objects).
+    pub fn due(&self) -> Vec<JobKey> {
+        self.objects.as_ref().map_or_else(Vec::new, |o| o.due())
+    }
+
+    /// Applies a shape result between frames (see `nfslam_objects::ObjectMap::apply_result`).
+    pub fn apply_result(&mut self, r: &ShapeResult) -> Result<Applied, ObjectError> {
+        match (self.objects.as_mut(), self.tracker.as_mut()) {
+            (Some(o), Some(t)) => o.apply_result(&mut t.map, r),
+            _ => Err(ObjectError::Stale(
+                nfslam_objects::StaleResult::NotOutstanding {
+                    object: r.object_id,
+                    revision: r.revision,
+                },
+            )),
+        }
     }
 
     /// Statistics so far.
@@ -258,6 +304,8 @@ impl Mapper {
             stamp_ns: input.stamp_ns,
             keyframe: None,
             map: None,
+            jobs: Vec::new(),
+            objects: Vec::new(),
             pose: PoseOut {
                 pose_wc: None,
                 state: msgs::TrackingState::Lost,
@@ -301,6 +349,23 @@ impl Mapper {
             TrackingState::Ok => self.stats.tracked += 1,
             TrackingState::Lost => self.stats.lost += 1,
             TrackingState::NotInitialized => {}
+        }
+        if let (Some(objects), Some(kf)) = (self.objects.as_mut(), result.keyframe) {
+            match objects.on_keyframe(&mut tracker.map, &input.camera, kf, &input.instances) {
+                Ok(rep) => {
+                    for (i, why) in &rep.invalid {
+                        tracing::warn!("frame {frame}: instance {i} not used: {why}");
+                    }
+                    self.stats.invalid_instances += rep.invalid.len() as u64;
+                    out.jobs = rep.jobs;
+                }
+                // The keyframe was just made by this tracker: an error here is a bug of the
+                // object map, which then skips the keyframe (the map itself is untouched).
+                Err(e) => tracing::error!("frame {frame}: object map: {e}"),
+            }
+        }
+        if let Some(objects) = self.objects.as_mut() {
+            out.objects = objects.take_updates(&tracker.map);
         }
         let map_changes = tracker.take_changes();
         let map = &tracker.map;

@@ -45,13 +45,23 @@ pub static SERVICES: &[ServiceSpec] = &[
     ServiceSpec {
         name: "mapper",
         binary: "nfslam-mapper",
-        inputs: Some(&[TopicId::FrameFeatures]),
+        inputs: Some(&[TopicId::FrameFeatures, TopicId::ShapeResult]),
         outputs: &[
             TopicId::CameraPose,
             TopicId::KeyframeUpdate,
             TopicId::MapUpdate,
+            TopicId::ShapeJob,
+            TopicId::ObjectUpdate,
         ],
         stage: 4,
+    },
+    // `[run] shape_workers` processes `shape-worker-<k>` (the launcher names them).
+    ServiceSpec {
+        name: "shape-worker",
+        binary: "nfslam-shape-worker",
+        inputs: Some(&[TopicId::ShapeJob]),
+        outputs: &[TopicId::ShapeResult],
+        stage: 5,
     },
     ServiceSpec {
         name: "recorder",

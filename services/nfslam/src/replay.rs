@@ -286,9 +286,13 @@ fn replay_recorder(
 }
 
 /// Replays a processing service from the input references of its recorded outputs.
+/// `process` is the producer name of the outputs (the service name, or `shape-worker-<k>`)
+/// and `extra` the arguments that make the process that one (`--index k`).
 fn replay_service(
     args: &ReplayArgs,
     spec: &'static ServiceSpec,
+    process: &str,
+    extra: &[String],
     messages: &[RecordedMessage],
     dir: &std::path::Path,
 ) -> Result<ReplayReport> {
@@ -301,13 +305,12 @@ fn replay_service(
     }
     let outputs: Vec<&RecordedMessage> = messages
         .iter()
-        .filter(|m| spec.outputs.contains(&m.topic.id) && m.header.producer == spec.name)
+        .filter(|m| spec.outputs.contains(&m.topic.id) && m.header.producer == process)
         .collect();
     if outputs.is_empty() {
         bail!(
-            "{}: the recording holds no output of {}",
-            args.recording.display(),
-            spec.name
+            "{}: the recording holds no output of {process}",
+            args.recording.display()
         );
     }
     // Recorded inputs by (topic, producer sequence number).
@@ -344,12 +347,13 @@ fn replay_service(
             RawSubscriber::new(&bus, info, &TopicOptions::for_topic(info))?,
         );
     }
-    let log = dir.join(format!("{}.log", spec.name));
+    let log = dir.join(format!("{process}.log"));
     let mut service_args = vec!["--prefix".to_string(), prefix.clone()];
+    service_args.extend(extra.iter().cloned());
     service_args.extend(args.service_args.iter().cloned());
     let mut child = graph::spawn(spec, &service_args, &log, 0)?;
     let timeout = Duration::from_secs_f64(args.timeout_s);
-    wait_subscribed(&pubs, timeout, spec.name, &mut child, &log)?;
+    wait_subscribed(&pubs, timeout, process, &mut child, &log)?;
     let mut published = 0;
     let mut first = None;
     let mut compared = 0;
@@ -387,7 +391,7 @@ fn replay_service(
     let _ = stop(&mut child, Duration::from_secs(10))?;
     Ok(ReplayReport {
         recording: args.recording.display().to_string(),
-        service: spec.name.into(),
+        service: process.into(),
         inputs_published: published,
         outputs_compared: compared,
         identical: first.is_none(),
@@ -395,9 +399,72 @@ fn replay_service(
     })
 }
 
+/// Replays shape workers one by one (each fits only the jobs that name it, so each replays
+/// alone): worker `index`, or every `shape-worker-<k>` that published in the recording. One
+/// report over all of them.
+fn replay_workers(
+    args: &ReplayArgs,
+    spec: &'static ServiceSpec,
+    index: Option<u32>,
+    messages: &[RecordedMessage],
+    dir: &std::path::Path,
+) -> Result<ReplayReport> {
+    let indices: std::collections::BTreeSet<u32> = match index {
+        Some(k) => [k].into(),
+        None => messages
+            .iter()
+            .filter_map(|m| m.header.producer.strip_prefix("shape-worker-"))
+            .filter_map(|k| k.parse().ok())
+            .collect(),
+    };
+    if indices.is_empty() {
+        bail!(
+            "{}: the recording holds no output of a shape worker",
+            args.recording.display()
+        );
+    }
+    let mut all = ReplayReport {
+        recording: args.recording.display().to_string(),
+        service: args.service.clone(),
+        inputs_published: 0,
+        outputs_compared: 0,
+        identical: true,
+        first_mismatch: None,
+    };
+    for k in indices {
+        let process = format!("shape-worker-{k}");
+        let extra = ["--index".to_string(), k.to_string()];
+        let r = replay_service(args, spec, &process, &extra, messages, dir)?;
+        all.inputs_published += r.inputs_published;
+        all.outputs_compared += r.outputs_compared;
+        if !r.identical {
+            all.identical = false;
+            all.first_mismatch = r.first_mismatch.map(|mut m| {
+                m.detail = format!("{process}: {}", m.detail);
+                m
+            });
+            break;
+        }
+    }
+    Ok(all)
+}
+
 /// Runs `nfslam replay`.
 pub fn run(args: ReplayArgs) -> Result<()> {
-    let spec = graph::spec(&args.service).with_context(|| {
+    // `shape-worker-<k>`: that worker alone; `shape-worker`: every worker of the recording.
+    let (service, index) = match args.service.rsplit_once('-') {
+        Some((base, k)) if base == "shape-worker" => (
+            base,
+            Some(k.parse::<u32>().with_context(|| {
+                format!(
+                    "--service {}: the worker index must be a number",
+                    args.service
+                )
+            })?),
+        ),
+        _ => (args.service.as_str(), None),
+    };
+    let spec = graph::spec(service).with_context(|| {
         format!(
             "unknown service {:?} (known: {})",
             args.service,
@@ -414,8 +481,10 @@ pub fn run(args: ReplayArgs) -> Result<()> {
     std::fs::create_dir_all(&dir)?;
     let report = if spec.name == "recorder" {
         replay_recorder(&args, &messages, &dir)?
+    } else if spec.name == "shape-worker" {
+        replay_workers(&args, spec, index, &messages, &dir)?
     } else {
-        replay_service(&args, spec, &messages, &dir)?
+        replay_service(&args, spec, spec.name, &[], &messages, &dir)?
     };
     let _ = std::fs::remove_dir_all(&dir);
     if args.json {

@@ -69,6 +69,9 @@ pub struct LaunchConfig {
     /// Restart limits.
     #[serde(default)]
     pub restart: RestartSection,
+    /// The object pipeline.
+    #[serde(default)]
+    pub objects: ObjectsSection,
     /// The services to run.
     pub service: Vec<ServiceSection>,
 }
@@ -93,8 +96,10 @@ pub struct RunSection {
     /// Seconds without heartbeat before a service counts as hung.
     #[serde(default = "fifteen")]
     pub heartbeat_timeout_s: f64,
-    /// Shape workers (object pipeline).
-    #[serde(default)]
+    /// Shape workers: a `[[service]] name = "shape-worker"` section starts this many
+    /// processes `shape-worker-0`, ... (`object_id mod shape_workers` picks a job's worker);
+    /// 0 starts none.
+    #[serde(default = "two")]
     pub shape_workers: usize,
     /// Seconds a publisher waits for a reader with a full buffer before dropping its copy.
     #[serde(default = "ten")]
@@ -109,6 +114,23 @@ pub struct RunSection {
 
 fn ten() -> f64 {
     10.0
+}
+fn two() -> usize {
+    2
+}
+
+/// `[objects]`.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ObjectsSection {
+    /// Shape-fit configuration of the jobs: nf (default) | nf-mask | dsp | dsp-stereo |
+    /// surface.
+    #[serde(default)]
+    pub config: Option<String>,
+    /// Lidar scans for `dsp` (the sequence's `velodyne/`). Not read yet: the shape worker
+    /// answers `dsp` jobs `InvalidInput` (no lidar points).
+    #[serde(default)]
+    pub lidar: Option<PathBuf>,
 }
 
 fn auto() -> String {
@@ -300,6 +322,8 @@ fn check_lockstep_topic(config: &LaunchConfig, origin: &str) -> Result<()> {
 }
 
 struct Running {
+    /// Process name: the service name, or `shape-worker-<k>` for the k-th shape worker.
+    name: String,
     section: ServiceSection,
     spec: &'static ServiceSpec,
     args: Vec<String>,
@@ -516,11 +540,28 @@ pub fn run(args: RunArgs) -> Result<()> {
     let health = Subscriber::<HealthTopic>::with_defaults(&bus)?;
 
     // Order services by graph stage: start downstream (readers) first, the source last.
+    let workers = if config.service.iter().any(|s| s.name == "shape-worker") {
+        config.run.shape_workers
+    } else {
+        0
+    };
     let mut services: Vec<Running> = Vec::new();
-    for section in &config.service {
+    for (section, index) in config.service.iter().flat_map(|s| {
+        let n = if s.name == "shape-worker" { workers } else { 1 };
+        (0..n).map(move |k| (s, (s.name == "shape-worker").then_some(k)))
+    }) {
         let spec = graph::spec(&section.name).expect("validated");
+        let name = index.map_or_else(|| spec.name.to_string(), |k| format!("{}-{k}", spec.name));
         let mut a = vec!["--prefix".to_string(), prefix.clone()];
         match spec.name {
+            "mapper" => {
+                a.extend(["--shape-workers".into(), workers.to_string()]);
+                a.extend(["--rate".into(), config.run.rate.clone()]);
+                if let Some(c) = &config.objects.config {
+                    a.extend(["--shape-config".into(), c.clone()]);
+                }
+            }
+            "shape-worker" => a.extend(["--index".into(), index.unwrap_or(0).to_string()]),
             "player" => {
                 a.extend(player_source.iter().cloned());
                 a.extend(["--rate".into(), config.run.rate.clone()]);
@@ -564,10 +605,11 @@ pub fn run(args: RunArgs) -> Result<()> {
         }
         a.extend(section.args.iter().cloned());
         services.push(Running {
+            log: log_dir.join(format!("{name}.log")),
+            name,
             section: section.clone(),
             spec,
             args: a,
-            log: log_dir.join(format!("{}.log", spec.name)),
             child: None,
             status: None,
             restarts: VecDeque::new(),
@@ -592,7 +634,7 @@ pub fn run(args: RunArgs) -> Result<()> {
     let ready_timeout = Duration::from_secs(60);
     let mut stages: Vec<u8> = services
         .iter()
-        .filter(|s| s.spec.name != "player")
+        .filter(|s| s.name != "player")
         .map(|s| s.spec.stage)
         .collect();
     stages.sort_unstable_by(|a, b| b.cmp(a));
@@ -600,15 +642,15 @@ pub fn run(args: RunArgs) -> Result<()> {
     for stage in stages {
         for s in services
             .iter_mut()
-            .filter(|s| s.spec.stage == stage && s.spec.name != "player")
+            .filter(|s| s.spec.stage == stage && s.name != "player")
         {
             s.child = Some(graph::spawn(s.spec, &s.args, &s.log, 0)?);
-            tracing::debug!("started {} ({})", s.spec.name, s.args.join(" "));
+            tracing::debug!("started {} ({})", s.name, s.args.join(" "));
         }
-        let mut waiting: Vec<&str> = services
+        let mut waiting: Vec<String> = services
             .iter()
-            .filter(|s| s.spec.stage == stage && s.spec.name != "player")
-            .map(|s| s.spec.name)
+            .filter(|s| s.spec.stage == stage && s.name != "player")
+            .map(|s| s.name.clone())
             .collect();
         let since = Instant::now();
         while !waiting.is_empty() {
@@ -620,7 +662,7 @@ pub fn run(args: RunArgs) -> Result<()> {
                 if let Some(st) = s.child.as_mut().and_then(|c| c.try_wait().ok().flatten()) {
                     bail!(
                         "{} exited during start-up ({}); last log lines ({}):\n{}",
-                        s.spec.name,
+                        s.name,
                         describe(&st),
                         s.log.display(),
                         graph::log_tail(&s.log, 12)
@@ -639,9 +681,9 @@ pub fn run(args: RunArgs) -> Result<()> {
             }
         }
     }
-    for s in services.iter_mut().filter(|s| s.spec.name == "player") {
+    for s in services.iter_mut().filter(|s| s.name == "player") {
         s.child = Some(graph::spawn(s.spec, &s.args, &s.log, 0)?);
-        tracing::debug!("started {} ({})", s.spec.name, s.args.join(" "));
+        tracing::debug!("started {} ({})", s.name, s.args.join(" "));
     }
     for s in services.iter_mut() {
         s.last_beat = Instant::now();
@@ -669,7 +711,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         while let Some((msg, _)) = health.try_recv()? {
             let root = msg.root();
             let name = root.service().unwrap_or_default().to_string();
-            if let Some(s) = services.iter_mut().find(|s| s.spec.name == name) {
+            if let Some(s) = services.iter_mut().find(|s| s.name == name) {
                 s.last_beat = Instant::now();
             }
             if name == "player" {
@@ -698,7 +740,7 @@ pub fn run(args: RunArgs) -> Result<()> {
                     if !s.stopping && s.last_beat.elapsed() > heartbeat_timeout {
                         tracing::error!(
                             "{} sent no heartbeat for {:.0} s: killing it",
-                            s.spec.name,
+                            s.name,
                             heartbeat_timeout.as_secs_f64()
                         );
                         let _ = child.kill();
@@ -708,13 +750,13 @@ pub fn run(args: RunArgs) -> Result<()> {
                     s.child = None;
                     s.status = Some(status);
                     if status.success() {
-                        tracing::info!("{} finished", s.spec.name);
-                        if s.spec.name == "player" && !draining {
+                        tracing::info!("{} finished", s.name);
+                        if s.name == "player" && !draining {
                             draining = true; // end of data
                         }
                         continue;
                     }
-                    if s.stopping && s.spec.name != "recorder" {
+                    if s.stopping && s.name != "recorder" {
                         continue;
                     }
                     let now = Instant::now();
@@ -732,7 +774,7 @@ pub fn run(args: RunArgs) -> Result<()> {
                     {
                         tracing::warn!(
                             "{} failed ({why}); restarting ({} of {} per {:.0} s); last log lines ({}):\n{}",
-                            s.spec.name,
+                            s.name,
                             s.restarts.len() + 1,
                             config.restart.max_restarts,
                             window.as_secs_f64(),
@@ -752,7 +794,7 @@ pub fn run(args: RunArgs) -> Result<()> {
                     } else {
                         let msg = format!(
                             "{} failed ({why}); last log lines ({}):\n{}",
-                            s.spec.name,
+                            s.name,
                             s.log.display(),
                             graph::log_tail(&s.log, 12)
                         );
@@ -773,7 +815,7 @@ pub fn run(args: RunArgs) -> Result<()> {
                 if let Some(child) = s.child.as_ref() {
                     if !s.stopping {
                         s.stopping = true;
-                        tracing::debug!("stopping {}", s.spec.name);
+                        tracing::debug!("stopping {}", s.name);
                         graph::terminate(child);
                     }
                     break;
@@ -806,8 +848,8 @@ pub fn run(args: RunArgs) -> Result<()> {
         if st != "ok" {
             ok = false;
         }
-        statuses.insert(s.spec.name.to_string(), st);
-        restarts.insert(s.spec.name.to_string(), s.total_restarts);
+        statuses.insert(s.name.clone(), st);
+        restarts.insert(s.name.clone(), s.total_restarts);
     }
     let seconds = started.elapsed().as_secs_f64();
     let profile = run_profile(&profile_dir, &run_dir, frames_published, launcher_cpu_start);

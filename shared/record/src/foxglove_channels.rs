@@ -3,8 +3,9 @@
 //! One function per source topic: StereoFrame -> images, calibrations, stereo baseline;
 //! CameraPose -> `/tf` world -> camera and `/trajectory`; MapUpdate -> `/map/points` (the
 //! whole current point map, accumulated over updates) and `/map/keyframes`; Detections ->
-//! `/camera/left/detections` (box outlines and labels over the left image). Later issues add
-//! theirs here (ObjectUpdate -> `/objects` SceneUpdate with boxes and meshes). Everything is
+//! `/camera/left/detections` (box outlines and labels over the left image); ObjectUpdate ->
+//! `/objects` (SceneUpdate: boxes, meshes, ids) and, with CameraPose, `/camera/left/objects`
+//! (the objects' boxes over the left image), see [`crate::foxglove_objects`]. Everything is
 //! derived from message content only (no clock, no hash order), so derived channels are as
 //! deterministic as the NF-SLAM channels.
 //!
@@ -66,6 +67,8 @@ pub const CHANNELS: &[&str] = &[
     TRAJECTORY,
     MAP_POINTS,
     KEYFRAMES,
+    crate::foxglove_objects::OBJECTS,
+    crate::foxglove_objects::LEFT_OBJECTS,
 ];
 
 /// Frame id of the world (KITTI: the first left camera).
@@ -104,6 +107,7 @@ pub struct FoxgloveDeriver {
     images: bool,
     map_points: BTreeMap<u64, CloudPoint>,
     keyframes: BTreeMap<u64, msgs::Pose>,
+    objects: crate::foxglove_objects::ObjectChannels,
 }
 
 impl Default for FoxgloveDeriver {
@@ -272,6 +276,7 @@ impl FoxgloveDeriver {
             images,
             map_points: BTreeMap::new(),
             keyframes: BTreeMap::new(),
+            objects: Default::default(),
         }
     }
 
@@ -290,7 +295,12 @@ impl FoxgloveDeriver {
             }
             TopicId::CameraPose => {
                 let m = flatbuffers_root::<msgs::CameraPose>(bytes)?;
-                self.camera_pose(&m, header, out)
+                self.camera_pose(&m, header, out)?;
+                self.objects.camera_pose(&m, header, out)
+            }
+            TopicId::ObjectUpdate => {
+                let m = flatbuffers_root::<msgs::ObjectUpdate>(bytes)?;
+                self.objects.object_update(&m, header, out)
             }
             TopicId::MapUpdate => {
                 let m = flatbuffers_root::<msgs::MapUpdate>(bytes)?;
@@ -300,8 +310,6 @@ impl FoxgloveDeriver {
                 let m = flatbuffers_root::<msgs::Detections>(bytes)?;
                 encode(LEFT_DETECTIONS, &detections(&m, header.stamp_ns), out)
             }
-            // Later issues: ObjectUpdate -> SceneUpdate (boxes, meshes). Add one function
-            // per topic below.
             _ => Ok(()),
         }
     }
@@ -319,6 +327,7 @@ impl FoxgloveDeriver {
             encode(RIGHT_IMAGE, &raw_image(&m.right(), RIGHT_FRAME, t), out)?;
         }
         if let Some(c) = m.calibration() {
+            self.objects.calibration(c);
             encode(LEFT_CALIBRATION, &calibration(c, LEFT_FRAME, t, 0.0), out)?;
             let tx = -c.fx() * c.baseline();
             encode(RIGHT_CALIBRATION, &calibration(c, RIGHT_FRAME, t, tx), out)?;

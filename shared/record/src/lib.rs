@@ -27,13 +27,16 @@ pub mod cli;
 mod error;
 pub mod export;
 pub mod foxglove_channels;
+pub mod foxglove_objects;
 mod gaps;
 pub mod images;
+pub mod objects_summary;
 mod reader;
 mod writer;
 
 pub use error::RecordError;
 pub use gaps::{Gap, GapTracker, Restart};
+pub use objects_summary::{ObjectEntry, ObjectsSummary};
 pub use reader::{ChannelSummary, InspectSummary, RecordedMessage, Recording, TopicSummary};
 pub use writer::{RecordingStats, RecordingWriter, WriterOptions};
 

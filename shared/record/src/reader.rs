@@ -135,6 +135,8 @@ pub struct InspectSummary {
     pub gaps: Vec<Gap>,
     /// Producers that were restarted during the run (a new incarnation, not a loss).
     pub restarts: Vec<crate::gaps::Restart>,
+    /// Shape jobs, shape results and objects of the run.
+    pub objects: crate::objects_summary::ObjectsSummary,
 }
 
 fn min_opt(a: Option<u64>, b: u64) -> Option<u64> {
@@ -594,12 +596,14 @@ impl Recording {
             }
         }
         let mut gaps = GapTracker::new();
+        let mut objects = crate::objects_summary::ObjectsTally::new();
         let mut counts: BTreeMap<u16, u64> = BTreeMap::new();
         let total = self.for_each(|i, info, id, data| {
             *counts.entry(id).or_insert(0) += 1;
             if let Some(info) = info {
                 let h = self.header(i, info, data)?;
                 gaps.observe(info.name, &h.producer, h.seq);
+                objects.observe(info.id, data);
                 let t = topics.get_mut(&id).expect("nfslam channel listed");
                 t.messages += 1;
                 t.bytes += data.len() as u64;
@@ -683,6 +687,7 @@ impl Recording {
             foxglove: others.into_values().collect(),
             gaps: gaps.gaps().to_vec(),
             restarts: gaps.restarts().to_vec(),
+            objects: objects.finish(),
         })
     }
 }

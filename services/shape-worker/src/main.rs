@@ -1,0 +1,236 @@
+//! `nfslam-shape-worker`: wires the bus to `nfslam_objects::worker` (the multi-frame shape
+//! fit of `nfslam-shape` and the marching-cubes mesh). Reads ShapeJob, fits the jobs that name
+//! this worker (`worker == --index`, the mapper's `object_id mod n_workers`) and publishes one
+//! ShapeResult per such job, in the order the jobs came, naming the job in its header's
+//! `inputs` and copying its frame id and stamp. Jobs of other workers are neither fitted nor
+//! named, so each worker replays alone (`nfslam replay RUN.mcap --service shape-worker`).
+//!
+//! The process is `shape-worker-<index>` everywhere: bus node, header `producer`, heartbeat
+//! service name, log file. A job that cannot be fitted (a malformed message, or what the shape
+//! library rejects: no points, NaN points, a degenerate box, every view behind the camera)
+//! answers `InvalidInput` with the reason, logged and counted (`dropped` in the heartbeat);
+//! the worker never exits on bad input. A job it already holds or answered (the mapper's
+//! re-sending after a long wait) is dropped unnamed; after a restart it is fitted.
+//!
+//! Models: the NF model for `nf`, `nf-mask`, `surface`, the DeepSDF baseline for `dsp`,
+//! `dsp-stereo` (loaded by the first job that needs it). The `dsp` configuration's lidar is
+//! not read yet: its jobs answer `InvalidInput` (the library needs lidar points).
+
+mod wire;
+
+use anyhow::{Context, Result};
+use clap::Parser;
+use nfslam_bus::runtime::{Counters, Heartbeat, Shutdown};
+use nfslam_bus::{Bus, MessageMeta, Publisher, RunWaiter, Subscriber};
+use nfslam_msgs::markers::{ShapeJobTopic, ShapeResultTopic};
+use nfslam_msgs::{InputRef, ServiceState, Topic, TopicId};
+use nfslam_objects::messages::{FitConfig, FitStatus};
+use nfslam_objects::worker::Worker;
+use nfslam_shape::ShapeModel;
+use std::collections::VecDeque;
+use std::path::PathBuf;
+use std::time::Duration;
+
+/// A shape-worker process.
+#[derive(Parser, Debug)]
+#[command(version, about)]
+struct Args {
+    /// Run prefix shared by every process of the run.
+    #[arg(long)]
+    prefix: String,
+    /// This worker's index: it fits the jobs whose `worker` field equals it.
+    #[arg(long, default_value_t = 0)]
+    index: u32,
+    /// NF shape model (base path of `.json` + `.safetensors`). Default: the shipped model.
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// DeepSDF baseline model for `dsp` / `dsp-stereo`. Default: the shipped model.
+    #[arg(long)]
+    deepsdf_model: Option<PathBuf>,
+    /// Marching-cubes cells per axis over the normalised cube [-1, 1]^3.
+    #[arg(long, default_value_t = nfslam_objects::worker::MESH_RESOLUTION)]
+    mesh_resolution: usize,
+}
+
+fn main() {
+    nfslam_bus::runtime::init_logging();
+    let args = Args::parse();
+    let name = format!("shape-worker-{}", args.index);
+    if let Err(e) = run(args, &name) {
+        tracing::error!("{name}: {e:#}");
+        eprintln!("nfslam-shape-worker: {name}: error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+/// A job of this worker, copied out of shared memory (the sample goes back to the mapper at
+/// once, so a queue of jobs never holds its publisher's memory).
+struct Queued {
+    seq: u64,
+    frame_id: u64,
+    stamp_ns: u64,
+    bytes: Vec<u8>,
+}
+
+/// The two workers (NF, DeepSDF), each made when a job first needs it.
+struct Workers {
+    nf_path: PathBuf,
+    deepsdf_path: PathBuf,
+    mesh_resolution: usize,
+    nf: Option<Worker>,
+    deepsdf: Option<Result<Worker, String>>,
+}
+
+impl Workers {
+    fn get(&mut self, config: FitConfig) -> Result<&mut Worker, String> {
+        let res = self.mesh_resolution;
+        let load = |p: &PathBuf| {
+            ShapeModel::load(p)
+                .map(|m| {
+                    let mut w = Worker::new(m);
+                    w.mesh_resolution = res;
+                    w
+                })
+                .map_err(|e| format!("the shape model {} cannot be loaded: {e}", p.display()))
+        };
+        if matches!(config, FitConfig::Dsp | FitConfig::DspStereo) {
+            let path = self.deepsdf_path.clone();
+            return self
+                .deepsdf
+                .get_or_insert_with(|| load(&path))
+                .as_mut()
+                .map_err(|e| e.clone());
+        }
+        match &mut self.nf {
+            Some(w) => Ok(w),
+            None => unreachable!("the NF worker is made at start-up"),
+        }
+    }
+}
+
+fn run(args: Args, name: &str) -> Result<()> {
+    let shutdown = Shutdown::install().context("installing signal handlers")?;
+    if !(4..=256).contains(&args.mesh_resolution) {
+        anyhow::bail!(
+            "--mesh-resolution {}: must be within 4..=256 cells per axis",
+            args.mesh_resolution
+        );
+    }
+    let nf_path = args
+        .model
+        .clone()
+        .unwrap_or_else(ShapeModel::default_nf_path);
+    let nf = ShapeModel::load(&nf_path)
+        .with_context(|| format!("loading the NF shape model {}", nf_path.display()))?;
+    let mut nf = Worker::new(nf);
+    nf.mesh_resolution = args.mesh_resolution;
+    let mut workers = Workers {
+        nf_path,
+        deepsdf_path: args
+            .deepsdf_model
+            .clone()
+            .unwrap_or_else(ShapeModel::default_deepsdf_path),
+        mesh_resolution: args.mesh_resolution,
+        nf: Some(nf),
+        deepsdf: None,
+    };
+    tracing::debug!("{name}: NF model {}", workers.nf_path.display());
+    let bus = Bus::new(&args.prefix, name)?;
+    let jobs = Subscriber::<ShapeJobTopic>::with_defaults(&bus)?;
+    let mut results = Publisher::<ShapeResultTopic>::with_defaults(&bus, name)?;
+    let waiter = RunWaiter::new(&bus)?;
+    let mut heartbeat = Heartbeat::new(&bus, name)?;
+    let mut counters = Counters::default();
+    let mut queue: VecDeque<Queued> = VecDeque::new();
+    let mut seen: std::collections::BTreeSet<(u64, u32)> = Default::default();
+    let (mut fitted, mut invalid) = (0u64, 0u64);
+    heartbeat.beat(ServiceState::Running, counters, "")?;
+    loop {
+        let stopping = shutdown.requested();
+        // Take every queued job first (the mapper never waits on a full buffer), then fit one.
+        while let Some((msg, header)) = jobs.try_recv()? {
+            let root = msg.root();
+            // Another worker's job, or one this process holds or answered already (the mapper
+            // re-sends jobs it waited long for: only a restarted worker fits them again).
+            if root.worker() != args.index || !seen.insert((root.object_id(), root.revision())) {
+                continue;
+            }
+            queue.push_back(Queued {
+                seq: header.seq,
+                frame_id: header.frame_id,
+                stamp_ns: header.stamp_ns,
+                bytes: msg.bytes().to_vec(),
+            });
+        }
+        if let Some(q) = queue.pop_front() {
+            let m = ShapeJobTopic::root(&q.bytes).context("re-reading a verified ShapeJob")?;
+            let inputs = [InputRef::new(TopicId::ShapeJob, q.seq)];
+            let meta = MessageMeta {
+                frame_id: q.frame_id,
+                stamp_ns: q.stamp_ns,
+                inputs: &inputs,
+            };
+            // The fit runs beside the heartbeat (a fit can outlast the launcher's heartbeat
+            // timeout on a loaded machine).
+            let answer = std::thread::scope(|scope| -> Result<Result<_, String>> {
+                let fit = scope.spawn(|| {
+                    wire::job_of(&m).and_then(|job| {
+                        let w = workers.get(job.config)?;
+                        Ok(w.run(&job))
+                    })
+                });
+                while !fit.is_finished() {
+                    heartbeat.tick(ServiceState::Running, counters)?;
+                    std::thread::sleep(Duration::from_millis(200));
+                }
+                fit.join()
+                    .map_err(|_| anyhow::anyhow!("the shape fit panicked"))
+            })?;
+            let (status, what) = match &answer {
+                Ok(r) => {
+                    results.publish(&meta, |fbb, h| wire::shape_result(fbb, h, r))?;
+                    (r.status, r.reason.clone())
+                }
+                Err(reason) => {
+                    let u = wire::undecodable(&m, reason.clone());
+                    results.publish(&meta, |fbb, h| wire::undecodable_result(fbb, h, &u))?;
+                    (FitStatus::InvalidInput, reason.clone())
+                }
+            };
+            counters.processed += 1;
+            counters.published += 1;
+            if status.usable() {
+                fitted += 1;
+                tracing::debug!(
+                    "object {} revision {} (frame {}): {status:?}",
+                    m.object_id(),
+                    m.revision(),
+                    q.frame_id
+                );
+            } else {
+                invalid += 1;
+                counters.dropped += 1;
+                tracing::warn!(
+                    "object {} revision {} (frame {}): {status:?}: {what}",
+                    m.object_id(),
+                    m.revision(),
+                    q.frame_id
+                );
+            }
+        }
+        heartbeat.tick(ServiceState::Running, counters)?;
+        if !queue.is_empty() {
+            continue;
+        }
+        if stopping {
+            break;
+        }
+        waiter.wait(Duration::from_millis(100))?;
+    }
+    heartbeat.beat(ServiceState::Stopped, counters, "")?;
+    tracing::info!(
+        "{name}: answered {} jobs: {fitted} fitted, {invalid} invalid, diverged or failed",
+        counters.processed
+    );
+    Ok(())
+}
