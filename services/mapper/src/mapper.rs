@@ -214,6 +214,9 @@ pub struct Mapper {
     tracker: Option<Tracker>,
     /// The object map (None: no shape workers, no object pipeline).
     objects: Option<ObjectMap>,
+    /// Instances of the keyframes whose local mapping is not in yet (the object map takes a
+    /// keyframe once it is: `Tracker::take_mapped_keyframes`).
+    kf_instances: std::collections::BTreeMap<KfId, Vec<nfslam_vision::Detection>>,
     published: Published,
     stats: Stats,
 }
@@ -350,18 +353,27 @@ impl Mapper {
             TrackingState::Lost => self.stats.lost += 1,
             TrackingState::NotInitialized => {}
         }
-        if let (Some(objects), Some(kf)) = (self.objects.as_mut(), result.keyframe) {
-            match objects.on_keyframe(&mut tracker.map, &input.camera, kf, &input.instances) {
+        if let (Some(_), Some(kf)) = (self.objects.as_ref(), result.keyframe) {
+            self.kf_instances.insert(kf, input.instances.clone());
+        }
+        let mapped = tracker.take_mapped_keyframes();
+        for kf in mapped {
+            let (Some(objects), Some(instances)) =
+                (self.objects.as_mut(), self.kf_instances.remove(&kf))
+            else {
+                continue;
+            };
+            match objects.on_keyframe(&mut tracker.map, &input.camera, kf, &instances) {
                 Ok(rep) => {
                     for (i, why) in &rep.invalid {
                         tracing::warn!("frame {frame}: instance {i} not used: {why}");
                     }
                     self.stats.invalid_instances += rep.invalid.len() as u64;
-                    out.jobs = rep.jobs;
+                    out.jobs.extend(rep.jobs);
                 }
-                // The keyframe was just made by this tracker: an error here is a bug of the
-                // object map, which then skips the keyframe (the map itself is untouched).
-                Err(e) => tracing::error!("frame {frame}: object map: {e}"),
+                // A keyframe culled before its local mapping was in: the object map skips it
+                // (the map itself is untouched).
+                Err(e) => tracing::warn!("frame {frame}: object map: {e}"),
             }
         }
         if let Some(objects) = self.objects.as_mut() {
