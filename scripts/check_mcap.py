@@ -7,9 +7,12 @@ Checks: MCAP header/footer/summary, statistics against the data section, chunk i
 schema), every NF-SLAM message header decoded with independent code (the FlatBuffers Python
 runtime, field ids looked up in the recorded binary schema by name), MCAP sequence/log/publish
 times against the header, sequence gaps per (topic, producer), and the Foxglove channels
-(schemas, RawImage sizes decoded from the protobuf wire format by hand).
+(schemas, RawImage sizes decoded from the protobuf wire format by hand). With --objects, every
+`/objects` message is decoded as a foxglove.SceneUpdate by the field numbers of the published
+Foxglove schema the recording carries (its FileDescriptorSet, read by hand), and at least one
+object must come with a non-empty mesh (a triangle list with points and indices in range).
 
-Usage: check_mcap.py RUN.mcap [--allow-gaps] [--expect TOPIC=COUNT ...]
+Usage: check_mcap.py RUN.mcap [--allow-gaps] [--objects] [--expect TOPIC=COUNT ...]
 Prints a JSON summary on stdout; exit status 1 on any failure, 2 on bad usage.
 """
 
@@ -191,7 +194,70 @@ def protobuf_fields(buf: bytes) -> dict:
     return out
 
 
-def check(path: str, allow_gaps: bool, expect: dict) -> dict:
+# --- protobuf schemas from a FileDescriptorSet (descriptor.proto field numbers) ------------------
+
+def descriptor_fields(fds: bytes) -> dict:
+    """{full message name: {field name: (number, type name or "")}} of a FileDescriptorSet."""
+    out = {}
+
+    def message(buf, scope):
+        m = protobuf_fields(buf)
+        name = f"{scope}.{m[1][0].decode()}" if scope else m[1][0].decode()
+        fields = {}
+        for f in m.get(2, []):
+            fm = protobuf_fields(f)
+            fields[fm[1][0].decode()] = (fm[3][0], fm.get(6, [b""])[0].decode().lstrip("."))
+        out[name] = fields
+        for nested in m.get(3, []):
+            message(nested, name)
+
+    for file in protobuf_fields(fds).get(1, []):
+        fm = protobuf_fields(file)
+        package = fm.get(2, [b""])[0].decode()
+        for msg in fm.get(4, []):
+            message(msg, package)
+    return out
+
+
+def packed_fixed32(chunks) -> list:
+    out = []
+    for c in chunks:
+        if isinstance(c, int):
+            out.append(c)
+        else:
+            out.extend(int.from_bytes(c[i:i + 4], "little") for i in range(0, len(c), 4))
+    return out
+
+
+def check_scene_update(data: bytes, fields: dict, objects: dict, errors: list):
+    """Decodes one foxglove.SceneUpdate; records per entity id its cubes and mesh sizes."""
+    su, ent, tri = (fields.get(n, {}) for n in (
+        "foxglove.SceneUpdate", "foxglove.SceneEntity", "foxglove.TriangleListPrimitive"))
+    try:
+        n_entities, n_id = su["entities"][0], ent["id"][0]
+        n_cubes, n_tris = ent["cubes"][0], ent["triangles"][0]
+        n_points, n_indices = tri["points"][0], tri["indices"][0]
+    except KeyError as e:
+        errors.append(f"/objects: the recorded schema lacks field {e}")
+        return
+    for e in protobuf_fields(data).get(n_entities, []):
+        em = protobuf_fields(e)
+        eid = em.get(n_id, [b""])[0].decode()
+        if not eid.startswith("object/"):
+            errors.append(f"/objects: entity id {eid!r} is not object/<id>")
+        o = objects.setdefault(eid, {"updates": 0, "cubes": 0, "mesh_points": 0, "mesh_indices": 0})
+        o["updates"] += 1
+        o["cubes"] = len(em.get(n_cubes, []))
+        for t in em.get(n_tris, []):
+            tm = protobuf_fields(t)
+            points = len(tm.get(n_points, []))
+            indices = packed_fixed32(tm.get(n_indices, []))
+            if indices and (len(indices) % 3 or max(indices) >= points):
+                errors.append(f"/objects: {eid}: {len(indices)} indices over {points} points")
+            o["mesh_points"], o["mesh_indices"] = points, len(indices)
+
+
+def check(path: str, allow_gaps: bool, expect: dict, objects_expected: bool = False) -> dict:
     errors = []
     report = {"file": path, "ok": False, "errors": errors}
     with open(path, "rb") as f:
@@ -226,6 +292,7 @@ def check(path: str, allow_gaps: bool, expect: dict) -> dict:
             report["run"] = dict(run[0].metadata)
 
         layouts, topics, foxglove = {}, {}, {}
+        scene_fields = None
         for cid in sorted(summary.channels):
             ch = summary.channels[cid]
             schema = summary.schemas.get(ch.schema_id)
@@ -255,8 +322,14 @@ def check(path: str, allow_gaps: bool, expect: dict) -> dict:
             else:
                 foxglove[cid] = {"channel": ch.topic, "schema": schema.name if schema else "",
                                  "encoding": ch.message_encoding, "messages": 0, "bytes": 0}
+                if ch.topic == "/objects" and schema is not None:
+                    try:
+                        scene_fields = descriptor_fields(schema.data)
+                    except Exception as e:  # noqa: BLE001
+                        errors.append(f"/objects: cannot read the schema's FileDescriptorSet: {e}")
 
         counts, total, gaps, restarts = {}, 0, [], []
+        scene_objects = {}
         for _schema, channel, message in reader.iter_messages(log_time_order=False):
             total += 1
             cid = channel.id
@@ -275,9 +348,12 @@ def check(path: str, allow_gaps: bool, expect: dict) -> dict:
                 if message.log_time != h["stamp_ns"] or message.publish_time != h["stamp_ns"]:
                     errors.append(f"{channel.topic}: seq {h['seq']}: log/publish time "
                                   f"{message.log_time}/{message.publish_time} != stamp {h['stamp_ns']}")
-                nxt = t["producers"].get(h["producer"], 0)
-                # A restarted producer (incarnation k) numbers its messages from k << 40.
-                restart = (h["seq"] >> 40) > (nxt >> 40) and h["seq"] % (1 << 40) == 0
+                # A producer numbers its messages from its lane (bits 32-39: shape worker k in
+                # lane k + 1, others 0); a restarted one (incarnation k) from k << 40 in it.
+                lane = (h["seq"] >> 32) & 0xFF
+                nxt = t["producers"].get(h["producer"], lane << 32)
+                restart = ((h["seq"] >> 40) > (nxt >> 40) and h["seq"] % (1 << 32) == 0
+                           and lane == (nxt >> 32) & 0xFF)
                 if restart:
                     restarts.append({"topic": t["topic"], "producer": h["producer"],
                                      "incarnation": h["seq"] >> 40})
@@ -291,6 +367,8 @@ def check(path: str, allow_gaps: bool, expect: dict) -> dict:
                 fx = foxglove[cid]
                 fx["messages"] += 1
                 fx["bytes"] += len(message.data)
+                if objects_expected and channel.topic == "/objects" and scene_fields is not None:
+                    check_scene_update(message.data, scene_fields, scene_objects, errors)
                 if fx["schema"] == "foxglove.CompressedImage" and fx["messages"] == 1:
                     pb = protobuf_fields(message.data)
                     fmt = pb.get(3, [b""])[0].decode()
@@ -331,6 +409,17 @@ def check(path: str, allow_gaps: bool, expect: dict) -> dict:
             if got != n:
                 errors.append(f"topic {name}: {got} messages, expected {n}")
 
+        if objects_expected:
+            meshed = sorted(k for k, o in scene_objects.items() if o["mesh_indices"] > 0)
+            report["objects"] = scene_objects
+            if "/objects" not in fox_names:
+                errors.append("no /objects channel")
+            elif fox_names["/objects"]["schema"] != "foxglove.SceneUpdate":
+                errors.append(f"/objects: schema {fox_names['/objects']['schema']}, expected foxglove.SceneUpdate")
+            if not meshed:
+                errors.append(f"/objects: no object with a non-empty mesh ({len(scene_objects)} entities)")
+            if any(o["cubes"] == 0 for o in scene_objects.values()):
+                errors.append("/objects: an object without its box (cube)")
         report["messages"] = total
         report["topics"] = [
             dict(t, producers=sorted(t["producers"])) for t in topics.values()
@@ -346,6 +435,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("recording")
     ap.add_argument("--allow-gaps", action="store_true", help="sequence gaps are not a failure")
+    ap.add_argument("--objects", action="store_true",
+                    help="decode /objects (foxglove.SceneUpdate): at least one non-empty mesh")
     ap.add_argument("--expect", action="append", default=[], metavar="TOPIC=COUNT",
                     help="require exactly COUNT messages on TOPIC (repeatable)")
     args = ap.parse_args()
@@ -356,7 +447,7 @@ def main() -> int:
             ap.error(f"--expect {e}: want TOPIC=COUNT")
         expect[name] = int(n)
     try:
-        report = check(args.recording, args.allow_gaps, expect)
+        report = check(args.recording, args.allow_gaps, expect, args.objects)
     except Exception as e:  # noqa: BLE001 - a broken file is a failure with a message
         report = {"file": args.recording, "ok": False, "errors": [f"{type(e).__name__}: {e}"]}
     print(json.dumps(report, indent=2, sort_keys=True))

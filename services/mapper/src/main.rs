@@ -16,9 +16,12 @@
 //! has arrived (tracking never waits for a fit). The applied results are named, before the
 //! FrameFeatures, in the `inputs` of the next frame's outputs, so `nfslam replay --service
 //! mapper` feeds them at the same point. Changed objects go out as ObjectUpdates before the
-//! frame's CameraPose. A job unanswered for `--resend-after-s` (a worker killed and restarted
-//! by the launcher) is sent again, once per period, with the same revision; a duplicate result
-//! is rejected as stale and named nowhere.
+//! frame's CameraPose. When a worker is restarted (killed, launched again by the launcher),
+//! its first heartbeat of the new incarnation makes the mapper send it again, with the same
+//! revisions, the jobs it held (`restarts`): right before the next frame is decided (so from
+//! the state after the last processed frame), naming that heartbeat in the re-sent jobs and in
+//! the next frame's outputs. Nothing depends on the wall clock; a duplicate result (the
+//! predecessor answered before it died) is rejected as stale and named nowhere.
 //!
 //! A frame with unusable features (NaN, bad octave, descriptor size) is logged with its frame
 //! id, counted (`dropped` in the heartbeat) and reported as not tracked; an error that leaves
@@ -29,6 +32,7 @@ mod convert;
 mod mapper;
 mod objects_wire;
 mod publish;
+mod restarts;
 
 use anyhow::{Context, Result};
 use clap::Parser;
@@ -41,7 +45,7 @@ use nfslam_msgs::markers::{
 use nfslam_msgs::{InputRef, ServiceState, TopicId};
 use nfslam_objects::{Applied, FitConfig, JobKey, ObjectParams, ResultQueue};
 use std::collections::{BTreeMap, VecDeque};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// The mapper process.
 #[derive(Parser, Debug)]
@@ -60,10 +64,6 @@ struct Args {
     /// results before each frame, waiting for them; the others never wait.
     #[arg(long, default_value = "max")]
     rate: String,
-    /// Seconds after which an unanswered shape job is sent again (a worker drops a job it
-    /// already holds or answered, so a slow worker does not fit it twice).
-    #[arg(long, default_value_t = 30.0)]
-    resend_after_s: f64,
 }
 
 fn main() {
@@ -168,9 +168,20 @@ fn run(args: Args) -> Result<()> {
     let mut prof = nfslam_profile::Profiler::from_env("mapper");
     let mut pending: VecDeque<PendingFrame> = VecDeque::new();
     let mut results = Results::default();
-    // Wall clock of the last sending of each outstanding job (only for re-sending).
-    let mut sent: BTreeMap<JobKey, Instant> = BTreeMap::new();
-    let resend_after = Duration::from_secs_f64(args.resend_after_s.max(0.1));
+    // Restarted workers (their heartbeats), and the heartbeats acted upon since the last
+    // frame (named in the next frame's outputs).
+    let watch = if args.shape_workers > 0 {
+        Some(restarts::RestartWatch::start(
+            &args.prefix,
+            "mapper",
+            args.shape_workers,
+        )?)
+    } else {
+        None
+    };
+    let mut carried: Vec<InputRef> = Vec::new();
+    // Frame id and stamp of the last processed frame (the meta of re-sent jobs).
+    let mut last_frame = (0u64, 0u64);
     let (mut applied, mut rejected, mut stale, mut resent) = (0u64, 0u64, 0u64, 0u64);
     heartbeat.beat(ServiceState::Running, counters, "")?;
     let mut waited = prof.now();
@@ -205,6 +216,36 @@ fn run(args: Args) -> Result<()> {
                     }
                 }
             }
+            // Restarted workers get the jobs they held, from the state after the last frame.
+            if let (Some(w), Some(objects)) = (&watch, mapper.objects()) {
+                for r in w.sync()? {
+                    let jobs = objects.resend(r.worker);
+                    tracing::warn!(
+                        "shape-worker-{} restarted (incarnation {}): sending its {} outstanding job(s) again",
+                        r.worker,
+                        r.incarnation,
+                        jobs.len()
+                    );
+                    if jobs.is_empty() {
+                        continue;
+                    }
+                    let health = InputRef::new(TopicId::Health, r.health_seq);
+                    for (i, job) in jobs.iter().enumerate() {
+                        let named = [health];
+                        let meta = MessageMeta {
+                            frame_id: last_frame.0,
+                            stamp_ns: last_frame.1,
+                            inputs: if i == 0 { &named } else { &[] },
+                        };
+                        outputs
+                            .jobs
+                            .publish(&meta, |fbb, h| objects_wire::shape_job(fbb, h, job))?;
+                        counters.published += 1;
+                        resent += 1;
+                    }
+                    carried.push(health);
+                }
+            }
             let Some(front) = pending.front() else {
                 break;
             };
@@ -213,7 +254,7 @@ fn run(args: Args) -> Result<()> {
                 break; // wait for the due results (the loop below re-sends lost jobs)
             }
             let frame_id = front.frame_id;
-            let mut inputs = Vec::new();
+            let mut inputs = std::mem::take(&mut carried);
             for r in results.queue.take_ready(lockstep, &due) {
                 let key = r.key();
                 match mapper.apply_result(&r) {
@@ -221,7 +262,6 @@ fn run(args: Args) -> Result<()> {
                         if let Some(seq) = results.seq.remove(&key) {
                             inputs.push(InputRef::new(TopicId::ShapeResult, seq));
                         }
-                        sent.remove(&key);
                         match a {
                             Applied::Fitted { measurements } => {
                                 applied += 1;
@@ -269,49 +309,10 @@ fn run(args: Args) -> Result<()> {
             counters.processed += 1;
             let t = prof.record("track", f.frame_id, t);
             inputs.push(InputRef::new(TopicId::FrameFeatures, f.seq));
-            for j in &out.jobs {
-                sent.insert(j.key(), Instant::now());
-            }
+            last_frame = (out.frame_id, out.stamp_ns);
             counters.published += outputs.publish(&out, &inputs)?;
             waited = prof.record("publish", f.frame_id, t);
             prof.frame_done();
-        }
-        // Jobs unanswered for too long (their worker died): send them again.
-        if let Some(objects) = mapper.objects() {
-            let late: Vec<JobKey> = sent
-                .iter()
-                .filter(|(_, at)| at.elapsed() >= resend_after)
-                .map(|(k, _)| *k)
-                .collect();
-            if !late.is_empty() {
-                let workers: std::collections::BTreeSet<u32> = late
-                    .iter()
-                    .map(|k| (k.object_id % u64::from(args.shape_workers)) as u32)
-                    .collect();
-                for w in workers {
-                    for job in objects.resend(w) {
-                        if !late.contains(&job.key()) {
-                            continue;
-                        }
-                        tracing::warn!(
-                            "object {} revision {}: no result from shape-worker-{w} after {:.0} s: sending the job again",
-                            job.object_id,
-                            job.revision,
-                            resend_after.as_secs_f64()
-                        );
-                        let meta = MessageMeta {
-                            frame_id: 0,
-                            stamp_ns: 0,
-                            inputs: &[],
-                        };
-                        outputs
-                            .jobs
-                            .publish(&meta, |fbb, h| objects_wire::shape_job(fbb, h, &job))?;
-                        sent.insert(job.key(), Instant::now());
-                        resent += 1;
-                    }
-                }
-            }
         }
         heartbeat.tick(ServiceState::Running, counters)?;
         if stopping {

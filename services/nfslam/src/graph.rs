@@ -45,7 +45,12 @@ pub static SERVICES: &[ServiceSpec] = &[
     ServiceSpec {
         name: "mapper",
         binary: "nfslam-mapper",
-        inputs: Some(&[TopicId::FrameFeatures, TopicId::ShapeResult]),
+        // Health: the first heartbeat of a restarted shape worker (its jobs are sent again).
+        inputs: Some(&[
+            TopicId::FrameFeatures,
+            TopicId::ShapeResult,
+            TopicId::Health,
+        ]),
         outputs: &[
             TopicId::CameraPose,
             TopicId::KeyframeUpdate,

@@ -287,12 +287,14 @@ fn replay_recorder(
 
 /// Replays a processing service from the input references of its recorded outputs.
 /// `process` is the producer name of the outputs (the service name, or `shape-worker-<k>`)
-/// and `extra` the arguments that make the process that one (`--index k`).
+/// and `extra` the arguments that make the process that one (`--index k`); `incarnation`
+/// replays only the outputs of that life of the process (numbered from it).
 fn replay_service(
     args: &ReplayArgs,
     spec: &'static ServiceSpec,
     process: &str,
     extra: &[String],
+    incarnation: Option<u64>,
     messages: &[RecordedMessage],
     dir: &std::path::Path,
 ) -> Result<ReplayReport> {
@@ -306,6 +308,7 @@ fn replay_service(
     let outputs: Vec<&RecordedMessage> = messages
         .iter()
         .filter(|m| spec.outputs.contains(&m.topic.id) && m.header.producer == process)
+        .filter(|m| incarnation.is_none_or(|i| nfslam_msgs::incarnation_of(m.header.seq) == i))
         .collect();
     if outputs.is_empty() {
         bail!(
@@ -313,17 +316,14 @@ fn replay_service(
             args.recording.display()
         );
     }
-    // Recorded inputs by (topic, producer sequence number).
-    let mut by_ref: BTreeMap<(u8, u64), &RecordedMessage> = BTreeMap::new();
+    // Recorded inputs by (topic, producer sequence number). Several producers of a topic may
+    // share numbers (heartbeats); only a reference to such a number is ambiguous.
+    let mut by_ref: BTreeMap<(u8, u64), Vec<&RecordedMessage>> = BTreeMap::new();
     for m in messages.iter().filter(|m| inputs.contains(&m.topic.id)) {
-        if by_ref.insert((m.topic.id.0, m.header.seq), m).is_some() {
-            bail!(
-                "{}: two {} messages carry seq {}: input references are ambiguous",
-                args.recording.display(),
-                m.topic.name,
-                m.header.seq
-            );
-        }
+        by_ref
+            .entry((m.topic.id.0, m.header.seq))
+            .or_default()
+            .push(m);
     }
     let prefix = format!("nfslam-replay-{}", std::process::id());
     let bus = Bus::new(&prefix, "replay")?;
@@ -351,7 +351,7 @@ fn replay_service(
     let mut service_args = vec!["--prefix".to_string(), prefix.clone()];
     service_args.extend(extra.iter().cloned());
     service_args.extend(args.service_args.iter().cloned());
-    let mut child = graph::spawn(spec, &service_args, &log, 0)?;
+    let mut child = graph::spawn(spec, &service_args, &log, incarnation.unwrap_or(0))?;
     let timeout = Duration::from_secs_f64(args.timeout_s);
     wait_subscribed(&pubs, timeout, process, &mut child, &log)?;
     let mut published = 0;
@@ -361,8 +361,21 @@ fn replay_service(
     let bar = indicatif::ProgressBar::new(outputs.len() as u64);
     for out in &outputs {
         for (topic, seq) in &out.header.inputs {
-            let Some(input) = by_ref.remove(&(topic.0, *seq)) else {
+            let Some(found) = by_ref.remove(&(topic.0, *seq)) else {
                 continue; // already published (an input may be named once only)
+            };
+            let [input] = found[..] else {
+                let name = nfslam_msgs::topic_by_id(*topic).map_or("?", |t| t.name);
+                bail!(
+                    "{}: {process} consumed {name} seq {seq}, but {} producers published that number ({}): the input reference is ambiguous",
+                    args.recording.display(),
+                    found.len(),
+                    found
+                        .iter()
+                        .map(|m| m.header.producer.as_str())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                );
             };
             pubs.get_mut(&topic.0)
                 .with_context(|| format!("{} consumed a topic it does not declare", spec.name))?
@@ -400,8 +413,9 @@ fn replay_service(
 }
 
 /// Replays shape workers one by one (each fits only the jobs that name it, so each replays
-/// alone): worker `index`, or every `shape-worker-<k>` that published in the recording. One
-/// report over all of them.
+/// alone): worker `index`, or every `shape-worker-<k>` that published in the recording, each
+/// life of a restarted worker apart (a worker keeps no state across jobs but the jobs it
+/// holds, which a restart loses). One report over all of them.
 fn replay_workers(
     args: &ReplayArgs,
     spec: &'static ServiceSpec,
@@ -431,22 +445,71 @@ fn replay_workers(
         identical: true,
         first_mismatch: None,
     };
-    for k in indices {
+    let lives: Vec<(u32, u64)> = indices
+        .iter()
+        .flat_map(|&k| {
+            let process = format!("shape-worker-{k}");
+            let lives: std::collections::BTreeSet<u64> = messages
+                .iter()
+                .filter(|m| spec.outputs.contains(&m.topic.id) && m.header.producer == process)
+                .map(|m| nfslam_msgs::incarnation_of(m.header.seq))
+                .collect();
+            lives.into_iter().map(move |i| (k, i))
+        })
+        .collect();
+    if lives.is_empty() {
+        bail!(
+            "{}: the recording holds no output of shape worker(s) {indices:?}",
+            args.recording.display()
+        );
+    }
+    for (k, life) in lives {
         let process = format!("shape-worker-{k}");
         let extra = ["--index".to_string(), k.to_string()];
-        let r = replay_service(args, spec, &process, &extra, messages, dir)?;
+        let r = replay_service(args, spec, &process, &extra, Some(life), messages, dir)?;
         all.inputs_published += r.inputs_published;
         all.outputs_compared += r.outputs_compared;
         if !r.identical {
             all.identical = false;
             all.first_mismatch = r.first_mismatch.map(|mut m| {
-                m.detail = format!("{process}: {}", m.detail);
+                m.detail = format!("{process} (incarnation {life}): {}", m.detail);
                 m
             });
             break;
         }
     }
     Ok(all)
+}
+
+/// The mapper's object-pipeline arguments of a run, read from its recording: the shape workers
+/// (every worker of a run beats from its start: one heartbeat producer `shape-worker-<k>` each)
+/// and the fit configuration of its jobs. Any rate will do: the replayed mapper applies the
+/// shape results it is fed, which are those the run applied.
+fn mapper_args(messages: &[RecordedMessage]) -> Result<Vec<String>> {
+    use nfslam_msgs::Topic;
+    let workers: std::collections::BTreeSet<&str> = messages
+        .iter()
+        .filter(|m| m.topic.id == TopicId::Health)
+        .map(|m| m.header.producer.as_str())
+        .filter(|p| p.starts_with("shape-worker-"))
+        .collect();
+    if workers.is_empty() {
+        return Ok(Vec::new());
+    }
+    let mut args = vec!["--shape-workers".to_string(), workers.len().to_string()];
+    if let Some(job) = messages.iter().find(|m| m.topic.id == TopicId::ShapeJob) {
+        let root = nfslam_msgs::markers::ShapeJobTopic::root(&job.bytes)
+            .context("re-reading a recorded ShapeJob")?;
+        let config = match root.config() {
+            nfslam_msgs::ShapeConfig::NfMask => "nf-mask",
+            nfslam_msgs::ShapeConfig::Dsp => "dsp",
+            nfslam_msgs::ShapeConfig::DspStereo => "dsp-stereo",
+            nfslam_msgs::ShapeConfig::Surface => "surface",
+            _ => "nf",
+        };
+        args.extend(["--shape-config".to_string(), config.to_string()]);
+    }
+    Ok(args)
 }
 
 /// Runs `nfslam replay`.
@@ -483,8 +546,11 @@ pub fn run(args: ReplayArgs) -> Result<()> {
         replay_recorder(&args, &messages, &dir)?
     } else if spec.name == "shape-worker" {
         replay_workers(&args, spec, index, &messages, &dir)?
+    } else if spec.name == "mapper" {
+        let extra = mapper_args(&messages)?;
+        replay_service(&args, spec, spec.name, &extra, None, &messages, &dir)?
     } else {
-        replay_service(&args, spec, spec.name, &[], &messages, &dir)?
+        replay_service(&args, spec, spec.name, &[], None, &messages, &dir)?
     };
     let _ = std::fs::remove_dir_all(&dir);
     if args.json {

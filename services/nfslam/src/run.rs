@@ -247,6 +247,8 @@ pub struct RunSummary {
     /// latency (from the profiles the services wrote; `trace.json` beside the recording
     /// holds every span).
     pub profile: Option<nfslam_profile::RunProfile>,
+    /// The objects of the run (from the recording), when it ran shape workers.
+    pub objects: Option<nfslam_record::ObjectsSummary>,
 }
 
 /// Reads a launch config, naming the file in errors.
@@ -853,6 +855,17 @@ pub fn run(args: RunArgs) -> Result<()> {
     }
     let seconds = started.elapsed().as_secs_f64();
     let profile = run_profile(&profile_dir, &run_dir, frames_published, launcher_cpu_start);
+    let objects = if workers > 0 && recording.is_file() {
+        match nfslam_record::Recording::open(&recording).and_then(|r| r.summary()) {
+            Ok(s) => Some(s.objects),
+            Err(e) => {
+                tracing::warn!("cannot count the objects of {}: {e}", recording.display());
+                None
+            }
+        }
+    } else {
+        None
+    };
     let summary = RunSummary {
         recording: recording.clone(),
         prefix,
@@ -864,6 +877,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         seconds,
         ok,
         profile,
+        objects,
     };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
@@ -884,6 +898,9 @@ pub fn run(args: RunArgs) -> Result<()> {
                 "  trace (Perfetto / chrome://tracing): {}",
                 run_dir.join("trace.json").display()
             );
+        }
+        if let Some(o) = &summary.objects {
+            print!("{}", o.to_text());
         }
         if summary.undelivered > 0 {
             println!(

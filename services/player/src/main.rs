@@ -92,6 +92,9 @@ struct Pacer {
     first_stamp_ns: Option<u64>,
     acks: Option<AckSubscriber>,
     ack_timeout: Duration,
+    /// Beats while lockstep waits for a frame to go through the graph (a frame can take long
+    /// when the mapper waits for its due shape fits).
+    heartbeat: Heartbeat,
     /// Last frame id published (for the end-of-data acknowledgement).
     last_frame: Option<u64>,
 }
@@ -109,20 +112,28 @@ impl Pacer {
         }
     }
 
-    fn after(&mut self, frame_id: u64) -> Result<()> {
+    fn after(&mut self, frame_id: u64, counters: Counters) -> Result<()> {
         self.last_frame = Some(frame_id);
         if self.rate != Rate::Lockstep {
             return Ok(());
         }
-        if let Some(acks) = self.acks.as_mut()
-            && !acks.wait_for(frame_id, self.ack_timeout)?
-        {
-            bail!(
-                "lockstep: frame {frame_id} was not acknowledged within {:.1} s (is the recorder alive?)",
-                self.ack_timeout.as_secs_f64()
-            );
+        let Some(acks) = self.acks.as_mut() else {
+            return Ok(());
+        };
+        let start = Instant::now();
+        loop {
+            let left = self.ack_timeout.saturating_sub(start.elapsed());
+            if acks.wait_for(frame_id, left.min(Duration::from_millis(500)))? {
+                return Ok(());
+            }
+            if start.elapsed() >= self.ack_timeout {
+                bail!(
+                    "lockstep: frame {frame_id} was not acknowledged within {:.1} s (is the recorder alive?)",
+                    self.ack_timeout.as_secs_f64()
+                );
+            }
+            self.heartbeat.tick(ServiceState::Running, counters)?;
         }
-        Ok(())
     }
 
     /// End of data: waits until the last frame went through the graph (acknowledged by the
@@ -160,6 +171,7 @@ fn run(args: Args) -> Result<()> {
         first_stamp_ns: None,
         acks,
         ack_timeout: Duration::from_secs_f64(args.ack_timeout_s),
+        heartbeat,
         last_frame: None,
     };
     let wait = Duration::from_secs_f64(args.wait_timeout_s);
@@ -203,7 +215,7 @@ fn run(args: Args) -> Result<()> {
                 seq.camera.height,
                 args.rate
             );
-            heartbeat.beat(ServiceState::Running, counters, "")?;
+            pacer.heartbeat.beat(ServiceState::Running, counters, "")?;
             let mut readers = Readers(publisher.subscribers());
             for i in args.start..end {
                 if shutdown.requested() {
@@ -233,10 +245,10 @@ fn run(args: Args) -> Result<()> {
                 delivered(sent.map(|_| ()), &mut counters)?;
                 readers.check(publisher.subscribers(), i as u64, &mut counters);
                 counters.published += 1;
-                pacer.after(i as u64)?;
+                pacer.after(i as u64, counters)?;
                 prof.record("wait", i as u64, t);
                 prof.frame_done();
-                heartbeat.tick(ServiceState::Running, counters)?;
+                pacer.heartbeat.tick(ServiceState::Running, counters)?;
             }
             // While the publisher is alive: readers that have not yet mapped its memory would
             // lose the last frames if it disappeared now.
@@ -247,7 +259,9 @@ fn run(args: Args) -> Result<()> {
         }
         _ => bail!("give exactly one source: --kitti DIR or --mcap FILE"),
     }
-    heartbeat.beat(ServiceState::Stopped, counters, "end of data")?;
+    pacer
+        .heartbeat
+        .beat(ServiceState::Stopped, counters, "end of data")?;
     if let Err(e) = prof.write() {
         tracing::warn!("cannot write the profile: {e}");
     }
@@ -394,7 +408,8 @@ mod mcap_source {
             if is_frame {
                 frames += 1;
                 counters.published += 1;
-                pacer.after(m.header.frame_id)?;
+                pacer.after(m.header.frame_id, *counters)?;
+                pacer.heartbeat.tick(ServiceState::Running, *counters)?;
             }
         }
         // Before the publishers drop (see the KITTI source).

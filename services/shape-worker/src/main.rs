@@ -6,11 +6,12 @@
 //! named, so each worker replays alone (`nfslam replay RUN.mcap --service shape-worker`).
 //!
 //! The process is `shape-worker-<index>` everywhere: bus node, header `producer`, heartbeat
-//! service name, log file. A job that cannot be fitted (a malformed message, or what the shape
+//! service name, log file; its messages are numbered in bus lane `index + 1`. It subscribes to
+//! ShapeJob before its first heartbeat: a restarted worker's first heartbeat (a later
+//! incarnation) is what makes the mapper send it the jobs its predecessor held. A job that cannot be fitted (a malformed message, or what the shape
 //! library rejects: no points, NaN points, a degenerate box, every view behind the camera)
 //! answers `InvalidInput` with the reason, logged and counted (`dropped` in the heartbeat);
-//! the worker never exits on bad input. A job it already holds or answered (the mapper's
-//! re-sending after a long wait) is dropped unnamed; after a restart it is fitted.
+//! the worker never exits on bad input. A job it already holds or answered is dropped unnamed.
 //!
 //! Models: the NF model for `nf`, `nf-mask`, `surface`, the DeepSDF baseline for `dsp`,
 //! `dsp-stereo` (loaded by the first job that needs it). The `dsp` configuration's lidar is
@@ -135,7 +136,9 @@ fn run(args: Args, name: &str) -> Result<()> {
         deepsdf: None,
     };
     tracing::debug!("{name}: NF model {}", workers.nf_path.display());
-    let bus = Bus::new(&args.prefix, name)?;
+    // Lane index + 1: the workers' results and heartbeats are numbered apart, so the
+    // mapper's input references to them stay unambiguous.
+    let bus = Bus::with_lane(&args.prefix, name, u64::from(args.index) + 1)?;
     let jobs = Subscriber::<ShapeJobTopic>::with_defaults(&bus)?;
     let mut results = Publisher::<ShapeResultTopic>::with_defaults(&bus, name)?;
     let waiter = RunWaiter::new(&bus)?;
@@ -151,7 +154,7 @@ fn run(args: Args, name: &str) -> Result<()> {
         while let Some((msg, header)) = jobs.try_recv()? {
             let root = msg.root();
             // Another worker's job, or one this process holds or answered already (the mapper
-            // re-sends jobs it waited long for: only a restarted worker fits them again).
+            // re-sends a worker's jobs when it restarts: only the restarted one fits them).
             if root.worker() != args.index || !seen.insert((root.object_id(), root.revision())) {
                 continue;
             }

@@ -45,7 +45,11 @@ impl TopicOptions {
             "stereo_frame" => 1 << 20,
             "frame_features" => 1 << 20,
             "map_update" => 1 << 20,
-            "shape_job" | "object_update" => 256 << 10,
+            // A keyframe's features and observations: 15-20 KB on the small sim street.
+            "keyframe_update" => 64 << 10,
+            // Object messages carry meshes (a fit's marching-cubes mesh at the default
+            // resolution is 100-200 KB); a larger one grows the buffer (with a warning).
+            "shape_job" | "shape_result" | "object_update" => 256 << 10,
             _ => 16 << 10,
         };
         Self {
@@ -66,6 +70,7 @@ pub struct Bus {
     prefix: String,
     schema_dir: PathBuf,
     incarnation: u64,
+    lane: u64,
 }
 
 impl std::fmt::Debug for Bus {
@@ -110,11 +115,32 @@ impl Bus {
             prefix: prefix.to_string(),
             schema_dir,
             incarnation,
+            lane: 0,
         })
     }
 
+    /// Joins like [`Bus::new`] in `lane` (see [`nfslam_msgs::LANE_SHIFT`]): for processes of
+    /// one kind that publish on the same topic (shape worker `k` joins in lane `k + 1`).
+    pub fn with_lane(prefix: &str, node_name: &str, lane: u64) -> Result<Self, BusError> {
+        if lane >= nfslam_msgs::LANES {
+            return Err(BusError::InvalidName {
+                name: format!("{node_name} lane {lane}"),
+                reason: format!("a lane must be below {}", nfslam_msgs::LANES),
+            });
+        }
+        let mut bus = Self::new(prefix, node_name)?;
+        bus.lane = lane;
+        Ok(bus)
+    }
+
+    /// This process's lane (0 unless joined with [`Bus::with_lane`]).
+    pub fn lane(&self) -> u64 {
+        self.lane
+    }
+
     /// This process's incarnation in the run (0, or the restart count the launcher passed in
-    /// `NFSLAM_INCARNATION`); its publishers number messages from `incarnation << 40`.
+    /// `NFSLAM_INCARNATION`); its publishers number messages from
+    /// [`nfslam_msgs::first_seq`]`(incarnation, lane)`.
     pub fn incarnation(&self) -> u64 {
         self.incarnation
     }

@@ -177,7 +177,7 @@ impl<T: Topic> Publisher<T> {
         Ok(Self {
             port: Port::new(bus, T::INFO, opts)?,
             producer: producer.to_string(),
-            seq: bus.incarnation() << nfslam_msgs::INCARNATION_SHIFT,
+            seq: nfslam_msgs::first_seq(bus.incarnation(), bus.lane()),
         })
     }
 

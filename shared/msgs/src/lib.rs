@@ -29,8 +29,8 @@ pub use convert::{
 pub use generated::nfslam::msgs::*;
 pub use topics::markers;
 pub use topics::{
-    HeaderView, INCARNATION_ENV, INCARNATION_SHIFT, TOPICS, Topic, TopicInfo, fingerprint,
-    header_of, incarnation_of, topic_by_id, topic_by_name,
+    HeaderView, INCARNATION_ENV, INCARNATION_SHIFT, LANE_SHIFT, LANES, TOPICS, Topic, TopicInfo,
+    fingerprint, first_seq, header_of, incarnation_of, lane_of, topic_by_id, topic_by_name,
 };
 
 /// Re-export of the FlatBuffers runtime the generated code was built for.

@@ -54,6 +54,25 @@ pub fn incarnation_of(seq: u64) -> u64 {
     seq >> INCARNATION_SHIFT
 }
 
+/// Below the incarnation, a producer's lane (bits `LANE_SHIFT..INCARNATION_SHIFT`): processes
+/// of one kind that publish on the same topic (shape worker `k` uses lane `k + 1`, every other
+/// process lane 0) number their messages from `lane << LANE_SHIFT`, so that `(topic, seq)`
+/// input references stay unambiguous across them.
+pub const LANE_SHIFT: u32 = 32;
+
+/// Number of lanes (`2^(INCARNATION_SHIFT - LANE_SHIFT)`).
+pub const LANES: u64 = 1 << (INCARNATION_SHIFT - LANE_SHIFT);
+
+/// The lane a sequence number belongs to.
+pub fn lane_of(seq: u64) -> u64 {
+    (seq >> LANE_SHIFT) & (LANES - 1)
+}
+
+/// The first sequence number of a producer in `lane` and `incarnation`.
+pub fn first_seq(incarnation: u64, lane: u64) -> u64 {
+    (incarnation << INCARNATION_SHIFT) | (lane << LANE_SHIFT)
+}
+
 /// Owned copy of a message header.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct HeaderView {

@@ -7,9 +7,10 @@
 //! the result's dimensions are the mesh's tight box. An object's first job (no warm-start
 //! code) is fitted from its initial heading and from the opposite one ([`turned_round`]), and
 //! the lower final cost wins: the box initialisation cannot tell front from back. Input the
-//! fit rejects, or a job that cannot even be converted, gives status `InvalidInput` with the
-//! reason; a fit whose mesh is empty keeps the job's dimensions. Deterministic: the same job
-//! gives the same bytes.
+//! fit rejects, a job that cannot even be converted, or one [`validate`] rejects (no points, a
+//! NaN point, a degenerate box, a view with a degenerate 2D box or with the object behind its
+//! camera) gives status `InvalidInput` with the reason; a fit whose mesh is empty keeps the
+//! job's dimensions. Deterministic: the same job gives the same bytes.
 
 use nfslam_geometry::Sim3;
 use nfslam_shape::ShapeModel;
@@ -131,6 +132,57 @@ pub fn turned_round(t: &Sim3) -> Sim3 {
     out
 }
 
+/// What makes a job unusable before any fit: no points or a non-finite one (the fit alone would
+/// drop it silently), a 3D box that is not a box (dimensions not finite and positive), a view
+/// whose 2D box is degenerate (not finite, or empty), or a view whose camera has the object's
+/// initial centre behind it (the mapper only sends views that see the object; the fit alone
+/// would skip it). The reason names the point or the view (index and frame). The fit itself
+/// rejects non-finite poses and codes of the wrong size.
+pub fn validate(job: &ShapeJob) -> Result<(), String> {
+    if job.points.is_empty() {
+        return Err("no points (a job carries the object's map points)".into());
+    }
+    if let Some((k, p)) = job
+        .points
+        .iter()
+        .enumerate()
+        .find(|(_, p)| !p.iter().all(|v| v.is_finite()))
+    {
+        return Err(format!(
+            "point {k} of {} is not finite ({}, {}, {})",
+            job.points.len(),
+            p.x,
+            p.y,
+            p.z
+        ));
+    }
+    let d = job.dimensions;
+    if !d.iter().all(|v| v.is_finite() && *v > 0.0) {
+        return Err(format!(
+            "degenerate box: dimensions {:.3} x {:.3} x {:.3} m (each must be finite and positive)",
+            d.x, d.y, d.z
+        ));
+    }
+    let centre = job.init_pose.isometry.translation.vector;
+    for (k, v) in job.views.iter().enumerate() {
+        let [x0, y0, x1, y1] = v.bbox;
+        if !(v.bbox.iter().all(|c| c.is_finite()) && x1 > x0 && y1 > y0) {
+            return Err(format!(
+                "view {k} (frame {}): degenerate 2D box [{x0}, {y0}, {x1}, {y1}] px",
+                v.frame_id
+            ));
+        }
+        let in_camera = v.pose_wc.inverse_transform_point(&centre.into());
+        if in_camera.z.is_nan() || in_camera.z <= 0.0 {
+            return Err(format!(
+                "view {k} (frame {}): the object (centre at z = {:.2} m in the camera frame) is behind the camera",
+                v.frame_id, in_camera.z
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// A shape worker: the model, reusable fit buffers, the mesh resolution.
 pub struct Worker {
     model: ShapeModel,
@@ -193,6 +245,10 @@ impl Worker {
             status: FitStatus::InvalidInput,
             reason: String::new(),
         };
+        if let Err(e) = validate(job) {
+            out.reason = format!("object {} revision {}: {e}", job.object_id, job.revision);
+            return out;
+        }
         let mut opts = ObjectFitOptions::for_config(config_of(job.config));
         opts.max_iterations = job.max_iterations.max(1) as usize;
         let mut problem = problem_of(job);
@@ -397,23 +453,37 @@ mod tests {
             );
             assert!(r.mesh_vertices.is_empty(), "{what}");
         }
-        // A degenerate box or a view behind the camera is not a crash either.
-        let mut odd = good.clone();
-        odd.views[0].bbox = [900.0, 200.0, 800.0, f32::NAN];
-        odd.views.push(ShapeView {
+        // A degenerate box (3D or 2D) or a view behind the camera, named in the reason.
+        let mut flat = good.clone();
+        flat.dimensions.y = 0.0;
+        let mut empty_2d = good.clone();
+        empty_2d.views[0].bbox = [900.0, 200.0, 800.0, 250.0];
+        let mut nan_2d = good.clone();
+        nan_2d.views[0].bbox[3] = f32::NAN;
+        let mut behind = good.clone();
+        behind.views.push(ShapeView {
+            frame_id: 77,
             pose_wc: Se3::from_parts(
-                Translation3::new(0.0, 0.0, 30.0),
+                good.init_pose.isometry.translation * Translation3::new(0.0, 0.0, 30.0),
                 UnitQuaternion::identity(),
             ),
             ..good.views[0].clone()
         });
-        let r = w.run(&odd);
-        assert!(
-            r.status.usable() || r.status == FitStatus::InvalidInput,
-            "{:?}: {}",
-            r.status,
-            r.reason
-        );
+        for (what, job, says) in [
+            ("flat box", &flat, "degenerate box"),
+            ("empty 2D box", &empty_2d, "view 0 (frame"),
+            ("NaN 2D box", &nan_2d, "degenerate 2D box"),
+            (
+                "view behind the camera",
+                &behind,
+                "view 1 (frame 77): the object",
+            ),
+        ] {
+            let r = w.run(job);
+            assert_eq!(r.status, FitStatus::InvalidInput, "{what}: {:?}", r.status);
+            assert!(r.reason.contains(says), "{what}: {}", r.reason);
+            assert!(r.reason.contains("object 3 revision 0"), "{what}");
+        }
     }
 
     /// Heading error (radians, 0..pi) of a pose's object x axis against the truth's.

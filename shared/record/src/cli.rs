@@ -109,43 +109,8 @@ pub fn render(s: &InspectSummary) -> String {
             );
         }
     }
-    let obj = &s.objects;
-    if obj.shape_jobs > 0 || !obj.objects.is_empty() {
-        let results: Vec<String> = obj
-            .shape_results
-            .iter()
-            .map(|(k, v)| format!("{v} {k}"))
-            .collect();
-        let _ = writeln!(
-            o,
-            "\nobjects   {} ({} live), {} shape jobs, shape results: {}",
-            obj.objects.len(),
-            obj.live().count(),
-            obj.shape_jobs,
-            if results.is_empty() {
-                "none".to_string()
-            } else {
-                results.join(", ")
-            }
-        );
-        for e in &obj.objects {
-            let _ = writeln!(
-                o,
-                "  object {:<4} class {} {:<9} at ({:.1}, {:.1}, {:.1}) m, {:.2} x {:.2} x {:.2} m, mesh {} triangles, {} keyframes, fit revision {}",
-                e.object_id,
-                e.class_id,
-                e.state,
-                e.centre[0],
-                e.centre[1],
-                e.centre[2],
-                e.dimensions[0],
-                e.dimensions[1],
-                e.dimensions[2],
-                e.mesh_triangles,
-                e.observations,
-                e.fit_revision
-            );
-        }
+    if s.objects.shape_jobs > 0 || !s.objects.objects.is_empty() {
+        let _ = write!(o, "\n{}", s.objects.to_text());
     }
     if s.gaps.is_empty() {
         let _ = writeln!(o, "\ngaps      none");

@@ -85,8 +85,9 @@ impl std::fmt::Display for Restart {
 }
 
 /// Tracks the next expected sequence number of every (topic, producer) and records gaps.
-/// Every producer is expected to start at 0, or at the start of a later incarnation
-/// (`k << INCARNATION_SHIFT`, a restart: recorded apart, not a gap).
+/// Every producer is expected to start at the first number of its lane (0 for most, see
+/// `nfslam_msgs::LANE_SHIFT`), or at the start of a later incarnation of that lane
+/// (`nfslam_msgs::first_seq(k, lane)`, a restart: recorded apart, not a gap).
 #[derive(Clone, Debug, Default)]
 pub struct GapTracker {
     next: BTreeMap<(String, String), u64>,
@@ -103,11 +104,16 @@ impl GapTracker {
     /// Records one message; returns true when it broke the sequence.
     pub fn observe(&mut self, topic: &str, producer: &str, seq: u64) -> bool {
         let key = (topic.to_string(), producer.to_string());
-        let expected = self.next.get(&key).copied().unwrap_or(0);
+        // A producer starts at the first number of its lane (shape workers: lane k + 1).
+        let lane_start = nfslam_msgs::first_seq(0, nfslam_msgs::lane_of(seq));
+        let expected = self.next.get(&key).copied().unwrap_or(lane_start);
         self.next.insert(key, seq.wrapping_add(1));
-        let shift = nfslam_msgs::INCARNATION_SHIFT;
         let new_life = nfslam_msgs::incarnation_of(seq) > nfslam_msgs::incarnation_of(expected)
-            && seq.trailing_zeros() >= shift;
+            && seq
+                == nfslam_msgs::first_seq(
+                    nfslam_msgs::incarnation_of(seq),
+                    nfslam_msgs::lane_of(expected),
+                );
         if new_life {
             self.restarts.push(Restart {
                 topic: topic.to_string(),
@@ -176,6 +182,25 @@ mod tests {
         assert_eq!(t.restarts().len(), 1);
         assert_eq!(t.restarts()[0].incarnation, 1);
         assert_eq!(t.restarts()[0].previous_next_seq, 3);
+    }
+
+    #[test]
+    fn a_producer_starts_in_its_lane() {
+        let lane2 = nfslam_msgs::first_seq(0, 2);
+        let mut t = GapTracker::new();
+        assert!(!t.observe("r", "w1", lane2), "lane 2 starts at 2 << 32");
+        assert!(!t.observe("r", "w1", lane2 + 1));
+        assert!(!t.observe("r", "w1", nfslam_msgs::first_seq(1, 2)));
+        assert!(
+            t.observe("r", "w2", lane2 + 3),
+            "a late start in a lane is a gap"
+        );
+        assert!(
+            t.observe("r", "w1", nfslam_msgs::first_seq(2, 3)),
+            "a restart keeps its lane"
+        );
+        assert_eq!(t.restarts().len(), 1);
+        assert_eq!(t.gaps().len(), 2);
     }
 
     #[test]

@@ -44,6 +44,48 @@ impl ObjectsSummary {
     pub fn live(&self) -> impl Iterator<Item = &ObjectEntry> {
         self.objects.iter().filter(|o| o.state != "removed")
     }
+
+    /// The report `nfslam inspect` and `nfslam run` print: counts, then one line per object.
+    pub fn to_text(&self) -> String {
+        use std::fmt::Write;
+        let results: Vec<String> = self
+            .shape_results
+            .iter()
+            .map(|(k, v)| format!("{v} {k}"))
+            .collect();
+        let mut o = String::new();
+        let _ = writeln!(
+            o,
+            "objects   {} ({} live), {} shape jobs, shape results: {}",
+            self.objects.len(),
+            self.live().count(),
+            self.shape_jobs,
+            if results.is_empty() {
+                "none".to_string()
+            } else {
+                results.join(", ")
+            }
+        );
+        for e in &self.objects {
+            let _ = writeln!(
+                o,
+                "  object {:<4} class {} {:<9} at ({:.1}, {:.1}, {:.1}) m, {:.2} x {:.2} x {:.2} m, mesh {} triangles, {} keyframes, fit revision {}",
+                e.object_id,
+                e.class_id,
+                e.state,
+                e.centre[0],
+                e.centre[1],
+                e.centre[2],
+                e.dimensions[0],
+                e.dimensions[1],
+                e.dimensions[2],
+                e.mesh_triangles,
+                e.observations,
+                e.fit_revision
+            );
+        }
+        o
+    }
 }
 
 /// Accumulates an [`ObjectsSummary`] over the messages of a recording.

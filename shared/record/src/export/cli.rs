@@ -1,6 +1,7 @@
-//! `nfslam export RUN.mcap --out DIR` (everything) and `nfslam export RUN.mcap traj --format
-//! kitti|kitti-indexed|tum [--poses final|online] [--out FILE]` (one thing; stdout without
-//! `--out`).
+//! `nfslam export RUN.mcap --out DIR` (everything) and one thing: `nfslam export RUN.mcap traj
+//! --format kitti|kitti-indexed|tum [--poses final|online] [--out FILE]`, `... objects --out
+//! DIR` (`object_<id>.ply` per fitted object), `... labels [--out FILE]` (KITTI tracking
+//! labels); stdout without `--out`.
 
 use std::io::Write as _;
 use std::path::PathBuf;
@@ -29,6 +30,26 @@ pub struct Args {
 pub enum What {
     /// The camera trajectory.
     Traj(TrajArgs),
+    /// One PLY mesh per fitted object (`object_<id>.ply`, world frame, metres).
+    Objects(ObjectsArgs),
+    /// The objects as KITTI tracking labels (`label_02` layout, left-camera coordinates).
+    Labels(LabelsArgs),
+}
+
+/// Arguments of `nfslam export RUN.mcap objects`.
+#[derive(Debug, clap::Args)]
+pub struct ObjectsArgs {
+    /// Output directory (created if needed).
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// Arguments of `nfslam export RUN.mcap labels`.
+#[derive(Debug, clap::Args)]
+pub struct LabelsArgs {
+    /// Output file (default: stdout).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
 }
 
 /// `--poses`.
@@ -71,6 +92,62 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             }
             for w in written {
                 println!("{}: {}", w.path.display(), w.what);
+            }
+            Ok(())
+        }
+        Some(What::Objects(o)) => {
+            let objects = super::objects::recorded_objects(&rec)?;
+            if objects.is_empty() {
+                anyhow::bail!(
+                    "{}: no object_update messages: the run had no shape workers, or found no object",
+                    args.recording.display()
+                );
+            }
+            let (written, unmeshed) = super::export_objects(&objects, &o.out)?;
+            for w in &written {
+                println!("{}: {}", w.path.display(), w.what);
+            }
+            if unmeshed > 0 {
+                eprintln!(
+                    "{unmeshed} of {} objects have no mesh yet (not fitted) and were left out",
+                    objects.len()
+                );
+            }
+            Ok(())
+        }
+        Some(What::Labels(l)) => {
+            let objects = super::objects::recorded_objects(&rec)?;
+            if objects.is_empty() {
+                anyhow::bail!(
+                    "{}: no object_update messages: the run had no shape workers, or found no object",
+                    args.recording.display()
+                );
+            }
+            let camera = super::recorded_camera(&rec)?.with_context(|| {
+                format!(
+                    "{}: no calibration (no frame_features or stereo_frame message)",
+                    args.recording.display()
+                )
+            })?;
+            let traj = recorded_trajectory(&rec, PoseSource::Final)?;
+            let labels = super::labels::labels(&objects, &traj.frames, &camera);
+            let text = super::labels::to_text(&labels);
+            let what = format!(
+                "KITTI tracking labels: {} boxes of {} objects over {} frames",
+                labels.len(),
+                objects.len(),
+                traj.tracked()
+            );
+            match &l.out {
+                Some(path) => {
+                    std::fs::write(path, &text)
+                        .with_context(|| format!("writing {}", path.display()))?;
+                    eprintln!("{}: {what}", path.display());
+                }
+                None => {
+                    std::io::stdout().lock().write_all(text.as_bytes())?;
+                    eprintln!("{what}");
+                }
             }
             Ok(())
         }
