@@ -32,6 +32,9 @@ pub struct LaunchConfig {
     /// Restart limits.
     #[serde(default)]
     pub restart: RestartSection,
+    /// The object pipeline.
+    #[serde(default)]
+    pub objects: ObjectsSection,
     /// The services to run.
     pub service: Vec<ServiceSection>,
 }
@@ -63,7 +66,9 @@ pub struct RunSection {
     /// reader never counts.
     #[serde(default = "stall_default")]
     pub stall_timeout_s: f64,
-    /// Shape workers (object pipeline).
+    /// Shape workers: a `[[service]] name = "shape-worker"` section starts this many
+    /// processes `shape-worker-0`, ... (`object_id mod shape_workers` picks a job's worker);
+    /// 0 (or no such section) runs without the object pipeline.
     #[serde(default)]
     pub shape_workers: usize,
     /// Seconds a publisher waits for a living reader with a full buffer before dropping that
@@ -77,6 +82,20 @@ pub struct RunSection {
     /// needs write access to /dev/cpu_dma_latency (a warning, not an error, without it).
     #[serde(default)]
     pub cpu_latency_us: Option<u32>,
+}
+
+/// `[objects]`.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ObjectsSection {
+    /// Shape-fit configuration of the jobs: nf (default) | nf-mask | dsp | dsp-stereo |
+    /// surface.
+    #[serde(default)]
+    pub config: Option<String>,
+    /// Lidar scans for `dsp` (the sequence's `velodyne/`). Not read yet: the shape worker
+    /// answers `dsp` jobs `InvalidInput` (no lidar points).
+    #[serde(default)]
+    pub lidar: Option<PathBuf>,
 }
 
 fn stall_default() -> f64 {

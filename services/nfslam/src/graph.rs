@@ -45,13 +45,28 @@ pub static SERVICES: &[ServiceSpec] = &[
     ServiceSpec {
         name: "mapper",
         binary: "nfslam-mapper",
-        inputs: Some(&[TopicId::FrameFeatures]),
+        // Health: the first heartbeat of a restarted shape worker (its jobs are sent again).
+        inputs: Some(&[
+            TopicId::FrameFeatures,
+            TopicId::ShapeResult,
+            TopicId::Health,
+        ]),
         outputs: &[
             TopicId::CameraPose,
             TopicId::KeyframeUpdate,
             TopicId::MapUpdate,
+            TopicId::ShapeJob,
+            TopicId::ObjectUpdate,
         ],
         stage: 4,
+    },
+    // `[run] shape_workers` processes `shape-worker-<k>` (the launcher names them).
+    ServiceSpec {
+        name: "shape-worker",
+        binary: "nfslam-shape-worker",
+        inputs: Some(&[TopicId::ShapeJob]),
+        outputs: &[TopicId::ShapeResult],
+        stage: 5,
     },
     ServiceSpec {
         name: "recorder",

@@ -305,15 +305,15 @@ fn replay_recorder(
     })
 }
 
-/// How many of its predecessors' final outputs incarnation `k` of `service` rebuilt its state
+/// How many of its predecessors' final outputs incarnation `k` of `process` rebuilt its state
 /// from, as its recorded heartbeats say (`None`: it started fresh, or the recording predates
 /// restarts that resume).
-fn resumed_outputs(messages: &[RecordedMessage], service: &str, k: u64) -> Option<u64> {
+fn resumed_outputs(messages: &[RecordedMessage], process: &str, k: u64) -> Option<u64> {
     messages
         .iter()
         .filter(|m| {
             m.topic.id == TopicId::Health
-                && m.header.producer == service
+                && m.header.producer == process
                 && nfslam_msgs::incarnation_of(m.header.seq) == k
         })
         .find_map(|m| {
@@ -327,10 +327,17 @@ fn resumed_outputs(messages: &[RecordedMessage], service: &str, k: u64) -> Optio
 /// same output, with the same incarnation and the same resume point (from its heartbeats), so
 /// its later outputs are compared too. After each output's inputs the replay declares that
 /// frame's inputs complete (`control/complete`): a service that would have waited for an
-/// optional input (the front-end for detections) decides as it did in the run.
+/// optional input (the front-end for detections) decides as it did in the run. `process` is
+/// the producer name of the outputs (the service name, or `shape-worker-<k>`) and `extra` the
+/// arguments that make the process that one (`--index k`); `incarnation` replays only the
+/// outputs of that life of the process.
+#[allow(clippy::too_many_arguments)]
 fn replay_service(
     args: &ReplayArgs,
     spec: &'static ServiceSpec,
+    process: &str,
+    extra: &[String],
+    incarnation: Option<u64>,
     messages: &[RecordedMessage],
     dir: &std::path::Path,
 ) -> Result<ReplayReport> {
@@ -343,26 +350,24 @@ fn replay_service(
     }
     let outputs: Vec<&RecordedMessage> = messages
         .iter()
-        .filter(|m| spec.outputs.contains(&m.topic.id) && m.header.producer == spec.name)
+        .filter(|m| spec.outputs.contains(&m.topic.id) && m.header.producer == process)
+        .filter(|m| incarnation.is_none_or(|i| nfslam_msgs::incarnation_of(m.header.seq) == i))
         .collect();
     if outputs.is_empty() {
         bail!(
-            "{}: the recording holds no output of {}",
-            args.recording.display(),
-            spec.name
+            "{}: the recording holds no output of {process}",
+            args.recording.display()
         );
     }
-    // Recorded inputs by (topic, producer sequence number).
-    let mut all_inputs: BTreeMap<(u8, u64), &RecordedMessage> = BTreeMap::new();
+    // Recorded inputs by (topic, producer sequence number). Several producers of a topic may
+    // share numbers (heartbeats of recordings made before lanes); only a reference to such a
+    // number is ambiguous.
+    let mut by_ref: BTreeMap<(u8, u64), Vec<&RecordedMessage>> = BTreeMap::new();
     for m in messages.iter().filter(|m| inputs.contains(&m.topic.id)) {
-        if all_inputs.insert((m.topic.id.0, m.header.seq), m).is_some() {
-            bail!(
-                "{}: two {} messages carry seq {}: input references are ambiguous",
-                args.recording.display(),
-                m.topic.name,
-                m.header.seq
-            );
-        }
+        by_ref
+            .entry((m.topic.id.0, m.header.seq))
+            .or_default()
+            .push(m);
     }
     // Outputs by incarnation, in recording order.
     let mut lives: Vec<(u64, Vec<&RecordedMessage>)> = Vec::new();
@@ -381,7 +386,7 @@ fn replay_service(
     let bar = indicatif::ProgressBar::new(outputs.len() as u64);
     'lives: for (life, (k, outs)) in lives.iter().enumerate() {
         // A fresh bus per incarnation: its publishers keep nothing of the previous one.
-        let prefix = format!("nfslam-replay-{}-{life}", std::process::id());
+        let prefix = format!("nfslam-replay-{}-{process}-{k}", std::process::id());
         let bus = Bus::new(&prefix, "replay")?;
         // Only the topics the service actually consumed: a publisher on a topic that had none
         // during the run (e.g. detections without a detector) would change its behaviour.
@@ -404,15 +409,16 @@ fn replay_service(
                 RawSubscriber::new(&bus, info, &TopicOptions::for_topic(info))?,
             );
         }
-        let log = dir.join(format!("{}-{life}.log", spec.name));
+        let log = dir.join(format!("{process}-{k}.log"));
         let mut service_args = vec!["--prefix".to_string(), prefix.clone()];
+        service_args.extend(extra.iter().cloned());
         service_args.extend(args.service_args.iter().cloned());
         let mut env = vec![(
             nfslam_bus::runtime::COMPLETE_INPUTS_ENV.to_string(),
             "1".to_string(),
         )];
         if *k > 0
-            && let Some(n) = resumed_outputs(messages, spec.name, *k)
+            && let Some(n) = resumed_outputs(messages, process, *k)
         {
             env.push((
                 nfslam_bus::runtime::RESUME_RECORDING_ENV.into(),
@@ -424,15 +430,26 @@ fn replay_service(
             ));
         }
         let mut child = graph::spawn_with(spec, &service_args, &log, *k, &env)?;
-        wait_subscribed(&pubs, timeout, spec.name, &mut child, &log)?;
-        let mut sent = std::collections::BTreeSet::new();
+        wait_subscribed(&pubs, timeout, process, &mut child, &log)?;
         for out in outs {
             for (topic, seq) in &out.header.inputs {
-                if !sent.insert((topic.0, *seq)) {
+                let Some(found) = by_ref.remove(&(topic.0, *seq)) else {
                     continue; // already published (an input may be named once only)
-                }
-                let Some(input) = all_inputs.get(&(topic.0, *seq)) else {
-                    continue;
+                };
+                let [input] = found[..] else {
+                    let name = nfslam_msgs::topic_by_id(*topic).map_or("?", |t| t.name);
+                    let _ = child.kill();
+                    let _ = child.wait();
+                    bail!(
+                        "{}: {process} consumed {name} seq {seq}, but {} producers published that number ({}): the input reference is ambiguous",
+                        args.recording.display(),
+                        found.len(),
+                        found
+                            .iter()
+                            .map(|m| m.header.producer.as_str())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    );
                 };
                 pubs.get_mut(&topic.0)
                     .with_context(|| format!("{} consumed a topic it does not declare", spec.name))?
@@ -472,7 +489,7 @@ fn replay_service(
     bar.finish_and_clear();
     Ok(ReplayReport {
         recording: args.recording.display().to_string(),
-        service: spec.name.into(),
+        service: process.into(),
         inputs_published: published,
         outputs_compared: compared,
         identical: first.is_none(),
@@ -480,9 +497,122 @@ fn replay_service(
     })
 }
 
+/// Replays shape workers one by one (each fits only the jobs that name it, so each replays
+/// alone): worker `index`, or every `shape-worker-<k>` that published in the recording, each
+/// life of a restarted worker apart (a worker keeps no state across jobs but the jobs it
+/// holds, which a restart loses). One report over all of them.
+fn replay_workers(
+    args: &ReplayArgs,
+    spec: &'static ServiceSpec,
+    index: Option<u32>,
+    messages: &[RecordedMessage],
+    dir: &std::path::Path,
+) -> Result<ReplayReport> {
+    let indices: std::collections::BTreeSet<u32> = match index {
+        Some(k) => [k].into(),
+        None => messages
+            .iter()
+            .filter_map(|m| m.header.producer.strip_prefix("shape-worker-"))
+            .filter_map(|k| k.parse().ok())
+            .collect(),
+    };
+    if indices.is_empty() {
+        bail!(
+            "{}: the recording holds no output of a shape worker",
+            args.recording.display()
+        );
+    }
+    let mut all = ReplayReport {
+        recording: args.recording.display().to_string(),
+        service: args.service.clone(),
+        inputs_published: 0,
+        outputs_compared: 0,
+        identical: true,
+        first_mismatch: None,
+    };
+    let lives: Vec<(u32, u64)> = indices
+        .iter()
+        .flat_map(|&k| {
+            let process = format!("shape-worker-{k}");
+            let lives: std::collections::BTreeSet<u64> = messages
+                .iter()
+                .filter(|m| spec.outputs.contains(&m.topic.id) && m.header.producer == process)
+                .map(|m| nfslam_msgs::incarnation_of(m.header.seq))
+                .collect();
+            lives.into_iter().map(move |i| (k, i))
+        })
+        .collect();
+    if lives.is_empty() {
+        bail!(
+            "{}: the recording holds no output of shape worker(s) {indices:?}",
+            args.recording.display()
+        );
+    }
+    for (k, life) in lives {
+        let process = format!("shape-worker-{k}");
+        let extra = ["--index".to_string(), k.to_string()];
+        let r = replay_service(args, spec, &process, &extra, Some(life), messages, dir)?;
+        all.inputs_published += r.inputs_published;
+        all.outputs_compared += r.outputs_compared;
+        if !r.identical {
+            all.identical = false;
+            all.first_mismatch = r.first_mismatch.map(|mut m| {
+                m.detail = format!("{process} (incarnation {life}): {}", m.detail);
+                m
+            });
+            break;
+        }
+    }
+    Ok(all)
+}
+
+/// The mapper's object-pipeline arguments of a run, read from its recording: the shape workers
+/// (every worker of a run beats from its start: one heartbeat producer `shape-worker-<k>` each)
+/// and the fit configuration of its jobs. Any rate will do: the replayed mapper applies the
+/// shape results it is fed, which are those the run applied.
+fn mapper_args(messages: &[RecordedMessage]) -> Result<Vec<String>> {
+    use nfslam_msgs::Topic;
+    let workers: std::collections::BTreeSet<&str> = messages
+        .iter()
+        .filter(|m| m.topic.id == TopicId::Health)
+        .map(|m| m.header.producer.as_str())
+        .filter(|p| p.starts_with("shape-worker-"))
+        .collect();
+    if workers.is_empty() {
+        return Ok(Vec::new());
+    }
+    let mut args = vec!["--shape-workers".to_string(), workers.len().to_string()];
+    if let Some(job) = messages.iter().find(|m| m.topic.id == TopicId::ShapeJob) {
+        let root = nfslam_msgs::markers::ShapeJobTopic::root(&job.bytes)
+            .context("re-reading a recorded ShapeJob")?;
+        let config = match root.config() {
+            nfslam_msgs::ShapeConfig::NfMask => "nf-mask",
+            nfslam_msgs::ShapeConfig::Dsp => "dsp",
+            nfslam_msgs::ShapeConfig::DspStereo => "dsp-stereo",
+            nfslam_msgs::ShapeConfig::Surface => "surface",
+            _ => "nf",
+        };
+        args.extend(["--shape-config".to_string(), config.to_string()]);
+    }
+    Ok(args)
+}
+
 /// Runs `nfslam replay`.
 pub fn run(args: ReplayArgs) -> Result<()> {
-    let spec = graph::spec(&args.service).with_context(|| {
+    // `shape-worker-<k>`: that worker alone; `shape-worker`: every worker of the recording.
+    let (service, index) = match args.service.rsplit_once('-') {
+        Some((base, k)) if base == "shape-worker" => (
+            base,
+            Some(k.parse::<u32>().with_context(|| {
+                format!(
+                    "--service {}: the worker index must be a number",
+                    args.service
+                )
+            })?),
+        ),
+        _ => (args.service.as_str(), None),
+    };
+    let spec = graph::spec(service).with_context(|| {
         format!(
             "unknown service {:?} (known: {})",
             args.service,
@@ -502,8 +632,13 @@ pub fn run(args: ReplayArgs) -> Result<()> {
     std::fs::create_dir_all(&dir)?;
     let report = if spec.name == "recorder" {
         replay_recorder(&args, &messages, &dir)?
+    } else if spec.name == "shape-worker" {
+        replay_workers(&args, spec, index, &messages, &dir)?
+    } else if spec.name == "mapper" {
+        let extra = mapper_args(&messages)?;
+        replay_service(&args, spec, spec.name, &extra, None, &messages, &dir)?
     } else {
-        replay_service(&args, spec, &messages, &dir)?
+        replay_service(&args, spec, spec.name, &[], None, &messages, &dir)?
     };
     let _ = std::fs::remove_dir_all(&dir);
     if args.json {

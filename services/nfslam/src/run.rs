@@ -72,9 +72,13 @@ pub struct RunSummary {
     /// latency (from the profiles the services wrote; `trace.json` beside the recording
     /// holds every span).
     pub profile: Option<nfslam_profile::RunProfile>,
+    /// The objects of the run (from the recording), when it ran shape workers.
+    pub objects: Option<nfslam_record::ObjectsSummary>,
 }
 
 struct Running {
+    /// Process name: the service name, or `shape-worker-<k>` for the k-th shape worker.
+    name: String,
     section: ServiceSection,
     spec: &'static ServiceSpec,
     args: Vec<String>,
@@ -321,11 +325,28 @@ pub fn run(args: RunArgs) -> Result<()> {
     let health = Subscriber::<HealthTopic>::with_defaults(&bus)?;
 
     // Order services by graph stage: start downstream (readers) first, the source last.
+    let workers = if config.service.iter().any(|s| s.name == "shape-worker") {
+        config.run.shape_workers
+    } else {
+        0
+    };
     let mut services: Vec<Running> = Vec::new();
-    for section in &config.service {
+    for (section, index) in config.service.iter().flat_map(|s| {
+        let n = if s.name == "shape-worker" { workers } else { 1 };
+        (0..n).map(move |k| (s, (s.name == "shape-worker").then_some(k)))
+    }) {
         let spec = graph::spec(&section.name).expect("validated");
+        let name = index.map_or_else(|| spec.name.to_string(), |k| format!("{}-{k}", spec.name));
         let mut a = vec!["--prefix".to_string(), prefix.clone()];
         match spec.name {
+            "mapper" => {
+                a.extend(["--shape-workers".into(), workers.to_string()]);
+                a.extend(["--rate".into(), config.run.rate.clone()]);
+                if let Some(c) = &config.objects.config {
+                    a.extend(["--shape-config".into(), c.clone()]);
+                }
+            }
+            "shape-worker" => a.extend(["--index".into(), index.unwrap_or(0).to_string()]),
             "player" => {
                 a.extend(player_source.iter().cloned());
                 a.extend(["--rate".into(), config.run.rate.clone()]);
@@ -369,10 +390,11 @@ pub fn run(args: RunArgs) -> Result<()> {
         }
         a.extend(section.args.iter().cloned());
         services.push(Running {
+            log: log_dir.join(format!("{name}.log")),
+            name,
             section: section.clone(),
             spec,
             args: a,
-            log: log_dir.join(format!("{}.log", spec.name)),
             child: None,
             status: None,
             restarts: VecDeque::new(),
@@ -397,7 +419,7 @@ pub fn run(args: RunArgs) -> Result<()> {
     let ready_timeout = Duration::from_secs(60);
     let mut stages: Vec<u8> = services
         .iter()
-        .filter(|s| s.spec.name != "player")
+        .filter(|s| s.name != "player")
         .map(|s| s.spec.stage)
         .collect();
     stages.sort_unstable_by(|a, b| b.cmp(a));
@@ -405,15 +427,15 @@ pub fn run(args: RunArgs) -> Result<()> {
     for stage in stages {
         for s in services
             .iter_mut()
-            .filter(|s| s.spec.stage == stage && s.spec.name != "player")
+            .filter(|s| s.spec.stage == stage && s.name != "player")
         {
             s.child = Some(graph::spawn_with(s.spec, &s.args, &s.log, 0, &base_env)?);
-            tracing::debug!("started {} ({})", s.spec.name, s.args.join(" "));
+            tracing::debug!("started {} ({})", s.name, s.args.join(" "));
         }
-        let mut waiting: Vec<&str> = services
+        let mut waiting: Vec<String> = services
             .iter()
-            .filter(|s| s.spec.stage == stage && s.spec.name != "player")
-            .map(|s| s.spec.name)
+            .filter(|s| s.spec.stage == stage && s.name != "player")
+            .map(|s| s.name.clone())
             .collect();
         let since = Instant::now();
         while !waiting.is_empty() {
@@ -428,7 +450,7 @@ pub fn run(args: RunArgs) -> Result<()> {
                 if let Some(st) = s.child.as_mut().and_then(|c| c.try_wait().ok().flatten()) {
                     bail!(
                         "{} exited during start-up ({}); last log lines ({}):\n{}",
-                        s.spec.name,
+                        s.name,
                         describe(&st),
                         s.log.display(),
                         graph::log_tail(&s.log, 12)
@@ -447,9 +469,9 @@ pub fn run(args: RunArgs) -> Result<()> {
             }
         }
     }
-    for s in services.iter_mut().filter(|s| s.spec.name == "player") {
+    for s in services.iter_mut().filter(|s| s.name == "player") {
         s.child = Some(graph::spawn_with(s.spec, &s.args, &s.log, 0, &base_env)?);
-        tracing::debug!("started {} ({})", s.spec.name, s.args.join(" "));
+        tracing::debug!("started {} ({})", s.name, s.args.join(" "));
     }
     for s in services.iter_mut() {
         s.liveness.reset(Instant::now());
@@ -478,7 +500,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         while let Some((msg, _)) = health.try_recv()? {
             let root = msg.root();
             let name = root.service().unwrap_or_default().to_string();
-            if let Some(s) = services.iter_mut().find(|s| s.spec.name == name) {
+            if let Some(s) = services.iter_mut().find(|s| s.name == name) {
                 // A beat of the current incarnation (a killed one's last beats may be queued).
                 let current = root.pid() == s.child.as_ref().map_or(0, |c| c.id());
                 if current {
@@ -512,24 +534,24 @@ pub fn run(args: RunArgs) -> Result<()> {
                     if !s.stopping
                         && let Some(why) = s.liveness.verdict(now, heartbeat_timeout, stall_timeout)
                     {
-                        tracing::error!("{} {why}: killing it", s.spec.name);
+                        tracing::error!("{} {why}: killing it", s.name);
                         let _ = child.kill();
                         s.liveness.reset(now);
                     } else if let Some(w) = s.liveness.blocked_warning(now) {
-                        tracing::warn!("{} {w}", s.spec.name);
+                        tracing::warn!("{} {w}", s.name);
                     }
                 }
                 Some(status) => {
                     s.child = None;
                     s.status = Some(status);
                     if status.success() {
-                        tracing::info!("{} finished", s.spec.name);
-                        if s.spec.name == "player" && !draining {
+                        tracing::info!("{} finished", s.name);
+                        if s.name == "player" && !draining {
                             draining = true; // end of data
                         }
                         continue;
                     }
-                    if s.stopping && s.spec.name != "recorder" {
+                    if s.stopping && s.name != "recorder" {
                         continue;
                     }
                     let now = Instant::now();
@@ -551,7 +573,7 @@ pub fn run(args: RunArgs) -> Result<()> {
                     {
                         tracing::warn!(
                             "{} failed ({why}); restarting ({} of {} per {:.0} s); last log lines ({}):\n{}",
-                            s.spec.name,
+                            s.name,
                             s.restarts.len() + 1,
                             config.restart.max_restarts,
                             window.as_secs_f64(),
@@ -581,7 +603,7 @@ pub fn run(args: RunArgs) -> Result<()> {
                     } else {
                         let msg = format!(
                             "{} failed ({why}); last log lines ({}):\n{}",
-                            s.spec.name,
+                            s.name,
                             s.log.display(),
                             graph::log_tail(&s.log, 12)
                         );
@@ -602,7 +624,7 @@ pub fn run(args: RunArgs) -> Result<()> {
                 if let Some(child) = s.child.as_ref() {
                     if !s.stopping {
                         s.stopping = true;
-                        tracing::debug!("stopping {}", s.spec.name);
+                        tracing::debug!("stopping {}", s.name);
                         graph::terminate(child);
                     }
                     break;
@@ -635,11 +657,22 @@ pub fn run(args: RunArgs) -> Result<()> {
         if st != "ok" {
             ok = false;
         }
-        statuses.insert(s.spec.name.to_string(), st);
-        restarts.insert(s.spec.name.to_string(), s.total_restarts);
+        statuses.insert(s.name.clone(), st);
+        restarts.insert(s.name.clone(), s.total_restarts);
     }
     let seconds = started.elapsed().as_secs_f64();
     let profile = run_profile(&profile_dir, &run_dir, frames_published, launcher_cpu_start);
+    let objects = if workers > 0 && recording.is_file() {
+        match nfslam_record::Recording::open(&recording).and_then(|r| r.summary()) {
+            Ok(s) => Some(s.objects),
+            Err(e) => {
+                tracing::warn!("cannot count the objects of {}: {e}", recording.display());
+                None
+            }
+        }
+    } else {
+        None
+    };
     let summary = RunSummary {
         recording: recording.clone(),
         prefix,
@@ -651,6 +684,7 @@ pub fn run(args: RunArgs) -> Result<()> {
         seconds,
         ok,
         profile,
+        objects,
     };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
@@ -671,6 +705,9 @@ pub fn run(args: RunArgs) -> Result<()> {
                 "  trace (Perfetto / chrome://tracing): {}",
                 run_dir.join("trace.json").display()
             );
+        }
+        if let Some(o) = &summary.objects {
+            print!("{}", o.to_text());
         }
         if summary.undelivered > 0 {
             println!(

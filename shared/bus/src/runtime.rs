@@ -329,13 +329,17 @@ impl Heartbeat {
         let prefix = bus.prefix().to_string();
         let name = service.to_string();
         let activity = Arc::clone(bus.activity());
+        // The heartbeat's own connection numbers in the process's lane, so the heartbeats of
+        // processes of one kind (the shape workers) never share sequence numbers.
+        let lane = bus.lane();
         let shared = Arc::clone(&beat);
         let thread = std::thread::Builder::new()
             .name("heartbeat".into())
             .spawn(move || {
-                let setup = Bus::new(&prefix, &format!("{name}.heartbeat")).and_then(|b| {
-                    Publisher::<HealthTopic>::with_defaults(&b, &name).map(|p| (b, p))
-                });
+                let setup =
+                    Bus::with_lane(&prefix, &format!("{name}.heartbeat"), lane).and_then(|b| {
+                        Publisher::<HealthTopic>::with_defaults(&b, &name).map(|p| (b, p))
+                    });
                 let (_bus, mut publisher) = match setup {
                     Ok(x) => {
                         let _ = ready_tx.send(Ok(()));

@@ -166,6 +166,9 @@ pub fn render(s: &InspectSummary) -> String {
             );
         }
     }
+    if s.objects.shape_jobs > 0 || !s.objects.objects.is_empty() {
+        let _ = write!(o, "\n{}", s.objects.to_text());
+    }
     if s.gaps.is_empty() {
         let _ = writeln!(o, "\ngaps      none");
     } else {

@@ -34,8 +34,10 @@ pub mod cli;
 mod error;
 pub mod export;
 pub mod foxglove_channels;
+pub mod foxglove_objects;
 mod gaps;
 pub mod images;
+pub mod objects_summary;
 mod reader;
 pub mod recover;
 pub mod resume;
@@ -44,6 +46,7 @@ mod writer;
 
 pub use error::RecordError;
 pub use gaps::{Gap, GapTracker, Restart};
+pub use objects_summary::{ObjectEntry, ObjectsSummary};
 pub use reader::{
     ChannelSummary, InspectSummary, RecordedMessage, Recording, SegmentSummary, TopicSummary,
     run_segments, segment_path,

@@ -200,6 +200,8 @@ pub struct InspectSummary {
     pub segments: Vec<SegmentSummary>,
     /// What could be read only in part (unfinished segments).
     pub warnings: Vec<String>,
+    /// Shape jobs, shape results and objects of the run.
+    pub objects: crate::objects_summary::ObjectsSummary,
 }
 
 fn min_opt(a: Option<u64>, b: u64) -> Option<u64> {
@@ -601,12 +603,14 @@ impl Recording {
             }
         }
         let mut gaps = GapTracker::new();
+        let mut objects = crate::objects_summary::ObjectsTally::new();
         let mut counts: Vec<BTreeMap<u16, u64>> = vec![BTreeMap::new(); self.segments.len()];
         let total = self.for_each(|i, info, (k, id), data| {
             *counts[k].entry(id).or_insert(0) += 1;
             if let Some(info) = info {
                 let h = self.header(i, info, data)?;
                 gaps.observe(info.name, &h.producer, h.seq);
+                objects.observe(info.id, data);
                 let t = topics.get_mut(&info.id.0).expect("nfslam channel listed");
                 t.messages += 1;
                 t.bytes += data.len() as u64;
@@ -701,6 +705,7 @@ impl Recording {
             restarts: gaps.restarts().to_vec(),
             segments,
             warnings: self.warnings(),
+            objects: objects.finish(),
         })
     }
 }
