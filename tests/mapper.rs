@@ -13,10 +13,12 @@ use std::time::Duration;
 /// profile).
 const FRAMES: usize = 16;
 
-const MAPPER_TOPICS: [TopicId; 3] = [
+const MAPPER_TOPICS: [TopicId; 5] = [
     TopicId::CameraPose,
     TopicId::KeyframeUpdate,
     TopicId::MapUpdate,
+    TopicId::ShapeJob,
+    TopicId::ObjectUpdate,
 ];
 
 fn run(args: &[&str]) -> serde_json::Value {

@@ -1,4 +1,4 @@
-//! The object pipeline in the real process graph (`deploy/objects.toml`: the 40-frame sim
+//! The object pipeline in the real process graph (`deploy/default.toml`: the 40-frame sim
 //! street in lockstep, two shape workers): a shape worker killed with `kill -9` while it fits
 //! a job is restarted by the launcher, the mapper sends it the jobs it held (on its first
 //! heartbeat of the new incarnation), and the run completes with every job answered and the
@@ -66,7 +66,7 @@ fn key_of(m: &nfslam_record::RecordedMessage) -> (u64, u32) {
 #[test]
 fn a_shape_worker_killed_mid_fit_is_restarted_and_every_job_is_answered_and_applied() {
     let dir = temp_dir("objkill");
-    let config = repo().join("deploy/objects.toml");
+    let config = repo().join("deploy/default.toml");
     // The reference: the same run without a kill.
     let out = nfslam(&[
         "run",
@@ -77,7 +77,7 @@ fn a_shape_worker_killed_mid_fit_is_restarted_and_every_job_is_answered_and_appl
         "--json",
     ]);
     assert!(out.status.success(), "reference run:\n{}", text(&out));
-    let reference_mcap = dir.join("reference/objects/run.mcap");
+    let reference_mcap = dir.join("reference/default/run.mcap");
     let prefix = format!("nfslam-it-objkill-{}", std::process::id());
     let child = Command::new(bin("nfslam"))
         .args(["run", "--config"])
@@ -132,7 +132,7 @@ fn a_shape_worker_killed_mid_fit_is_restarted_and_every_job_is_answered_and_appl
     );
     assert_eq!(json["frames_published"], 40, "{all}");
 
-    let mcap = dir.join("killed/objects/run.mcap");
+    let mcap = dir.join("killed/default/run.mcap");
     let rec = Recording::open(&mcap).unwrap();
     let summary = rec.summary().unwrap();
     assert!(summary.gaps.is_empty(), "gaps: {:?}", summary.gaps);

@@ -241,9 +241,12 @@ fn bad_inputs_name_the_file() {
 }
 
 /// A reader killed mid-run is survived (the run completes, every frame is recorded) and
-/// reported (undelivered messages in the run summary and the player's log). The extra reader
-/// joins while the player is stopped (SIGSTOP), so it is there before the run can end
-/// however slow the machine; once dead, its full buffer makes the player notice it.
+/// reported (undelivered messages in the run summary and the player's log). The player runs
+/// in real time at 2 Hz (20 s: a lockstep run of these frames ends within a second, before the
+/// player's first heartbeat, and the extra reader then joined a finished run); the extra reader
+/// joins while the player is stopped (SIGSTOP), so it is there before the run can end however
+/// slow the machine, and its full buffer holds the player until it has processed a frame;
+/// once dead, its full buffer makes the player notice it.
 #[test]
 fn a_killed_subscriber_is_survived_and_reported() {
     use nix::sys::signal::{Signal, kill};
@@ -251,7 +254,9 @@ fn a_killed_subscriber_is_survived_and_reported() {
     let dir = temp_dir("kill");
     let seq = dir.join("seq");
     make_kitti_dir(&seq, 40);
-    let config = write_config(&dir, "kill", "lockstep", false);
+    let times: Vec<f64> = (0..40).map(|i| i as f64 * 0.5).collect();
+    nfslam_kitti::write_times(&seq.join("times.txt"), &times).unwrap();
+    let config = write_config(&dir, "kill", "realtime", false);
     let prefix = format!("nfslam-it-kill-{}", std::process::id());
     let run = Command::new(bin("nfslam"))
         .args([
@@ -278,23 +283,32 @@ fn a_killed_subscriber_is_survived_and_reported() {
     );
     let player = Pid::from_raw(player as i32);
     kill(player, Signal::SIGSTOP).unwrap();
-    // An extra reader of stereo_frame (a front-end process), killed with SIGKILL once it
-    // reads (it beats after subscribing).
+    // An extra reader of stereo_frame (a front-end process), killed with SIGKILL once it has
+    // processed a frame: the player then has delivered to it, so it counted it as a reader
+    // (killing it as soon as it beats raced with its subscription and with the removal of
+    // its dead node by another publisher, and the player sometimes never saw it).
     let mut extra = Command::new(bin("nfslam-frontend"))
         .args(["--prefix", &prefix])
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
+    let extra_pid = extra.id();
     wait_for_heartbeat_of(
         &prefix,
         "frontend",
-        Some(extra.id()),
+        Some(extra_pid),
         Duration::from_secs(60),
+    );
+    kill(player, Signal::SIGCONT).unwrap();
+    wait_for_health(
+        &prefix,
+        "frontend",
+        |h| h.pid() == extra_pid && h.processed() >= 1,
+        Duration::from_secs(120),
     );
     extra.kill().unwrap();
     extra.wait().unwrap();
-    kill(player, Signal::SIGCONT).unwrap();
     let out = run.wait_with_output().unwrap();
     let all = text(&out);
     assert!(

@@ -338,6 +338,24 @@ impl Recorder {
         }
     }
 
+    /// Takes everything queued on every port, in registry order; true if anything was taken.
+    fn drain_once(&mut self, ports: &[Port]) -> anyhow::Result<bool> {
+        let mut any = false;
+        for p in ports {
+            while let Some((msg, header)) = p.sub.try_recv()? {
+                any = true;
+                self.take(
+                    p.info,
+                    msg.bytes(),
+                    header.frame_id,
+                    header.seq,
+                    &header.producer,
+                )?;
+            }
+        }
+        Ok(any)
+    }
+
     /// The recording loop: returns when a signal asked to stop (after a final drain) or on error.
     fn record(
         &mut self,
@@ -352,24 +370,7 @@ impl Recorder {
                 state = ServiceState::Draining;
             }
             // Drain every topic in registry order until nothing is left.
-            loop {
-                let mut any = false;
-                for p in ports {
-                    while let Some((msg, header)) = p.sub.try_recv()? {
-                        any = true;
-                        self.take(
-                            p.info,
-                            msg.bytes(),
-                            header.frame_id,
-                            header.seq,
-                            &header.producer,
-                        )?;
-                    }
-                }
-                if !any {
-                    break;
-                }
-            }
+            while self.drain_once(ports)? {}
             // Acknowledge only what is on disk: the queues are empty, close the chunk.
             if let Some(frame) = self.owed.take() {
                 self.writer.flush_chunk()?;
@@ -398,17 +399,7 @@ impl Recorder {
                 self.heartbeat
                     .beat(state, counters, &format!("{} gaps", gaps.len()))?;
                 // One last drain picks up the final heartbeat and anything that raced the signal.
-                for p in ports {
-                    while let Some((msg, header)) = p.sub.try_recv()? {
-                        self.take(
-                            p.info,
-                            msg.bytes(),
-                            header.frame_id,
-                            header.seq,
-                            &header.producer,
-                        )?;
-                    }
-                }
+                self.drain_once(ports)?;
                 if self.skipped > 0 {
                     tracing::info!(
                         "{} re-sent message(s) were already in earlier segments",

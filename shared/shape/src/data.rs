@@ -92,6 +92,26 @@ pub fn mesh_samples(mesh: &Mesh, samples: usize, seed: u64) -> ShapeSamples {
     let dense = m.sample_surface(200_000, seed ^ 0xd15e);
     let n_uniform = samples / 10;
     let near = m.sample_surface(samples - n_uniform, seed ^ 0x7a11);
+    let points = perturbed_and_uniform(&near, samples, seed);
+    let d2 = nfslam_mesh::nearest_sq_distances(&points, &dense);
+    let sdf = points
+        .iter()
+        .zip(&d2)
+        .map(|(p, d)| {
+            if m.contains_by_ray_parity(*p) {
+                -d.sqrt()
+            } else {
+                d.sqrt()
+            }
+        })
+        .collect();
+    ShapeSamples { points, sdf }
+}
+
+/// The sample points of the recipe: each surface point perturbed by N(0, 0.05^2) or
+/// N(0, 0.0158^2) in turn, then uniform points in the unit ball up to `samples`
+/// (deterministic for a seed).
+fn perturbed_and_uniform(near: &[[f64; 3]], samples: usize, seed: u64) -> Vec<[f64; 3]> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5a3b);
     let mut points = Vec::with_capacity(samples);
     for (i, p) in near.iter().enumerate() {
@@ -112,19 +132,7 @@ pub fn mesh_samples(mesh: &Mesh, samples: usize, seed: u64) -> ShapeSamples {
             points.push(q);
         }
     }
-    let d2 = nfslam_mesh::nearest_sq_distances(&points, &dense);
-    let sdf = points
-        .iter()
-        .zip(&d2)
-        .map(|(p, d)| {
-            if m.contains_by_ray_parity(*p) {
-                -d.sqrt()
-            } else {
-                d.sqrt()
-            }
-        })
-        .collect();
-    ShapeSamples { points, sdf }
+    points
 }
 
 /// All `.obj` / `.ply` files of a directory, sorted by name (deterministic order).
@@ -163,28 +171,12 @@ pub fn car_normalization(p: &PreparedCar) -> Normalization {
 pub fn car_samples(p: &PreparedCar, samples: usize, seed: u64) -> ShapeSamples {
     let norm = car_normalization(p);
     let n_uniform = samples / 10;
-    let near = p.surface_points(samples - n_uniform, seed ^ 0x7a11);
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5a3b);
-    let mut points = Vec::with_capacity(samples);
-    for (i, q) in near.iter().enumerate() {
-        let sigma = if i % 2 == 0 { 0.05 } else { 0.0158 };
-        let q = norm.to_normalized(*q);
-        points.push([
-            q[0] + sigma * gauss(&mut rng),
-            q[1] + sigma * gauss(&mut rng),
-            q[2] + sigma * gauss(&mut rng),
-        ]);
-    }
-    while points.len() < samples {
-        let q = [
-            rng.random::<f64>() * 2.0 - 1.0,
-            rng.random::<f64>() * 2.0 - 1.0,
-            rng.random::<f64>() * 2.0 - 1.0,
-        ];
-        if q[0] * q[0] + q[1] * q[1] + q[2] * q[2] <= 1.0 {
-            points.push(q);
-        }
-    }
+    let near: Vec<[f64; 3]> = p
+        .surface_points(samples - n_uniform, seed ^ 0x7a11)
+        .into_iter()
+        .map(|q| norm.to_normalized(q))
+        .collect();
+    let points = perturbed_and_uniform(&near, samples, seed);
     let sdf = points
         .iter()
         .map(|q| p.outer.signed_distance(norm.to_object(*q)) / norm.scale)
