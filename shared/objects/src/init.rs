@@ -9,9 +9,16 @@
 //!    perpendicular.
 //! 3. Per candidate, the box is refined by the best fit of its projection to the 2D boxes of the
 //!    sub-graph's keyframes (Li et al.'s edge constraints: each image edge of the detection is
-//!    the extreme projection of a box corner), with the points inside the box and the
-//!    dimensions near the class prior adjusted to the points' extent; parameters: centre on
-//!    the ground (2), yaw, length, width, height; Levenberg-Marquardt on robust residuals.
+//!    the extreme projection of a box corner), with the points on the box's visible faces and
+//!    the dimensions near the class prior; parameters: centre on the ground (2), yaw, length,
+//!    width, height; Levenberg-Marquardt on robust residuals. Visible points lie on the side
+//!    faces a camera faces: each point is assigned the nearest such face (within
+//!    `face_reach`) and its distance to that face's plane is a residual both ways, so the
+//!    faces pass through the noisy points rather than enclosing them (a point that must only
+//!    be inside the box drags the near faces to the points nearest the camera and grows the
+//!    box to the depth noise's envelope); along the other axes a point only has to be inside.
+//!    The faces are assigned from the candidate's first guess, then again from its fit, which
+//!    is refined once more.
 //!    Detection edges at the image border (truncated) or next to a nearer instance (occluded)
 //!    constrain nothing and are left out by the caller ([`BoxView::edges`]).
 //! 4. The lowest cost wins; the heading sign (a box is symmetric) points along `heading_hint`.
@@ -96,6 +103,12 @@ pub struct InitParams {
     pub sigma_point: f64,
     /// Huber threshold of point residuals, in standard deviations.
     pub huber_point: f64,
+    /// Standard deviation of a point's distance to the nearest visible side face, metres
+    /// (stereo depth noise and the car body's departure from its box).
+    pub sigma_surface: f64,
+    /// A point farther than this from every visible side face is not on one (interior or
+    /// stray), metres.
+    pub face_reach: f64,
     /// Levenberg-Marquardt iterations per candidate.
     pub iterations: usize,
 }
@@ -107,8 +120,10 @@ impl Default for InitParams {
             yaw_bins: 2,
             sigma_px: 3.0,
             huber_px: 2.0,
-            sigma_point: 0.1,
+            sigma_point: 0.2,
             huber_point: 2.0,
+            sigma_surface: 0.2,
+            face_reach: 0.8,
             iterations: 25,
         }
     }
@@ -141,6 +156,36 @@ pub struct InitResult {
     pub candidates: usize,
     /// Edge constraints used (over all views).
     pub edges_used: usize,
+}
+
+/// Everything [`init_box`] is given for one object (kept by
+/// [`crate::ObjectMap::capture_init_inputs`] for offline evaluation).
+#[derive(Clone, Debug, PartialEq)]
+pub struct InitInputs {
+    /// The object's points (world).
+    pub points: Vec<Vector3<f64>>,
+    /// The 2D evidence of its sub-graph's keyframes.
+    pub views: Vec<BoxView>,
+    /// The ground plane under it.
+    pub ground: Plane,
+    /// Its class prior.
+    pub prior: ClassPrior,
+    /// The heading hint (the newest keyframe's viewing direction).
+    pub heading_hint: Vector3<f64>,
+}
+
+impl InitInputs {
+    /// [`init_box`] on these inputs.
+    pub fn run(&self, params: &InitParams) -> Result<InitResult, InitError> {
+        init_box(
+            &self.points,
+            &self.views,
+            &self.ground,
+            &self.prior,
+            &self.heading_hint,
+            params,
+        )
+    }
 }
 
 /// Ground basis: `e1` along the projected hint, `e2 = down x e1`, and the 2D coordinates of a
@@ -209,10 +254,12 @@ fn huber_residual(r: f64, delta: f64) -> f64 {
 }
 
 /// Robust residuals of a parameter vector (see the module docs).
+#[allow(clippy::too_many_arguments)]
 fn residuals(
     basis: &Basis,
     x: &[f64],
     points: &[Vector3<f64>],
+    faces: &[Option<Face>],
     views: &[BoxView],
     prior: &ClassPrior,
     p: &InitParams,
@@ -223,11 +270,15 @@ fn residuals(
         return false;
     };
     let h = b.half();
-    for q in points {
+    for (q, face) in points.iter().zip(faces) {
         let o = b.to_object(q);
         for i in 0..3 {
-            let e = (o[i].abs() - h[i]).max(0.0) / p.sigma_point;
-            out.push(huber_residual(e, p.huber_point));
+            let r = match face {
+                // On a visible face: its signed distance to the face plane, both ways.
+                Some(f) if f.axis == i => (f.sign * o[i] - h[i]) / p.sigma_surface,
+                _ => (o[i].abs() - h[i]).max(0.0) / p.sigma_point,
+            };
+            out.push(huber_residual(r, p.huber_point));
         }
     }
     for v in views {
@@ -250,11 +301,61 @@ fn residuals(
     out.iter().all(|r| r.is_finite())
 }
 
+/// A side face of a box: object axis (0 = x, 2 = z) and sign.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Face {
+    axis: usize,
+    sign: f64,
+}
+
+/// The face of box `b` each point lies on: the nearest (within `reach` metres) of the side
+/// faces (not top or bottom) that some view's camera faces, else None (interior or stray).
+fn assign_faces(
+    b: &Box3,
+    points: &[Vector3<f64>],
+    views: &[BoxView],
+    reach: f64,
+) -> Vec<Option<Face>> {
+    let h = b.half();
+    let mut faces = Vec::new();
+    for axis in [0usize, 2] {
+        for sign in [-1.0, 1.0] {
+            if views.iter().any(|v| {
+                let c = b.to_object(&v.t_cw.inverse().translation.vector);
+                sign * c[axis] > h[axis]
+            }) {
+                faces.push(Face { axis, sign });
+            }
+        }
+    }
+    points
+        .iter()
+        .map(|q| {
+            let o = b.to_object(q);
+            let mut best: Option<(f64, Face)> = None;
+            for f in &faces {
+                // Distance to the face rectangle.
+                let mut d2 = (f.sign * o[f.axis] - h[f.axis]).powi(2);
+                for k in 0..3 {
+                    if k != f.axis {
+                        d2 += (o[k].abs() - h[k]).max(0.0).powi(2);
+                    }
+                }
+                if d2 <= reach * reach && best.is_none_or(|(bd, _)| d2 < bd) {
+                    best = Some((d2, *f));
+                }
+            }
+            best.map(|(_, f)| f)
+        })
+        .collect()
+}
+
 fn cost_of(r: &[f64]) -> f64 {
     r.iter().map(|v| v * v).sum()
 }
 
-/// Levenberg-Marquardt with central-difference Jacobians on a parameter vector.
+/// The fit of one candidate: the points' faces assigned from the current box, then
+/// [`refine_assigned`], twice (the second from the first's box).
 fn refine(
     basis: &Basis,
     x0: [f64; 6],
@@ -263,9 +364,28 @@ fn refine(
     prior: &ClassPrior,
     p: &InitParams,
 ) -> Option<([f64; 6], f64)> {
+    let mut best = (x0, f64::INFINITY);
+    for _ in 0..2 {
+        let faces = assign_faces(&basis.make(&best.0)?, points, views, p.face_reach);
+        best = refine_assigned(basis, best.0, points, &faces, views, prior, p)?;
+    }
+    Some(best)
+}
+
+/// Levenberg-Marquardt with central-difference Jacobians on a parameter vector, the points'
+/// faces fixed.
+fn refine_assigned(
+    basis: &Basis,
+    x0: [f64; 6],
+    points: &[Vector3<f64>],
+    faces: &[Option<Face>],
+    views: &[BoxView],
+    prior: &ClassPrior,
+    p: &InitParams,
+) -> Option<([f64; 6], f64)> {
     let mut x = x0;
     let mut r = Vec::new();
-    if !residuals(basis, &x, points, views, prior, p, &mut r) {
+    if !residuals(basis, &x, points, faces, views, prior, p, &mut r) {
         return None;
     }
     let mut cost = cost_of(&r);
@@ -279,8 +399,8 @@ fn refine(
             let (mut xp, mut xm) = (x, x);
             xp[c] += steps[c];
             xm[c] -= steps[c];
-            if !residuals(basis, &xp, points, views, prior, p, &mut rp)
-                || !residuals(basis, &xm, points, views, prior, p, &mut rm)
+            if !residuals(basis, &xp, points, faces, views, prior, p, &mut rp)
+                || !residuals(basis, &xm, points, faces, views, prior, p, &mut rm)
                 || rp.len() != m
                 || rm.len() != m
             {
@@ -309,7 +429,7 @@ fn refine(
                 xn[i] += dx[i];
             }
             let mut rn = Vec::new();
-            if residuals(basis, &xn, points, views, prior, p, &mut rn) && rn.len() == m {
+            if residuals(basis, &xn, points, faces, views, prior, p, &mut rn) && rn.len() == m {
                 let cn = cost_of(&rn);
                 if cn < cost {
                     let rel = (cost - cn) / cost.max(1e-12);
@@ -567,6 +687,91 @@ mod tests {
             let c = t * Point3::origin();
             assert!((c.coords - r.bbox.center).norm() < 1e-12);
         }
+    }
+
+    /// Deterministic noise in [-1, 1) (a 64-bit linear congruential generator).
+    struct Lcg(u64);
+
+    impl Lcg {
+        fn next(&mut self) -> f64 {
+            self.0 = self
+                .0
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            ((self.0 >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+        }
+    }
+
+    /// Stereo points are noisy along the viewing ray (here uniform within +-0.8 m, a 0.46 m
+    /// standard deviation: the depth noise of a car about 25 m away at 0.3 px of disparity
+    /// noise): the box is placed by the visible faces through the points, not grown to the
+    /// noise envelope of the points (which the old inside-the-box constraint did: lengths
+    /// 5.5-5.7 m for a 4.4 m car, 3D IoU 0.63-0.77, mean 0.69). Cars parked 4 m to the right,
+    /// 14-22 m ahead, along and against the direction of travel and at an angle, seen from
+    /// three approaching cameras whose 2D boxes are exact.
+    #[test]
+    fn centre_is_not_pulled_towards_the_camera_by_depth_noise() {
+        let cam = StereoCamera::kitti_00();
+        let ground = Plane {
+            down: Vector3::y(),
+            offset: 1.65,
+        };
+        let mut rng = Lcg(7);
+        let mut worst: f64 = 0.0;
+        let mut ious = Vec::new();
+        let noise = 0.8;
+        for (k, yaw) in [0.0f64, std::f64::consts::PI, 0.3, -2.8]
+            .into_iter()
+            .enumerate()
+        {
+            let dims = Vector3::new(4.4, 1.5, 1.8);
+            let truth = Box3::from_axes(
+                Vector3::new(4.0, 1.65 - 0.75, 14.0 + 2.5 * k as f64),
+                Vector3::new(yaw.sin(), 0.0, yaw.cos()),
+                Vector3::y(),
+                dims,
+            )
+            .unwrap();
+            let mut pts = Vec::new();
+            let mut views = Vec::new();
+            for z in [0.0, 2.0, 4.0] {
+                let p = Se3::translation(0.0, 0.0, z);
+                let eye = p.translation.vector;
+                for q in visible_surface(&truth, &eye) {
+                    pts.push(q + (q - eye).normalize() * noise * rng.next());
+                }
+                views.push(view_of(&truth, &p, &cam));
+            }
+            let r = init_box(
+                &pts,
+                &views,
+                &ground,
+                &ClassPrior::car(),
+                &Vector3::z(),
+                &InitParams::default(),
+            )
+            .unwrap();
+            let e = (r.bbox.center - truth.center).norm();
+            worst = worst.max(e);
+            let (_, iou) = overlap(&r.bbox, &truth, &Vector3::y());
+            ious.push(iou);
+            assert!(
+                r.bbox.dimensions.x < 5.3 && r.bbox.dimensions.z < 2.2,
+                "yaw {yaw}: dimensions {:?} (true 4.4 x 1.8)",
+                r.bbox.dimensions
+            );
+            let f = r.bbox.rotation * Vector3::x();
+            let ye = (f.z.atan2(f.x) - yaw.cos().atan2(yaw.sin())).rem_euclid(std::f64::consts::PI);
+            let ye = ye.min(std::f64::consts::PI - ye).to_degrees();
+            eprintln!(
+                "yaw {yaw}: centre error {e:.3} m, IoU {iou:.3}, yaw error {ye:.1} deg, dims {:.2?}",
+                r.bbox.dimensions.as_slice()
+            );
+        }
+        eprintln!("worst centre error {worst:.3} m, IoUs {ious:.3?}");
+        assert!(worst < 0.4, "worst centre error {worst:.2} m");
+        let mean = ious.iter().sum::<f64>() / ious.len() as f64;
+        assert!(mean > 0.78, "mean 3D IoU {mean:.3}: {ious:.3?}");
     }
 
     #[test]

@@ -31,7 +31,7 @@ use crate::association::{AssociationParams, Candidate, Reference, associate};
 use crate::box3d::{Box3, normalisation_scale, overlap};
 use crate::ground::{GroundParams, Plane, estimate_ground};
 use crate::information::{InformationParams, calibrate, per_view_information, rigid_information};
-use crate::init::{BoxView, ClassPrior, InitParams, init_box};
+use crate::init::{BoxView, ClassPrior, InitInputs, InitParams, init_box};
 use crate::messages::{
     FitConfig, FitStatus, JobKey, ObjectId, ObjectState, ObjectUpdate, ShapeJob, ShapeResult,
     ShapeView,
@@ -294,6 +294,9 @@ pub struct ObjectMap {
     stats: ObjectStats,
     /// Removed objects whose Removed update is still to be published.
     removed: BTreeMap<ObjectId, Object>,
+    /// Inputs of every box initialisation since the last [`ObjectMap::take_init_inputs`]
+    /// (None: not kept).
+    init_capture: Option<Vec<(ObjectId, KfId, InitInputs)>>,
 }
 
 /// Slack around an observation's depth window within which a map point still counts as
@@ -337,7 +340,23 @@ impl ObjectMap {
             camera: None,
             stats: ObjectStats::default(),
             removed: BTreeMap::new(),
+            init_capture: None,
         }
+    }
+
+    /// Keeps (true) or stops keeping the inputs of every 3D box initialisation, for offline
+    /// evaluation of [`crate::init`] (diagnostics; the objects are the same either way).
+    pub fn capture_init_inputs(&mut self, on: bool) {
+        self.init_capture = on.then(Vec::new);
+    }
+
+    /// The box initialisations' inputs kept since the last call: (object, the object's newest
+    /// keyframe at the time, inputs); empty when not kept.
+    pub fn take_init_inputs(&mut self) -> Vec<(ObjectId, KfId, InitInputs)> {
+        self.init_capture
+            .as_mut()
+            .map(std::mem::take)
+            .unwrap_or_default()
     }
 
     /// Settings.
@@ -704,6 +723,19 @@ impl ObjectMap {
             let prior = ClassPrior::for_class(obj.class_id);
             if let Ok(r) = init_box(&pts, &views, &ground, &prior, &hint, &self.params.init) {
                 new_box = Some(r.bbox);
+            }
+            if let Some(c) = self.init_capture.as_mut() {
+                c.push((
+                    id,
+                    newest,
+                    InitInputs {
+                        points: pts,
+                        views: views.clone(),
+                        ground,
+                        prior,
+                        heading_hint: hint,
+                    },
+                ));
             }
         }
         let reference = if fitted {

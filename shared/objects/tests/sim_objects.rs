@@ -655,3 +655,315 @@ fn kitti_like_seed1_fitted_objects_match_the_ground_truth() {
         median(&m.ious_fit)
     );
 }
+
+/// One captured box initialisation: its inputs, the estimated `T_cw` and frame of the
+/// object's newest keyframe then, and the object's majority car at the end of the run.
+struct InitCase {
+    object: u64,
+    frame: u64,
+    t_cw: Se3,
+    car: u32,
+    inputs: nfslam_objects::init::InitInputs,
+}
+
+fn se3_line(t: &Se3) -> String {
+    let v = t.translation.vector;
+    let q = t.rotation.coords;
+    format!("{} {} {} {} {} {} {}", v.x, v.y, v.z, q.x, q.y, q.z, q.w)
+}
+
+fn se3_parse(v: &[f64]) -> Se3 {
+    Se3::from_parts(
+        nalgebra::Translation3::new(v[0], v[1], v[2]),
+        nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+            v[6], v[3], v[4], v[5],
+        )),
+    )
+}
+
+/// Every box initialisation of the no-fit run (track ids kept), cached as text in the
+/// sequence cache (`init-inputs.txt`; delete it after changing the object map's inputs).
+fn init_cases(s: &Sequence) -> Vec<InitCase> {
+    use nfslam_objects::init::{BoxView, ClassPrior, InitInputs};
+    let path = cache_dir().join("init-inputs.txt");
+    if let Ok(text) = std::fs::read_to_string(&path) {
+        let mut out = Vec::new();
+        let mut lines = text.lines();
+        while let Some(h) = lines.next() {
+            let n: Vec<f64> = h.split(' ').map(|x| x.parse().unwrap()).collect();
+            let (np, nv) = (n[3] as usize, n[4] as usize);
+            let t_cw = se3_parse(&n[5..12]);
+            let g: Vec<f64> = lines
+                .next()
+                .unwrap()
+                .split(' ')
+                .map(|x| x.parse().unwrap())
+                .collect();
+            let mut points = Vec::new();
+            for _ in 0..np {
+                let p: Vec<f64> = lines
+                    .next()
+                    .unwrap()
+                    .split(' ')
+                    .map(|x| x.parse().unwrap())
+                    .collect();
+                points.push(Vector3::new(p[0], p[1], p[2]));
+            }
+            let mut views = Vec::new();
+            for _ in 0..nv {
+                let p: Vec<f64> = lines
+                    .next()
+                    .unwrap()
+                    .split(' ')
+                    .map(|x| x.parse().unwrap())
+                    .collect();
+                views.push(BoxView {
+                    t_cw: se3_parse(&p[0..7]),
+                    camera: s.camera,
+                    bbox: [p[7], p[8], p[9], p[10]],
+                    edges: [p[11] > 0.5, p[12] > 0.5, p[13] > 0.5, p[14] > 0.5],
+                });
+            }
+            out.push(InitCase {
+                object: n[0] as u64,
+                frame: n[1] as u64,
+                car: n[2] as u32,
+                t_cw,
+                inputs: InitInputs {
+                    points,
+                    views,
+                    ground: nfslam_objects::ground::Plane {
+                        down: Vector3::new(g[0], g[1], g[2]),
+                        offset: g[3],
+                    },
+                    prior: ClassPrior::car(),
+                    heading_hint: Vector3::new(g[4], g[5], g[6]),
+                },
+            });
+        }
+        return out;
+    }
+    let mut tracker = Tracker::new(TrackerParams::new(s.camera));
+    let mut objects = ObjectMap::new(ObjectParams::default());
+    objects.capture_init_inputs(true);
+    let mut waiting: BTreeMap<u64, usize> = BTreeMap::new();
+    let mut raw = Vec::new();
+    for step in 0..=s.obs.len() {
+        if let Some(o) = s.obs.get(step) {
+            if let Some(kf) = tracker.track(o).unwrap().keyframe {
+                waiting.insert(kf, step);
+            }
+        } else {
+            tracker.finish().unwrap();
+        }
+        for kf in tracker.take_mapped_keyframes() {
+            let i = waiting.remove(&kf).unwrap();
+            objects
+                .on_keyframe(&mut tracker.map, &s.camera, kf, &s.dets[i])
+                .unwrap();
+            for (id, newest, inp) in objects.take_init_inputs() {
+                let k = &tracker.map.keyframes[&newest];
+                raw.push((id, k.frame_id, k.t_cw, inp));
+            }
+        }
+        let _ = objects.take_updates(&tracker.map);
+    }
+    // Majority car per object over its observations at the end.
+    let mut car_of: BTreeMap<u64, u32> = BTreeMap::new();
+    for (id, o) in objects.objects() {
+        let mut n: BTreeMap<u32, usize> = BTreeMap::new();
+        for ob in o.observations.values() {
+            *n.entry(gt_car(&s.dets[ob.frame_id as usize][ob.index]))
+                .or_default() += 1;
+        }
+        if let Some(c) = n.iter().max_by(|a, b| a.1.cmp(b.1).then(b.0.cmp(a.0))) {
+            car_of.insert(*id, *c.0);
+        }
+    }
+    let mut text = String::new();
+    let mut out = Vec::new();
+    for (id, frame, t_cw, inp) in raw {
+        let Some(&car) = car_of.get(&id) else {
+            continue;
+        };
+        text += &format!(
+            "{id} {frame} {car} {} {} {}\n",
+            inp.points.len(),
+            inp.views.len(),
+            se3_line(&t_cw)
+        );
+        let (g, h) = (&inp.ground, &inp.heading_hint);
+        text += &format!(
+            "{} {} {} {} {} {} {}\n",
+            g.down.x, g.down.y, g.down.z, g.offset, h.x, h.y, h.z
+        );
+        for p in &inp.points {
+            text += &format!("{} {} {}\n", p.x, p.y, p.z);
+        }
+        for v in &inp.views {
+            let e = v.edges.map(|b| b as u8);
+            text += &format!(
+                "{} {} {} {} {} {} {} {} {}\n",
+                se3_line(&v.t_cw),
+                v.bbox[0],
+                v.bbox[1],
+                v.bbox[2],
+                v.bbox[3],
+                e[0],
+                e[1],
+                e[2],
+                e[3]
+            );
+        }
+        out.push(InitCase {
+            object: id,
+            frame,
+            t_cw,
+            car,
+            inputs: inp,
+        });
+    }
+    std::fs::write(&path, text).unwrap();
+    out
+}
+
+/// Offline evaluation of the 3D box initialisation on every initialisation of the no-fit run
+/// (`init-inputs.txt`): 3D IoU and centre errors (along the newest camera's viewing ray and
+/// across it) of each object's first and last initial box, in the newest keyframe's camera
+/// frame as [`evaluate`] compares them.
+#[test]
+#[ignore = "renders and tracks 300 frames (once): run with --release -- --ignored"]
+fn kitti_like_seed1_box_initialisation_offline() {
+    let s = load();
+    let cases = init_cases(&s);
+    // NFSLAM_INIT_PARAMS="sigma_point=0.2,sigma_surface=0.3;..." evaluates variants too.
+    let mut variants = vec![nfslam_objects::init::InitParams::default()];
+    for v in std::env::var("NFSLAM_INIT_PARAMS")
+        .unwrap_or_default()
+        .split(';')
+    {
+        if v.is_empty() {
+            continue;
+        }
+        let mut p = nfslam_objects::init::InitParams::default();
+        for kv in v.split(',') {
+            let (k, x) = kv.split_once('=').unwrap();
+            let x: f64 = x.parse().unwrap();
+            match k {
+                "sigma_point" => p.sigma_point = x,
+                "sigma_surface" => p.sigma_surface = x,
+                "face_reach" => p.face_reach = x,
+                "sigma_px" => p.sigma_px = x,
+                other => panic!("unknown parameter {other}"),
+            }
+        }
+        variants.push(p);
+    }
+    for params in &variants {
+        eprintln!("{params:?}");
+        offline_report(&s, &cases, params);
+    }
+}
+
+fn offline_report(s: &Sequence, cases: &[InitCase], params: &nfslam_objects::init::InitParams) {
+    struct Row {
+        object: u64,
+        iou: f64,
+        along: f64,
+        across: f64,
+        vertical: f64,
+        yaw_deg: f64,
+        facing: bool,
+        dims: Vector3<f64>,
+    }
+    let mut rows = Vec::new();
+    for c in cases {
+        let Some(g) = s.cars.get(&c.car) else {
+            continue;
+        };
+        let Ok(r) = c.inputs.run(params) else {
+            rows.push(Row {
+                object: c.object,
+                iou: 0.0,
+                along: f64::NAN,
+                across: f64::NAN,
+                vertical: f64::NAN,
+                yaw_deg: f64::NAN,
+                facing: false,
+                dims: Vector3::zeros(),
+            });
+            continue;
+        };
+        let b = r.bbox;
+        let to_gt_world = s.gt[c.frame as usize] * c.t_cw;
+        let ctr = (to_gt_world * nalgebra::Point3::from(b.center)).coords;
+        let rot = to_gt_world.rotation * b.rotation;
+        let truth = OrientedBox::from_rotation(
+            g.pose.translation.vector,
+            g.pose.rotation.to_rotation_matrix().matrix(),
+            [g.dims.x, g.dims.y, g.dims.z],
+        );
+        let d = b.dimensions;
+        let iou =
+            OrientedBox::from_rotation(ctr, rot.to_rotation_matrix().matrix(), [d.x, d.y, d.z])
+                .iou(&truth);
+        let cam = s.gt[c.frame as usize].translation.vector;
+        let tc = g.pose.translation.vector;
+        let mut ray = tc - cam;
+        ray.y = 0.0;
+        let ray = ray.normalize();
+        let e = ctr - tc;
+        let along = e.x * ray.x + e.z * ray.z;
+        let across = (e.x * ray.z - e.z * ray.x).abs();
+        let x = rot * Vector3::x();
+        let xt = g.pose.rotation * Vector3::x();
+        let yaw = (x.z.atan2(x.x) - xt.z.atan2(xt.x) + std::f64::consts::PI)
+            .rem_euclid(std::f64::consts::TAU)
+            - std::f64::consts::PI;
+        let yaw_deg = yaw.abs().to_degrees();
+        rows.push(Row {
+            object: c.object,
+            iou,
+            along,
+            across,
+            vertical: e.y,
+            yaw_deg: yaw_deg.min(180.0 - yaw_deg),
+            facing: yaw_deg < 90.0,
+            dims: d,
+        });
+    }
+    let mut first: BTreeMap<u64, usize> = BTreeMap::new();
+    let mut last: BTreeMap<u64, usize> = BTreeMap::new();
+    for (i, r) in rows.iter().enumerate() {
+        first.entry(r.object).or_insert(i);
+        last.insert(r.object, i);
+    }
+    for (label, set) in [("first", &first), ("last", &last)] {
+        let sel: Vec<&Row> = set.values().map(|&i| &rows[i]).collect();
+        let f = |g: &dyn Fn(&Row) -> f64| -> Vec<f64> { sel.iter().map(|r| g(r)).collect() };
+        let ious = f(&|r| r.iou);
+        let mean = ious.iter().sum::<f64>() / ious.len().max(1) as f64;
+        eprintln!(
+            "{label} initial boxes ({}): IoU median {:.3} mean {:.3}; centre error along the ray median {:+.2} m (|.| {:.2}), across {:.2} m, vertical median {:+.2} m; yaw error (mod 180) median {:.1} deg; facing right {} of {}; length median {:.2} width {:.2}",
+            sel.len(),
+            median(&ious),
+            mean,
+            median(&f(&|r| r.along)),
+            median(&f(&|r| r.along.abs())),
+            median(&f(&|r| r.across)),
+            median(&f(&|r| r.vertical)),
+            median(&f(&|r| r.yaw_deg)),
+            sel.iter().filter(|r| r.facing).count(),
+            sel.len(),
+            median(&f(&|r| r.dims.x)),
+            median(&f(&|r| r.dims.z)),
+        );
+    }
+    let all: Vec<f64> = rows.iter().map(|r| r.iou).collect();
+    eprintln!(
+        "all {} initialisations: IoU median {:.3} mean {:.3}",
+        all.len(),
+        median(&all),
+        all.iter().sum::<f64>() / all.len().max(1) as f64
+    );
+}
