@@ -365,10 +365,17 @@ fn refine(
     p: &InitParams,
 ) -> Option<([f64; 6], f64)> {
     let mut best = (x0, f64::INFINITY);
+    let mut unassigned = 0;
     for _ in 0..2 {
         let faces = assign_faces(&basis.make(&best.0)?, points, views, p.face_reach);
+        unassigned = faces.iter().filter(|f| f.is_none()).count();
         best = refine_assigned(basis, best.0, points, &faces, views, prior, p)?;
     }
+    // Candidates are compared with every point priced: one on no visible face (interior or
+    // stray; free inside the box) costs what a point `face_reach` off its face would, or a
+    // box swallowing its points deep inside would beat one whose faces pass through them.
+    let c = huber_residual(p.face_reach / p.sigma_surface, p.huber_point);
+    best.1 += unassigned as f64 * c * c;
     Some(best)
 }
 
