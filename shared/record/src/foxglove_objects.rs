@@ -361,18 +361,6 @@ mod tests {
         yaw: f64,
         mesh: bool,
     ) -> Vec<u8> {
-        let mut fbb = FlatBufferBuilder::new();
-        let producer = fbb.create_string("mapper");
-        let h = msgs::Header::create(
-            &mut fbb,
-            &msgs::HeaderArgs {
-                frame_id: 0,
-                stamp_ns: 0,
-                seq: 0,
-                producer: Some(producer),
-                inputs: None,
-            },
-        );
         let q = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), yaw);
         let pose = msgs::Sim3Pose::new(q.i, q.j, q.k, q.w, centre[0], centre[1], centre[2], 2.6);
         let dims = msgs::Vec3::new(4.0, 1.5, 1.8);
@@ -388,26 +376,17 @@ mod tests {
         } else {
             (vec![], vec![])
         };
-        let v = fbb.create_vector(&v);
-        let t = fbb.create_vector(&t);
-        let root = msgs::ObjectUpdate::create(
-            &mut fbb,
-            &msgs::ObjectUpdateArgs {
-                header: Some(h),
-                object_id: id,
-                class_id: 1,
-                state,
-                pose: Some(&pose),
-                dimensions: Some(&dims),
-                code_w: None,
-                mesh_vertices: Some(v),
-                mesh_triangles: Some(t),
-                observations: None,
-                fit_revision: 1,
-            },
-        );
-        fbb.finish(root, None);
-        fbb.finished_data().to_vec()
+        crate::test_objects::TestUpdate {
+            id,
+            state,
+            pose,
+            dims,
+            vertices: v,
+            triangles: t,
+            observations: None,
+            fit_revision: 1,
+        }
+        .bytes()
     }
 
     fn derive(c: &mut ObjectChannels, bytes: &[u8]) -> fg::SceneUpdate {

@@ -42,6 +42,8 @@ mod reader;
 pub mod recover;
 pub mod resume;
 mod segment;
+#[cfg(test)]
+mod test_objects;
 mod writer;
 
 pub use error::RecordError;

@@ -188,43 +188,21 @@ mod tests {
     fn header<'a>(
         fbb: &mut FlatBufferBuilder<'a>,
     ) -> msgs::flatbuffers::WIPOffset<msgs::Header<'a>> {
-        let producer = fbb.create_string("mapper");
-        msgs::Header::create(
-            fbb,
-            &msgs::HeaderArgs {
-                frame_id: 0,
-                stamp_ns: 0,
-                seq: 0,
-                producer: Some(producer),
-                inputs: None,
-            },
-        )
+        crate::test_objects::mapper_header(fbb)
     }
 
     fn update(id: u64, state: msgs::ObjectState, triangles: usize, tz: f64) -> Vec<u8> {
-        let mut fbb = FlatBufferBuilder::new();
-        let h = header(&mut fbb);
-        let pose = msgs::Sim3Pose::new(0.0, 0.0, 0.0, 1.0, 1.0, 2.0, tz, 2.5);
-        let dims = msgs::Vec3::new(4.0, 1.5, 1.8);
-        let t = fbb.create_vector(&vec![0u32; 3 * triangles]);
-        let obs = fbb.create_vector(&[3u64, 5, 8]);
-        let root = msgs::ObjectUpdate::create(
-            &mut fbb,
-            &msgs::ObjectUpdateArgs {
-                header: Some(h),
-                object_id: id,
-                class_id: 1,
-                state,
-                pose: Some(&pose),
-                dimensions: Some(&dims),
-                mesh_triangles: Some(t),
-                observations: Some(obs),
-                fit_revision: 2,
-                ..Default::default()
-            },
-        );
-        fbb.finish(root, None);
-        fbb.finished_data().to_vec()
+        crate::test_objects::TestUpdate {
+            id,
+            state,
+            pose: msgs::Sim3Pose::new(0.0, 0.0, 0.0, 1.0, 1.0, 2.0, tz, 2.5),
+            dims: msgs::Vec3::new(4.0, 1.5, 1.8),
+            vertices: Vec::new(),
+            triangles: vec![0u32; 3 * triangles],
+            observations: Some(vec![3, 5, 8]),
+            fit_revision: 2,
+        }
+        .bytes()
     }
 
     fn result(status: msgs::ShapeStatus) -> Vec<u8> {

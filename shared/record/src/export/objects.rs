@@ -178,15 +178,10 @@ pub fn write_ply(o: &RecordedObject, path: &Path) -> Result<(), RecordError> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use msgs::flatbuffers::FlatBufferBuilder;
 
     /// An ObjectUpdate message (a one-triangle mesh when `mesh`).
     pub(crate) fn update(id: u64, state: msgs::ObjectState, x: f64, mesh: bool) -> Vec<u8> {
-        let mut fbb = FlatBufferBuilder::new();
-        let header = nfslam_bus_free_header(&mut fbb);
-        let pose = msgs::Sim3Pose::new(0.0, 0.0, 0.0, 1.0, x, 1.0, 12.0, 2.4);
-        let dims = msgs::Vec3::new(4.5, 1.5, 1.8);
-        let (v, t) = if mesh {
+        let (vertices, triangles) = if mesh {
             (
                 vec![
                     msgs::Vec3f::new(0.0, 0.0, 0.0),
@@ -198,39 +193,17 @@ mod tests {
         } else {
             (Vec::new(), Vec::new())
         };
-        let v = fbb.create_vector(&v);
-        let t = fbb.create_vector(&t);
-        let root = msgs::ObjectUpdate::create(
-            &mut fbb,
-            &msgs::ObjectUpdateArgs {
-                header: Some(header),
-                object_id: id,
-                class_id: 1,
-                state,
-                pose: Some(&pose),
-                dimensions: Some(&dims),
-                code_w: None,
-                mesh_vertices: Some(v),
-                mesh_triangles: Some(t),
-                observations: None,
-                fit_revision: 1,
-            },
-        );
-        fbb.finish(root, None);
-        fbb.finished_data().to_vec()
-    }
-
-    fn nfslam_bus_free_header<'a>(
-        fbb: &mut FlatBufferBuilder<'a>,
-    ) -> msgs::flatbuffers::WIPOffset<msgs::Header<'a>> {
-        let producer = fbb.create_string("mapper");
-        msgs::Header::create(
-            fbb,
-            &msgs::HeaderArgs {
-                producer: Some(producer),
-                ..Default::default()
-            },
-        )
+        crate::test_objects::TestUpdate {
+            id,
+            state,
+            pose: msgs::Sim3Pose::new(0.0, 0.0, 0.0, 1.0, x, 1.0, 12.0, 2.4),
+            dims: msgs::Vec3::new(4.5, 1.5, 1.8),
+            vertices,
+            triangles,
+            observations: None,
+            fit_revision: 1,
+        }
+        .bytes()
     }
 
     #[test]
@@ -270,27 +243,18 @@ mod tests {
 
     #[test]
     fn a_mesh_with_an_index_out_of_range_is_an_error() {
-        let mut fbb = FlatBufferBuilder::new();
-        let header = nfslam_bus_free_header(&mut fbb);
-        let pose = msgs::Sim3Pose::new(0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0);
-        let v = fbb.create_vector(&[msgs::Vec3f::new(0.0, 0.0, 0.0)]);
-        let t = fbb.create_vector(&[0u32, 0, 5]);
-        let root = msgs::ObjectUpdate::create(
-            &mut fbb,
-            &msgs::ObjectUpdateArgs {
-                header: Some(header),
-                object_id: 4,
-                pose: Some(&pose),
-                dimensions: Some(&msgs::Vec3::new(1.0, 1.0, 1.0)),
-                mesh_vertices: Some(v),
-                mesh_triangles: Some(t),
-                ..Default::default()
-            },
-        );
-        fbb.finish(root, None);
-        let err = ObjectsFromUpdates::default()
-            .push(0, fbb.finished_data())
-            .unwrap_err();
+        let bytes = crate::test_objects::TestUpdate {
+            id: 4,
+            state: msgs::ObjectState::default(),
+            pose: msgs::Sim3Pose::new(0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0),
+            dims: msgs::Vec3::new(1.0, 1.0, 1.0),
+            vertices: vec![msgs::Vec3f::new(0.0, 0.0, 0.0)],
+            triangles: vec![0, 0, 5],
+            observations: None,
+            fit_revision: 0,
+        }
+        .bytes();
+        let err = ObjectsFromUpdates::default().push(0, &bytes).unwrap_err();
         assert!(
             err.contains("object 4") && err.contains("3 triangle indices over 1"),
             "{err}"
