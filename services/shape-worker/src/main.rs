@@ -143,6 +143,9 @@ fn run(args: Args, name: &str) -> Result<()> {
     let mut results = Publisher::<ShapeResultTopic>::with_defaults(&bus, name)?;
     let waiter = RunWaiter::new(&bus)?;
     let mut heartbeat = Heartbeat::new(&bus, name)?;
+    // Spans per job (`fit`, `publish`) and the waits between: `nfslam run` counts the
+    // workers' CPU with the other services'.
+    let mut prof = nfslam_profile::Profiler::from_env(name);
     let mut counters = Counters::default();
     let mut queue: VecDeque<Queued> = VecDeque::new();
     let mut seen: std::collections::BTreeSet<(u64, u32)> = Default::default();
@@ -175,20 +178,29 @@ fn run(args: Args, name: &str) -> Result<()> {
             };
             // The fit runs beside the heartbeat (a fit can outlast the launcher's heartbeat
             // timeout on a loaded machine).
+            let t = prof.now();
             let answer = std::thread::scope(|scope| -> Result<Result<_, String>> {
-                let fit = scope.spawn(|| {
-                    wire::job_of(&m).and_then(|job| {
+                let (done_tx, done_rx) = std::sync::mpsc::channel();
+                let (workers, m) = (&mut workers, &m);
+                let fit = scope.spawn(move || {
+                    let r = wire::job_of(m).and_then(|job| {
                         let w = workers.get(job.config)?;
                         Ok(w.run(&job))
-                    })
+                    });
+                    // The receiver outlives the scope's threads; a send cannot fail here.
+                    let _ = done_tx.send(());
+                    r
                 });
-                while !fit.is_finished() {
+                // Beat while the fit runs, and go on the moment it ends (no polling delay).
+                while let Err(std::sync::mpsc::RecvTimeoutError::Timeout) =
+                    done_rx.recv_timeout(Duration::from_millis(200))
+                {
                     heartbeat.tick(ServiceState::Running, counters)?;
-                    std::thread::sleep(Duration::from_millis(200));
                 }
                 fit.join()
                     .map_err(|_| anyhow::anyhow!("the shape fit panicked"))
             })?;
+            let t = prof.record("fit", q.frame_id, t);
             let (status, what) = match &answer {
                 Ok(r) => {
                     results.publish(&meta, |fbb, h| wire::shape_result(fbb, h, r))?;
@@ -200,6 +212,8 @@ fn run(args: Args, name: &str) -> Result<()> {
                     (FitStatus::InvalidInput, reason.clone())
                 }
             };
+            prof.record("publish", q.frame_id, t);
+            prof.frame_done();
             counters.processed += 1;
             counters.published += 1;
             if status.usable() {
@@ -228,9 +242,14 @@ fn run(args: Args, name: &str) -> Result<()> {
         if stopping {
             break;
         }
+        let t = prof.now();
         waiter.wait(Duration::from_millis(100))?;
+        prof.record(nfslam_profile::profiler::WAIT, u64::MAX, t);
     }
     heartbeat.beat(ServiceState::Stopped, counters, "")?;
+    if let Err(e) = prof.write() {
+        tracing::warn!("cannot write the profile: {e}");
+    }
     tracing::info!(
         "{name}: answered {} jobs: {fitted} fitted, {invalid} invalid, diverged or failed",
         counters.processed
