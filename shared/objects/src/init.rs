@@ -317,13 +317,15 @@ fn assign_faces(
     reach: f64,
 ) -> Vec<Option<Face>> {
     let h = b.half();
+    // The cameras' centres in the box's frame.
+    let eyes: Vec<Vector3<f64>> = views
+        .iter()
+        .map(|v| b.to_object(&v.t_cw.inverse().translation.vector))
+        .collect();
     let mut faces = Vec::new();
     for axis in [0usize, 2] {
         for sign in [-1.0, 1.0] {
-            if views.iter().any(|v| {
-                let c = b.to_object(&v.t_cw.inverse().translation.vector);
-                sign * c[axis] > h[axis]
-            }) {
+            if eyes.iter().any(|c| sign * c[axis] > h[axis]) {
                 faces.push(Face { axis, sign });
             }
         }
@@ -675,15 +677,7 @@ mod tests {
                 pts.extend(visible_surface(&truth, &p.translation.vector));
                 views.push(view_of(&truth, p, &cam));
             }
-            let r = init_box(
-                &pts,
-                &views,
-                &ground,
-                &ClassPrior::car(),
-                &Vector3::z(),
-                &InitParams::default(),
-            )
-            .unwrap();
+            let r = init_car(&pts, &views, &ground);
             let (_, iou) = overlap(&r.bbox, &truth, &Vector3::y());
             assert!(iou > 0.8, "yaw {yaw}: IoU {iou}, box {:?}", r.bbox);
             // The heading follows the hint (z forward).
@@ -694,6 +688,19 @@ mod tests {
             let c = t * Point3::origin();
             assert!((c.coords - r.bbox.center).norm() < 1e-12);
         }
+    }
+
+    /// [`init_box`] of a car with the default settings, the heading hint along z.
+    fn init_car(pts: &[Vector3<f64>], views: &[BoxView], ground: &Plane) -> InitResult {
+        init_box(
+            pts,
+            views,
+            ground,
+            &ClassPrior::car(),
+            &Vector3::z(),
+            &InitParams::default(),
+        )
+        .unwrap()
     }
 
     /// Deterministic noise in [-1, 1) (a 64-bit linear congruential generator).
@@ -749,15 +756,7 @@ mod tests {
                 }
                 views.push(view_of(&truth, &p, &cam));
             }
-            let r = init_box(
-                &pts,
-                &views,
-                &ground,
-                &ClassPrior::car(),
-                &Vector3::z(),
-                &InitParams::default(),
-            )
-            .unwrap();
+            let r = init_car(&pts, &views, &ground);
             let e = (r.bbox.center - truth.center).norm();
             worst = worst.max(e);
             let (_, iou) = overlap(&r.bbox, &truth, &Vector3::y());

@@ -681,6 +681,11 @@ fn se3_parse(v: &[f64]) -> Se3 {
     )
 }
 
+/// The space-separated numbers of a line of the cache.
+fn floats(line: &str) -> Vec<f64> {
+    line.split(' ').map(|x| x.parse().unwrap()).collect()
+}
+
 /// Every box initialisation of the no-fit run (track ids kept), cached as text in the
 /// sequence cache (`init-inputs.txt`; delete it after changing the object map's inputs).
 fn init_cases(s: &Sequence) -> Vec<InitCase> {
@@ -690,33 +695,18 @@ fn init_cases(s: &Sequence) -> Vec<InitCase> {
         let mut out = Vec::new();
         let mut lines = text.lines();
         while let Some(h) = lines.next() {
-            let n: Vec<f64> = h.split(' ').map(|x| x.parse().unwrap()).collect();
+            let n = floats(h);
             let (np, nv) = (n[3] as usize, n[4] as usize);
             let t_cw = se3_parse(&n[5..12]);
-            let g: Vec<f64> = lines
-                .next()
-                .unwrap()
-                .split(' ')
-                .map(|x| x.parse().unwrap())
-                .collect();
+            let g = floats(lines.next().unwrap());
             let mut points = Vec::new();
             for _ in 0..np {
-                let p: Vec<f64> = lines
-                    .next()
-                    .unwrap()
-                    .split(' ')
-                    .map(|x| x.parse().unwrap())
-                    .collect();
+                let p = floats(lines.next().unwrap());
                 points.push(Vector3::new(p[0], p[1], p[2]));
             }
             let mut views = Vec::new();
             for _ in 0..nv {
-                let p: Vec<f64> = lines
-                    .next()
-                    .unwrap()
-                    .split(' ')
-                    .map(|x| x.parse().unwrap())
-                    .collect();
+                let p = floats(lines.next().unwrap());
                 views.push(BoxView {
                     t_cw: se3_parse(&p[0..7]),
                     camera: s.camera,
