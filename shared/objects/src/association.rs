@@ -15,6 +15,14 @@
 //! cannot jump far), or it is within `near`, or within `track_near` with the same track id.
 //! Admissible pairs are taken greedily by score (votes, then proximity and track agreement;
 //! ties by object then instance index): each object takes at most one instance per keyframe.
+//!
+//! A second pass ([`associate_by_projection`]) takes the instances this 3D evidence leaves
+//! unmatched, typically a car leaving the image at its border, whose mask is a sliver without
+//! keypoints: the instance goes to the object whose box, projected into the keyframe and
+//! clipped to the image, overlaps the instance's 2D box best (see [`rect_overlap`]: at least
+//! `min_box_overlap`, and better than any other object's by `box_overlap_margin`), and whose
+//! box is within `track_near` of the instance's centroid when it has one (so the 2D overlap
+//! of a car behind another one in the line of sight does not count). Track ids play no part.
 
 use std::collections::BTreeMap;
 
@@ -34,6 +42,10 @@ pub struct AssociationParams {
     pub track_near: f64,
     /// Votes from an object farther than this are ignored, metres.
     pub max_vote_distance: f64,
+    /// Projection pass: the least [`rect_overlap`] of an object's projected box.
+    pub min_box_overlap: f64,
+    /// Projection pass: the best object's overlap must beat every other's by this much.
+    pub box_overlap_margin: f64,
 }
 
 impl Default for AssociationParams {
@@ -43,6 +55,8 @@ impl Default for AssociationParams {
             near: 0.8,
             track_near: 2.0,
             max_vote_distance: 3.0,
+            min_box_overlap: 0.5,
+            box_overlap_margin: 0.15,
         }
     }
 }
@@ -153,6 +167,104 @@ pub fn associate(
     (matches, unmatched)
 }
 
+/// An object's box as seen from a keyframe, for [`associate_by_projection`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct Projected {
+    /// The object.
+    pub id: ObjectId,
+    /// Its class.
+    pub class_id: u16,
+    /// Its box projected into the keyframe and clipped to the image, `[u0, v0, u1, v1]`.
+    pub rect: [f64; 4],
+    /// Its box in the world, for the centroid test.
+    pub reference: Reference,
+}
+
+/// Overlap of a detection box `det` with an object's clipped projected box `proj`, both
+/// `[u0, v0, u1, v1]` in an image `width` pixels wide: their intersection over union; for a
+/// detection at the left or right image border and a projection reaching the same border (a
+/// vehicle leaving the image: a sliver of it is left, and its near end, close to the camera,
+/// projects much taller than the visible part), the fraction of the detection inside the
+/// projection, provided the detection is at least a third of the projection's height.
+pub fn rect_overlap(det: &[f64; 4], proj: &[f64; 4], width: f64) -> f64 {
+    let area = |r: &[f64; 4]| (r[2] - r[0]).max(0.0) * (r[3] - r[1]).max(0.0);
+    let i = [
+        det[0].max(proj[0]),
+        det[1].max(proj[1]),
+        det[2].min(proj[2]),
+        det[3].min(proj[3]),
+    ];
+    let inter = area(&i);
+    let union = area(det) + area(proj) - inter;
+    let iou = if union > 0.0 { inter / union } else { 0.0 };
+    let at_left = |r: &[f64; 4]| r[0] <= 1.0;
+    let at_right = |r: &[f64; 4]| r[2] >= width - 2.0;
+    let border = (at_left(det) && at_left(proj)) || (at_right(det) && at_right(proj));
+    let tall_enough = 3.0 * (det[3] - det[1]) >= proj[3] - proj[1];
+    if border && tall_enough && area(det) > 0.0 {
+        iou.max(inter / area(det))
+    } else {
+        iou
+    }
+}
+
+/// The projection pass (see the module doc): associates `which` (indices into `instances`,
+/// left unmatched by [`associate`]) with `objects` (those not matched in this keyframe) by
+/// the 2D overlap of their projected boxes, in an image `width` pixels wide. Returns the
+/// matches, sorted by instance.
+pub fn associate_by_projection(
+    instances: &[InstanceObservation],
+    which: &[usize],
+    objects: &[Projected],
+    width: f64,
+    params: &AssociationParams,
+) -> Vec<Match> {
+    // (overlap, object, instance, distance) of each instance's unambiguous best object.
+    let mut pairs: Vec<(f64, ObjectId, usize, f64)> = Vec::new();
+    for &ii in which {
+        let inst = &instances[ii];
+        let det = inst.bbox.map(|v| v as f64);
+        let mut scored: Vec<(f64, ObjectId, f64)> = objects
+            .iter()
+            .filter(|o| o.class_id == inst.class_id)
+            .map(|o| {
+                let d = inst
+                    .centroid
+                    .map_or(f64::INFINITY, |c| o.reference.distance(&c));
+                (rect_overlap(&det, &o.rect, width), o.id, d)
+            })
+            .collect();
+        scored.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+        let Some(&(best, id, d)) = scored.first() else {
+            continue;
+        };
+        let runner_up = scored.get(1).map_or(0.0, |x| x.0);
+        let consistent = inst.centroid.is_none() || d <= params.track_near;
+        if best >= params.min_box_overlap
+            && best - runner_up >= params.box_overlap_margin
+            && consistent
+        {
+            pairs.push((best, id, ii, d));
+        }
+    }
+    pairs.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
+    let mut taken_obj = std::collections::BTreeSet::new();
+    let mut out = Vec::new();
+    for (_, o, ii, d) in pairs {
+        if !taken_obj.insert(o) {
+            continue;
+        }
+        out.push(Match {
+            instance: ii,
+            object: o,
+            votes: 0,
+            distance: d,
+        });
+    }
+    out.sort_by_key(|m| m.instance);
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -244,5 +356,88 @@ mod tests {
         let mut ped = a;
         ped.class_id = 2;
         assert!(associate(&[ped], &cands, &owner, &p).0.is_empty());
+    }
+
+    #[test]
+    fn a_sliver_at_the_border_goes_to_the_object_leaving_there() {
+        let w = 1241.0;
+        // A car leaving at the left border: 11 px of it left, its near end projects taller.
+        let det = [0.0, 284.0, 11.0, 366.0];
+        let proj = [0.0, 210.0, 14.8, 375.0];
+        let iou = rect_overlap(&det, &[200.0, 210.0, 214.8, 375.0], w);
+        assert!(rect_iou_plain(&det, &proj) < 0.5 && iou == 0.0);
+        assert_eq!(rect_overlap(&det, &proj, w), 1.0);
+        // Not at the same border, or far too short for the projection: plain IoU.
+        let inner = [300.0, 284.0, 311.0, 366.0];
+        let inner_proj = [300.0, 210.0, 314.8, 375.0];
+        assert!(
+            (rect_overlap(&inner, &inner_proj, w) - rect_iou_plain(&inner, &inner_proj)).abs()
+                < 1e-12
+        );
+        let short = [0.0, 300.0, 11.0, 340.0];
+        assert!(rect_overlap(&short, &proj, w) < 0.5);
+
+        let p = AssociationParams::default();
+        let mut sliver = inst(vec![], [0.0; 3], 0);
+        sliver.bbox = [0.0, 284.0, 11.0, 366.0];
+        sliver.centroid = None;
+        let object = |id, rect, x| Projected {
+            id,
+            class_id: 1,
+            rect,
+            reference: car_box(x),
+        };
+        let leaving = object(4, proj, 0.0);
+        let elsewhere = object(5, [600.0, 180.0, 700.0, 240.0], 20.0);
+        let m = associate_by_projection(
+            std::slice::from_ref(&sliver),
+            &[0],
+            &[elsewhere.clone(), leaving.clone()],
+            w,
+            &p,
+        );
+        assert_eq!(m.len(), 1);
+        assert_eq!((m[0].instance, m[0].object, m[0].votes), (0, 4, 0));
+        // Two objects overlapping it alike: ambiguous, left alone.
+        let twin = object(6, [0.0, 212.0, 15.0, 374.0], 0.5);
+        assert!(
+            associate_by_projection(
+                std::slice::from_ref(&sliver),
+                &[0],
+                &[leaving.clone(), twin],
+                w,
+                &p
+            )
+            .is_empty()
+        );
+        // 3D evidence against it (its centroid far from the box): left alone.
+        let mut far = sliver.clone();
+        far.centroid = Some(Vector3::new(0.0, 0.8, 25.0));
+        assert!(
+            associate_by_projection(&[far], &[0], std::slice::from_ref(&leaving), w, &p).is_empty()
+        );
+        // Only the listed instances are considered; classes must agree.
+        assert!(
+            associate_by_projection(
+                std::slice::from_ref(&sliver),
+                &[],
+                std::slice::from_ref(&leaving),
+                w,
+                &p
+            )
+            .is_empty()
+        );
+        sliver.class_id = 2;
+        assert!(associate_by_projection(&[sliver], &[0], &[leaving], w, &p).is_empty());
+    }
+
+    /// Plain IoU of two rectangles, written out independently of `rect_overlap`.
+    fn rect_iou_plain(a: &[f64; 4], b: &[f64; 4]) -> f64 {
+        let iw = (a[2].min(b[2]) - a[0].max(b[0])).max(0.0);
+        let ih = (a[3].min(b[3]) - a[1].max(b[1])).max(0.0);
+        let i = iw * ih;
+        let aa = (a[2] - a[0]) * (a[3] - a[1]);
+        let ab = (b[2] - b[0]) * (b[3] - b[1]);
+        i / (aa + ab - i)
     }
 }

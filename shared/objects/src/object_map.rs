@@ -27,8 +27,10 @@ use nfslam_slam::map::{KfId, Map, PointId};
 use nfslam_slam::object_nodes::{ObjectMeasurement, ObjectNode};
 use nfslam_vision::detection::Detection;
 
-use crate::association::{AssociationParams, Candidate, Reference, associate};
-use crate::box3d::{Box3, normalisation_scale, overlap};
+use crate::association::{
+    AssociationParams, Candidate, Projected, Reference, associate, associate_by_projection,
+};
+use crate::box3d::{Box3, normalisation_scale, overlap, project_box};
 use crate::ground::{GroundParams, Plane, estimate_ground};
 use crate::information::{InformationParams, calibrate, per_view_information, rigid_information};
 use crate::init::{BoxView, ClassPrior, InitInputs, InitParams, init_box};
@@ -219,6 +221,10 @@ pub struct ObjectStats {
     pub invalid_instances: u64,
     /// Instances associated with an existing object.
     pub associated: u64,
+    /// Of those, instances associated by their projected box only (no 3D evidence).
+    pub projected: u64,
+    /// Earlier instances a newly confirmed object claimed (not in `associated`).
+    pub back_associated: u64,
     /// Objects created (tentative).
     pub created: u64,
     /// Objects confirmed.
@@ -451,6 +457,7 @@ impl ObjectMap {
         }
         let frame_id = k.frame_id;
         let cam_center = k.center();
+        let t_cw = k.t_cw;
         let camera = *self.camera.get_or_insert(*camera);
         self.scheduler.begin_keyframe();
         self.stats.keyframes += 1;
@@ -502,13 +509,14 @@ impl ObjectMap {
                 depths,
             },
         );
+        // Instances without depth-consistent points stay: the projection pass may place them.
         let segs: Vec<InstanceObservation> = segs
             .into_iter()
             .filter(|s| {
                 self.params.classes.contains(&s.class_id)
                     && s.score >= self.params.min_score
                     && s.centroid
-                        .is_some_and(|c| (c - cam_center).norm() <= self.params.max_range)
+                        .is_none_or(|c| (c - cam_center).norm() <= self.params.max_range)
             })
             .collect();
         // Point ownership from the current map.
@@ -539,7 +547,41 @@ impl ObjectMap {
                 })
             })
             .collect();
-        let (matches, unmatched) = associate(&segs, &candidates, &owner, &self.params.association);
+        let (mut matches, mut unmatched) =
+            associate(&segs, &candidates, &owner, &self.params.association);
+        // Projection pass: unmatched instances against the boxes of the objects not matched.
+        let matched: BTreeSet<ObjectId> = matches.iter().map(|m| m.object).collect();
+        let (w, h) = (camera.width as f64 - 1.0, camera.height as f64 - 1.0);
+        let projected: Vec<Projected> = self
+            .objects
+            .values()
+            .filter(|o| !matched.contains(&o.id))
+            .filter_map(|o| {
+                let b = self.current_box(o.id, map)?;
+                if (b.center - cam_center).norm() > self.params.max_range {
+                    return None;
+                }
+                let r = project_box(&b, &t_cw, &camera)?;
+                let rect = [r[0].max(0.0), r[1].max(0.0), r[2].min(w), r[3].min(h)];
+                (rect[2] > rect[0] && rect[3] > rect[1]).then_some(Projected {
+                    id: o.id,
+                    class_id: o.class_id,
+                    rect,
+                    reference: Reference::Box(b),
+                })
+            })
+            .collect();
+        let by_box = associate_by_projection(
+            &segs,
+            &unmatched,
+            &projected,
+            camera.width as f64,
+            &self.params.association,
+        );
+        self.stats.projected += by_box.len() as u64;
+        unmatched.retain(|i| !by_box.iter().any(|m| m.instance == *i));
+        matches.extend(by_box);
+        matches.sort_by_key(|m| m.instance);
         let mut gained: BTreeSet<ObjectId> = BTreeSet::new();
         for m in &matches {
             let s = &segs[m.instance];
@@ -547,7 +589,9 @@ impl ObjectMap {
             obj.observations.insert(kf, observation(s, frame_id));
             obj.last_seen = seq;
             obj.last_track_id = s.track_id;
-            obj.last_centroid = s.centroid;
+            if s.centroid.is_some() {
+                obj.last_centroid = s.centroid;
+            }
             gained.insert(m.object);
             self.stats.associated += 1;
         }
@@ -598,6 +642,12 @@ impl ObjectMap {
                     .map(|(&id, &i)| (id, &segs[i])),
             )
             .collect();
+        let confirmed_before: BTreeSet<ObjectId> = self
+            .objects
+            .values()
+            .filter(|o| o.state == ObjectState::Confirmed)
+            .map(|o| o.id)
+            .collect();
         for &id in &gained {
             self.refresh(id, map, &camera, seg_of.get(&id).copied());
         }
@@ -619,6 +669,19 @@ impl ObjectMap {
                     report.merged.push((gone, keep));
                     gained.insert(keep);
                 }
+            }
+        }
+        // Objects confirmed now claim what earlier keyframes saw of them (see
+        // `back_associate`).
+        let newly: Vec<ObjectId> = self
+            .objects
+            .values()
+            .filter(|o| o.state == ObjectState::Confirmed && !confirmed_before.contains(&o.id))
+            .map(|o| o.id)
+            .collect();
+        for id in newly {
+            if self.back_associate(id, map, &camera) > 0 {
+                self.refresh(id, map, &camera, None);
             }
         }
         // Drop tentative objects unseen for too long.
@@ -670,6 +733,61 @@ impl ObjectMap {
         }
         self.prune_records(map, kf);
         Ok(report)
+    }
+
+    /// A newly confirmed object's earlier sightings: the instances of the kept keyframes it
+    /// has no observation in (typically before its first one, when a partly hidden vehicle had
+    /// too few depth-consistent points to start an object), that no object holds, are
+    /// segmented again against the current map (local mapping has added points since) and the
+    /// best one per keyframe joins the object when the association's vote test passes against
+    /// the object's points or its centroid is within `near` of the object's box. Returns how
+    /// many observations were added.
+    fn back_associate(&mut self, id: ObjectId, map: &Map, camera: &StereoCamera) -> usize {
+        let Some(b) = self.current_box(id, map) else {
+            return 0;
+        };
+        let assigned: BTreeSet<(KfId, usize)> = self
+            .objects
+            .values()
+            .flat_map(|o| o.observations.iter().map(|(k, ob)| (*k, ob.index)))
+            .collect();
+        let obj = &self.objects[&id];
+        let mine: BTreeSet<PointId> = obj.points.iter().copied().collect();
+        let a = &self.params.association;
+        let mut found: Vec<(KfId, InstanceObservation, u64)> = Vec::new();
+        for (kf, rec) in &self.records {
+            if obj.observations.contains_key(kf) || !map.keyframes.contains_key(kf) {
+                continue;
+            }
+            let segs = segment_keyframe(map, *kf, camera, &rec.instances, &self.params.segment);
+            let best = segs
+                .into_iter()
+                .filter(|s| {
+                    s.class_id == obj.class_id
+                        && s.score >= self.params.min_score
+                        && !assigned.contains(&(*kf, s.index))
+                })
+                .filter_map(|s| {
+                    let votes = s.points.iter().filter(|p| mine.contains(p)).count();
+                    let d = s.centroid.map_or(f64::INFINITY, |c| b.distance(&c));
+                    let by_votes = votes >= a.min_votes
+                        && 2 * votes >= s.points.len()
+                        && d <= a.max_vote_distance;
+                    (by_votes || d <= a.near)
+                        .then(|| (votes as f64 + 5.0 * (a.track_near - d).max(0.0), s))
+                })
+                .max_by(|x, y| x.0.total_cmp(&y.0).then(y.1.index.cmp(&x.1.index)));
+            if let Some((_, s)) = best {
+                found.push((*kf, s, rec.frame_id));
+            }
+        }
+        let n = found.len();
+        let obj = self.objects.get_mut(&id).unwrap();
+        for (kf, s, frame_id) in found {
+            obj.observations.insert(kf, observation(&s, frame_id));
+        }
+        self.stats.back_associated += n as u64;
+        n
     }
 
     /// Recomputes an object's points and (before its first fit) its box; confirms it.
@@ -795,7 +913,9 @@ impl ObjectMap {
             if out.len() >= q {
                 break;
             }
-            let Some(k) = map.keyframes.get(kf) else {
+            // Views placed by their projected box alone (slivers at the image border) leave
+            // the box alone: their edges bound the visible part, not the vehicle.
+            let (Some(k), Some(_)) = (map.keyframes.get(kf), o.window) else {
                 continue;
             };
             let b = o.bbox.map(|v| v as f64);
@@ -923,6 +1043,8 @@ impl ObjectMap {
         let q = self.params.q.max(1);
         let mut keep: BTreeSet<KfId> = BTreeSet::new();
         keep.insert(current);
+        // The newest 2 Q keyframes, for the back-association of objects confirmed later.
+        keep.extend(self.records.keys().rev().take(2 * q));
         for o in self.objects.values() {
             keep.extend(
                 o.observations

@@ -6,6 +6,7 @@
 //! - A ground-truth car is *seen* in a keyframe when its instance is among the keyframe's
 //!   detections with a mask box at least 25 px tall (KITTI's smallest evaluated height) and its
 //!   centre is within 25 m of the camera. A car seen in at least Q keyframes *qualifies*.
+//!   `NFSLAM_RECALL=1` prints every seen observation that is not on its car's main object.
 //! - An object's ground-truth car is the majority car of its observations (from the
 //!   detections' instance ids, which the object map itself never needs).
 //! - Exactly one object: every qualifying car is the majority car of exactly one published
@@ -393,6 +394,58 @@ fn evaluate(s: &Sequence, out: &Outcome, q: usize) -> Metrics {
             .keys()
             .copied()
             .max_by(|a, b| holds(*a).cmp(&holds(*b)).then(b.cmp(a)));
+        if std::env::var_os("NFSLAM_RECALL").is_some() {
+            // Why each seen observation is not on the main object.
+            for &f in frames {
+                let held = main
+                    .is_some_and(|m| out.objects[&m].obs.iter().any(|(g, c)| *g == f && c == car));
+                if held {
+                    continue;
+                }
+                let other: Vec<u64> = out
+                    .objects
+                    .iter()
+                    .filter(|(_, e)| e.obs.iter().any(|(g, c)| *g == f && c == car))
+                    .map(|(o, _)| *o)
+                    .collect();
+                let det = s.dets[f as usize]
+                    .iter()
+                    .position(|d| gt_car(d) == *car)
+                    .unwrap();
+                let kps: Vec<_> = s.obs[f as usize]
+                    .keypoints
+                    .iter()
+                    .filter(|k| k.instance as usize == det + 1)
+                    .collect();
+                let stereo = kps.iter().filter(|k| k.depth > 0.0).count();
+                let d = &s.dets[f as usize][det];
+                let dist = (s.cars[car].pose.translation.vector
+                    - s.gt[f as usize].translation.vector)
+                    .norm();
+                let first = main.and_then(|m| out.objects[&m].obs.iter().map(|x| x.0).min());
+                // Mask area over the area of the true box's image rectangle: how visible it is.
+                let g = &s.cars[car];
+                let gb = Box3 {
+                    center: g.pose.translation.vector,
+                    rotation: g.pose.rotation,
+                    dimensions: g.dims,
+                };
+                let t_cw = s.gt[f as usize].inverse();
+                let visible = nfslam_objects::box3d::project_box(&gb, &t_cw, &s.camera).map(|r| {
+                    let (w, h) = (s.camera.width as f64 - 1.0, s.camera.height as f64 - 1.0);
+                    let area = (r[2].min(w) - r[0].max(0.0)).max(0.0)
+                        * (r[3].min(h) - r[1].max(0.0)).max(0.0);
+                    d.mask
+                        .as_ref()
+                        .map_or(0.0, |m| m.area() as f64 / area.max(1.0))
+                });
+                eprintln!(
+                    "miss car {car} frame {f}: h {:.0} px, {dist:.1} m, mask/box {visible:.2?}, keypoints {} stereo {stereo}, held by {other:?}, main {main:?} first obs {first:?}",
+                    d.bbox[3] - d.bbox[1] + 1.0,
+                    kps.len()
+                );
+            }
+        }
         wanted += frames.len();
         if let Some(m) = main {
             found += holds(m);
