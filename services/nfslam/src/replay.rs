@@ -359,16 +359,9 @@ fn replay_service(
             args.recording.display()
         );
     }
-    // Recorded inputs by (topic, producer sequence number). Several producers of a topic may
-    // share numbers (heartbeats of recordings made before lanes); only a reference to such a
-    // number is ambiguous.
-    let mut by_ref: BTreeMap<(u8, u64), Vec<&RecordedMessage>> = BTreeMap::new();
-    for m in messages.iter().filter(|m| inputs.contains(&m.topic.id)) {
-        by_ref
-            .entry((m.topic.id.0, m.header.seq))
-            .or_default()
-            .push(m);
-    }
+    // Recorded inputs by (topic, producer sequence number); each life is fed what its own
+    // outputs name (a restarted service consumes its predecessor's unfinished inputs again).
+    let index = nfslam_record::feed::InputIndex::new(messages, inputs);
     // Outputs by incarnation, in recording order.
     let mut lives: Vec<(u64, Vec<&RecordedMessage>)> = Vec::new();
     for o in &outputs {
@@ -431,27 +424,18 @@ fn replay_service(
         }
         let mut child = graph::spawn_with(spec, &service_args, &log, *k, &env)?;
         wait_subscribed(&pubs, timeout, process, &mut child, &log)?;
+        let mut feed = index.life();
         for out in outs {
-            for (topic, seq) in &out.header.inputs {
-                let Some(found) = by_ref.remove(&(topic.0, *seq)) else {
-                    continue; // already published (an input may be named once only)
-                };
-                let [input] = found[..] else {
-                    let name = nfslam_msgs::topic_by_id(*topic).map_or("?", |t| t.name);
+            let fed = match feed.inputs_of(out) {
+                Ok(fed) => fed,
+                Err(e) => {
                     let _ = child.kill();
                     let _ = child.wait();
-                    bail!(
-                        "{}: {process} consumed {name} seq {seq}, but {} producers published that number ({}): the input reference is ambiguous",
-                        args.recording.display(),
-                        found.len(),
-                        found
-                            .iter()
-                            .map(|m| m.header.producer.as_str())
-                            .collect::<Vec<_>>()
-                            .join(", ")
-                    );
-                };
-                pubs.get_mut(&topic.0)
+                    bail!("{}: {process} consumed {e}", args.recording.display());
+                }
+            };
+            for input in fed {
+                pubs.get_mut(&input.topic.id.0)
                     .with_context(|| format!("{} consumed a topic it does not declare", spec.name))?
                     .publish(&input.bytes)?;
                 published += 1;

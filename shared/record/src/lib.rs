@@ -33,6 +33,7 @@ pub mod bench;
 pub mod cli;
 mod error;
 pub mod export;
+pub mod feed;
 pub mod foxglove_channels;
 pub mod foxglove_objects;
 mod gaps;
