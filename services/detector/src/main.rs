@@ -196,7 +196,6 @@ fn run(args: Args) -> Result<()> {
     let shutdown = Shutdown::install().context("installing signal handlers")?;
     let bus = Bus::new(&args.prefix, "detector")?;
     let frames = Subscriber::<StereoFrameTopic>::with_defaults(&bus)?;
-    let mut publisher = Publisher::<DetectionsTopic>::with_defaults(&bus, "detector")?;
     let waiter = RunWaiter::new(&bus)?;
     let mut heartbeat = Heartbeat::new(&bus, "detector")?;
     let mut counters = Counters::default();
@@ -218,6 +217,10 @@ fn run(args: Args) -> Result<()> {
         }
         None => None,
     };
+    // The publisher joins only now: a front-end waiting for detections stops its wall clock
+    // while no detector publishes, so a restart's resume (reading the recording, slow under
+    // load) never makes a frame go without its detections.
+    let mut publisher = Publisher::<DetectionsTopic>::with_defaults(&bus, "detector")?;
     heartbeat.beat(ServiceState::Running, counters, "")?;
     loop {
         let stopping = shutdown.requested();

@@ -277,7 +277,7 @@ fn run(args: Args) -> Result<()> {
                 .entry(header.frame_id)
                 .or_insert((header.seq, detections_of(&msg)?));
         }
-        let detector_now = dets.publishers() > 0;
+        let mut detector_now = dets.publishers() > 0;
         seen_detector |= detector_now;
         while let Some(p) = pending.front() {
             let have = detections.contains_key(&p.frame_id);
@@ -293,7 +293,17 @@ fn run(args: Args) -> Result<()> {
                         now
                     }
                 };
-                since.elapsed() >= timeout
+                // A killed detector's port stays registered until someone removes its dead
+                // node: before giving up, remove them and look again, so the clock never runs
+                // while the detector is dead or being restarted.
+                since.elapsed() >= timeout && {
+                    nfslam_bus::cleanup_dead_nodes_of(bus.prefix());
+                    detector_now = dets.publishers() > 0;
+                    if !detector_now {
+                        waiting_since = None;
+                    }
+                    detector_now
+                }
             } else {
                 waiting_since = None;
                 false
