@@ -62,8 +62,11 @@ struct Args {
     /// Lockstep: acknowledgement channel to wait on.
     #[arg(long, default_value = "recorded")]
     ack_channel: String,
-    /// Lockstep: give up when an acknowledgement takes longer than this.
-    #[arg(long, default_value_t = 60.0)]
+    /// Lockstep (and `--end-ack`): give up when an acknowledgement takes longer than this;
+    /// 0 (the default): wait as long as it takes. Under the launcher a hung downstream is
+    /// the watchdog's call (every service beats while it waits or works; a mapper holding a
+    /// frame for its due shape fits is slow, not dead), and a failed run stops the player.
+    #[arg(long, default_value_t = 0.0)]
     ack_timeout_s: f64,
     /// In every rate, wait at end of data until the last frame is acknowledged on the ack
     /// channel before exiting: a reader that has not yet connected to this process's
@@ -93,7 +96,10 @@ struct Pacer {
     start: Instant,
     first_stamp_ns: Option<u64>,
     acks: Option<AckSubscriber>,
-    ack_timeout: Duration,
+    /// `None`: no timeout.
+    ack_timeout: Option<Duration>,
+    /// Asked while waiting for an acknowledgement: a stop request ends the wait.
+    stop: Shutdown,
     /// Last frame id published (for the end-of-data acknowledgement).
     last_frame: Option<u64>,
 }
@@ -117,12 +123,14 @@ impl Pacer {
         if self.rate != Rate::Lockstep {
             return Ok(());
         }
+        let stop = &self.stop;
         if let Some(acks) = self.acks.as_mut()
-            && !acks.wait_for(frame_id, self.ack_timeout)?
+            && !acks.wait_until(frame_id, self.ack_timeout, || stop.requested())?
+            && !stop.requested()
         {
             bail!(
                 "lockstep: frame {frame_id} was not acknowledged within {:.1} s (is the recorder alive?)",
-                self.ack_timeout.as_secs_f64()
+                self.ack_timeout.map_or(0.0, |t| t.as_secs_f64())
             );
         }
         Ok(())
@@ -137,10 +145,12 @@ impl Pacer {
         if self.rate == Rate::Lockstep || shutdown.requested() {
             return Ok(());
         }
-        if !acks.wait_for(last, self.ack_timeout)? && !shutdown.requested() {
+        if !acks.wait_until(last, self.ack_timeout, || shutdown.requested())?
+            && !shutdown.requested()
+        {
             bail!(
                 "end of data: the last frame {last} was not acknowledged within {:.1} s (is the recorder alive?)",
-                self.ack_timeout.as_secs_f64()
+                self.ack_timeout.map_or(0.0, |t| t.as_secs_f64())
             );
         }
         Ok(())
@@ -179,7 +189,9 @@ fn run(args: Args) -> Result<()> {
         start: Instant::now(),
         first_stamp_ns: None,
         acks,
-        ack_timeout: Duration::from_secs_f64(args.ack_timeout_s),
+        ack_timeout: (args.ack_timeout_s > 0.0)
+            .then(|| Duration::from_secs_f64(args.ack_timeout_s)),
+        stop: shutdown.clone(),
         last_frame: None,
     };
     let wait = Duration::from_secs_f64(args.wait_timeout_s);

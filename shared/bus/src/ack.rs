@@ -181,21 +181,35 @@ impl AckSubscriber {
 
     /// Sleeps until an acknowledgement of at least `value` arrived; false on timeout.
     pub fn wait_for(&mut self, value: u64, timeout: Duration) -> Result<bool, BusError> {
-        let deadline = Instant::now() + timeout;
+        self.wait_until(value, Some(timeout), || false)
+    }
+
+    /// Sleeps until an acknowledgement of at least `value` arrived (true), `timeout` passed
+    /// (`None`: never) or `stop` returns true (both false). `stop` is asked at least every
+    /// 100 ms.
+    pub fn wait_until(
+        &mut self,
+        value: u64,
+        timeout: Option<Duration>,
+        stop: impl Fn() -> bool,
+    ) -> Result<bool, BusError> {
+        let deadline = timeout.map(|t| Instant::now() + t);
         loop {
             self.drain()?;
             if self.latest.is_some_and(|l| l >= value) {
                 return Ok(true);
             }
             let now = Instant::now();
-            if now >= deadline {
+            if deadline.is_some_and(|d| now >= d) || stop() {
                 return Ok(false);
             }
             update_all(&self.publishers);
+            let slice = deadline.map_or(Duration::from_millis(100), |d| {
+                (d - now).min(Duration::from_millis(100))
+            });
             let waited = {
                 let _waiting = self.activity.wait_guard();
-                self.listener
-                    .timed_wait(|_| {}, (deadline - now).min(Duration::from_millis(100)))
+                self.listener.timed_wait(|_| {}, slice)
             };
             if let Err(e) = waited
                 && !crate::subscriber::interrupted(&e)

@@ -207,3 +207,32 @@ fn recycled_shared_memory_gives_valid_and_identical_bytes() {
         assert!(x == y, "message {k} differs between two identical runs");
     }
 }
+
+#[test]
+fn an_ack_wait_ends_on_the_ack_on_a_stop_request_or_on_its_timeout() {
+    let p = prefix("ack");
+    let a = Bus::new(&p, "recorder").unwrap();
+    let b = Bus::new(&p, "player").unwrap();
+    let acks = nfslam_bus::AckPublisher::new(&a, "recorded").unwrap();
+    let mut sub = nfslam_bus::AckSubscriber::new(&b, "recorded").unwrap();
+    acks.ack(3).unwrap();
+    // No timeout: returns as soon as the acknowledgement is there.
+    assert!(sub.wait_until(3, None, || false).unwrap());
+    // Nothing for 5: a stop request ends an unbounded wait.
+    let t0 = std::time::Instant::now();
+    let stop_at = t0 + Duration::from_millis(300);
+    assert!(
+        !sub.wait_until(5, None, || std::time::Instant::now() >= stop_at)
+            .unwrap()
+    );
+    assert!(t0.elapsed() >= Duration::from_millis(300));
+    // A bounded wait times out; a stop request never asked for does not end it.
+    let t1 = std::time::Instant::now();
+    assert!(!sub.wait_for(5, Duration::from_millis(200)).unwrap());
+    assert!(t1.elapsed() >= Duration::from_millis(200));
+    acks.ack(5).unwrap();
+    assert!(
+        sub.wait_until(5, None, || true).unwrap(),
+        "an ack beats a stop"
+    );
+}
