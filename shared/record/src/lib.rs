@@ -43,6 +43,7 @@ mod reader;
 pub mod recover;
 pub mod resume;
 mod segment;
+pub mod shape_latency;
 #[cfg(test)]
 mod test_objects;
 mod writer;
