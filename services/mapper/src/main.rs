@@ -23,6 +23,10 @@
 //! the next frame's outputs. Nothing depends on the wall clock; a duplicate result (the
 //! predecessor answered before it died) is rejected as stale and named nowhere.
 //!
+//! Profile spans per frame: `wait` (for its features), `decode`, `hold` (lockstep only: the
+//! frame held for its due shape results; never at other rates), `apply` (applying the
+//! results taken before the frame, when there were any), `track`, `publish`.
+//!
 //! A frame with unusable features (NaN, bad octave, descriptor size) is logged with its frame
 //! id, counted (`dropped` in the heartbeat) and reported as not tracked; an error that leaves
 //! the map unusable (failed local BA, no or changed calibration) ends the process with a
@@ -225,6 +229,8 @@ fn run(args: Args) -> Result<()> {
     }
     heartbeat.beat(ServiceState::Running, counters, "")?;
     let mut waited = prof.now();
+    // Lockstep: the frame held for its due shape results, since when.
+    let mut held: Option<(u64, std::time::Instant)> = None;
     loop {
         let stopping = shutdown.requested();
         while let Some((msg, header)) = features.try_recv()? {
@@ -296,11 +302,24 @@ fn run(args: Args) -> Result<()> {
             };
             let due = mapper.due();
             if lockstep && !results.queue.has_all(&due) {
-                break; // wait for the due results (the loop below re-sends lost jobs)
+                // Wait for the due results (the loop below re-sends lost jobs); the time the
+                // frame is held goes into the profile as `hold`.
+                if held.is_none_or(|(f, _)| f != front.frame_id) {
+                    held = Some((front.frame_id, prof.now()));
+                }
+                break;
             }
             let frame_id = front.frame_id;
+            if let Some((f, since)) = held.take()
+                && f == frame_id
+            {
+                prof.record("hold", f, since);
+            }
             let mut inputs = std::mem::take(&mut carried);
-            for r in results.queue.take_ready(lockstep, &due) {
+            let t_apply = prof.now();
+            let ready = results.queue.take_ready(lockstep, &due);
+            let any_ready = !ready.is_empty();
+            for r in ready {
                 let key = r.key();
                 match mapper.apply_result(&r) {
                     Ok(a) => {
@@ -332,6 +351,9 @@ fn run(args: Args) -> Result<()> {
                         tracing::debug!("{e} (a duplicate after a re-sent job): ignored");
                     }
                 }
+            }
+            if any_ready {
+                prof.record("apply", frame_id, t_apply);
             }
             let f = pending.pop_front().expect("front exists");
             let t = prof.now();

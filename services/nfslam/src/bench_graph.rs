@@ -4,7 +4,12 @@
 //! latency (the player's publish of a frame to the mapper's publish of its camera pose),
 //! the mapper's tracking time and MB/s written. With `--objects` the same sequence runs a
 //! second time with the object pipeline and two shape workers, in the same invocation, so
-//! the two are compared under the same load.
+//! the two are compared under the same load, and then a third time with the object pipeline
+//! at the sensor's real rate (`--rate realtime`: the capture stamps, 10 Hz for the sim;
+//! `--no-realtime` leaves it out): frames published against frames recorded and posed,
+//! whether tracking waited for the shape workers, and the latency of a shape job from its
+//! issue to its result being applied, in wall time and in frames / keyframes
+//! (`nfslam_harness::realtime`; reported for the max-rate run with objects too).
 //!
 //! The sequence is rendered once and cached (`<out-dir>/<preset>-seed<S>-<N>/`); rendering
 //! is not part of the figures.
@@ -25,9 +30,14 @@ pub struct GraphArgs {
     /// Sim seed.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
-    /// Also run with the object pipeline and two shape workers (beside the run without).
+    /// Also run with the object pipeline and two shape workers: at max rate (beside the run
+    /// without) and at the sensor's real rate (frames dropped, tracking waits, shape-job
+    /// latency from issue to applied).
     #[arg(long)]
     pub objects: bool,
+    /// With `--objects`: leave out the realtime run.
+    #[arg(long)]
+    pub no_realtime: bool,
     /// Where the sequence, the recordings and the traces go.
     #[arg(long, default_value = "target/nfslam-bench/graph")]
     pub out_dir: PathBuf,
@@ -52,6 +62,8 @@ pub struct ServiceCpu {
 pub struct GraphRun {
     /// With the object pipeline.
     pub objects: bool,
+    /// The player's rate: `max` or `realtime`.
+    pub rate: String,
     /// Frames published.
     pub frames: u64,
     /// Seconds from the first frame published to the last camera pose published.
@@ -77,6 +89,8 @@ pub struct GraphRun {
     pub recording: PathBuf,
     /// The trace (Chrome trace JSON).
     pub trace: PathBuf,
+    /// With objects: frames dropped, waits, shape-job latency (`nfslam_harness::realtime`).
+    pub pipeline: Option<nfslam_harness::realtime::RealtimeReport>,
 }
 
 /// The report.
@@ -131,8 +145,12 @@ fn f64_at(v: &serde_json::Value, path: &[&str]) -> Option<f64> {
     x.as_f64()
 }
 
-fn run_once(args: &GraphArgs, objects: bool) -> Result<GraphRun> {
-    let name = if objects { "objects" } else { "plain" };
+fn run_once(args: &GraphArgs, objects: bool, rate: &str) -> Result<GraphRun> {
+    let name = match (objects, rate) {
+        (false, _) => "plain",
+        (true, "max") => "objects",
+        (true, _) => "realtime",
+    };
     std::fs::create_dir_all(&args.out_dir)
         .with_context(|| format!("cannot create {}", args.out_dir.display()))?;
     let cfg = args.out_dir.join(format!("{name}.toml"));
@@ -142,7 +160,7 @@ fn run_once(args: &GraphArgs, objects: bool) -> Result<GraphRun> {
     let out = std::process::Command::new(exe)
         .args(["run", "--config"])
         .arg(&cfg)
-        .args(["--rate", "max", "--json", "--frames"])
+        .args(["--rate", rate, "--json", "--frames"])
         .arg(args.frames.to_string())
         .arg("--out-dir")
         .arg(&args.out_dir)
@@ -161,7 +179,14 @@ fn run_once(args: &GraphArgs, objects: bool) -> Result<GraphRun> {
     let run_dir = args.out_dir.join(name);
     let profiles = nfslam_profile::read_profiles(&run_dir.join("profile"))?;
     let recording = PathBuf::from(summary["recording"].as_str().unwrap_or_default());
-    graph_run(&summary, &profiles, &recording, &run_dir, objects)
+    let mut run = graph_run(&summary, &profiles, &recording, &run_dir, objects)?;
+    run.rate = rate.to_string();
+    if objects {
+        run.pipeline = Some(nfslam_harness::realtime::analyse(
+            &recording, &profiles, run.frames,
+        )?);
+    }
+    Ok(run)
 }
 
 /// The figures of one run from its summary and profiles.
@@ -215,6 +240,7 @@ fn graph_run(
         .len() as f64;
     Ok(GraphRun {
         objects,
+        rate: "max".into(),
         frames,
         graph_s,
         fps: frames as f64 / graph_s,
@@ -228,17 +254,21 @@ fn graph_run(
         mb_per_s: bytes / 1e6 / graph_s,
         recording: recording.to_path_buf(),
         trace: run_dir.join("trace.json"),
+        pipeline: None,
     })
 }
 
 /// Runs `nfslam bench graph`.
 pub fn run(args: GraphArgs) -> Result<()> {
     let load_average = load_average();
-    let mut runs = vec![run_once(&args, false)?];
+    let mut runs = vec![run_once(&args, false, "max")?];
     let mut objects_note = None;
     if args.objects {
         if crate::graph::spec("shape-worker").is_some() {
-            runs.push(run_once(&args, true)?);
+            runs.push(run_once(&args, true, "max")?);
+            if !args.no_realtime {
+                runs.push(run_once(&args, true, "realtime")?);
+            }
         } else {
             objects_note = Some(
                 "the object pipeline (shape workers) is not wired yet: only the run without objects".into(),
@@ -260,10 +290,10 @@ pub fn run(args: GraphArgs) -> Result<()> {
     for r in &report.runs {
         println!(
             "{}: {} frames in {:.1} s = {:.1} Hz; {:.1} ms CPU per frame over all processes; latency p50 {} ms, p99 {} ms; {:.1} MB/s ({:.0} MB)",
-            if r.objects {
-                "with objects (2 shape workers)"
-            } else {
-                "without objects"
+            match (r.objects, r.rate.as_str()) {
+                (false, _) => "without objects",
+                (true, "max") => "with objects (2 shape workers)",
+                (true, _) => "realtime, with objects (2 shape workers)",
             },
             r.frames,
             r.graph_s,
@@ -285,12 +315,81 @@ pub fn run(args: GraphArgs) -> Result<()> {
         if let Some((p50, p99, max)) = r.track_ms {
             println!("  tracking per frame: p50 {p50:.1} ms, p99 {p99:.1} ms, max {max:.1} ms");
         }
+        if let Some(p) = &r.pipeline {
+            print_pipeline(p);
+        }
         println!("  trace: {}", r.trace.display());
     }
     if let Some(n) = &report.objects_note {
         println!("note: {n}");
     }
     Ok(())
+}
+
+fn ms(q: &Option<nfslam_harness::realtime::Quantiles>) -> String {
+    q.map_or("-".into(), |q| {
+        format!("p50 {:.1}, p90 {:.1}, max {:.1}", q.p50, q.p90, q.max)
+    })
+}
+
+fn print_pipeline(p: &nfslam_harness::realtime::RealtimeReport) {
+    println!(
+        "  frames: {} published, {} stereo frames and {} camera poses recorded ({} not tracked Ok): dropped {}; {} messages missing in sequence gaps",
+        p.frames_published,
+        p.stereo_frames_recorded,
+        p.camera_poses_recorded,
+        p.poses_not_ok,
+        p.dropped,
+        p.gap_messages
+    );
+    println!(
+        "  player behind the capture schedule, ms: {}",
+        ms(&p.player_late_ms)
+    );
+    let blocked: Vec<String> = p
+        .mapper_blocked
+        .iter()
+        .map(|(t, n)| format!("{n} on {t}"))
+        .collect();
+    println!(
+        "  mapper: {} frames held for shape results ({:.0} ms); {} of {} heartbeats blocked in a publish{}",
+        p.mapper_holds.0,
+        p.mapper_holds.1,
+        p.mapper_blocked.values().sum::<u64>(),
+        p.mapper_beats,
+        if blocked.is_empty() {
+            String::new()
+        } else {
+            format!(" ({})", blocked.join(", "))
+        }
+    );
+    println!(
+        "  mapper, ms: features to tracking {}; apply results {}; track {}; publish {}",
+        ms(&p.mapper_queue_ms),
+        ms(&p.mapper_apply_ms),
+        ms(&p.mapper_track_ms),
+        ms(&p.mapper_publish_ms)
+    );
+    println!(
+        "  shape jobs: {} issued, {} answered, {} applied ({} results contradict their job)",
+        p.jobs, p.answered, p.applied, p.mismatched
+    );
+    let n = |q: &Option<nfslam_harness::realtime::Quantiles>| {
+        q.map_or("-".into(), |q| {
+            format!("median {:.0}, p90 {:.0}", q.p50, q.p90)
+        })
+    };
+    println!(
+        "  job issue to result applied: {} ms; {} frames; {} keyframes",
+        ms(&p.latency_ms),
+        n(&p.latency_frames),
+        n(&p.latency_keyframes)
+    );
+    println!(
+        "  job issue to result published by the worker: {} ms; fits {} ms",
+        ms(&p.answer_ms),
+        ms(&p.fit_ms)
+    );
 }
 
 #[cfg(test)]
@@ -304,6 +403,7 @@ mod tests {
             preset: "kitti-like".into(),
             seed: 4,
             objects: false,
+            no_realtime: false,
             out_dir: "x".into(),
             json: false,
         };

@@ -107,7 +107,9 @@ enum BenchCommand {
     Shapes(nfslam_shape::cli::BenchArgs),
     /// Rendering of the synthetic world: time per stereo frame.
     Render(RenderArgs),
-    /// The whole process graph at max rate: Hz, CPU per frame per service, latency, MB/s.
+    /// The whole process graph at max rate: Hz, CPU per frame per service, latency, MB/s
+    /// (`--objects`: also with two shape workers, at max and at realtime rate: frames
+    /// dropped, tracking waits, shape-job latency from issue to applied).
     Graph(bench_graph::GraphArgs),
 }
 

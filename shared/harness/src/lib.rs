@@ -12,6 +12,9 @@
 //! - [`inprocess`]: the object pipeline's libraries in one process (`eval tables --in-process`).
 //! - [`diagnose`]: `nfslam eval diagnose` (where the object IoU is lost: box initialisation,
 //!   fits, oracle re-fits with the true box and cameras, data conditions).
+//! - [`realtime`]: the realtime half of `nfslam bench graph --objects` (frames dropped,
+//!   whether tracking waited for the shape workers, shape-job latency from issue to
+//!   application in wall time and in frames / keyframes).
 //! - [`plot`]: top-view PNGs (ground-truth and estimated boxes, mesh silhouettes, trajectory).
 //! - [`cli`]: the command-line entry points.
 
@@ -21,6 +24,7 @@ pub mod estimates;
 pub mod evaluate;
 pub mod inprocess;
 pub mod plot;
+pub mod realtime;
 pub mod tables;
 pub mod truth;
 
