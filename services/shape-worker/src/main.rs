@@ -12,6 +12,8 @@
 //! library rejects: no points, NaN points, a degenerate box, every view behind the camera)
 //! answers `InvalidInput` with the reason, logged and counted (`dropped` in the heartbeat);
 //! the worker never exits on bad input. A job it already holds or answered is dropped unnamed.
+//! Jobs are taken from the bus while a fit runs too ([`JOB_POLL`]), so the mapper never waits
+//! in its publish on this worker's full buffer (tracking would wait for the fit).
 //!
 //! Models: the NF model for `nf`, `nf-mask`, `surface`, the DeepSDF baseline for `dsp`,
 //! `dsp-stereo` (loaded by the first job that needs it). The `dsp` configuration's lidar is
@@ -71,6 +73,36 @@ struct Queued {
     frame_id: u64,
     stamp_ns: u64,
     bytes: Vec<u8>,
+}
+
+/// How often the worker takes the jobs that arrive while a fit runs. The mapper publishes a
+/// frame's jobs together and the job topic's reader buffer holds 8, so the mapper waits at
+/// most this long on a worker that is fitting, and only after a burst of more than 8 jobs.
+const JOB_POLL: Duration = Duration::from_millis(10);
+
+/// Takes every job waiting in the bus into `queue`: those of worker `index` that this
+/// process neither holds nor answered. Another worker's job, or one held or answered already
+/// (the mapper re-sends a worker's jobs when it restarts: only the restarted one fits them),
+/// is passed over.
+fn take_jobs(
+    jobs: &Subscriber<ShapeJobTopic>,
+    index: u32,
+    queue: &mut VecDeque<Queued>,
+    seen: &mut std::collections::BTreeSet<(u64, u32)>,
+) -> Result<()> {
+    while let Some((msg, header)) = jobs.try_recv()? {
+        let root = msg.root();
+        if root.worker() != index || !seen.insert((root.object_id(), root.revision())) {
+            continue;
+        }
+        queue.push_back(Queued {
+            seq: header.seq,
+            frame_id: header.frame_id,
+            stamp_ns: header.stamp_ns,
+            bytes: msg.bytes().to_vec(),
+        });
+    }
+    Ok(())
 }
 
 /// The two workers (NF, DeepSDF), each made when a job first needs it.
@@ -153,21 +185,8 @@ fn run(args: Args, name: &str) -> Result<()> {
     heartbeat.beat(ServiceState::Running, counters, "")?;
     loop {
         let stopping = shutdown.requested();
-        // Take every queued job first (the mapper never waits on a full buffer), then fit one.
-        while let Some((msg, header)) = jobs.try_recv()? {
-            let root = msg.root();
-            // Another worker's job, or one this process holds or answered already (the mapper
-            // re-sends a worker's jobs when it restarts: only the restarted one fits them).
-            if root.worker() != args.index || !seen.insert((root.object_id(), root.revision())) {
-                continue;
-            }
-            queue.push_back(Queued {
-                seq: header.seq,
-                frame_id: header.frame_id,
-                stamp_ns: header.stamp_ns,
-                bytes: msg.bytes().to_vec(),
-            });
-        }
+        // Take every queued job first, then fit one.
+        take_jobs(&jobs, args.index, &mut queue, &mut seen)?;
         if let Some(q) = queue.pop_front() {
             let m = ShapeJobTopic::root(&q.bytes).context("re-reading a verified ShapeJob")?;
             let inputs = [InputRef::new(TopicId::ShapeJob, q.seq)];
@@ -192,9 +211,13 @@ fn run(args: Args, name: &str) -> Result<()> {
                     r
                 });
                 // Beat while the fit runs, and go on the moment it ends (no polling delay).
+                // Meanwhile take the jobs that come (every worker reads every job): a full
+                // buffer would hold the mapper in its publish, i.e. tracking would wait for
+                // this fit.
                 while let Err(std::sync::mpsc::RecvTimeoutError::Timeout) =
-                    done_rx.recv_timeout(Duration::from_millis(200))
+                    done_rx.recv_timeout(JOB_POLL)
                 {
+                    take_jobs(&jobs, args.index, &mut queue, &mut seen)?;
                     heartbeat.tick(ServiceState::Running, counters)?;
                 }
                 fit.join()

@@ -292,7 +292,7 @@ pub fn analyse(
         dropped: frames_published.saturating_sub(t.poses),
         gap_messages: summary.gaps.iter().map(|g| g.missing()).sum(),
         player_late_ms: q(player_lateness(profiles, &t.stamps)),
-        mapper_holds: (holds.len(), holds.iter().sum()),
+        mapper_holds: (holds.len(), holds.iter().fold(0.0, |a, b| a + b)),
         mapper_beats: t.beats,
         mapper_blocked: t.blocked,
         mapper_queue_ms: q(mapper_queue(profiles)),
