@@ -119,6 +119,44 @@ fn mismatch(topic: &str, index: usize, rec: &RecordedMessage, replayed: Option<&
     }
 }
 
+/// The next output of topic `topic`: from what was already taken, else the first to arrive
+/// within `timeout`, meanwhile taking (and keeping, per topic) whatever every other output
+/// topic delivers, so that the replayed service never waits on a full reader.
+fn next_output(
+    subs: &BTreeMap<u8, RawSubscriber>,
+    received: &mut BTreeMap<u8, std::collections::VecDeque<Vec<u8>>>,
+    topic: u8,
+    timeout: Duration,
+) -> Result<Option<Vec<u8>>> {
+    let deadline = std::time::Instant::now() + timeout;
+    loop {
+        for (id, sub) in subs {
+            while let Some((msg, _)) = sub.try_recv()? {
+                received
+                    .entry(*id)
+                    .or_default()
+                    .push_back(msg.bytes().to_vec());
+            }
+        }
+        if let Some(bytes) = received.get_mut(&topic).and_then(|q| q.pop_front()) {
+            return Ok(Some(bytes));
+        }
+        let now = std::time::Instant::now();
+        if now >= deadline {
+            return Ok(None);
+        }
+        // Wake on the wanted topic; the others are looked at again at least every 5 ms.
+        if let Some((msg, _)) =
+            subs[&topic].recv_timeout((deadline - now).min(Duration::from_millis(5)))?
+        {
+            received
+                .entry(topic)
+                .or_default()
+                .push_back(msg.bytes().to_vec());
+        }
+    }
+}
+
 fn stop(child: &mut Child, wait: Duration) -> Result<std::process::ExitStatus> {
     graph::terminate(child);
     let start = std::time::Instant::now();
@@ -425,6 +463,10 @@ fn replay_service(
         let mut child = graph::spawn_with(spec, &service_args, &log, *k, &env)?;
         wait_subscribed(&pubs, timeout, process, &mut child, &log)?;
         let mut feed = index.life();
+        // Outputs taken from every output topic as they come, compared per topic in order:
+        // the recording interleaves topics as the recorder happened to drain them, not as the
+        // service published them, and a reader left undrained would block the service.
+        let mut received: BTreeMap<u8, std::collections::VecDeque<Vec<u8>>> = BTreeMap::new();
         for out in outs {
             let fed = match feed.inputs_of(out) {
                 Ok(fed) => fed,
@@ -442,13 +484,12 @@ fn replay_service(
             }
             complete.ack(out.header.frame_id)?;
             let index = index_per_topic.entry(out.topic.id.0).or_default();
-            let sub = &subs[&out.topic.id.0];
-            let got = sub.recv_timeout(timeout)?;
+            let got = next_output(&subs, &mut received, out.topic.id.0, timeout)?;
             compared += 1;
             match got {
-                Some((msg, _)) if msg.bytes() == out.bytes.as_slice() => {}
-                Some((msg, _)) => {
-                    first = Some(mismatch(out.topic.name, *index, out, Some(msg.bytes())));
+                Some(bytes) if bytes == out.bytes => {}
+                Some(bytes) => {
+                    first = Some(mismatch(out.topic.name, *index, out, Some(&bytes)));
                 }
                 None => {
                     first = Some(mismatch(out.topic.name, *index, out, None));
