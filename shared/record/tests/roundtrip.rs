@@ -1,13 +1,15 @@
 //! Recordings written from messages built with `nfslam_msgs::build`, read back with our
 //! reader and with the mcap crate's plain reader.
 
+mod common;
+use common::header;
 use foxglove::Decode;
 use foxglove::messages as fg;
 use nfslam_geometry::{GreyImage, StereoCamera};
 use nfslam_msgs::markers::{CameraPoseTopic, HealthTopic, StereoFrameTopic};
 use nfslam_msgs::{
-    CameraPose, CameraPoseArgs, Header, HeaderArgs, Health, HealthArgs, InputRef, Pose, TOPICS,
-    Topic, TopicId, TopicInfo, TrackingState, build, flatbuffers,
+    CameraPose, CameraPoseArgs, Health, HealthArgs, InputRef, Pose, TOPICS, Topic, TopicId,
+    TopicInfo, TrackingState, build, flatbuffers,
 };
 use nfslam_record::{
     FLATBUFFER, Gap, RecordError, Recording, RecordingWriter, RunInfo, WriterOptions,
@@ -20,27 +22,6 @@ fn tmp(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("nfslam-record-test-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     dir.join(name)
-}
-
-fn header<'a>(
-    fbb: &mut flatbuffers::FlatBufferBuilder<'a>,
-    producer: &str,
-    seq: u64,
-    frame_id: u64,
-    inputs: &[InputRef],
-) -> flatbuffers::WIPOffset<Header<'a>> {
-    let producer = fbb.create_string(producer);
-    let inputs = fbb.create_vector(inputs);
-    Header::create(
-        fbb,
-        &HeaderArgs {
-            frame_id,
-            stamp_ns: 1_000_000_000 + frame_id * 100_000_000,
-            seq,
-            producer: Some(producer),
-            inputs: Some(inputs),
-        },
-    )
 }
 
 fn image(w: u32, h: u32, seed: u32) -> GreyImage {

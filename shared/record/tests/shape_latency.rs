@@ -3,38 +3,19 @@
 //! its job, as the recorder's interleaving may be). The expected pairing and delays are
 //! written down from the scenario, not computed.
 
+mod common;
+use common::header;
 use nfslam_msgs::markers::{CameraPoseTopic, KeyframeUpdateTopic, ShapeJobTopic, ShapeResultTopic};
 use nfslam_msgs::{
-    CameraPose, CameraPoseArgs, Header, HeaderArgs, InputRef, KeyframeUpdate, KeyframeUpdateArgs,
-    LANE_SHIFT, Pose, ShapeJob, ShapeJobArgs, ShapeResult, ShapeResultArgs, Topic, TopicId,
-    TopicInfo, TrackingState, flatbuffers,
+    CameraPose, CameraPoseArgs, InputRef, KeyframeUpdate, KeyframeUpdateArgs, LANE_SHIFT, Pose,
+    ShapeJob, ShapeJobArgs, ShapeResult, ShapeResultArgs, Topic, TopicId, TopicInfo, TrackingState,
+    flatbuffers,
 };
 use nfslam_record::shape_latency::{JobLatency, shape_latencies};
 use nfslam_record::{Recording, RecordingWriter, RunInfo};
 use std::path::PathBuf;
 
 type Fbb<'a> = flatbuffers::FlatBufferBuilder<'a>;
-
-fn header<'a>(
-    fbb: &mut Fbb<'a>,
-    producer: &str,
-    seq: u64,
-    frame_id: u64,
-    inputs: &[InputRef],
-) -> flatbuffers::WIPOffset<Header<'a>> {
-    let producer = fbb.create_string(producer);
-    let inputs = fbb.create_vector(inputs);
-    Header::create(
-        fbb,
-        &HeaderArgs {
-            frame_id,
-            stamp_ns: 1_000_000_000 + frame_id * 100_000_000,
-            seq,
-            producer: Some(producer),
-            inputs: Some(inputs),
-        },
-    )
-}
 
 fn job(seq: u64, frame: u64, object_id: u64, revision: u32) -> Vec<u8> {
     let mut fbb = Fbb::new();
