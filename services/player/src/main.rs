@@ -123,33 +123,31 @@ impl Pacer {
         if self.rate != Rate::Lockstep {
             return Ok(());
         }
-        let stop = &self.stop;
-        if let Some(acks) = self.acks.as_mut()
-            && !acks.wait_until(frame_id, self.ack_timeout, || stop.requested())?
-            && !stop.requested()
-        {
-            bail!(
-                "lockstep: frame {frame_id} was not acknowledged within {:.1} s (is the recorder alive?)",
-                self.ack_timeout.map_or(0.0, |t| t.as_secs_f64())
-            );
-        }
-        Ok(())
+        self.wait_ack(frame_id, "lockstep: frame")
     }
 
     /// End of data: waits until the last frame went through the graph (acknowledged by the
     /// recorder), so that no reader loses it when this process and its publishers exit.
-    fn finish(&mut self, shutdown: &Shutdown) -> Result<()> {
-        let (Some(acks), Some(last)) = (self.acks.as_mut(), self.last_frame) else {
+    fn finish(&mut self) -> Result<()> {
+        let Some(last) = self.last_frame else {
             return Ok(());
         };
-        if self.rate == Rate::Lockstep || shutdown.requested() {
+        if self.rate == Rate::Lockstep || self.stop.requested() {
             return Ok(());
         }
-        if !acks.wait_until(last, self.ack_timeout, || shutdown.requested())?
-            && !shutdown.requested()
+        self.wait_ack(last, "end of data: the last frame")
+    }
+
+    /// Waits for the acknowledgement of `frame` (none to wait for without an ack channel); an
+    /// error named `what` on timeout, none when a stop request ended the wait.
+    fn wait_ack(&mut self, frame: u64, what: &str) -> Result<()> {
+        let stop = &self.stop;
+        if let Some(acks) = self.acks.as_mut()
+            && !acks.wait_until(frame, self.ack_timeout, || stop.requested())?
+            && !stop.requested()
         {
             bail!(
-                "end of data: the last frame {last} was not acknowledged within {:.1} s (is the recorder alive?)",
+                "{what} {frame} was not acknowledged within {:.1} s (is the recorder alive?)",
                 self.ack_timeout.map_or(0.0, |t| t.as_secs_f64())
             );
         }
@@ -272,7 +270,7 @@ fn run(args: Args) -> Result<()> {
             }
             // While the publisher is alive: readers that have not yet mapped its memory would
             // lose the last frames if it disappeared now.
-            pacer.finish(&shutdown)?;
+            pacer.finish()?;
         }
         (None, Some(path)) => mcap_source::play(
             &bus,
@@ -497,6 +495,6 @@ mod mcap_source {
             pacer.after(f.id)?;
         }
         // Before the publishers drop (see the KITTI source).
-        pacer.finish(shutdown)
+        pacer.finish()
     }
 }
