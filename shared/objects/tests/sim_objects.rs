@@ -486,8 +486,10 @@ fn evaluate(s: &Sequence, out: &Outcome, q: usize) -> Metrics {
                         )
                     };
                     eprintln!(
-                        "car {car} (dims {:.2?}): init {} | fitted {}",
+                        "car {car} (dims {:.2?}) IoU {:.3} / {:.3}: init {} | fitted {}",
                         g.dims.as_slice(),
+                        e.init_box.as_ref().map_or(0.0, iou),
+                        e.fitted_box.as_ref().map_or(0.0, iou),
                         e.init_box.as_ref().map_or("-".into(), err),
                         e.fitted_box.as_ref().map_or("-".into(), err)
                     );
@@ -608,6 +610,10 @@ fn median(v: &[f64]) -> f64 {
     if v.is_empty() { 0.0 } else { v[v.len() / 2] }
 }
 
+fn mean(v: &[f64]) -> f64 {
+    v.iter().sum::<f64>() / v.len().max(1) as f64
+}
+
 fn percentile(v: &[f64], q: f64) -> f64 {
     let mut v = v.to_vec();
     v.sort_by(f64::total_cmp);
@@ -621,8 +627,8 @@ fn percentile(v: &[f64], q: f64) -> f64 {
 fn report(s: &Sequence, label: &str, out: &Outcome, m: &Metrics) {
     eprintln!(
         "{label}: {} published objects; {} qualifying cars, {} exactly one, missing {:?}, split {:?}; \
-         association precision {:.3} recall {:.3}; 3D IoU median initial {:.3} over {} (min {:.3}), \
-         fitted {:.3} over {}; ATE {:.3} m; on_keyframe median {:.2} ms p90 {:.2} ms; fit median {:.1} ms p90 {:.1} ms; {:?}",
+         association precision {:.3} recall {:.3}; 3D IoU median initial {:.3} over {} (min {:.3}, mean {:.3}), \
+         fitted {:.3} over {} (mean {:.3}); ATE {:.3} m; on_keyframe median {:.2} ms p90 {:.2} ms; fit median {:.1} ms p90 {:.1} ms; {:?}",
         out.objects.len(),
         m.qualifying,
         m.exactly_one,
@@ -633,8 +639,10 @@ fn report(s: &Sequence, label: &str, out: &Outcome, m: &Metrics) {
         median(&m.ious_init),
         m.ious_init.len(),
         m.ious_init.iter().copied().fold(f64::INFINITY, f64::min),
+        mean(&m.ious_init),
         median(&m.ious_fit),
         m.ious_fit.len(),
+        mean(&m.ious_fit),
         out.ate,
         percentile(&out.keyframe_ms, 0.5),
         percentile(&out.keyframe_ms, 0.9),
