@@ -154,7 +154,9 @@ fn a_shape_worker_killed_mid_fit_is_restarted_and_every_job_is_answered_and_appl
         .filter(|m| m.topic.id == TopicId::ShapeResult)
         .collect();
     // The worker was killed mid-fit: the job it held went out again, naming the restarted
-    // worker's heartbeat.
+    // worker's heartbeat and nothing else (the mapper also carries that heartbeat into the
+    // inputs of the next frame's outputs, which may hold new jobs: those name the frame's
+    // features too).
     let health_of_restart: BTreeSet<u64> = msgs
         .iter()
         .filter(|m| m.topic.id == TopicId::Health && m.header.producer == "shape-worker-0")
@@ -164,10 +166,8 @@ fn a_shape_worker_killed_mid_fit_is_restarted_and_every_job_is_answered_and_appl
     let resent: Vec<_> = jobs
         .iter()
         .filter(|j| {
-            j.header
-                .inputs
-                .iter()
-                .any(|(t, s)| *t == TopicId::Health && health_of_restart.contains(s))
+            matches!(j.header.inputs.as_slice(),
+                [(t, s)] if *t == TopicId::Health && health_of_restart.contains(s))
         })
         .collect();
     assert!(
