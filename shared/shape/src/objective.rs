@@ -154,6 +154,11 @@ impl Costs {
 /// Rows evaluated by the decoder per batch (bounds the workspace).
 const CHUNK: usize = 2048;
 
+/// Coarse samples per ray in one wave of the coarse pass's front-to-back march
+/// ([`Sampling::Coarse`]): the rays' waves are evaluated as one decoder batch, and a ray
+/// stops marching after the wave that holds its first occupied coarse sample.
+const MARCH_WAVE: usize = 2;
+
 /// The objective of one object with every buffer preallocated (see the module docs).
 #[derive(Debug, Clone)]
 pub struct Objective {
@@ -186,6 +191,11 @@ pub struct Objective {
     q_origin: Vec<[f64; 3]>,
     q_dir: Vec<[f64; 3]>,
     range: Vec<(u32, u32)>,
+    /// Coarse pass: the rays still marching and their coarse samples done so far.
+    march: Vec<(u32, u32)>,
+    /// Whether a ray stops marching at its first occupied coarse sample (always, except in
+    /// the unit test that compares with evaluating every coarse sample).
+    march_stops: bool,
     /// Per ray x sample: SDF value (NaN: not evaluated, empty).
     s_slots: Vec<f64>,
     /// Per ray x sample: d escape / d s and d depth / d s.
@@ -271,6 +281,8 @@ impl Objective {
             q_origin: Vec::new(),
             q_dir: Vec::new(),
             range: Vec::new(),
+            march: Vec::new(),
+            march_stops: true,
             s_slots: Vec::new(),
             g_escape: Vec::new(),
             g_depth: Vec::new(),
@@ -375,6 +387,7 @@ impl Objective {
         self.q_origin.resize(nr, [0.0; 3]);
         self.q_dir.resize(nr, [0.0; 3]);
         self.range.resize(nr, (0, 0));
+        self.march.reserve(nr.saturating_sub(self.march.len()));
         let cap = points.len().max(slots).max(1);
         self.q_batch.reserve(cap.saturating_sub(self.q_batch.len()));
         self.slot_batch
@@ -579,23 +592,7 @@ impl Objective {
             }
             Sampling::Coarse { stride } => {
                 let k = stride.max(1);
-                self.q_batch.clear();
-                self.slot_batch.clear();
-                for r in 0..self.rays.len() {
-                    let (i0, i1) = self.range[r];
-                    if i1 <= i0 {
-                        continue;
-                    }
-                    let mut i = i0 as usize;
-                    while i < i1 as usize {
-                        self.push_slot(r, i);
-                        i += k;
-                    }
-                    if !(i1 as usize - 1 - i0 as usize).is_multiple_of(k) {
-                        self.push_slot(r, i1 as usize - 1);
-                    }
-                }
-                self.flush_slots(model);
+                self.coarse_march(model, k);
                 // Refinement: per ray, intervals between coarse samples up to the first
                 // occupied one.
                 let sigma = self.opts.sigma;
@@ -666,6 +663,59 @@ impl Objective {
                 self.g_escape[base + i] = self.ge_tmp[i] * self.de_tmp[i];
                 self.g_depth[base + i] = self.gd_tmp[i] * self.de_tmp[i];
             }
+        }
+    }
+
+    /// The coarse pass of [`Sampling::Coarse`]: the coarse samples `i0, i0 + k, ...` and the
+    /// last sample `i1 - 1` of every ray, evaluated front to back in waves of
+    /// [`MARCH_WAVE`] coarse samples per ray over all rays at once (one decoder batch per
+    /// wave). A ray leaves the march after the wave holding its first coarse sample with
+    /// `s < -sigma`: that sample is occupied (`e = 0`), so nothing behind it changes the
+    /// ray's escape probability, its rendered depth or any derivative, and the refinement
+    /// stops at it (or before it) too. The samples behind it stay unevaluated (empty), which
+    /// gives exactly the values of evaluating every coarse sample.
+    fn coarse_march(&mut self, model: &ShapeModel, k: usize) {
+        let ns = self.n_samples;
+        let sigma = self.opts.sigma;
+        // Per ray: the number of coarse samples already evaluated; rays still marching.
+        self.march.clear();
+        for r in 0..self.rays.len() {
+            let (i0, i1) = self.range[r];
+            if i1 > i0 {
+                self.march.push((r as u32, 0));
+            }
+        }
+        while !self.march.is_empty() {
+            self.q_batch.clear();
+            self.slot_batch.clear();
+            for m in 0..self.march.len() {
+                let (r, j) = self.march[m];
+                let r = r as usize;
+                let (i0, i1) = (self.range[r].0 as usize, self.range[r].1 as usize);
+                let n_coarse = (i1 - 1 - i0).div_ceil(k) + 1;
+                for jj in j as usize..(j as usize + MARCH_WAVE).min(n_coarse) {
+                    self.push_slot(r, (i0 + jj * k).min(i1 - 1));
+                }
+            }
+            self.flush_slots(model);
+            // Advance every ray over its wave; drop the finished ones (order kept).
+            let mut keep = 0;
+            for m in 0..self.march.len() {
+                let (r, j) = self.march[m];
+                let ru = r as usize;
+                let (i0, i1) = (self.range[ru].0 as usize, self.range[ru].1 as usize);
+                let n_coarse = (i1 - 1 - i0).div_ceil(k) + 1;
+                let end = (j as usize + MARCH_WAVE).min(n_coarse);
+                let base = ru * ns;
+                let occupied = self.march_stops
+                    && (j as usize..end)
+                        .any(|jj| self.s_slots[base + (i0 + jj * k).min(i1 - 1)] < -sigma);
+                if !occupied && end < n_coarse {
+                    self.march[keep] = (r, end as u32);
+                    keep += 1;
+                }
+            }
+            self.march.truncate(keep);
         }
     }
 
@@ -944,5 +994,97 @@ fn accumulate(g: &mut [f64], h: &mut [f64], j: &[f64], np: usize, w: f64, r: f64
         for b in a..np {
             hrow[b] += wa * j[b];
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The front-to-back march of the coarse pass (rays stop at their first occupied coarse
+    /// sample) gives bit for bit the rendering, the cost and the linearisation of evaluating
+    /// every coarse sample, with fewer decoder rows.
+    #[test]
+    fn coarse_march_stops_without_changing_anything() {
+        let model = ShapeModel::load(&ShapeModel::default_nf_path()).expect("shipped NF weights");
+        let z = &model.codes[3];
+        let w = model
+            .flow
+            .as_ref()
+            .expect("NF")
+            .inverse(z.as_slice().try_into().expect("16-d"));
+        // Object 12 m in front of the camera, scale 2.6 m, yawed; a grid of rays over it.
+        let pose = Similarity::identity()
+            .retract(&[0.0, 0.0, 0.0, 0.05, 0.6, -0.03, 2.6f64.ln()])
+            .retract(&[1.0, 0.9, 12.0, 0.0, 0.0, 0.0, 0.0])
+            .inverse();
+        let c = pose.inverse().translation;
+        let (fx, cx, cy) = (718.856, 607.19, 185.22);
+        let (u0, v0, rad) = (
+            fx * c[0] / c[2] + cx,
+            fx * c[1] / c[2] + cy,
+            fx * 2.6 / c[2],
+        );
+        let mut rays = Vec::new();
+        for j in 0..16 {
+            for i in 0..24 {
+                let u = u0 - 0.9 * rad + 1.8 * rad * i as f64 / 23.0;
+                let v = v0 - 0.6 * rad + 1.2 * rad * j as f64 / 15.0;
+                let depth_ray = (i + j) % 4 == 0;
+                rays.push(Ray {
+                    view: 0,
+                    origin: [0.0; 3],
+                    dir: [(u - cx) / fx, (v - cy) / fx, 1.0],
+                    pixel: [u, v],
+                    outside_mask: (!depth_ray).then_some((i * 7 + j * 3) % 5 < 2),
+                    depth: depth_ray.then_some(c[2]),
+                });
+            }
+        }
+        let vs = ViewSampling {
+            d_min: c[2] - 2.6,
+            d_step: 5.2 / 49.0,
+            d_far: 1.1 * (c[2] + 2.6),
+        };
+        let term = |weight| Term {
+            weight,
+            kernel: Kernel::Squared,
+        };
+        let opts = ObjectiveOptions {
+            surface: Term::OFF,
+            mask: term(0.5),
+            depth: term(0.3),
+            prior: 1e-3,
+            prior_raw: false,
+            rotation: 0.0,
+            sigma: 0.03,
+            sampling: Sampling::Coarse { stride: 2 },
+            lipschitz: 1.0,
+            optimise_pose: true,
+        };
+        let run = |stops: bool| {
+            let mut obj = Objective::new(&model, opts);
+            obj.march_stops = stops;
+            obj.set_data(&[], &rays, &[vs], 50, [0.0, 1.0, 0.0]);
+            let e = obj.evaluate(&model, &w, &pose);
+            let mut lin = Linearisation::zeros(obj.n_params());
+            obj.linearise(&model, &mut lin, true);
+            (e, lin, obj)
+        };
+        let (e_stop, lin_stop, stop) = run(true);
+        let (e_all, lin_all, all) = run(false);
+        assert_eq!(e_stop.to_bits(), e_all.to_bits());
+        assert_eq!(lin_stop, lin_all);
+        assert_eq!(stop.escape, all.escape);
+        assert_eq!(stop.depth, all.depth);
+        assert_eq!(stop.g_escape, all.g_escape);
+        assert_eq!(stop.g_depth, all.g_depth);
+        // Some rays hit the object (escape 0) and the march saved their samples behind it.
+        assert!(stop.escape.iter().filter(|&&e| e == 0.0).count() > 50);
+        let (rows_stop, rows_all) = (stop.work().0, all.work().0);
+        assert!(
+            (rows_stop as f64) < 0.9 * rows_all as f64,
+            "{rows_stop} vs {rows_all}"
+        );
     }
 }
