@@ -3,7 +3,7 @@
 //! `cargo run --release -p nfslam-shape --example tune_views -- SHAPES CONFIG SETTING...`
 //! where CONFIG is `nf` or `nf-mask` and each SETTING is a comma-separated list of
 //! `mask=W`, `depth=W`, `surface=W`, `prior=W`, `sigma=S`, `maxit=N`, `stride=N` (coarse
-//! pass), `rays=N` (box rays per view), `samples=N` (per ray) overriding the
+//! pass), `rays=N` (box rays per view), `samples=N` (per ray), `warmup=N` (the warm-up's ray stride, 0 = off) overriding the
 //! configuration's defaults (an empty SETTING `-` is the defaults). One line per setting and
 //! Q: median / mean IoU, median / mean chamfer x 1000, median fit CPU time and evaluations.
 use nfslam_shape::ObjectFitter;
@@ -55,6 +55,7 @@ fn main() -> anyhow::Result<()> {
                 }
                 "rays" => o.rays.rays_per_view = x as usize,
                 "samples" => o.rays.samples_per_ray = x as usize,
+                "warmup" => o.warmup_ray_stride = x as usize,
                 _ => anyhow::bail!("unknown setting {k}"),
             }
         }

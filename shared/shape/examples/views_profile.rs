@@ -1,6 +1,7 @@
 //! Cost of the multi-view `nf` fit of `bench shapes --views` at one Q (default 5):
 //! `cargo run --release -p nfslam-shape --example views_profile -- [SHAPES] [MODE] [REPS] [Q]`
-//! with MODE `coarse` (the default sampling), `band` or `all`. Builds the bench's scenes of
+//! with MODE `coarse` (the default sampling), `band` or `all` (`WARMUP=k` sets the warm-up's
+//! ray stride, 0 = off). Builds the bench's scenes of
 //! the first SHAPES Test vehicles, then fits each REPS times (for `perf record`) and prints
 //! per shape: thread CPU ms of the first fit, evaluations, decoder rows, Jacobian rows, rays
 //! and points, final cost and a checksum of the result's bits (latent, pose), and the medians.
@@ -32,6 +33,9 @@ fn main() -> anyhow::Result<()> {
         "all" => o.objective.sampling = Sampling::All,
         m => anyhow::bail!("unknown mode {m}"),
     }
+    if let Ok(k) = std::env::var("WARMUP") {
+        o.warmup_ray_stride = k.parse()?;
+    }
     let seeds = split_seeds(Split::Test, shapes);
     let mut fitter = ObjectFitter::new(&nf, 1000);
     let (mut ms, mut ev, mut fw, mut jr) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
@@ -52,7 +56,7 @@ fn main() -> anyhow::Result<()> {
             let fit = fitter.fit(&nf, &problem, &o).map_err(anyhow::Error::msg)?;
             let c1 = thread_cpu_ms().unwrap_or(0.0);
             if first.is_none() {
-                first = Some((c1 - c0, fit, fitter.objective().work()));
+                first = Some((c1 - c0, fit, fitter.work()));
             }
         }
         let (t, fit, work) = first.expect("one fit");

@@ -499,7 +499,7 @@ pub fn fit_and_score(
         (Some(a), Some(b)) => b - a,
         _ => wall_ms,
     };
-    let work = fitter.objective().work();
+    let work = fitter.work();
     let fail = Scored {
         iou: 0.0,
         chamfer: chamfer_bidirectional(&[[0.0; 3]], &sc.truth) * 1000.0,

@@ -256,7 +256,17 @@ pub struct ObjectFitOptions {
     /// (what [`ObjectFitOptions::for_config`] gives: 20 evaluations for `nf*` / `surface`, 10
     /// iterations for `dsp*`).
     pub max_iterations: usize,
+    /// Coarse-to-fine rays: with a Levenberg-Marquardt solver, a stride k of 2 or more and
+    /// at least 400 rays in the job, a warm-up fit of the same objective on a subset of about
+    /// 1/k of the rays of each view (the box rays on the lattice `(i + 2 j) mod k = 0` of
+    /// their stratified grid, every k-th depth ray; the per-view averages keep their
+    /// weights, the surface points are all kept) runs first and the fit on every ray starts
+    /// from its result; 0 or 1 = off. See [`ObjectFitter::run`].
+    pub warmup_ray_stride: usize,
 }
+
+/// Rays below which the warm-up of [`ObjectFitOptions::warmup_ray_stride`] is not worth it.
+const WARMUP_MIN_RAYS: usize = 400;
 
 /// DSP-SLAM's joint-optimisation settings from its KITTI configuration
 /// (`configs/config_kitti.json` of DSP-SLAM: `k1` rendering 1.0, `k2` SDF 100.0, `k3` code
@@ -297,8 +307,9 @@ impl ObjectFitOptions {
     /// evaluations, tolerance 3e-3; surface weight 1 with Huber 0.02; mask weight 0.01, depth
     /// weight 1e-3 (Huber 0.2 m) and prior 3e-5 for `nf`, mask weight 1 and prior 1e-3 for
     /// `nf-mask`, chosen on the Val split with `examples/tune_views.rs` (README of
-    /// `shared/shape`); sigma 0.03; coarse pass of stride 2. DSP-SLAM configurations (`dsp`,
-    /// `dsp-stereo`): the values of [`dsp`].
+    /// `shared/shape`); sigma 0.03; coarse pass of stride 2; `nf` with the warm-up on every
+    /// 4th ray ([`ObjectFitOptions::warmup_ray_stride`]; off for `nf-mask` and `surface`).
+    /// DSP-SLAM configurations (`dsp`, `dsp-stereo`): the values of [`dsp`], no warm-up.
     pub fn for_config(config: Config) -> ObjectFitOptions {
         let nf_obj = ObjectiveOptions {
             surface: Term {
@@ -334,6 +345,7 @@ impl ObjectFitOptions {
                 objective: nf_obj,
                 solver: lm,
                 max_iterations: 0,
+                warmup_ray_stride: NF_WARMUP_RAY_STRIDE,
             },
             Config::NfMask => ObjectFitOptions {
                 config,
@@ -350,6 +362,9 @@ impl ObjectFitOptions {
                 },
                 solver: lm,
                 max_iterations: 0,
+                // Off: on the Val split the mask-only fits (which use the whole budget of 20
+                // evaluations) lost IoU at Q = 3 with it (0.655 -> 0.617).
+                warmup_ray_stride: 0,
             },
             Config::Surface => ObjectFitOptions {
                 config,
@@ -361,6 +376,7 @@ impl ObjectFitOptions {
                 },
                 solver: lm,
                 max_iterations: 0,
+                warmup_ray_stride: 0,
             },
             Config::Dsp | Config::DspStereo => ObjectFitOptions {
                 config,
@@ -397,6 +413,7 @@ impl ObjectFitOptions {
                     learning_rate: 1.0,
                 },
                 max_iterations: 0,
+                warmup_ray_stride: 0,
             },
         }
     }
@@ -409,6 +426,10 @@ const NF_DEPTH_WEIGHT: f64 = 1e-3;
 /// NF: weight of the latent prior `||w||^2` (Val split: 3e-5 against 1e-5 raised the
 /// median IoU at Q = 1 / 3 from 0.74 / 0.84 to 0.81 / 0.87, 0.88 -> 0.87 at Q = 5).
 const NF_PRIOR: f64 = 3e-5;
+/// `nf`: the warm-up fit's ray stride ([`ObjectFitOptions::warmup_ray_stride`]; on the Val
+/// split, 30 shapes, Q = 5: median IoU 0.863 -> 0.866, median chamfer 1.94 -> 1.81, about
+/// half the decoder rows; stride 2 saved less, 8 needed more evaluations on every ray).
+const NF_WARMUP_RAY_STRIDE: usize = 4;
 /// NF-SLAM* (mask term weight 1): weight of the latent prior.
 const NF_MASK_ONLY_PRIOR: f64 = 1e-3;
 
@@ -580,6 +601,12 @@ pub fn view_skip_reason(view: &View, t_world_object: &Similarity) -> Option<Stri
 #[derive(Debug, Clone)]
 pub struct ObjectFitter {
     objective: Objective,
+    /// The same objective on the warm-up's rays.
+    warm: Objective,
+    /// Whether the prepared job runs the warm-up.
+    warm_on: bool,
+    warm_rays: Vec<Ray>,
+    warm_latent: Vec<f64>,
     state: SolverState,
     opts: ObjectFitOptions,
     points: Vec<[f64; 3]>,
@@ -600,6 +627,10 @@ impl ObjectFitter {
         let objective = Objective::new(model, opts.objective);
         let np = objective.n_params();
         ObjectFitter {
+            warm: objective.clone(),
+            warm_on: false,
+            warm_rays: Vec::new(),
+            warm_latent: vec![0.0; model.code_dim()],
             objective,
             state: SolverState::new(np, model.code_dim()),
             opts,
@@ -774,7 +805,9 @@ impl ObjectFitter {
         // (Re)build the objective when the options or the model's shape changed.
         if self.opts.objective != opts.objective || self.state.latent.len() != d {
             self.objective = Objective::new(model, opts.objective);
+            self.warm = Objective::new(model, opts.objective);
             self.state = SolverState::new(self.objective.n_params(), d);
+            self.warm_latent = vec![0.0; d];
         }
         self.opts = *opts;
         if opts.max_iterations > 0 {
@@ -787,13 +820,104 @@ impl ObjectFitter {
             opts.rays.samples_per_ray,
             down,
         );
+        // The warm-up's rays: every k-th ray of each view (rays are stored view by view).
+        let k = opts.warmup_ray_stride;
+        self.warm_on = k >= 2
+            && matches!(self.opts.solver, Solver::LevenbergMarquardt { .. })
+            && self.rays.len() >= WARMUP_MIN_RAYS;
+        if self.warm_on {
+            self.warm_rays.clear();
+            // Box rays come row by row of their grid (u increasing along a row): a lattice
+            // (i + 2 j) mod k == 0 of the grid cells; depth rays every k-th.
+            let (mut in_view, mut col, mut row) = (0usize, 0usize, 0usize);
+            for (i, r) in self.rays.iter().enumerate() {
+                let new_view = i == 0 || self.rays[i - 1].view != r.view;
+                if new_view {
+                    in_view = 0;
+                    col = 0;
+                    row = 0;
+                } else if r.depth.is_none() && r.pixel[0] < self.rays[i - 1].pixel[0] {
+                    col = 0;
+                    row += 1;
+                } else {
+                    col += 1;
+                }
+                let pick = if r.depth.is_none() {
+                    (col + 2 * row) % k == 0
+                } else {
+                    in_view % k == 0
+                };
+                if pick {
+                    self.warm_rays.push(*r);
+                }
+                in_view += 1;
+            }
+            self.warm.set_data(
+                &self.points,
+                &self.warm_rays,
+                &self.views,
+                opts.rays.samples_per_ray,
+                down,
+            );
+        }
         self.pose0 = t0.inverse();
         Ok(())
     }
 
     /// Minimises the prepared objective (no allocation).
+    ///
+    /// With the warm-up ([`ObjectFitOptions::warmup_ray_stride`]): Levenberg-Marquardt on
+    /// the objective of about every k-th ray (at most half the evaluation budget, the
+    /// solver's tolerance), then on every ray from its result with the rest of the budget. An
+    /// evaluation of the warm-up costs about 1/k of the rays' share of one on every ray, and
+    /// the large first steps (pose alignment, the coarse shape) are taken there; the fit on
+    /// every ray polishes, so the result is a local minimum of the whole objective (not
+    /// always the one reached without the warm-up: the objective is not convex). A
+    /// warm-up that diverges is discarded (the fit then starts from the initial point). The
+    /// result's iterations count both; its initial cost is the whole objective's at the
+    /// start of the fit on every ray.
     pub fn run(&mut self, model: &ShapeModel) -> Solved {
         self.objective.reset_work();
+        self.warm.reset_work();
+        if let (
+            true,
+            Solver::LevenbergMarquardt {
+                max_evaluations,
+                tolerance,
+                initial_damping,
+            },
+        ) = (self.warm_on, self.opts.solver)
+            && max_evaluations >= 4
+        {
+            let warm = Solver::LevenbergMarquardt {
+                max_evaluations: max_evaluations / 2,
+                tolerance,
+                initial_damping,
+            };
+            let w = self
+                .state
+                .solve(model, &mut self.warm, &self.latent0, &self.pose0, &warm);
+            let usable = w.stop != Stop::Diverged
+                && w.final_cost.is_finite()
+                && w.final_cost <= w.initial_cost;
+            let (pose, used) = if usable {
+                self.warm_latent.copy_from_slice(&self.state.latent);
+                (w.pose, w.iterations)
+            } else {
+                self.warm_latent.copy_from_slice(&self.latent0);
+                (self.pose0, w.iterations)
+            };
+            let rest = Solver::LevenbergMarquardt {
+                max_evaluations: max_evaluations - used,
+                tolerance,
+                initial_damping,
+            };
+            let mut s =
+                self.state
+                    .solve(model, &mut self.objective, &self.warm_latent, &pose, &rest);
+            s.iterations += used;
+            return s;
+        }
         self.state.solve(
             model,
             &mut self.objective,
@@ -801,6 +925,14 @@ impl ObjectFitter {
             &self.pose0,
             &self.opts.solver,
         )
+    }
+
+    /// Decoder rows and Jacobian rows of the last [`ObjectFitter::run`], warm-up included
+    /// (see [`Objective::work`]).
+    pub fn work(&self) -> (usize, usize) {
+        let (a, b) = self.objective.work();
+        let (c, d) = self.warm.work();
+        (a + c, b + d)
     }
 
     /// The result of a [`ObjectFitter::run`].

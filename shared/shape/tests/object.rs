@@ -313,3 +313,56 @@ fn bad_input_is_skipped_with_reasons_or_rejected_without_panic() {
             .contains("dsp-stereo")
     );
 }
+
+/// The coarse-to-fine warm-up of `nf` (a fit on every 4th ray first, then on every ray):
+/// on a rendered Q = 3 scene of the views bench it ends at the cost of the fit on every ray
+/// from the start (within 5 %), with fewer decoder rows, deterministically and within
+/// the job's evaluation budget.
+#[test]
+fn ray_warmup_reaches_the_same_cost_with_less_decoder_work() {
+    use nfslam_shape::ObjectFitter;
+    use nfslam_shape::bench_views::{ViewsBenchConfig, scene};
+    let model = nf();
+    let seed = split_seeds(Split::Val, 2)[1];
+    let sc = scene(seed, 3, &ViewsBenchConfig::default());
+    let problem = ObjectProblem {
+        points: sc.points.iter().flatten().copied().collect(),
+        views: sc.views.clone(),
+        t_world_object: sc.init,
+        seed,
+        ..Default::default()
+    };
+    let on = ObjectFitOptions::for_config(Config::Nf);
+    assert!(on.warmup_ray_stride >= 2);
+    let off = ObjectFitOptions {
+        warmup_ray_stride: 0,
+        ..on
+    };
+    let mut fitter = ObjectFitter::new(&model, 600);
+    let warm = fitter.fit(&model, &problem, &on).expect("valid");
+    let warm_work = fitter.work();
+    let cold = fitter.fit(&model, &problem, &off).expect("valid");
+    let cold_work = fitter.work();
+    assert!(warm.rays >= 400, "{} rays", warm.rays);
+    assert_eq!(warm.status, FitStatus::Converged, "{warm:?}");
+    assert!(warm.iterations <= 20, "{warm:?}");
+    assert!(
+        warm.final_cost <= 1.05 * cold.final_cost,
+        "{} vs {}",
+        warm.final_cost,
+        cold.final_cost
+    );
+    let rows = |w: (usize, usize)| (w.0 + w.1) as f64;
+    assert!(
+        rows(warm_work) < 0.9 * rows(cold_work),
+        "{warm_work:?} vs {cold_work:?}"
+    );
+    assert_eq!(warm, fitter.fit(&model, &problem, &on).expect("valid"));
+    // The budget covers both stages.
+    let short = ObjectFitOptions {
+        max_iterations: 6,
+        ..on
+    };
+    let s = fitter.fit(&model, &problem, &short).expect("valid");
+    assert!(s.iterations <= 6, "{s:?}");
+}
