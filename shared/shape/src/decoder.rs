@@ -10,7 +10,7 @@
 //! a second pass gives the analytic ds/dx (3) and ds/dz (D) of every point, or the gradients of
 //! a training loss with respect to all weights.
 
-use crate::gemm::{Backend, Epilogue, Init, gemm_fused, gemm_tn_acc};
+use crate::gemm::{Backend, Epilogue, Init, InitF32, gemm_f32, gemm_fused, gemm_tn_acc};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -45,6 +45,9 @@ pub struct Linear {
     /// Layers 0 and 4 only: the weights of the `[x, z]` input as `n_out x in_pad(d)`, columns
     /// reordered to `[z, x, 0]` (the backward pass's input-gradient block).
     w_in: Vec<f64>,
+    /// `wt` and `b` rounded to f32 ([`Decoder::forward_f32`]).
+    wt32: Vec<f32>,
+    b32: Vec<f32>,
 }
 
 impl Linear {
@@ -56,6 +59,8 @@ impl Linear {
             b: vec![0.0; n_out],
             wt: vec![0.0; n_in * n_out],
             w_in: Vec::new(),
+            wt32: Vec::new(),
+            b32: Vec::new(),
         }
     }
     fn refresh(&mut self, has_input: bool, d: usize) {
@@ -64,6 +69,10 @@ impl Linear {
                 self.wt[i * self.n_out + j] = self.w[j * self.n_in + i];
             }
         }
+        self.wt32.clear();
+        self.wt32.extend(self.wt.iter().map(|&v| v as f32));
+        self.b32.clear();
+        self.b32.extend(self.b.iter().map(|&v| v as f32));
         self.w_in.clear();
         if has_input {
             // The [x, z] input occupies the last 3 + d columns of W.
@@ -192,6 +201,48 @@ impl Workspace {
     }
 }
 
+/// Preallocated buffers for [`Decoder::forward_f32`] of up to `capacity` points.
+#[derive(Debug, Clone)]
+pub struct WorkspaceF32 {
+    capacity: usize,
+    width: usize,
+    code_dim: usize,
+    n: usize,
+    x: Vec<f32>,
+    /// Post-activations of layers 0-6, each `capacity x width`.
+    acts: Vec<Vec<f32>>,
+    c0: Vec<f32>,
+    c4: Vec<f32>,
+    out: Vec<f64>,
+}
+
+impl WorkspaceF32 {
+    /// Buffers for up to `capacity` points at `width` and code dimension `code_dim`.
+    pub fn new(width: usize, code_dim: usize, capacity: usize) -> WorkspaceF32 {
+        WorkspaceF32 {
+            capacity,
+            width,
+            code_dim,
+            n: 0,
+            x: vec![0.0; capacity * 3],
+            acts: (0..N_LAYERS - 1)
+                .map(|_| vec![0.0; capacity * width])
+                .collect(),
+            c0: vec![0.0; width],
+            c4: vec![0.0; width],
+            out: vec![0.0; capacity],
+        }
+    }
+    /// Maximum batch size.
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+    /// Outputs s of the last pass.
+    pub fn sdf(&self) -> &[f64] {
+        &self.out[..self.n]
+    }
+}
+
 impl Decoder {
     /// A randomly initialised decoder (He-uniform hidden layers, small output layer, biases
     /// zero), deterministic for a seed.
@@ -286,6 +337,93 @@ impl Decoder {
     /// A workspace sized for this decoder.
     pub fn workspace(&self, capacity: usize) -> Workspace {
         Workspace::new(self.width, self.code_dim, capacity)
+    }
+
+    /// A workspace for [`Decoder::forward_f32`].
+    pub fn workspace_f32(&self, capacity: usize) -> WorkspaceF32 {
+        WorkspaceF32::new(self.width, self.code_dim, capacity)
+    }
+
+    /// [`Decoder::forward`] with the hidden layers in f32: the code's contributions to
+    /// layers 0 and 4 and the output layer (dot product and `tanh`) in f64, the points and the
+    /// hidden activations rounded to f32, every hidden product on the f32 SIMD kernel
+    /// ([`crate::gemm::gemm_f32`], twice the lanes of f64). The SDF agrees with the f64 pass
+    /// to about 1e-6 (tested); there is no backward pass in f32 (Jacobians stay f64).
+    pub fn forward_f32(&self, points: &[[f64; 3]], z: &[f64], ws: &mut WorkspaceF32) {
+        let n = points.len();
+        let cd = self.code_dim;
+        assert!(
+            n <= ws.capacity && ws.width == self.width && ws.code_dim == cd && z.len() == cd,
+            "workspace too small or code of the wrong dimension"
+        );
+        let w = self.width;
+        ws.n = n;
+        for (i, p) in points.iter().enumerate() {
+            for k in 0..3 {
+                ws.x[3 * i + k] = p[k] as f32;
+            }
+        }
+        let l0 = &self.layers[0];
+        let l4 = &self.layers[SKIP_LAYER];
+        for j in 0..w {
+            let mut c = l0.b[j];
+            let mut c4 = l4.b[j];
+            for k in 0..cd {
+                c += l0.w[j * l0.n_in + 3 + k] * z[k];
+                c4 += l4.w[j * l4.n_in + w + 3 + k] * z[k];
+            }
+            ws.c0[j] = c as f32;
+            ws.c4[j] = c4 as f32;
+        }
+        gemm_f32(
+            n,
+            3,
+            w,
+            &ws.x,
+            3,
+            &l0.wt32,
+            w,
+            &mut ws.acts[0],
+            w,
+            InitF32::Row(&ws.c0),
+            true,
+        );
+        for l in 1..N_LAYERS - 1 {
+            let (prev, rest) = ws.acts.split_at_mut(l);
+            let a_in = &prev[l - 1];
+            let a_out = &mut rest[0];
+            let lay = &self.layers[l];
+            if l == SKIP_LAYER {
+                let c4 = InitF32::Row(&ws.c4);
+                gemm_f32(n, w, w, a_in, w, &lay.wt32, w, a_out, w, c4, false);
+                let wx = &lay.wt32[w * w..];
+                gemm_f32(
+                    n,
+                    3,
+                    w,
+                    &ws.x,
+                    3,
+                    wx,
+                    w,
+                    a_out,
+                    w,
+                    InitF32::Accumulate,
+                    true,
+                );
+            } else {
+                let b = InitF32::Row(&lay.b32);
+                gemm_f32(n, w, w, a_in, w, &lay.wt32, w, a_out, w, b, true);
+            }
+        }
+        let l7 = &self.layers[N_LAYERS - 1];
+        let a6 = &ws.acts[N_LAYERS - 2];
+        for r in 0..n {
+            let mut o = l7.b[0];
+            for (a, b) in a6[r * w..r * w + w].iter().zip(&l7.w) {
+                o += *a as f64 * b;
+            }
+            ws.out[r] = o.tanh();
+        }
     }
 
     /// Decoder input dimension, `3 + code_dim`.

@@ -361,6 +361,217 @@ pub fn gemm_fused(
     }
 }
 
+/// How the accumulators of an f32 product ([`gemm_f32`]) start.
+#[derive(Debug, Clone, Copy)]
+pub enum InitF32<'a> {
+    /// From `C`: `C += A B`.
+    Accumulate,
+    /// From a row broadcast to every output row (biases).
+    Row(&'a [f32]),
+}
+
+/// Operands of one f32 product.
+#[derive(Clone, Copy)]
+struct OperandsF32<'a> {
+    n: usize,
+    k: usize,
+    a: &'a [f32],
+    lda: usize,
+    b: &'a [f32],
+    ldb: usize,
+    ldc: usize,
+    init: InitF32<'a>,
+    relu: bool,
+}
+
+/// The f32 SIMD kernel: `C[n x m] = relu?(init + A[n x k] B[k x m])`.
+struct SimdGemmF32<'a> {
+    op: OperandsF32<'a>,
+    m: usize,
+    c: &'a mut [f32],
+}
+
+#[inline(always)]
+fn init_block_f32<S: pulp::Simd, const B: usize>(
+    simd: S,
+    op: &OperandsF32,
+    c: &[f32],
+    r: usize,
+    col: usize,
+) -> [S::f32s; B] {
+    let lanes = S::F32_LANES;
+    let mut x = [simd.splat_f32s(0.0); B];
+    let src = match op.init {
+        InitF32::Accumulate => &c[r * op.ldc + col..r * op.ldc + col + B * lanes],
+        InitF32::Row(row) => &row[col..col + B * lanes],
+    };
+    let (v, _) = S::as_simd_f32s(src);
+    x.copy_from_slice(&v[..B]);
+    x
+}
+
+#[inline(always)]
+fn store_block_f32<S: pulp::Simd, const B: usize>(
+    simd: S,
+    op: &OperandsF32,
+    c: &mut [f32],
+    r: usize,
+    col: usize,
+    mut x: [S::f32s; B],
+) {
+    let lanes = S::F32_LANES;
+    if op.relu {
+        let zero = simd.splat_f32s(0.0);
+        for v in x.iter_mut() {
+            *v = simd.select_f32s(simd.greater_than_f32s(*v, zero), *v, zero);
+        }
+    }
+    let (out, _) = S::as_mut_simd_f32s(&mut c[r * op.ldc + col..r * op.ldc + col + B * lanes]);
+    out[..B].copy_from_slice(&x);
+}
+
+/// The f32 analogue of [`column_block`]: rows in pairs, one chain of fused multiply-adds per
+/// output element in the same order on every instruction set.
+#[inline(always)]
+fn column_block_f32<S: pulp::Simd, const B: usize>(
+    simd: S,
+    op: &OperandsF32,
+    c: &mut [f32],
+    col: usize,
+) {
+    let lanes = S::F32_LANES;
+    let (n, k) = (op.n, op.k);
+    let mut r = 0;
+    // Rows in fours: with 16 lanes a width-32 row is only 2 vectors, and two rows per load
+    // of B would leave the kernel load-bound.
+    while r + 4 <= n {
+        let mut x = [
+            init_block_f32::<S, B>(simd, op, c, r, col),
+            init_block_f32::<S, B>(simd, op, c, r + 1, col),
+            init_block_f32::<S, B>(simd, op, c, r + 2, col),
+            init_block_f32::<S, B>(simd, op, c, r + 3, col),
+        ];
+        for i in 0..k {
+            let o = i * op.ldb + col;
+            let (bh, _) = S::as_simd_f32s(&op.b[o..o + B * lanes]);
+            for (q, xq) in x.iter_mut().enumerate() {
+                let sq = simd.splat_f32s(op.a[(r + q) * op.lda + i]);
+                for j in 0..B {
+                    xq[j] = simd.mul_add_f32s(sq, bh[j], xq[j]);
+                }
+            }
+        }
+        for (q, xq) in x.into_iter().enumerate() {
+            store_block_f32::<S, B>(simd, op, c, r + q, col, xq);
+        }
+        r += 4;
+    }
+    while r + 2 <= n {
+        let mut x0 = init_block_f32::<S, B>(simd, op, c, r, col);
+        let mut x1 = init_block_f32::<S, B>(simd, op, c, r + 1, col);
+        let a0 = &op.a[r * op.lda..r * op.lda + k];
+        let a1 = &op.a[(r + 1) * op.lda..(r + 1) * op.lda + k];
+        for i in 0..k {
+            let s0 = simd.splat_f32s(a0[i]);
+            let s1 = simd.splat_f32s(a1[i]);
+            let o = i * op.ldb + col;
+            let (bh, _) = S::as_simd_f32s(&op.b[o..o + B * lanes]);
+            for j in 0..B {
+                x0[j] = simd.mul_add_f32s(s0, bh[j], x0[j]);
+                x1[j] = simd.mul_add_f32s(s1, bh[j], x1[j]);
+            }
+        }
+        store_block_f32::<S, B>(simd, op, c, r, col, x0);
+        store_block_f32::<S, B>(simd, op, c, r + 1, col, x1);
+        r += 2;
+    }
+    if r < n {
+        let mut x0 = init_block_f32::<S, B>(simd, op, c, r, col);
+        let a0 = &op.a[r * op.lda..r * op.lda + k];
+        for (i, &av) in a0.iter().enumerate() {
+            let s0 = simd.splat_f32s(av);
+            let o = i * op.ldb + col;
+            let (bh, _) = S::as_simd_f32s(&op.b[o..o + B * lanes]);
+            for j in 0..B {
+                x0[j] = simd.mul_add_f32s(s0, bh[j], x0[j]);
+            }
+        }
+        store_block_f32::<S, B>(simd, op, c, r, col, x0);
+    }
+}
+
+impl pulp::WithSimd for SimdGemmF32<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, simd: S) {
+        let SimdGemmF32 { op, m, c } = self;
+        let lanes = S::F32_LANES;
+        let nv = m / lanes;
+        let m_full = nv * lanes;
+        let mut v0 = 0;
+        while v0 < nv {
+            let nb = (nv - v0).min(NB);
+            let col = v0 * lanes;
+            match nb {
+                4 => column_block_f32::<S, 4>(simd, &op, c, col),
+                3 => column_block_f32::<S, 3>(simd, &op, c, col),
+                2 => column_block_f32::<S, 2>(simd, &op, c, col),
+                _ => column_block_f32::<S, 1>(simd, &op, c, col),
+            }
+            v0 += nb;
+        }
+        for r in 0..op.n {
+            for col in m_full..m {
+                let mut acc = match op.init {
+                    InitF32::Accumulate => c[r * op.ldc + col],
+                    InitF32::Row(row) => row[col],
+                };
+                for i in 0..op.k {
+                    acc = op.a[r * op.lda + i].mul_add(op.b[i * op.ldb + col], acc);
+                }
+                // ReLU as in the SIMD blocks: v if v > 0 else 0 (NaN gives 0).
+                c[r * op.ldc + col] = if !op.relu || acc > 0.0 { acc } else { 0.0 };
+            }
+        }
+    }
+}
+
+/// `C[n x m] = relu?(init + A[n x k] * B[k x m])` in f32, row-major with the given strides, on
+/// `pulp`'s runtime-dispatched SIMD (16 lanes on AVX-512 against 8 for f64). Every output
+/// element is one chain of fused multiply-adds from its initial value, so the result is the
+/// same on every instruction set. Used by [`crate::decoder::Decoder::forward_f32`].
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_f32(
+    n: usize,
+    k: usize,
+    m: usize,
+    a: &[f32],
+    lda: usize,
+    b: &[f32],
+    ldb: usize,
+    c: &mut [f32],
+    ldc: usize,
+    init: InitF32,
+    relu: bool,
+) {
+    if n == 0 || m == 0 {
+        return;
+    }
+    let op = OperandsF32 {
+        n,
+        k,
+        a,
+        lda,
+        b,
+        ldb,
+        ldc,
+        init,
+        relu,
+    };
+    pulp::Arch::new().dispatch(SimdGemmF32 { op, m, c });
+}
+
 /// `C[m x k] += A[n x m]^T * B[n x k]` (weight gradients), row-major with strides.
 #[allow(clippy::too_many_arguments)]
 pub fn gemm_tn_acc(
@@ -392,6 +603,34 @@ pub fn gemm_tn_acc(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn f32_product_matches_the_naive_one() {
+        // 11 rows: blocks of four, a pair and a single row; 37 columns: full vectors plus a
+        // scalar tail on every instruction set.
+        let (n, k, m) = (11, 6, 37);
+        let a: Vec<f32> = (0..n * k).map(|i| ((i * 37 % 11) as f32) - 5.0).collect();
+        let b: Vec<f32> = (0..k * m)
+            .map(|i| ((i * 13 % 7) as f32) * 0.5 - 1.0)
+            .collect();
+        let bias: Vec<f32> = (0..m).map(|j| j as f32 * 0.25 - 4.0).collect();
+        let mut c = vec![7.0f32; n * m];
+        gemm_f32(n, k, m, &a, k, &b, m, &mut c, m, InitF32::Row(&bias), true);
+        for r in 0..n {
+            for j in 0..m {
+                let v: f32 = bias[j] + (0..k).map(|i| a[r * k + i] * b[i * m + j]).sum::<f32>();
+                assert!((c[r * m + j] - v.max(0.0)).abs() < 1e-4, "{r} {j}");
+            }
+        }
+        let c0 = c.clone();
+        gemm_f32(n, k, m, &a, k, &b, m, &mut c, m, InitF32::Accumulate, false);
+        for r in 0..n {
+            for j in 0..m {
+                let v: f32 = (0..k).map(|i| a[r * k + i] * b[i * m + j]).sum();
+                assert!((c[r * m + j] - c0[r * m + j] - v).abs() < 1e-4);
+            }
+        }
+    }
 
     #[test]
     fn backends_agree_with_naive_product() {

@@ -46,7 +46,7 @@
 //! samples behind it, which neither the refinement nor the rendering use, are never
 //! evaluated (the same values bit for bit, about 28 % fewer decoder rows at Q = 5).
 
-use crate::decoder::Workspace;
+use crate::decoder::{Workspace, WorkspaceF32};
 use crate::model::ShapeModel;
 use crate::pose::Similarity;
 use crate::rays::{Ray, ViewSampling};
@@ -183,6 +183,8 @@ pub struct Objective {
     down: [f64; 3],
     n_samples: usize,
     ws: Workspace,
+    /// The f32 pass of the coarse sampling's ray samples.
+    ws32: WorkspaceF32,
     // --- State of the last evaluation.
     pose: Similarity,
     latent: Vec<f64>,
@@ -276,6 +278,7 @@ impl Objective {
             down: [0.0, 1.0, 0.0],
             n_samples: 2,
             ws: model.decoder.workspace(CHUNK),
+            ws32: model.decoder.workspace_f32(CHUNK),
             pose: Similarity::identity(),
             latent: vec![0.0; d],
             code: vec![0.0; d],
@@ -435,11 +438,25 @@ impl Objective {
     /// SDF values of `q_batch[..n]` into `s_batch[..n]` in chunks; with `jac`, also the
     /// per-row ds/dz (into `jz`, row stride d) and ds/dq (into `jx`).
     fn run_decoder(&mut self, model: &ShapeModel, n: usize, jac: bool) {
+        self.run_decoder_in(model, n, jac, false);
+    }
+
+    /// [`Objective::run_decoder`]; with `f32` (no Jacobians) the forward pass in f32
+    /// ([`crate::decoder::Decoder::forward_f32`]).
+    fn run_decoder_in(&mut self, model: &ShapeModel, n: usize, jac: bool, f32: bool) {
         let d = self.d;
         let mut start = 0;
         while start < n {
             let end = (start + CHUNK).min(n);
             let m = end - start;
+            if f32 && !jac {
+                model
+                    .decoder
+                    .forward_f32(&self.q_batch[start..end], &self.code, &mut self.ws32);
+                self.s_batch[start..end].copy_from_slice(self.ws32.sdf());
+                start = end;
+                continue;
+            }
             model
                 .decoder
                 .forward(&self.q_batch[start..end], &self.code, &mut self.ws);
@@ -737,9 +754,12 @@ impl Objective {
         self.slot_batch.push((r * self.n_samples + i) as u32);
     }
 
+    /// Evaluates the pushed samples into `s_slots`: in f32 for [`Sampling::Coarse`] (its
+    /// samples only decide emptiness and the band; the Jacobian rows are f64).
     fn flush_slots(&mut self, model: &ShapeModel) {
         let n = self.q_batch.len();
-        self.run_decoder(model, n, false);
+        let f32 = matches!(self.opts.sampling, Sampling::Coarse { .. });
+        self.run_decoder_in(model, n, false, f32);
         for k in 0..n {
             self.s_slots[self.slot_batch[k] as usize] = self.s_batch[k];
         }

@@ -381,3 +381,27 @@ fn flow_inversion_round_trips_to_1e10_in_few_newton_steps() {
         assert!(total.max_evaluations < 40, "{total:?}");
     }
 }
+
+/// The f32 forward pass of the shipped NF decoder (the coarse ray sampling's) agrees with the
+/// f64 pass to 1e-5 at points in the unit ball, near and away from the surface.
+#[test]
+fn f32_forward_agrees_with_f64() {
+    let model = nfslam_shape::ShapeModel::load(&nfslam_shape::ShapeModel::default_nf_path())
+        .expect("shipped NF weights");
+    let d = &model.decoder;
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let pts: Vec<[f64; 3]> = (0..777).map(|_| rand_vec::<3>(&mut rng, 0.57)).collect();
+    let z = &model.codes[2];
+    let mut ws = d.workspace(pts.len());
+    d.forward(&pts, z, &mut ws);
+    let mut ws32 = d.workspace_f32(pts.len());
+    d.forward_f32(&pts, z, &mut ws32);
+    let worst = ws
+        .sdf()
+        .iter()
+        .zip(ws32.sdf())
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    assert!(worst < 1e-5, "f32 differs by {worst}");
+    assert!(ws.sdf().iter().any(|&s| s < 0.0) && ws.sdf().iter().any(|&s| s > 0.0));
+}
