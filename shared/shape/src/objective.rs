@@ -44,7 +44,10 @@
 //! band. The coarse pass itself marches front to back (all rays' next coarse samples in one
 //! decoder batch per wave) and stops a ray at its first occupied coarse sample, so the coarse
 //! samples behind it, which neither the refinement nor the rendering use, are never
-//! evaluated (the same values bit for bit, about 28 % fewer decoder rows at Q = 5).
+//! evaluated (the same values bit for bit, about 28 % fewer decoder rows at Q = 5). The
+//! coarse mode's samples go through the decoder's f32 forward pass
+//! ([`crate::decoder::Decoder::forward_f32`], within about 1e-6 of f64): they only decide
+//! emptiness and the band; the surface points and every Jacobian row are evaluated in f64.
 
 use crate::decoder::{Workspace, WorkspaceF32};
 use crate::model::ShapeModel;
@@ -101,7 +104,8 @@ pub enum Sampling {
     All,
     /// Every sample inside the unit sphere, Jacobians in the band only.
     Band,
-    /// Coarse pass every `stride` samples, refinement near the surface, Jacobians in the band.
+    /// Coarse pass every `stride` samples, refinement near the surface (both in f32),
+    /// Jacobians in the band.
     Coarse {
         /// Coarse stride (samples).
         stride: usize,
