@@ -238,7 +238,11 @@ pub fn sim_base(frames: usize) -> PathBuf {
 /// times, poses) driving the `base` rendered frames forward, then back, then forward again:
 /// long sequences for the cost of a short render. Returns `dir`.
 pub fn ping_pong_sequence(dir: &Path, base: usize, frames: usize) -> PathBuf {
-    let src = sim_base(base);
+    ping_pong_from(&sim_base(base), dir, base, frames)
+}
+
+/// [`ping_pong_sequence`] from the `base` frames of the sequence `src`.
+fn ping_pong_from(src: &Path, dir: &Path, base: usize, frames: usize) -> PathBuf {
     for sub in ["image_0", "image_1", "instance_0"] {
         std::fs::create_dir_all(dir.join(sub)).unwrap();
     }
@@ -261,6 +265,68 @@ pub fn ping_pong_sequence(dir: &Path, base: usize, frames: usize) -> PathBuf {
     nfslam_kitti::write_times(&dir.join("times.txt"), &times).unwrap();
     nfslam_kitti::write_poses(&dir.join("poses.txt"), &out_poses).unwrap();
     dir.to_path_buf()
+}
+
+/// [`ping_pong_sequence`] at half resolution (every image and instance map 2x2-downsampled,
+/// the calibration scaled with it): the same street for about a quarter of the front-end's
+/// work, so that long sequences fit a debug-build test. Returns `dir`.
+pub fn ping_pong_sequence_half(dir: &Path, base: usize, frames: usize) -> PathBuf {
+    let src = sim_base(base);
+    let half = dir.join("half-base");
+    for sub in ["image_0", "image_1", "instance_0"] {
+        std::fs::create_dir_all(half.join(sub)).unwrap();
+    }
+    let mut size = None;
+    for j in 0..base {
+        for sub in ["image_0", "image_1"] {
+            let img = nfslam_kitti::read_grey_png(&src.join(format!("{sub}/{j:06}.png"))).unwrap();
+            let (w, h) = (img.width / 2, img.height / 2);
+            let mut out = GreyImage::new(w, h);
+            for y in 0..h {
+                for x in 0..w {
+                    let sum: u32 = [(0, 0), (1, 0), (0, 1), (1, 1)]
+                        .iter()
+                        .map(|(dx, dy)| img.get(2 * x + dx, 2 * y + dy) as u32)
+                        .sum();
+                    out.set(x, y, ((sum + 2) / 4) as u8);
+                }
+            }
+            size = Some((img.width, img.height));
+            nfslam_kitti::write_grey_png(&half.join(format!("{sub}/{j:06}.png")), &out).unwrap();
+        }
+        let mask = src.join(format!("instance_0/{j:06}.png"));
+        if mask.is_file() {
+            let m = nfslam_kitti::read_mots_png(&mask).unwrap();
+            let mut out = nfslam_kitti::InstanceMap::new(m.width / 2, m.height / 2);
+            for y in 0..out.height {
+                for x in 0..out.width {
+                    out.data[(y * out.width + x) as usize] = m.get(2 * x, 2 * y);
+                }
+            }
+            nfslam_kitti::write_mots_png(&half.join(format!("instance_0/{j:06}.png")), &out)
+                .unwrap();
+        }
+    }
+    let (w, h) = size.expect("a base frame");
+    let cam = nfslam_kitti::Calib::read(&src.join("calib.txt"))
+        .unwrap()
+        .stereo_camera(w, h)
+        .unwrap();
+    // Pixel centres: x_half + 0.5 = (x + 0.5) / 2.
+    let scaled = StereoCamera {
+        width: w / 2,
+        height: h / 2,
+        fx: cam.fx / 2.0,
+        fy: cam.fy / 2.0,
+        cx: (cam.cx + 0.5) / 2.0 - 0.5,
+        cy: (cam.cy + 0.5) / 2.0 - 0.5,
+        baseline: cam.baseline,
+    };
+    nfslam_kitti::Calib::from_camera(&scaled, None)
+        .write(&half.join("calib.txt"))
+        .unwrap();
+    std::fs::copy(src.join("poses.txt"), half.join("poses.txt")).unwrap();
+    ping_pong_from(&half, dir, base, frames)
 }
 
 /// `deploy/default.toml` with textual replacements applied (each must match), written into

@@ -296,20 +296,25 @@ fn beat_loop(
         })?;
         Ok(())
     };
+    // The next beat is due one period after the previous one *started*: a publish held up by
+    // a frozen reader of health (up to the topic's delivery timeout, after which its copy is
+    // dropped) does not stretch the cadence the watchdog sees to period + timeout.
     let mut next = Instant::now();
     loop {
         let wait = next.saturating_duration_since(Instant::now());
         match requests.recv_timeout(wait) {
             Ok(Request::Now(answer)) => {
+                let started = Instant::now();
                 let _ = answer.send(publish(publisher).map_err(|e| e.to_string()));
-                next = Instant::now() + period;
+                next = started + period;
             }
             Ok(Request::Stop) | Err(mpsc::RecvTimeoutError::Disconnected) => return,
             Err(mpsc::RecvTimeoutError::Timeout) => {
+                let started = Instant::now();
                 if let Err(e) = publish(publisher) {
                     tracing::warn!("heartbeat not sent: {e}");
                 }
-                next = Instant::now() + period;
+                next = started + period;
             }
         }
     }
