@@ -275,3 +275,54 @@ fn a_busy_reader_not_yet_attached_loses_nothing() {
     assert_eq!(reader.join().unwrap(), vec![0, 1, 2, 3, 4, 5]);
     assert_eq!(bus.activity().undelivered_count(), 0);
 }
+
+/// A reader of health that stops reading (a frozen process) holds every heartbeat up to the
+/// topic's delivery timeout (1 s); the beats still come once per second to the other readers
+/// (the launcher's watchdog), since the next beat is due one period after the previous one
+/// started, not after it was delivered.
+#[test]
+fn heartbeats_keep_their_cadence_while_a_health_reader_is_frozen() {
+    use nfslam_bus::runtime::Heartbeat;
+    use nfslam_msgs::markers::HealthTopic;
+    let p = prefix("cadence");
+    let frozen_bus = Bus::new(&p, "frozen").unwrap();
+    let one = TopicOptions {
+        subscriber_buffer: 1,
+        ..TopicOptions::for_topic(<HealthTopic as nfslam_msgs::Topic>::INFO)
+    };
+    let frozen = Subscriber::<HealthTopic>::new(&frozen_bus, &one).unwrap();
+    let reader_bus = Bus::new(&p, "watchdog").unwrap();
+    let reader = Subscriber::<HealthTopic>::with_defaults(&reader_bus).unwrap();
+    let bus = Bus::new(&p, "service").unwrap();
+    let _heartbeat = Heartbeat::new(&bus, "service").unwrap();
+    // The frozen reader takes the first beat (so it is attached), then never reads again.
+    let t = Instant::now();
+    while frozen.try_recv().unwrap().is_none() {
+        assert!(t.elapsed() < Duration::from_secs(10), "no first beat");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let mut at = Vec::new();
+    let start = Instant::now();
+    while start.elapsed() < Duration::from_secs(8) {
+        if reader
+            .recv_timeout(Duration::from_millis(50))
+            .unwrap()
+            .is_some()
+        {
+            at.push(Instant::now());
+        }
+    }
+    // From the third beat on, every beat waits the full second for the frozen reader.
+    let gaps: Vec<f64> = at
+        .windows(2)
+        .skip(2)
+        .map(|w| (w[1] - w[0]).as_secs_f64())
+        .collect();
+    assert!(gaps.len() >= 4, "too few beats: {gaps:?}");
+    let widest = gaps.iter().cloned().fold(0.0, f64::max);
+    assert!(
+        widest < 1.6,
+        "beats {gaps:?} s apart: held up beyond their cadence"
+    );
+    drop(frozen);
+}
