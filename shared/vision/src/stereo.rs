@@ -6,9 +6,15 @@
 //!    its own and `u_R` in `[u_L - bf / b, u_L]` (minimum depth = baseline) give the best Hamming
 //!    distance (below `TH_HIGH = 100`, first strict minimum in right-keypoint order); it is kept
 //!    when below `(TH_HIGH + TH_LOW) / 2 = 75`.
-//! 3. Sub-pixel refinement at the left keypoint's level: SAD of 11x11 patches (each patch minus
-//!    its centre pixel) over shifts `-5..=5`, rejecting a minimum at either end, a parabola
-//!    through the three SADs around the minimum (`|delta| <= 1`), back to level 0.
+//! 3. Sub-pixel refinement at the left keypoint's level: SAD of 11x11 patches over shifts
+//!    `-5..=5`, each pair of patches compared after removing their mean difference (zero-mean
+//!    SAD), rejecting a minimum at either end, a parabola through the three SADs around the
+//!    minimum (`|delta| <= 1`), back to level 0. ORB-SLAM2 subtracts each patch's centre pixel
+//!    instead: the centre pixel's noise and its intensity gradient then change the whole curve
+//!    from one shift to the next. On the sim's rendered truth (highway, 30 frames) that put the
+//!    spread (1.4826 MAD) of the disparity error at 0.50-0.56 px for disparities of 1-30 px,
+//!    against 0.18-0.34 px with the window means, and the noise of far points' disparities is
+//!    what shortened the highway trajectory (README, "Real KITTI and far depth").
 //! 4. Disparity in `[0, bf / b)` (0 becomes 0.01), depth `bf / d`.
 //! 5. Outliers: matches whose SAD is at least `1.5 * 1.4 * median` SAD are removed.
 //!
@@ -331,11 +337,11 @@ const W: i32 = 5;
 /// Half-range of the SAD search.
 const L: i32 = 5;
 
-/// Step 3's SAD curve: for each shift `inc` in `-L..=L`, the SAD of the 11x11 left patch
-/// around `(su_l, sv_l)` minus its centre pixel and the right patch around `(su_r0 + inc, sv_l)`
-/// minus its centre; returns the curve, its minimum and the first shift attaining it. In 16-bit
-/// lanes (one row of 11 differences padded to 16 and masked; a sum is at most 11 * 11 * 510).
-/// The caller checks the windows lie inside both images.
+/// Step 3's SAD curve: for each shift `inc` in `-L..=L`, the zero-mean SAD of the 11x11 left
+/// patch around `(su_l, sv_l)` and the right patch around `(su_r0 + inc, sv_l)`: the sum over
+/// the window of `|121 (l - r) - (sum_l - sum_r)|` (exact in integers: 121 times the SAD of the
+/// patches minus their means; at most 121 * 121 * 510); returns the curve, its minimum and the
+/// first shift attaining it. The caller checks the windows lie inside both images.
 fn sad_curve(
     img_l: &nfslam_geometry::GreyImage,
     img_r: &nfslam_geometry::GreyImage,
@@ -348,37 +354,49 @@ fn sad_curve(
     let sl = img_l.stride as usize;
     let sr = img_r.stride as usize;
     let (su_l, sv_l, su_r0) = (su_l as usize, sv_l as usize, su_r0 as usize);
-    let cl = img_l.data[sv_l * sl + su_l] as i16;
-    // Left rows minus the left centre (lanes >= 11 zero), right rows over every shift's window.
+    // Left rows and the right rows over every shift's window (lanes >= 11 of the left zero); the
+    // means come off in the differences below.
     let mut lrows = [[0i16; 16]; N];
     let mut rrows = [[0i16; 32]; N];
+    let mut sum_l = 0i32;
     for (dy, (lr, rr)) in lrows.iter_mut().zip(rrows.iter_mut()).enumerate() {
         let y = sv_l + dy - W as usize;
         let l0 = y * sl + su_l - W as usize;
         for (o, &p) in lr.iter_mut().zip(&img_l.data[l0..l0 + N]) {
-            *o = p as i16 - cl;
+            *o = p as i16;
+            sum_l += p as i32;
         }
         let r0 = y * sr + su_r0 - (L + W) as usize;
         for (o, &p) in rr.iter_mut().zip(&img_r.data[r0..r0 + N + S - 1]) {
             *o = p as i16;
         }
     }
-    let mask: [i16; 16] = std::array::from_fn(|i| if i < N { -1 } else { 0 });
+    // Column sums of the right rows, for each shift's window sum.
+    let mut col_r = [0i32; 32];
+    for rr in &rrows {
+        for (c, &v) in col_r.iter_mut().zip(rr.iter()) {
+            *c += v as i32;
+        }
+    }
+    let area = (N * N) as i32;
+    let mask: [i32; 16] = std::array::from_fn(|i| if i < N { -1 } else { 0 });
     let mut dists = [0i32; S];
     let mut best_sad = i32::MAX;
     let mut best_inc = 0i32;
     for (k, dist) in dists.iter_mut().enumerate() {
-        // Right centre pixel of this shift: row `W` of the window, column `k + W`.
-        let cr = rrows[W as usize][k + W as usize];
-        let mut acc = [0i16; 16];
+        let sum_r: i32 = col_r[k..k + N].iter().sum();
+        // Differences scaled by the window area, minus the windows' mean difference (exact).
+        let diff = sum_l - sum_r;
+        // In 16 lanes (one row of 11 differences padded to 16 and masked), 32-bit.
+        let mut acc = [0i32; 16];
         for (lr, rr) in lrows.iter().zip(&rrows) {
             let r: &[i16; 16] = rr[k..k + 16].try_into().expect("16 lanes");
             for i in 0..16 {
-                let d = lr[i] - (r[i] - cr);
-                acc[i] += d.max(-d) & mask[i];
+                let d = area * (lr[i] as i32 - r[i] as i32) - diff;
+                acc[i] += d.abs() & mask[i];
             }
         }
-        let sad: i32 = acc.iter().map(|&v| v as i32).sum();
+        let sad: i32 = acc.iter().sum();
         *dist = sad;
         let inc = k as i32 - L;
         if sad < best_sad {
