@@ -72,7 +72,9 @@ pub struct TrackerParams {
     /// 0.86 % / -2.5 %, 1000 0.49 % / -1.7 %, all 0.52 % / -1.8 %), while street scenes drift
     /// less with 100 (rendered loop without loop closing 0.051 m instead of 0.156 m, with it
     /// 0.078 m instead of 0.087 m; kitti-06 0.031 m instead of 0.053 m). A rule adapting to
-    /// the close points (ORB-SLAM2 counts tracked points in the 100) is open.
+    /// the close points (ORB-SLAM2 counts tracked points in the 100) is open. Figures above with
+    /// ORB-SLAM2's centre-pixel SAD; with the zero-mean SAD (24 December) the highway gives ATE
+    /// / length 0.96 % / -3.1 % (100), 0.72 % / -2.5 % (300), 0.23 % / -0.72 % (1000).
     pub min_new_points: usize,
     /// Whether loop closing runs after each keyframe.
     pub loop_closing: bool,
