@@ -124,7 +124,7 @@ fn highway_closes_no_false_loop() {
 /// with the centre-pixel SAD, whose noise on far points shortened the highway trajectory).
 #[test]
 #[ignore]
-fn disparity_bias_is_at_most_005_px_in_every_bin() {
+fn disparity_bias_is_at_most_005_px_below_30_px_and_01_px_above() {
     for preset in ["highway", "kitti-like"] {
         let r =
             nfslam_slam::sim_eval::disparity::measure_preset(preset, 1, 30, 10, |_, _| {}).unwrap();
