@@ -111,20 +111,18 @@ fn highway_closes_no_false_loop() {
 }
 
 /// The front-end's stereo disparities against the rendered truth: the signed bias (median of
-/// the matches within 1 px) is at most 0.05 px in every bin below 30 px with enough matches, on
-/// the highway and the street (30 frames each, every 10th: fewer frames leave the bias of the
-/// near bins to a few surfaces; with 10 frames it read +0.06 / +0.09 px, with 30 +0.04 / +0.04).
-/// Over 30 px (closer than 13 m: mostly the road right in front of the car, slanted so steeply
-/// that the disparity changes by several pixels across an 11-row window) the errors are
-/// bimodal at about +-0.7 px per octave (half-pixel failures of the sub-pixel fit on a
-/// flat-bottomed SAD curve), and the median of the bin is set by their balance: +0.038 px with
-/// ORB-SLAM2's centre-pixel SAD, -0.066 px with the zero-mean SAD that cut the spread of every
-/// other highway bin 1.6-3x; the bound there is 0.1 px (at 30 px and more, under 0.35 % of the depth).
-/// The spread (1.4826 MAD) is at most 0.4 px below 30 px (it was 0.50-0.56 px on the highway
-/// with the centre-pixel SAD, whose noise on far points shortened the highway trajectory).
+/// the matches within 1 px) is at most 0.05 px in every bin with enough matches, on the highway
+/// and the street (30 frames each, every 10th: fewer frames leave the bias of the near bins to
+/// a few surfaces; with 10 frames it read +0.06 / +0.09 px, with 30 +0.04 / +0.04). Over 30 px
+/// (closer than 13 m: mostly the road right in front of the car, slanted so steeply that the
+/// disparity changes by several pixels across an 11-row window) the unweighted window's errors
+/// were bimodal at about +-0.7 px per octave and the bin read -0.066 px; the triangular row
+/// weights of the SAD brought it to -0.040 px. The spread (1.4826 MAD) is at most 0.4 px below
+/// 30 px and 0.6 px above (it was 0.50-0.56 px below 30 px on the highway with ORB-SLAM2's
+/// centre-pixel SAD, whose noise on far points shortened the highway trajectory).
 #[test]
 #[ignore]
-fn disparity_bias_is_at_most_005_px_below_30_px_and_01_px_above() {
+fn disparity_bias_is_at_most_005_px_in_every_bin() {
     for preset in ["highway", "kitti-like"] {
         let r =
             nfslam_slam::sim_eval::disparity::measure_preset(preset, 1, 30, 10, |_, _| {}).unwrap();
@@ -137,23 +135,21 @@ fn disparity_bias_is_at_most_005_px_below_30_px_and_01_px_above() {
         let mut measured = 0;
         for b in r.bins.iter().filter(|b| b.inliers >= 100) {
             measured += 1;
-            let bound = if b.from_px >= 30.0 { 0.1 } else { 0.05 };
             assert!(
-                b.bias_median_px.abs() <= bound,
+                b.bias_median_px.abs() <= 0.05,
                 "{preset}: bias {:+.4} px in the {}-{} px bin",
                 b.bias_median_px,
                 b.from_px,
                 b.to_px
             );
-            if b.from_px < 30.0 {
-                assert!(
-                    b.mad_px <= 0.4,
-                    "{preset}: spread {:.3} px in the {}-{} px bin",
-                    b.mad_px,
-                    b.from_px,
-                    b.to_px
-                );
-            }
+            let spread = if b.from_px >= 30.0 { 0.6 } else { 0.4 };
+            assert!(
+                b.mad_px <= spread,
+                "{preset}: spread {:.3} px in the {}-{} px bin",
+                b.mad_px,
+                b.from_px,
+                b.to_px
+            );
         }
         // The street has no 1-3 px matches to speak of; the motorway has all four bins.
         assert!(

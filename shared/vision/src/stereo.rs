@@ -8,7 +8,7 @@
 //!    when below `(TH_HIGH + TH_LOW) / 2 = 75`.
 //! 3. Sub-pixel refinement at the left keypoint's level: SAD of 11x11 patches over shifts
 //!    `-5..=5`, each pair of patches compared after removing their mean difference (zero-mean
-//!    SAD), rejecting a minimum at either end, a parabola through the three SADs around the
+//!    SAD), the rows weighted triangularly (centre row most, see `ROW_WEIGHTS`), rejecting a minimum at either end, a parabola through the three SADs around the
 //!    minimum (`|delta| <= 1`), back to level 0. ORB-SLAM2 subtracts each patch's centre pixel
 //!    instead: the centre pixel's noise and its intensity gradient then change the whole curve
 //!    from one shift to the next. On the sim's rendered truth (highway, 30 frames) that put the
@@ -336,11 +336,20 @@ fn remove_outliers(
 const W: i32 = 5;
 /// Half-range of the SAD search.
 const L: i32 = 5;
+/// Weights of the window's rows in the SAD, triangular (centre row 6, outer rows 1). On a
+/// surface slanted away from the camera (the road ahead) the disparity changes by about
+/// `b / h` = 0.33 px per row, 3.6 px across 11 rows, and the rows farther up (finer texture)
+/// pull the minimum towards smaller disparities; weighting the rows near the keypoint more
+/// cut the highway's >30 px bias from -0.066 to -0.040 px and its spread from 0.73 to 0.55 px,
+/// and the spread of every other bin, on the sim's rendered truth (README, "Real KITTI and far
+/// depth").
+const ROW_WEIGHTS: [i32; 11] = [1, 2, 3, 4, 5, 6, 5, 4, 3, 2, 1];
 
 /// Step 3's SAD curve: for each shift `inc` in `-L..=L`, the zero-mean SAD of the 11x11 left
 /// patch around `(su_l, sv_l)` and the right patch around `(su_r0 + inc, sv_l)`: the sum over
-/// the window of `|121 (l - r) - (sum_l - sum_r)|` (exact in integers: 121 times the SAD of the
-/// patches minus their means; at most 121 * 121 * 510); returns the curve, its minimum and the
+/// the window of `ROW_WEIGHTS[row] * |121 (l - r) - (sum_l - sum_r)|` (exact in integers: 121
+/// times the row-weighted SAD of the patches minus their means; at most 36 * 11 * 121 * 510);
+/// returns the curve, its minimum and the
 /// first shift attaining it. The caller checks the windows lie inside both images.
 fn sad_curve(
     img_l: &nfslam_geometry::GreyImage,
@@ -389,11 +398,11 @@ fn sad_curve(
         let diff = sum_l - sum_r;
         // In 16 lanes (one row of 11 differences padded to 16 and masked), 32-bit.
         let mut acc = [0i32; 16];
-        for (lr, rr) in lrows.iter().zip(&rrows) {
+        for ((lr, rr), &w) in lrows.iter().zip(&rrows).zip(ROW_WEIGHTS.iter()) {
             let r: &[i16; 16] = rr[k..k + 16].try_into().expect("16 lanes");
             for i in 0..16 {
                 let d = area * (lr[i] as i32 - r[i] as i32) - diff;
-                acc[i] += d.abs() & mask[i];
+                acc[i] += w * (d.abs() & mask[i]);
             }
         }
         let sad: i32 = acc.iter().sum();

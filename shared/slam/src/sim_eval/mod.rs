@@ -279,7 +279,7 @@ pub fn write_trajectory(path: &Path, poses: &[Se3]) -> Result<(), SimEvalError> 
 
 /// The cache's format tag; bumped when the front-end's output changes, so that stale caches are
 /// re-extracted instead of read (02: zero-mean SAD in the stereo refinement, 24 December).
-const CACHE_MAGIC: &[u8; 8] = b"NFSOBS02";
+const CACHE_MAGIC: &[u8; 8] = b"NFSOBS03";
 
 /// Writes observations to a binary cache file (little endian; a format tag first).
 pub fn write_observations(path: &Path, obs: &[FrameObservation]) -> Result<(), SimEvalError> {
