@@ -12,7 +12,8 @@
 //!
 //! A pair is admissible when the classes agree and either the vote test passes (and the
 //! instance is within `max_vote_distance` of the object, so points fused across vehicles
-//! cannot jump far), or it is within `near`, or within `track_near` with the same track id.
+//! cannot jump far), or it is within `near` (with a centroid of at least `min_near_positions`
+//! points), or within `track_near` with the same track id.
 //! Admissible pairs are taken greedily by score (votes, then proximity and track agreement;
 //! ties by object then instance index): each object takes at most one instance per keyframe.
 //!
@@ -38,6 +39,9 @@ pub struct AssociationParams {
     pub min_votes: usize,
     /// Instance centroid within this distance of the object's box: associated, metres.
     pub near: f64,
+    /// The `near` test needs a centroid of at least this many positions: the mean of one or two
+    /// points (often an occluder's edge inside the mask) does not place a vehicle.
+    pub min_near_positions: usize,
     /// The same, with the same detector track id, metres.
     pub track_near: f64,
     /// Votes from an object farther than this are ignored, metres.
@@ -53,6 +57,7 @@ impl Default for AssociationParams {
         Self {
             min_votes: 3,
             near: 0.8,
+            min_near_positions: 5,
             track_near: 2.0,
             max_vote_distance: 3.0,
             min_box_overlap: 0.5,
@@ -136,7 +141,7 @@ pub fn associate(
                 .map_or(f64::INFINITY, |x| c.reference.distance(&x));
             let track = inst.track_id != 0 && inst.track_id == c.last_track_id;
             let by_votes = v >= params.min_votes && 2 * v >= total && d <= params.max_vote_distance;
-            let by_near = d <= params.near;
+            let by_near = d <= params.near && inst.positions.len() >= params.min_near_positions;
             let by_track = track && d <= params.track_near;
             if !(by_votes || by_near || by_track) {
                 continue;
@@ -280,7 +285,7 @@ mod tests {
             keypoints: vec![],
             all_points: points.clone(),
             points,
-            positions: vec![],
+            positions: vec![Vector3::from(centroid); 8],
             median_depth: Some(10.0),
             window: Some((9.0, 11.0)),
             centroid: Some(Vector3::from(centroid)),
@@ -345,6 +350,20 @@ mod tests {
         let mut no_track = edge;
         no_track.track_id = 0;
         assert!(associate(&[no_track], &cands, &owner, &p).0.is_empty());
+        // A centroid of two points (an occluder's edge inside the mask) inside object 1's box
+        // does not take the instance, the same centroid from eight points does; with the
+        // instance's track id (object 2's, 1.3 m from its box) it goes to object 2.
+        let mut thin = inst(vec![203], [1.7, 0.8, 10.0], 0);
+        thin.positions.truncate(2);
+        assert!(
+            associate(std::slice::from_ref(&thin), &cands, &owner, &p)
+                .0
+                .is_empty()
+        );
+        thin.track_id = 8;
+        let (m, _) = associate(std::slice::from_ref(&thin), &cands, &owner, &p);
+        assert_eq!(m.len(), 1);
+        assert_eq!(m[0].object, 2);
         // Votes from an object far away (points fused across vehicles) are ignored.
         let jump = inst(vec![11, 12, 13, 14], [5.0, 0.8, 20.0], 0);
         assert!(associate(&[jump], &cands, &owner, &p).0.is_empty());

@@ -773,7 +773,8 @@ impl ObjectMap {
                     let by_votes = votes >= a.min_votes
                         && 2 * votes >= s.points.len()
                         && d <= a.max_vote_distance;
-                    (by_votes || d <= a.near)
+                    let by_near = d <= a.near && s.positions.len() >= a.min_near_positions;
+                    (by_votes || by_near)
                         .then(|| (votes as f64 + 5.0 * (a.track_near - d).max(0.0), s))
                 })
                 .max_by(|x, y| x.0.total_cmp(&y.0).then(y.1.index.cmp(&x.1.index)));

@@ -598,7 +598,11 @@ fn describe(s: &Sequence, out: &Outcome, car: u32) -> String {
     for (id, e) in &out.objects {
         let mine: Vec<u64> = e.obs.iter().filter(|x| x.1 == car).map(|x| x.0).collect();
         if !mine.is_empty() {
-            t += &format!("; object {id} holds frames {mine:?} of {}", e.obs.len());
+            let others: Vec<(u64, u32)> = e.obs.iter().filter(|x| x.1 != car).copied().collect();
+            t += &format!(
+                "; object {id} holds frames {mine:?} of {} (others: (frame, car) {others:?})",
+                e.obs.len()
+            );
         }
     }
     t
