@@ -33,6 +33,11 @@ fn enc_err(path: &Path) -> impl Fn(png::EncodingError) -> KittiError + '_ {
     }
 }
 
+/// The most decoded bytes a PNG may hold (256 MiB: a KITTI frame is 0.47 MB, an 8K one 33 MB).
+/// A header claiming more is refused before anything that size is allocated: a crafted 192-byte
+/// file of 16 x 4 294 967 041 pixels made the reader allocate 64 GiB (found by cargo-fuzz).
+pub const MAX_IMAGE_BYTES: usize = 256 << 20;
+
 /// Decodes a PNG with the expected colour type and bit depth; returns (width, height, bytes).
 fn read_png(
     path: &Path,
@@ -59,6 +64,14 @@ fn read_png(
         path: path.to_path_buf(),
         msg: "image too large".into(),
     })?;
+    if size > MAX_IMAGE_BYTES {
+        return Err(KittiError::Png {
+            path: path.to_path_buf(),
+            msg: format!(
+                "image of {w} x {h} pixels is too large ({size} bytes decoded; at most {MAX_IMAGE_BYTES})"
+            ),
+        });
+    }
     let mut buf = vec![0u8; size];
     let out = reader.next_frame(&mut buf).map_err(png_err(path))?;
     buf.truncate(out.buffer_size());

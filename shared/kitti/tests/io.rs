@@ -222,6 +222,22 @@ fn reads_real_kitti_left_image() {
     assert!(mean > 20.0 && mean < 230.0, "mean {mean}");
 }
 
+/// A 192-byte PNG whose header claims 16 x 4 294 967 041 pixels (found by cargo-fuzz, kept in
+/// `fuzz/regressions/png/`) is refused before its 64 GiB are allocated, with an error naming it.
+#[test]
+fn a_png_claiming_huge_dimensions_is_refused_before_allocating() {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../fuzz/regressions/png/huge-dimensions-oom");
+    let e = read_grey_png(&path).unwrap_err();
+    assert_names(&e, &path);
+    let msg = e.to_string();
+    assert!(
+        msg.contains("too large") && msg.contains("4294967041"),
+        "{msg}"
+    );
+    assert!(read_mots_png(&path).is_err());
+}
+
 #[test]
 fn truncated_and_colour_pngs_are_errors_naming_the_file() {
     let dir = tmp("png-err");
