@@ -6,6 +6,8 @@
 //!   votes for the object that holds it (the object in whose masks it was seen most often);
 //!   an object needs `min_votes` votes and at least half of the instance's votes;
 //! - **3D proximity**: the distance from the instance's 3D centroid to the object's box;
+//! - **2D overlap**: the [`rect_overlap`] of the instance's 2D box with the object's box
+//!   projected into the keyframe and clipped to the image;
 //! - **detector track ids** when present: the same track id as the object's last observation
 //!   relaxes the proximity gate (`track_near` instead of `near`) but never suffices alone:
 //!   real detectors switch ids.
@@ -13,9 +15,15 @@
 //! A pair is admissible when the classes agree and either the vote test passes (and the
 //! instance is within `max_vote_distance` of the object, so points fused across vehicles
 //! cannot jump far), or it is within `near` (with a centroid of at least `min_near_positions`
-//! points), or within `track_near` with the same track id.
-//! Admissible pairs are taken greedily by score (votes, then proximity and track agreement;
-//! ties by object then instance index): each object takes at most one instance per keyframe.
+//! points, [`AssociationParams::near_enough`]), or within `track_near` with the same track id.
+//! The 2D overlap admits nothing in this pass; it only ranks.
+//! Admissible pairs are taken greedily by score (votes, then proximity, 2D overlap and track
+//! agreement; ties by object then instance index): each object takes at most one instance per
+//! keyframe. The 2D term settles what the 3D evidence cannot: of two vehicles parked nose to
+//! tail, the farther one's visible face lies within centimetres of both boxes, so its centroid
+//! is as near to the wrong box as to its own; but its 2D box covers its own object's projection,
+//! not the nearer vehicle's (`overlap_weight`, a full overlap, is worth the whole range of the
+//! proximity term).
 //!
 //! A second pass ([`associate_by_projection`]) takes the instances this 3D evidence leaves
 //! unmatched, typically a car leaving the image at its border, whose mask is a sliver without
@@ -50,6 +58,16 @@ pub struct AssociationParams {
     pub min_box_overlap: f64,
     /// Projection pass: the best object's overlap must beat every other's by this much.
     pub box_overlap_margin: f64,
+    /// First pass: score of a full 2D overlap (scaled by the [`rect_overlap`]).
+    pub overlap_weight: f64,
+}
+
+impl AssociationParams {
+    /// The proximity test: a centroid of at least `min_near_positions` positions within `near`
+    /// of the object (`d` metres).
+    pub fn near_enough(&self, d: f64, positions: usize) -> bool {
+        d <= self.near && positions >= self.min_near_positions
+    }
 }
 
 impl Default for AssociationParams {
@@ -62,6 +80,7 @@ impl Default for AssociationParams {
             max_vote_distance: 3.0,
             min_box_overlap: 0.5,
             box_overlap_margin: 0.15,
+            overlap_weight: 10.0,
         }
     }
 }
@@ -77,6 +96,9 @@ pub struct Candidate {
     pub reference: Reference,
     /// Track id of its last observation (0 = none).
     pub last_track_id: u32,
+    /// Its box projected into the keyframe and clipped to the image, `[u0, v0, u1, v1]`
+    /// (`None`: no box, or not in front of the camera).
+    pub rect: Option<[f64; 4]>,
 }
 
 /// The spatial extent of an object for the proximity test.
@@ -111,13 +133,14 @@ pub struct Match {
     pub distance: f64,
 }
 
-/// Associates instances (of one keyframe) with candidates. `owner` maps a map point to the
-/// object that holds it. Returns the matches (sorted by instance) and the indices of unmatched
-/// instances.
+/// Associates instances (of one keyframe, an image `width` pixels wide) with candidates.
+/// `owner` maps a map point to the object that holds it. Returns the matches (sorted by
+/// instance) and the indices of unmatched instances.
 pub fn associate(
     instances: &[InstanceObservation],
     candidates: &[Candidate],
     owner: &BTreeMap<u64, ObjectId>,
+    width: f64,
     params: &AssociationParams,
 ) -> (Vec<Match>, Vec<usize>) {
     let by_id: BTreeMap<ObjectId, &Candidate> = candidates.iter().map(|c| (c.id, c)).collect();
@@ -141,13 +164,18 @@ pub fn associate(
                 .map_or(f64::INFINITY, |x| c.reference.distance(&x));
             let track = inst.track_id != 0 && inst.track_id == c.last_track_id;
             let by_votes = v >= params.min_votes && 2 * v >= total && d <= params.max_vote_distance;
-            let by_near = d <= params.near && inst.positions.len() >= params.min_near_positions;
+            let by_near = params.near_enough(d, inst.positions.len());
             let by_track = track && d <= params.track_near;
             if !(by_votes || by_near || by_track) {
                 continue;
             }
-            let score =
-                v as f64 + 5.0 * (params.track_near - d).max(0.0) + if track { 3.0 } else { 0.0 };
+            let overlap = c.rect.map_or(0.0, |r| {
+                rect_overlap(&inst.bbox.map(|x| x as f64), &r, width)
+            });
+            let score = v as f64
+                + 5.0 * (params.track_near - d).max(0.0)
+                + params.overlap_weight * overlap
+                + if track { 3.0 } else { 0.0 };
             pairs.push((score, c.id, ii, v, d));
         }
     }
@@ -275,6 +303,9 @@ mod tests {
     use super::*;
     use crate::box3d::Box3;
 
+    /// Image width of the tests.
+    const W: f64 = 1241.0;
+
     fn inst(points: Vec<u64>, centroid: [f64; 3], track: u32) -> InstanceObservation {
         InstanceObservation {
             index: 0,
@@ -310,6 +341,7 @@ mod tests {
             class_id: 1,
             reference: car_box(x),
             last_track_id: track,
+            rect: None,
         }
     }
 
@@ -329,7 +361,7 @@ mod tests {
         let a = inst(vec![3, 11, 12, 13, 14, 15], [2.5, 0.8, 10.0], 0);
         // No shared points, but inside object 1's box.
         let b = inst(vec![100, 101], [0.5, 0.9, 10.2], 0);
-        let (m, un) = associate(&[a.clone(), b.clone()], &cands, &owner, &p);
+        let (m, un) = associate(&[a.clone(), b.clone()], &cands, &owner, W, &p);
         assert_eq!(
             m.iter().map(|x| (x.instance, x.object)).collect::<Vec<_>>(),
             vec![(0, 2), (1, 1)]
@@ -337,44 +369,44 @@ mod tests {
         assert!(un.is_empty());
         // Track ids alone never associate: far away with object 1's track id.
         let far = inst(vec![200], [0.0, 0.8, 30.0], 7);
-        let (m, un) = associate(&[far], &cands, &owner, &p);
+        let (m, un) = associate(&[far], &cands, &owner, W, &p);
         assert!(m.is_empty() && un == vec![0]);
         // A switched track id (object 2's) next to object 1 still goes to object 1.
         let switched = inst(vec![201], [0.3, 0.8, 11.2], 8);
-        let (m, _) = associate(&[switched], &cands, &owner, &p);
+        let (m, _) = associate(&[switched], &cands, &owner, W, &p);
         assert_eq!(m[0].object, 1);
         // Near enough for the track gate only: associated with the track id, not without.
         let edge = inst(vec![202], [-3.3, 0.8, 10.0], 7);
-        let (m, _) = associate(std::slice::from_ref(&edge), &cands, &owner, &p);
+        let (m, _) = associate(std::slice::from_ref(&edge), &cands, &owner, W, &p);
         assert_eq!(m.len(), 1);
         let mut no_track = edge;
         no_track.track_id = 0;
-        assert!(associate(&[no_track], &cands, &owner, &p).0.is_empty());
+        assert!(associate(&[no_track], &cands, &owner, W, &p).0.is_empty());
         // A centroid of two points (an occluder's edge inside the mask) inside object 1's box
         // does not take the instance, the same centroid from eight points does; with the
         // instance's track id (object 2's, 1.3 m from its box) it goes to object 2.
         let mut thin = inst(vec![203], [1.7, 0.8, 10.0], 0);
         thin.positions.truncate(2);
         assert!(
-            associate(std::slice::from_ref(&thin), &cands, &owner, &p)
+            associate(std::slice::from_ref(&thin), &cands, &owner, W, &p)
                 .0
                 .is_empty()
         );
         thin.track_id = 8;
-        let (m, _) = associate(std::slice::from_ref(&thin), &cands, &owner, &p);
+        let (m, _) = associate(std::slice::from_ref(&thin), &cands, &owner, W, &p);
         assert_eq!(m.len(), 1);
         assert_eq!(m[0].object, 2);
         // Votes from an object far away (points fused across vehicles) are ignored.
         let jump = inst(vec![11, 12, 13, 14], [5.0, 0.8, 20.0], 0);
-        assert!(associate(&[jump], &cands, &owner, &p).0.is_empty());
+        assert!(associate(&[jump], &cands, &owner, W, &p).0.is_empty());
         // Each object takes one instance per keyframe: the better one.
-        let (m, un) = associate(&[b.clone(), b], &cands, &owner, &p);
+        let (m, un) = associate(&[b.clone(), b], &cands, &owner, W, &p);
         assert_eq!(m.len(), 1);
         assert_eq!(un.len(), 1);
         // Classes must agree.
         let mut ped = a;
         ped.class_id = 2;
-        assert!(associate(&[ped], &cands, &owner, &p).0.is_empty());
+        assert!(associate(&[ped], &cands, &owner, W, &p).0.is_empty());
     }
 
     #[test]

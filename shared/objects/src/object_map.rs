@@ -531,11 +531,21 @@ impl ObjectMap {
         }
         let owner: BTreeMap<PointId, ObjectId> =
             owner_hits.into_iter().map(|(p, (_, o))| (p, o)).collect();
+        // Each object's box (its last centroid if it has none) and, for a box in range, its
+        // projection into the keyframe clipped to the image: both passes use them.
+        let (w, h) = (camera.width as f64 - 1.0, camera.height as f64 - 1.0);
         let candidates: Vec<Candidate> = self
             .objects
             .values()
             .filter_map(|o| {
-                let reference = match self.current_box(o.id, map) {
+                let b = self.current_box(o.id, map);
+                let rect = b
+                    .as_ref()
+                    .filter(|b| (b.center - cam_center).norm() <= self.params.max_range)
+                    .and_then(|b| project_box(b, &t_cw, &camera))
+                    .map(|r| [r[0].max(0.0), r[1].max(0.0), r[2].min(w), r[3].min(h)])
+                    .filter(|r| r[2] > r[0] && r[3] > r[1]);
+                let reference = match b {
                     Some(b) => Reference::Box(b),
                     None => Reference::Point(o.last_centroid?),
                 };
@@ -544,30 +554,28 @@ impl ObjectMap {
                     class_id: o.class_id,
                     reference,
                     last_track_id: o.last_track_id,
+                    rect,
                 })
             })
             .collect();
-        let (mut matches, mut unmatched) =
-            associate(&segs, &candidates, &owner, &self.params.association);
+        let (mut matches, mut unmatched) = associate(
+            &segs,
+            &candidates,
+            &owner,
+            camera.width as f64,
+            &self.params.association,
+        );
         // Projection pass: unmatched instances against the boxes of the objects not matched.
         let matched: BTreeSet<ObjectId> = matches.iter().map(|m| m.object).collect();
-        let (w, h) = (camera.width as f64 - 1.0, camera.height as f64 - 1.0);
-        let projected: Vec<Projected> = self
-            .objects
-            .values()
-            .filter(|o| !matched.contains(&o.id))
-            .filter_map(|o| {
-                let b = self.current_box(o.id, map)?;
-                if (b.center - cam_center).norm() > self.params.max_range {
-                    return None;
-                }
-                let r = project_box(&b, &t_cw, &camera)?;
-                let rect = [r[0].max(0.0), r[1].max(0.0), r[2].min(w), r[3].min(h)];
-                (rect[2] > rect[0] && rect[3] > rect[1]).then_some(Projected {
-                    id: o.id,
-                    class_id: o.class_id,
-                    rect,
-                    reference: Reference::Box(b),
+        let projected: Vec<Projected> = candidates
+            .iter()
+            .filter(|c| !matched.contains(&c.id))
+            .filter_map(|c| {
+                Some(Projected {
+                    id: c.id,
+                    class_id: c.class_id,
+                    rect: c.rect?,
+                    reference: c.reference.clone(),
                 })
             })
             .collect();
@@ -773,7 +781,7 @@ impl ObjectMap {
                     let by_votes = votes >= a.min_votes
                         && 2 * votes >= s.points.len()
                         && d <= a.max_vote_distance;
-                    let by_near = d <= a.near && s.positions.len() >= a.min_near_positions;
+                    let by_near = a.near_enough(d, s.positions.len());
                     (by_votes || by_near)
                         .then(|| (votes as f64 + 5.0 * (a.track_near - d).max(0.0), s))
                 })
