@@ -22,8 +22,8 @@
 //! keyframe. The 2D term settles what the 3D evidence cannot: of two vehicles parked nose to
 //! tail, the farther one's visible face lies within centimetres of both boxes, so its centroid
 //! is as near to the wrong box as to its own; but its 2D box covers its own object's projection,
-//! not the nearer vehicle's (`overlap_weight`, a full overlap, is worth the whole range of the
-//! proximity term).
+//! not the nearer vehicle's. A full overlap scores `overlap_weight` (by default 10, the whole
+//! range of the proximity term), a vote 1.
 //!
 //! A second pass ([`associate_by_projection`]) takes the instances this 3D evidence leaves
 //! unmatched, typically a car leaving the image at its border, whose mask is a sliver without
@@ -407,6 +407,84 @@ mod tests {
         let mut ped = a;
         ped.class_id = 2;
         assert!(associate(&[ped], &cands, &owner, W, &p).0.is_empty());
+    }
+
+    #[test]
+    fn two_cars_nose_to_tail_are_told_apart_by_their_projections() {
+        use crate::box3d::project_box;
+        use nfslam_geometry::{Se3, StereoCamera};
+        // Two cars parked nose to tail along the line of sight, 0.4 m apart: A (object 1)
+        // spans z 8..12 m, B (object 2) z 12.4..16.4 m, both 4 m to the right.
+        let cam = StereoCamera::kitti_00();
+        let t_cw = Se3::identity();
+        let car = |z: f64| {
+            Box3::from_axes(
+                Vector3::new(4.0, 0.8, z),
+                Vector3::z(),
+                Vector3::y(),
+                Vector3::new(4.0, 1.5, 1.8),
+            )
+            .unwrap()
+        };
+        let (a, b) = (car(10.0), car(14.4));
+        let (ra, rb) = (
+            project_box(&a, &t_cw, &cam).unwrap(),
+            project_box(&b, &t_cw, &cam).unwrap(),
+        );
+        let w = cam.width as f64;
+        let cands: Vec<Candidate> = [(1, &a, ra), (2, &b, rb)]
+            .into_iter()
+            .map(|(id, bx, r)| Candidate {
+                id,
+                class_id: 1,
+                reference: Reference::Box(*bx),
+                last_track_id: 0,
+                rect: Some(r),
+            })
+            .collect();
+        // B's instance: the part of its projection left of A's (A hides the rest); its
+        // centroid, from points at the gap, is 5 cm inside A's box and 0.45 m from B's.
+        let mut ib = inst(vec![], [4.0, 0.8, 11.95], 0);
+        ib.bbox = [rb[0], rb[1], ra[0], rb[3]].map(|x| x as f32);
+        // A's instance: all of A's projection; its centroid 0.3 m short of A's near face.
+        let mut ia = inst(vec![], [4.0, 0.8, 7.7], 0);
+        ia.bbox = ra.map(|x| x as f32);
+        let (da, db) = (
+            a.distance(&Vector3::new(4.0, 0.8, 11.95)),
+            b.distance(&Vector3::new(4.0, 0.8, 11.95)),
+        );
+        assert!(da == 0.0 && (db - 0.45).abs() < 1e-9, "{da} {db}");
+        // B's box covers a third of B's projection and none of A's.
+        let det_b = ib.bbox.map(|x| x as f64);
+        assert!(rect_overlap(&det_b, &rb, w) > 0.3 && rect_overlap(&det_b, &ra, w) < 0.01);
+        let instances = [ib, ia];
+        let owner = BTreeMap::new();
+        let pairs = |p: &AssociationParams| {
+            let (m, un) = associate(&instances, &cands, &owner, w, p);
+            (
+                m.iter().map(|x| (x.instance, x.object)).collect::<Vec<_>>(),
+                un,
+            )
+        };
+        // By 3D proximity alone, B's instance takes A's object and A's instance is left over.
+        let no_2d = AssociationParams {
+            overlap_weight: 0.0,
+            ..Default::default()
+        };
+        assert_eq!(pairs(&no_2d), (vec![(0, 1)], vec![1]));
+        // With the 2D overlap each instance goes to the object whose projection it covers.
+        assert_eq!(
+            pairs(&AssociationParams::default()),
+            (vec![(0, 2), (1, 1)], vec![])
+        );
+        // The 2D overlap only ranks: it admits no pair the 3D evidence does not.
+        let mut far = instances[0].clone();
+        far.centroid = Some(Vector3::new(4.0, 0.8, 30.0));
+        assert!(
+            associate(&[far], &cands, &owner, w, &AssociationParams::default())
+                .0
+                .is_empty()
+        );
     }
 
     #[test]
