@@ -68,6 +68,15 @@ impl AssociationParams {
     pub fn near_enough(&self, d: f64, positions: usize) -> bool {
         d <= self.near && positions >= self.min_near_positions
     }
+
+    /// The score of an admissible pair: `votes` shared points, centroid `d` metres from the
+    /// object, 2D `overlap` ([`rect_overlap`]) and whether the track ids agree.
+    pub fn score(&self, votes: usize, d: f64, overlap: f64, track: bool) -> f64 {
+        votes as f64
+            + 5.0 * (self.track_near - d).max(0.0)
+            + self.overlap_weight * overlap
+            + if track { 3.0 } else { 0.0 }
+    }
 }
 
 impl Default for AssociationParams {
@@ -172,10 +181,7 @@ pub fn associate(
             let overlap = c.rect.map_or(0.0, |r| {
                 rect_overlap(&inst.bbox.map(|x| x as f64), &r, width)
             });
-            let score = v as f64
-                + 5.0 * (params.track_near - d).max(0.0)
-                + params.overlap_weight * overlap
-                + if track { 3.0 } else { 0.0 };
+            let score = params.score(v, d, overlap, track);
             pairs.push((score, c.id, ii, v, d));
         }
     }

@@ -29,6 +29,7 @@ use nfslam_vision::detection::Detection;
 
 use crate::association::{
     AssociationParams, Candidate, Projected, Reference, associate, associate_by_projection,
+    rect_overlap,
 };
 use crate::box3d::{Box3, normalisation_scale, overlap, project_box};
 use crate::ground::{GroundParams, Plane, estimate_ground};
@@ -533,7 +534,6 @@ impl ObjectMap {
             owner_hits.into_iter().map(|(p, (_, o))| (p, o)).collect();
         // Each object's box (its last centroid if it has none) and, for a box in range, its
         // projection into the keyframe clipped to the image: both passes use them.
-        let (w, h) = (camera.width as f64 - 1.0, camera.height as f64 - 1.0);
         let candidates: Vec<Candidate> = self
             .objects
             .values()
@@ -542,9 +542,7 @@ impl ObjectMap {
                 let rect = b
                     .as_ref()
                     .filter(|b| (b.center - cam_center).norm() <= self.params.max_range)
-                    .and_then(|b| project_box(b, &t_cw, &camera))
-                    .map(|r| [r[0].max(0.0), r[1].max(0.0), r[2].min(w), r[3].min(h)])
-                    .filter(|r| r[2] > r[0] && r[3] > r[1]);
+                    .and_then(|b| clipped_projection(b, &t_cw, &camera));
                 let reference = match b {
                     Some(b) => Reference::Box(b),
                     None => Reference::Point(o.last_centroid?),
@@ -748,8 +746,9 @@ impl ObjectMap {
     /// too few depth-consistent points to start an object), that no object holds, are
     /// segmented again against the current map (local mapping has added points since) and the
     /// best one per keyframe joins the object when the association's vote test passes against
-    /// the object's points or its centroid is within `near` of the object's box. Returns how
-    /// many observations were added.
+    /// the object's points or its centroid is within `near` of the object's box, ranked as in
+    /// the first association pass (votes, proximity, 2D overlap with the object's box projected
+    /// into that keyframe). Returns how many observations were added.
     fn back_associate(&mut self, id: ObjectId, map: &Map, camera: &StereoCamera) -> usize {
         let Some(b) = self.current_box(id, map) else {
             return 0;
@@ -768,6 +767,7 @@ impl ObjectMap {
                 continue;
             }
             let segs = segment_keyframe(map, *kf, camera, &rec.instances, &self.params.segment);
+            let rect = clipped_projection(&b, &map.keyframes[kf].t_cw, camera);
             let best = segs
                 .into_iter()
                 .filter(|s| {
@@ -782,8 +782,10 @@ impl ObjectMap {
                         && 2 * votes >= s.points.len()
                         && d <= a.max_vote_distance;
                     let by_near = a.near_enough(d, s.positions.len());
-                    (by_votes || by_near)
-                        .then(|| (votes as f64 + 5.0 * (a.track_near - d).max(0.0), s))
+                    let overlap = rect.map_or(0.0, |r| {
+                        rect_overlap(&s.bbox.map(|x| x as f64), &r, camera.width as f64)
+                    });
+                    (by_votes || by_near).then(|| (a.score(votes, d, overlap, false), s))
                 })
                 .max_by(|x, y| x.0.total_cmp(&y.0).then(y.1.index.cmp(&x.1.index)));
             if let Some((_, s)) = best {
@@ -1402,6 +1404,15 @@ impl ObjectMap {
         }
         out
     }
+}
+
+/// A box projected into a keyframe and clipped to the image, `[u0, v0, u1, v1]` (`None` when
+/// not wholly in front of the camera or outside the image).
+fn clipped_projection(b: &Box3, t_cw: &Se3, camera: &StereoCamera) -> Option<[f64; 4]> {
+    let (w, h) = (camera.width as f64 - 1.0, camera.height as f64 - 1.0);
+    let r = project_box(b, t_cw, camera)?;
+    let r = [r[0].max(0.0), r[1].max(0.0), r[2].min(w), r[3].min(h)];
+    (r[2] > r[0] && r[3] > r[1]).then_some(r)
 }
 
 fn observation(s: &InstanceObservation, frame_id: u64) -> Observation {
