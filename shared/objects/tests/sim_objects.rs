@@ -7,6 +7,7 @@
 //!   detections with a mask box at least 25 px tall (KITTI's smallest evaluated height) and its
 //!   centre is within 25 m of the camera. A car seen in at least Q keyframes *qualifies*.
 //!   `NFSLAM_RECALL=1` prints every seen observation that is not on its car's main object.
+//!   `NFSLAM_FIT_TRACE=1` (fitted test) prints each fit's motion, costs and views.
 //! - An object's ground-truth car is the majority car of its observations (from the
 //!   detections' instance ids, which the object map itself never needs).
 //! - Exactly one object: every qualifying car is the majority car of exactly one published
@@ -226,8 +227,12 @@ fn run(s: &Sequence, strip_track_ids: bool, fit: bool) -> Outcome {
             if let Some(w) = worker.as_mut() {
                 for job in &rep.jobs {
                     let t0 = std::time::Instant::now();
-                    queue.push(w.run(job));
+                    let r = w.run(job);
                     fit_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+                    if std::env::var_os("NFSLAM_FIT_TRACE").is_some() {
+                        trace_fit(s, job, &r);
+                    }
+                    queue.push(r);
                 }
             }
         }
@@ -486,7 +491,7 @@ fn evaluate(s: &Sequence, out: &Outcome, q: usize) -> Metrics {
                         )
                     };
                     eprintln!(
-                        "car {car} (dims {:.2?}) IoU {:.3} / {:.3}: init {} | fitted {}",
+                        "car {car} (object {m}, dims {:.2?}) IoU {:.3} / {:.3}: init {} | fitted {}",
                         g.dims.as_slice(),
                         e.init_box.as_ref().map_or(0.0, iou),
                         e.fitted_box.as_ref().map_or(0.0, iou),
@@ -506,6 +511,73 @@ fn evaluate(s: &Sequence, out: &Outcome, q: usize) -> Metrics {
         recall: found as f64 / wanted.max(1) as f64,
         ious_init,
         ious_fit,
+    }
+}
+
+/// Diagnostics of one fit (`NFSLAM_FIT_TRACE=1`): how far the fit moved the object, its costs,
+/// and per view the box, the mask's fill of it, the depths, the cars in the view, and the
+/// nearer cars whose detection boxes overlap it.
+fn trace_fit(
+    s: &Sequence,
+    job: &nfslam_objects::messages::ShapeJob,
+    r: &nfslam_objects::messages::ShapeResult,
+) {
+    let t0 = job.init_pose.isometry.translation.vector;
+    let t1 = r.pose.isometry.translation.vector;
+    let yaw = |q: &nalgebra::UnitQuaternion<f64>| {
+        let x = q * Vector3::x();
+        x.z.atan2(x.x)
+    };
+    eprintln!(
+        "fit object {} rev {}: {:?} moved {:.2} m ({:+.2} {:+.2} {:+.2}), yaw {:+.2}, scale {:.2} -> {:.2}, dims {:.2?} -> {:.2?}, cost {:.3} -> {:.3} (surface {:.3} mask {:.3} depth {:.3} prior {:.3}), {} points, {} iterations",
+        job.object_id,
+        job.revision,
+        r.status,
+        (t1 - t0).norm(),
+        (t1 - t0).x,
+        (t1 - t0).y,
+        (t1 - t0).z,
+        yaw(&r.pose.isometry.rotation) - yaw(&job.init_pose.isometry.rotation),
+        job.init_pose.scaling(),
+        r.pose.scaling(),
+        job.dimensions.as_slice(),
+        r.dimensions.as_slice(),
+        r.initial_cost,
+        r.final_cost,
+        r.cost_surface,
+        r.cost_mask,
+        r.cost_depth,
+        r.cost_prior,
+        job.points.len(),
+        r.iterations
+    );
+    for v in &job.views {
+        let f = v.frame_id as usize;
+        let b = v.bbox;
+        let area = ((b[2] - b[0] + 1.0) * (b[3] - b[1] + 1.0)) as f64;
+        let fill = v.mask.as_ref().map_or(0.0, |m| m.area() as f64 / area);
+        let dets = &s.dets[f];
+        let cam = s.gt[f].translation.vector;
+        let me = dets.iter().find(|d| d.bbox == b).map(gt_car);
+        let dist = |c: u32| {
+            s.cars
+                .get(&c)
+                .map_or(f64::NAN, |g| (g.pose.translation.vector - cam).norm())
+        };
+        let mine = me.map_or(f64::NAN, dist);
+        let nearer: Vec<(u32, f32)> = dets
+            .iter()
+            .filter(|d| {
+                d.bbox[2] > b[0] && d.bbox[0] < b[2] && d.bbox[3] > b[1] && d.bbox[1] < b[3]
+            })
+            .map(gt_car)
+            .filter(|&c| Some(c) != me && dist(c) < mine)
+            .map(|c| (c, dist(c) as f32))
+            .collect();
+        eprintln!(
+            "    view frame {f}: car {me:?} at {mine:.1} m, box {b:?}, mask fill {fill:.2}, {} depths, nearer overlapping {nearer:?}",
+            v.depths.len()
+        );
     }
 }
 
