@@ -24,12 +24,15 @@
 //! - A restarted recorder writes a new *segment* of the same recording ([`segment_path`]);
 //!   opening the first segment reads them all.
 //! - Limits: no record or chunk over [`MAX_CHUNK_BYTES`], no message over
-//!   [`MAX_MESSAGE_BYTES`] (a crafted file cannot exhaust memory).
+//!   [`MAX_MESSAGE_BYTES`], and every string, map and byte array of a record checked against
+//!   the record's own length before the `mcap` crate parses it (a crafted file cannot exhaust
+//!   memory).
 //!
 //! Messages are kept in recording order; the writer detects sequence gaps per
 //! (topic, producer) and so does the reader, from the recorded sequence numbers.
 
 pub mod bench;
+mod bounds;
 pub mod cli;
 mod error;
 pub mod export;

@@ -335,7 +335,7 @@ fn read_metadata(
     file.seek(SeekFrom::Start(idx.offset))
         .and_then(|_| file.read_exact(&mut buf))
         .map_err(|e| e.to_string())?;
-    match mcap::parse_record(buf[0], &buf[PREFIX as usize..]).map_err(|e| e.to_string())? {
+    match crate::bounds::parse_record(buf[0], &buf[PREFIX as usize..])? {
         mcap::records::Record::Metadata(m) => Ok(m),
         other => Err(format!(
             "not a metadata record (opcode {:#x})",
@@ -435,9 +435,11 @@ impl Recording {
                 if opcode != op::MESSAGE {
                     return Ok(());
                 }
-                match mcap::parse_record(opcode, data).map_err(|e| RecordError::Corrupt {
-                    path: path.clone(),
-                    detail: format!("after {n} messages: {e}"),
+                match crate::bounds::parse_record(opcode, data).map_err(|e| {
+                    RecordError::Corrupt {
+                        path: path.clone(),
+                        detail: format!("after {n} messages: {e}"),
+                    }
                 })? {
                     Record::Message { header, data } => {
                         let id = header.channel_id;

@@ -78,7 +78,7 @@ pub fn recover(input: &Path, output: &Path) -> Result<RecoverReport, RecordError
         if opcode != op::MESSAGE && opcode != op::METADATA {
             return Ok(());
         }
-        match mcap::parse_record(opcode, data).map_err(|e| RecordError::Corrupt {
+        match crate::bounds::parse_record(opcode, data).map_err(|e| RecordError::Corrupt {
             path: input.to_path_buf(),
             detail: format!("after {messages} messages: {e}"),
         })? {

@@ -5,7 +5,9 @@
 //! walked by their length prefixes, the summary is rebuilt from what the data section holds
 //! (schemas, channels, metadata, chunk headers, message counts), and the cut is reported as a
 //! warning. Every chunk is decoded on its own with its CRC checked first, and no record, chunk
-//! or message larger than [`MAX_CHUNK_BYTES`] / [`MAX_MESSAGE_BYTES`] is ever allocated, so a
+//! or message larger than [`MAX_CHUNK_BYTES`] / [`MAX_MESSAGE_BYTES`] is ever allocated, and
+//! no record reaches the `mcap` crate's parser before its length-prefixed fields are checked
+//! against its length ([`crate::bounds`], the summary section included), so a
 //! crafted or damaged file is an error naming the file and the offset, never a crash or an
 //! exhausted memory.
 
@@ -63,9 +65,77 @@ fn read_up_to(r: &mut impl Read, buf: &mut [u8]) -> std::io::Result<usize> {
     Ok(n)
 }
 
-/// The summary section of a finished file, with the mcap crate's sans-io reader.
+/// Footer record (prefix and 20-byte body) and end magic: the last bytes of a finished file.
+const FOOTER_AND_MAGIC: u64 = PREFIX + 20 + 8;
+
+/// Checks every record of the summary section (from the footer's summary start up to the
+/// footer) with [`crate::bounds::check_record`] before the mcap crate's summary reader parses
+/// them. The summary section holds no chunks (the reader would decompress and parse their
+/// records unchecked), so one is an error.
+fn check_summary(file: &mut std::fs::File, len: u64) -> Result<(), String> {
+    if len < FOOTER_AND_MAGIC + 8 {
+        return Ok(()); // the summary reader refuses it
+    }
+    let footer_at = len - FOOTER_AND_MAGIC;
+    let mut footer = [0u8; FOOTER_AND_MAGIC as usize];
+    file.seek(SeekFrom::Start(footer_at))
+        .and_then(|_| file.read_exact(&mut footer))
+        .map_err(|e| e.to_string())?;
+    if footer[0] != op::FOOTER {
+        return Ok(()); // the summary reader refuses it
+    }
+    let start = u64::from_le_bytes(footer[9..17].try_into().expect("8 bytes"));
+    if start == 0 {
+        return Ok(()); // no summary section
+    }
+    if start < mcap::MAGIC.len() as u64 || start > footer_at {
+        return Err(format!(
+            "the footer puts the summary section at byte {start}, outside the file's records \
+             (the footer is at byte {footer_at})"
+        ));
+    }
+    let mut reader = std::io::BufReader::with_capacity(1 << 16, &mut *file);
+    reader
+        .seek(SeekFrom::Start(start))
+        .map_err(|e| e.to_string())?;
+    let mut at = start;
+    while at < footer_at {
+        let mut prefix = [0u8; PREFIX as usize];
+        reader
+            .read_exact(&mut prefix)
+            .map_err(|e| format!("summary record at byte {at}: {e}"))?;
+        let opcode = prefix[0];
+        let rlen = u64::from_le_bytes(prefix[1..].try_into().expect("8 bytes"));
+        let end = at.checked_add(PREFIX).and_then(|x| x.checked_add(rlen));
+        if end.is_none_or(|end| end > footer_at) || rlen > MAX_CHUNK_BYTES {
+            return Err(format!(
+                "summary record at byte {at} (opcode {opcode:#04x}) claims {rlen} bytes, more \
+                 than the {} left before the footer (or the limit of {MAX_CHUNK_BYTES} bytes)",
+                footer_at.saturating_sub(at + PREFIX)
+            ));
+        }
+        if opcode == op::CHUNK {
+            return Err(format!(
+                "summary record at byte {at}: a chunk, which the summary section cannot hold"
+            ));
+        }
+        let mut body = vec![0u8; rlen as usize];
+        reader
+            .read_exact(&mut body)
+            .map_err(|e| format!("summary record at byte {at}: {e}"))?;
+        crate::bounds::check_record(opcode, &body)
+            .map_err(|e| format!("summary record at byte {at}: {e}"))?;
+        at += PREFIX + rlen;
+    }
+    Ok(())
+}
+
+/// The summary section of a finished file, with the mcap crate's sans-io reader, after
+/// [`check_summary`].
 fn read_summary(file: &mut std::fs::File, len: u64) -> Result<Option<mcap::Summary>, String> {
     use mcap::sans_io::{SummaryReadEvent, SummaryReader, SummaryReaderOptions};
+    check_summary(file, len)?;
+    file.seek(SeekFrom::Start(0)).map_err(|e| e.to_string())?;
     let opts = SummaryReaderOptions::default()
         .with_file_size(len)
         .with_record_length_limit(MAX_CHUNK_BYTES as usize);
@@ -107,7 +177,10 @@ pub(crate) fn chunk_records(
                 reader.notify_read(k);
                 fed += k;
             }
-            LinearReadEvent::Record { data, opcode } => f(opcode, data)?,
+            LinearReadEvent::Record { data, opcode } => {
+                crate::bounds::check_record(opcode, data)?;
+                f(opcode, data)?
+            }
         }
     }
     Ok(())
@@ -172,7 +245,7 @@ impl Scan {
             op::SCHEMA | op::CHANNEL | op::MESSAGE => {}
             _ => return Ok(()),
         }
-        match mcap::parse_record(opcode, data).map_err(|e| e.to_string())? {
+        match crate::bounds::parse_record(opcode, data)? {
             Record::Schema { header, data } => {
                 self.schemas.insert(
                     header.id,
@@ -399,7 +472,7 @@ impl Segment {
             let result = match r.opcode {
                 op::CHUNK => self.scan_chunk(r, body, &bytes, &mut scan),
                 op::METADATA => {
-                    match mcap::parse_record(op::METADATA, body) {
+                    match crate::bounds::parse_record(op::METADATA, body) {
                         Ok(Record::Metadata(m)) => {
                             scan.metadata_indexes.push(records::MetadataIndex {
                                 offset: r.offset,
@@ -509,7 +582,10 @@ impl Segment {
                     Err(self.corrupt(format!("chunk at byte {}: {e}", r.offset)))
                 })?;
             } else {
-                f(r.opcode, &bytes[PREFIX as usize..])?;
+                let body = &bytes[PREFIX as usize..];
+                crate::bounds::check_record(r.opcode, body)
+                    .map_err(|e| self.corrupt(format!("record at byte {}: {e}", r.offset)))?;
+                f(r.opcode, body)?;
             }
         }
         Ok(())
