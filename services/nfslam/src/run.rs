@@ -416,7 +416,7 @@ pub fn run(args: RunArgs) -> Result<()> {
     // Downstream first, one stage at a time: each service must report ready (its first
     // heartbeat, sent once it has subscribed) before the next starts, so that no exchange
     // (heartbeats included) happens before the recorder listens.
-    let ready_timeout = Duration::from_secs(60);
+    let ready_timeout = crate::watchdog::STARTUP_TIMEOUT;
     let mut stages: Vec<u8> = services
         .iter()
         .filter(|s| s.name != "player")
@@ -532,7 +532,12 @@ pub fn run(args: RunArgs) -> Result<()> {
                     any_running = true;
                     let now = Instant::now();
                     if !s.stopping
-                        && let Some(why) = s.liveness.verdict(now, heartbeat_timeout, stall_timeout)
+                        && let Some(why) = s.liveness.verdict(
+                            now,
+                            heartbeat_timeout,
+                            crate::watchdog::STARTUP_TIMEOUT,
+                            stall_timeout,
+                        )
                     {
                         tracing::error!("{} {why}: killing it", s.name);
                         let _ = child.kill();

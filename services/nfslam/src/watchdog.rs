@@ -6,6 +6,13 @@
 //! messages sent). A service is killed (and restarted by policy) only when
 //! - no heartbeat came for `heartbeat_timeout_s`: the process is frozen (stopped, or every
 //!   thread hung), since a living process beats whatever its main loop does; or
+//! - a (re)started process sent no first heartbeat within [`STARTUP_TIMEOUT`]: it hangs in
+//!   start-up. Before its heartbeat thread runs a process cannot beat (it loads, joins the
+//!   bus, opens its topics: seconds on a loaded machine), so until its first beat it is judged
+//!   on the start-up allowance the launcher gives every service at the start of a run, not on
+//!   `heartbeat_timeout_s`; from its first beat on (the heartbeat thread then beats through
+//!   whatever start-up work follows, e.g. a restarted mapper rebuilding its map) the
+//!   heartbeat timeout applies; or
 //! - it reported itself busy, without progress, for `stall_timeout_s`: its main loop is stuck
 //!   in its own work.
 //!
@@ -16,10 +23,17 @@
 use nfslam_msgs::{Activity, Health};
 use std::time::{Duration, Instant};
 
+/// How long a started or restarted process has for its first heartbeat (at the start of a
+/// run: to report ready).
+pub const STARTUP_TIMEOUT: Duration = Duration::from_secs(60);
+
 /// What the watchdog knows about one service.
 #[derive(Clone, Debug)]
 pub struct Liveness {
+    /// The last beat, or the (re)start while there was none.
     last_beat: Instant,
+    /// Whether this incarnation has beaten yet.
+    beaten: bool,
     progress: u64,
     /// Since when the service has been busy without progress.
     stalled_since: Instant,
@@ -30,10 +44,11 @@ pub struct Liveness {
 }
 
 impl Liveness {
-    /// A service started at `now` (it has until `now + heartbeat_timeout` to beat).
+    /// A service started at `now` (it has until `now + STARTUP_TIMEOUT` for its first beat).
     pub fn new(now: Instant) -> Self {
         Self {
             last_beat: now,
+            beaten: false,
             progress: 0,
             stalled_since: now,
             activity: Activity::Waiting,
@@ -51,6 +66,7 @@ impl Liveness {
     /// A heartbeat arrived at `now`.
     pub fn beat(&mut self, h: &Health<'_>, now: Instant) {
         self.last_beat = now;
+        self.beaten = true;
         if h.progress() != self.progress || h.activity() != Activity::Busy {
             self.stalled_since = now;
         }
@@ -60,9 +76,25 @@ impl Liveness {
         self.blocked_on = h.blocked_on().unwrap_or_default().to_string();
     }
 
-    /// Why the service must be killed now, if it must.
-    pub fn verdict(&self, now: Instant, heartbeat: Duration, stall: Duration) -> Option<String> {
+    /// Why the service must be killed now, if it must: `heartbeat` is the longest silence
+    /// between beats, `startup` the longest wait for the first beat of an incarnation,
+    /// `stall` the longest busy time without progress.
+    pub fn verdict(
+        &self,
+        now: Instant,
+        heartbeat: Duration,
+        startup: Duration,
+        stall: Duration,
+    ) -> Option<String> {
         let silent = now.saturating_duration_since(self.last_beat);
+        if !self.beaten {
+            return (silent > startup).then(|| {
+                format!(
+                    "sent no heartbeat in the {:.0} s since it started (it hangs in start-up)",
+                    silent.as_secs_f64()
+                )
+            });
+        }
         if silent > heartbeat {
             return Some(format!(
                 "sent no heartbeat for {:.0} s (the process is frozen or hung)",
@@ -134,7 +166,11 @@ mod tests {
     fn waiting_and_blocked_services_are_alive_silent_or_stalled_ones_are_not() {
         let t0 = Instant::now();
         let s = |x| t0 + Duration::from_secs(x);
-        let (hb, stall) = (Duration::from_secs(15), Duration::from_secs(120));
+        let (hb, up, stall) = (
+            Duration::from_secs(15),
+            STARTUP_TIMEOUT,
+            Duration::from_secs(120),
+        );
         let mut l = Liveness::new(t0);
         // Blocked on a reader or waiting for input for a long time, beating: alive.
         for k in 1..300 {
@@ -144,23 +180,65 @@ mod tests {
                 Activity::Waiting
             };
             beat(&mut l, a, 5, k * 1000, s(k));
-            assert_eq!(l.verdict(s(k), hb, stall), None, "second {k}");
+            assert_eq!(l.verdict(s(k), hb, up, stall), None, "second {k}");
         }
         // Busy with progress: alive.
         for k in 300..600 {
             beat(&mut l, Activity::Busy, k, 0, s(k));
-            assert_eq!(l.verdict(s(k), hb, stall), None);
+            assert_eq!(l.verdict(s(k), hb, up, stall), None);
         }
         // Busy without progress past the stall timeout: stuck.
         for k in 600..=721 {
             beat(&mut l, Activity::Busy, 599, 0, s(k));
         }
-        assert!(l.verdict(s(721), hb, stall).unwrap().contains("stuck"));
+        assert!(l.verdict(s(721), hb, up, stall).unwrap().contains("stuck"));
         // No heartbeat at all: frozen.
         let mut l = Liveness::new(t0);
         beat(&mut l, Activity::Waiting, 1, 0, s(1));
-        assert_eq!(l.verdict(s(16), hb, stall), None);
-        assert!(l.verdict(s(17), hb, stall).unwrap().contains("frozen"));
+        assert_eq!(l.verdict(s(16), hb, up, stall), None);
+        assert!(l.verdict(s(17), hb, up, stall).unwrap().contains("frozen"));
+    }
+
+    /// The flaky frozen-reader test: a restarted mapper needed more than the 3 s heartbeat
+    /// timeout to load and open its topics before its heartbeat thread ran, and was killed a
+    /// second time. Until its first beat a process is judged on the start-up allowance; from
+    /// it on, on the heartbeat timeout (also while it rebuilds, busy with progress).
+    #[test]
+    fn a_restarted_service_has_the_startup_allowance_for_its_first_beat_only() {
+        let t0 = Instant::now();
+        let ms = |x| t0 + Duration::from_millis(x);
+        let (hb, up, stall) = (
+            Duration::from_secs(3),
+            Duration::from_secs(60),
+            Duration::from_secs(120),
+        );
+        let mut l = Liveness::new(t0);
+        l.reset(ms(1000)); // restarted at 1 s
+        // Loading, joining the bus, opening topics: no beat yet, well past the heartbeat
+        // timeout, within the start-up allowance.
+        for k in [1_000, 4_001, 10_000, 61_000] {
+            assert_eq!(l.verdict(ms(k), hb, up, stall), None, "{k} ms");
+        }
+        // First beat at 7 s, then a rebuild: busy, one step of progress per beat.
+        for (i, k) in (7_000..40_000).step_by(1_000).enumerate() {
+            beat(&mut l, Activity::Busy, i as u64, 0, ms(k));
+            assert_eq!(l.verdict(ms(k + 999), hb, up, stall), None, "{k} ms");
+        }
+        // Beats stop: the heartbeat timeout applies again, not the start-up allowance.
+        assert_eq!(l.verdict(ms(42_000), hb, up, stall), None);
+        assert!(
+            l.verdict(ms(42_001), hb, up, stall)
+                .unwrap()
+                .contains("frozen")
+        );
+        // A process that never beats is killed once the allowance is over.
+        let l = Liveness::new(t0);
+        assert_eq!(l.verdict(ms(60_000), hb, up, stall), None);
+        assert!(
+            l.verdict(ms(60_001), hb, up, stall)
+                .unwrap()
+                .contains("start-up")
+        );
     }
 
     #[test]
