@@ -65,8 +65,8 @@ pub fn run_segments(path: &Path) -> Vec<PathBuf> {
 }
 
 /// One file of a recording, as opened.
-struct OpenSegment {
-    segment: Segment,
+pub(crate) struct OpenSegment {
+    pub(crate) segment: Segment,
     run: Option<RunInfo>,
     /// NF-SLAM channels by MCAP channel id.
     nfslam: BTreeMap<u16, &'static TopicInfo>,
@@ -213,7 +213,7 @@ fn max_opt(a: Option<u64>, b: u64) -> Option<u64> {
 
 /// Checks the channels of one segment against this build's registry and reads its run
 /// metadata.
-fn check_segment(segment: Segment) -> Result<OpenSegment, RecordError> {
+pub(crate) fn check_segment(segment: Segment) -> Result<OpenSegment, RecordError> {
     let p = || segment.path.clone();
     let summary = &segment.summary;
     let mut run = None;

@@ -2,7 +2,8 @@
 //!
 //! Reads every complete chunk of `IN` (a file cut by a crash, a power loss or a full disk) and
 //! writes its schemas, channels (same ids), run metadata and messages (same bytes, sequence
-//! numbers and times) into `OUT` with a full summary, so that any MCAP tool opens it fast.
+//! numbers and times) into `OUT` with a full summary, so that any MCAP tool opens it fast. An
+//! input whose channels or run metadata the reader refuses is refused with the reader's error.
 
 use crate::error::RecordError;
 use crate::segment::Segment;
@@ -44,7 +45,11 @@ pub fn recover(input: &Path, output: &Path) -> Result<RecoverReport, RecordError
             ),
         });
     }
-    let seg = Segment::open(input)?;
+    // The reader's own checks first (channels against this build's topics, run metadata):
+    // an input the reader refuses is refused here with the same error, instead of becoming a
+    // finished file that nothing reads (a cargo-fuzz finding: a channel whose schema name
+    // was garbled was copied as it was).
+    let seg = crate::reader::check_segment(Segment::open(input)?)?.segment;
     let file = std::fs::File::create(output).map_err(|source| RecordError::Io {
         path: output.to_path_buf(),
         op: "create recording",
