@@ -10,6 +10,7 @@ use nfslam_msgs::{Topic, TopicId};
 use nfslam_record::Recording;
 use nfslam_tests::*;
 use std::collections::{BTreeMap, BTreeSet};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -404,6 +405,128 @@ fn bad_jobs_get_invalid_input_with_the_reason_and_the_worker_keeps_running() {
         logged.matches("InvalidInput").count(),
         4,
         "each bad job logged once:\n{logged}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The `dsp` configuration (DSP-SLAM with lidar) in the process graph: `[objects] lidar`
+/// reaches every shape worker as `--lidar`, the jobs are fitted with the scans inside their
+/// boxes (not answered `InvalidInput`), the fitted cars match the sim's ground truth, and a
+/// worker replays byte for byte with the same `--lidar` after `--` (without it, it does not:
+/// the lidar points are an input of the fit). A lidar directory that does not exist stops the
+/// run before it starts, naming it.
+#[test]
+fn dsp_jobs_are_fitted_with_the_lidar_scans_and_replay_with_them() {
+    use nfslam_msgs::markers::ShapeResultTopic;
+    let dir = temp_dir("objdsp");
+    let seq = dir.join("seq");
+    let out = nfslam(&[
+        "sim",
+        "--preset",
+        "small",
+        "--seed",
+        "1",
+        "--frames",
+        "30",
+        "--out",
+        seq.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "nfslam sim: {}", text(&out));
+    let velodyne = seq.join("velodyne");
+    assert!(
+        velodyne.is_dir(),
+        "the sim writes velodyne scans by default"
+    );
+    let objects = |lidar: &Path| {
+        format!(
+            "[objects]\nconfig = \"dsp\"\nlidar = {:?}\n\n[restart]",
+            lidar.display().to_string()
+        )
+    };
+    // A missing directory: a clear error before anything runs.
+    let bad = default_config_with(&dir, "bad", &[("[restart]", &objects(&seq.join("nope")))]);
+    let prefix = format!("nfslam-it-objdsp-bad-{}", std::process::id());
+    let (out, _) = finish_run(start_run(&bad, &seq, &dir.join("bad"), &prefix, &[]));
+    assert!(!out.status.success(), "a missing lidar directory must fail");
+    let all = text(&out);
+    assert!(
+        all.contains("[objects] lidar") && all.contains("nope"),
+        "the error names the setting and the directory:\n{all}"
+    );
+
+    let config = default_config_with(&dir, "dsp", &[("[restart]", &objects(&velodyne))]);
+    let prefix = format!("nfslam-it-objdsp-{}", std::process::id());
+    let (out, json) = finish_run(start_run(&config, &seq, &dir.join("runs"), &prefix, &[]));
+    assert!(out.status.success(), "dsp run: {}", text(&out));
+    assert_eq!(json["frames_published"], 30, "{json}");
+    let mcap = dir.join("runs/default/run.mcap");
+    let rec = Recording::open_file(&mcap).unwrap();
+    let mut usable = 0;
+    let mut answered = 0;
+    for m in rec.messages().unwrap() {
+        if m.topic.id != TopicId::ShapeResult {
+            continue;
+        }
+        let r = ShapeResultTopic::root(&m.bytes).unwrap();
+        answered += 1;
+        let reason = r.reason().unwrap_or("");
+        // Not the library's "needs lidar points (none given)": the scans reach the fit (a box
+        // beyond the scans' range answers "no scan point inside the object's box").
+        assert!(
+            !reason.contains("none given"),
+            "object {} revision {}: {reason}",
+            r.object_id(),
+            r.revision()
+        );
+        if matches!(
+            r.status(),
+            nfslam_msgs::ShapeStatus::Converged | nfslam_msgs::ShapeStatus::MaxIterations
+        ) {
+            usable += 1;
+        }
+    }
+    assert!(answered >= 4, "{answered} shape results");
+    assert!(
+        usable * 4 >= answered * 3,
+        "{usable} of {answered} dsp fits usable"
+    );
+    // Against the sim's truth: the lidar fits are where the cars are.
+    let out = nfslam(&[
+        "eval",
+        "objects",
+        mcap.to_str().unwrap(),
+        "--gt",
+        seq.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(out.status.success(), "eval objects: {}", text(&out));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let all = &report["groups"]["all"];
+    let matched = all["matched"].as_u64().unwrap();
+    let unfitted = all["matched_unfitted"].as_u64().unwrap();
+    let iou = all["iou"]["median"].as_f64().unwrap();
+    assert!(
+        matched >= 3 && unfitted * 2 <= matched && iou >= 0.5,
+        "matched {matched}, without a mesh {unfitted}, IoU median {iou}: {all}"
+    );
+    // Replay: exact with the run's lidar, not without it.
+    let lidar = velodyne.to_str().unwrap();
+    let args = [
+        "replay",
+        mcap.to_str().unwrap(),
+        "--service",
+        "shape-worker-0",
+        "--json",
+    ];
+    let out = nfslam(&[&args[..], &["--", "--lidar", lidar]].concat());
+    assert!(out.status.success(), "replay with --lidar: {}", text(&out));
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(r["identical"], true, "{r}");
+    let out = nfslam(&args);
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_default();
+    assert!(
+        !out.status.success() && r["identical"] != true,
+        "a replay without the lidar cannot reproduce the lidar fits: {r}"
     );
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -92,8 +92,8 @@ pub struct ObjectsSection {
     /// surface.
     #[serde(default)]
     pub config: Option<String>,
-    /// Lidar scans for `dsp` (the sequence's `velodyne/`). Not read yet: the shape worker
-    /// answers `dsp` jobs `InvalidInput` (no lidar points).
+    /// Lidar scans for `dsp` (a KITTI-layout `velodyne/` with `calib.txt` beside it), passed
+    /// to every shape worker as `--lidar`. Without it `dsp` jobs answer `InvalidInput`.
     #[serde(default)]
     pub lidar: Option<PathBuf>,
 }

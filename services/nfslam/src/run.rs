@@ -346,7 +346,19 @@ pub fn run(args: RunArgs) -> Result<()> {
                     a.extend(["--shape-config".into(), c.clone()]);
                 }
             }
-            "shape-worker" => a.extend(["--index".into(), index.unwrap_or(0).to_string()]),
+            "shape-worker" => {
+                a.extend(["--index".into(), index.unwrap_or(0).to_string()]);
+                if let Some(dir) = &config.objects.lidar {
+                    let calib = dir.parent().map(|p| p.join("calib.txt"));
+                    if !dir.is_dir() || !calib.is_some_and(|c| c.is_file()) {
+                        bail!(
+                            "[objects] lidar {}: not a velodyne/ directory with calib.txt beside it",
+                            dir.display()
+                        );
+                    }
+                    a.extend(["--lidar".into(), dir.display().to_string()]);
+                }
+            }
             "player" => {
                 a.extend(player_source.iter().cloned());
                 a.extend(["--rate".into(), config.run.rate.clone()]);

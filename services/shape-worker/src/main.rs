@@ -16,8 +16,11 @@
 //! in its publish on this worker's full buffer (tracking would wait for the fit).
 //!
 //! Models: the NF model for `nf`, `nf-mask`, `surface`, the DeepSDF baseline for `dsp`,
-//! `dsp-stereo` (loaded by the first job that needs it). The `dsp` configuration's lidar is
-//! not read yet: its jobs answer `InvalidInput` (the library needs lidar points).
+//! `dsp-stereo` (loaded by the first job that needs it). The `dsp` configuration (DSP-SLAM
+//! with lidar) reads the scans of `--lidar DIR` (a KITTI-layout `velodyne/` with `calib.txt`
+//! beside it): each view's scan inside the job's box (`nfslam_objects::lidar`). Without
+//! `--lidar` a `dsp` job answers `InvalidInput`, as does one whose scan is missing or
+//! unreadable (the reason names the file) or whose box holds no scan point (out of range). A replay takes the same argument after `--`.
 
 mod wire;
 
@@ -27,6 +30,7 @@ use nfslam_bus::runtime::{Counters, Heartbeat, Shutdown};
 use nfslam_bus::{Bus, MessageMeta, Publisher, RunWaiter, Subscriber};
 use nfslam_msgs::markers::{ShapeJobTopic, ShapeResultTopic};
 use nfslam_msgs::{InputRef, ServiceState, Topic, TopicId};
+use nfslam_objects::lidar::LidarScans;
 use nfslam_objects::messages::{FitConfig, FitStatus};
 use nfslam_objects::worker::Worker;
 use nfslam_shape::ShapeModel;
@@ -50,6 +54,10 @@ struct Args {
     /// DeepSDF baseline model for `dsp` / `dsp-stereo`. Default: the shipped model.
     #[arg(long)]
     deepsdf_model: Option<PathBuf>,
+    /// Lidar scans for `dsp` jobs: a KITTI-layout `velodyne/` directory (`NNNNNN.bin` by frame
+    /// id) with the sequence's `calib.txt` (its `Tr`) beside it.
+    #[arg(long)]
+    lidar: Option<PathBuf>,
     /// Marching-cubes cells per axis over the normalised cube [-1, 1]^3.
     #[arg(long, default_value_t = nfslam_objects::worker::MESH_RESOLUTION)]
     mesh_resolution: usize,
@@ -168,6 +176,12 @@ fn run(args: Args, name: &str) -> Result<()> {
         deepsdf: None,
     };
     tracing::debug!("{name}: NF model {}", workers.nf_path.display());
+    let mut lidar = match &args.lidar {
+        Some(dir) => Some(
+            LidarScans::open(dir).map_err(|e| anyhow::anyhow!("--lidar {}: {e}", dir.display()))?,
+        ),
+        None => None,
+    };
     // Lane index + 1: the workers' results and heartbeats are numbered apart, so the
     // mapper's input references to them stay unambiguous.
     let bus = Bus::with_lane(&args.prefix, name, u64::from(args.index) + 1)?;
@@ -200,11 +214,30 @@ fn run(args: Args, name: &str) -> Result<()> {
             let t = prof.now();
             let answer = std::thread::scope(|scope| -> Result<Result<_, String>> {
                 let (done_tx, done_rx) = std::sync::mpsc::channel();
-                let (workers, m) = (&mut workers, &m);
+                let (workers, lidar, m) = (&mut workers, &mut lidar, &m);
                 let fit = scope.spawn(move || {
                     let r = wire::job_of(m).and_then(|job| {
                         let w = workers.get(job.config)?;
-                        Ok(w.run(&job))
+                        match (job.config, lidar.as_mut()) {
+                            (FitConfig::Dsp, Some(scans)) => {
+                                let points = scans.job_points(&job).map_err(|e| {
+                                    format!(
+                                        "object {} revision {}: lidar: {e}",
+                                        job.object_id, job.revision
+                                    )
+                                })?;
+                                if points.is_empty() {
+                                    return Err(format!(
+                                        "object {} revision {}: lidar: no scan point inside the object's box in its {} views",
+                                        job.object_id,
+                                        job.revision,
+                                        job.views.len()
+                                    ));
+                                }
+                                Ok(w.run_with_lidar(&job, points))
+                            }
+                            _ => Ok(w.run(&job)),
+                        }
                     });
                     // The receiver outlives the scope's threads; a send cannot fail here.
                     let _ = done_tx.send(());
