@@ -3,7 +3,7 @@
 //! object map and a shape worker fitting every job at once, its result applied in lockstep
 //! order (the due results before the next frame, the rest at the end, as the mapper drains
 //! at end of data). The same libraries as the service graph, without IPC: for figures of the
-//! object pipeline where the mapper/shape-worker wiring is not available.
+//! object pipeline without starting processes (`eval diagnose` traces every job through it).
 //!
 //! The estimates are what a recorder would have kept: the last update of every object (mesh
 //! carried over from earlier updates), every keyframe with its final pose, every frame's pose.
