@@ -485,8 +485,16 @@ pub fn run(args: RunArgs) -> Result<()> {
         s.child = Some(graph::spawn_with(s.spec, &s.args, &s.log, 0, &base_env)?);
         tracing::debug!("started {} ({})", s.name, s.args.join(" "));
     }
+    // Supervision starts: every service but the player reported ready (its first beat), so
+    // the heartbeat timeout applies to it from now on; the player, just started, has the
+    // start-up allowance. (Giving the allowance to all let a service frozen within its
+    // first second of supervision go unnoticed for a minute.)
     for s in services.iter_mut() {
-        s.liveness.reset(Instant::now());
+        if s.name == "player" {
+            s.liveness.reset(Instant::now());
+        } else {
+            s.liveness.running_since(Instant::now());
+        }
     }
 
     let bar = indicatif::ProgressBar::new(total_frames.unwrap_or(0) as u64);

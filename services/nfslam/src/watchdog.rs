@@ -63,6 +63,13 @@ impl Liveness {
         *self = Self::new(now);
     }
 
+    /// Restarts the clocks of a service that has already beaten (it reported ready): from
+    /// `now` on the heartbeat timeout applies, not the start-up allowance.
+    pub fn running_since(&mut self, now: Instant) {
+        *self = Self::new(now);
+        self.beaten = true;
+    }
+
     /// A heartbeat arrived at `now`.
     pub fn beat(&mut self, h: &Health<'_>, now: Instant) {
         self.last_beat = now;
@@ -238,6 +245,30 @@ mod tests {
             l.verdict(ms(60_001), hb, up, stall)
                 .unwrap()
                 .contains("start-up")
+        );
+    }
+
+    /// A CI flake of `services_waiting_for_a_frozen_reader_are_not_killed`: supervision
+    /// restarted every service's clocks as if just started, so a mapper frozen before its
+    /// next beat (within a second at max rate) had the minute of start-up allowance and was
+    /// never killed. A service that reported ready is judged on the heartbeat timeout.
+    #[test]
+    fn a_ready_service_frozen_before_its_next_beat_is_killed_on_the_heartbeat_timeout() {
+        let t0 = Instant::now();
+        let ms = |x| t0 + Duration::from_millis(x);
+        let (hb, up, stall) = (
+            Duration::from_secs(3),
+            Duration::from_secs(60),
+            Duration::from_secs(120),
+        );
+        let mut l = Liveness::new(t0);
+        beat(&mut l, Activity::Waiting, 0, 0, ms(500)); // ready
+        l.running_since(ms(2_000)); // supervision starts; frozen from here on
+        assert_eq!(l.verdict(ms(5_000), hb, up, stall), None);
+        assert!(
+            l.verdict(ms(5_001), hb, up, stall)
+                .unwrap()
+                .contains("frozen")
         );
     }
 

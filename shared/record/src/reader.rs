@@ -78,6 +78,8 @@ pub(crate) struct OpenSegment {
 /// A StereoFrame whose pixels are still to be put back from the PNGs that follow it.
 struct PendingFrame {
     index: u64,
+    /// The segment it is in.
+    segment: usize,
     info: &'static TopicInfo,
     bytes: Vec<u8>,
     /// Sides still missing (left, right).
@@ -487,6 +489,18 @@ impl Recording {
                 if p.missing[0] { "left" } else { "right" }
             ),
         };
+        // A frame whose images are missing at the end of its segment: corrupt in a finished
+        // file; in an unfinished one (cut by a crash, or still being written) the images were
+        // in the part that is not readable, so the frame is part of that lost tail, like the
+        // messages after it (the recorder keeps a frame and its images in one chunk, so only
+        // files of older builds can end this way).
+        let dangling = |p: PendingFrame| {
+            if self.segments[p.segment].segment.finished {
+                Err(missing_png(&p))
+            } else {
+                Ok(())
+            }
+        };
         self.for_each(|i, info, (k, channel), data| {
             let pixels = self.segments[k].pixels;
             if let (Some(p), Some((_, sides))) = (pending.as_mut(), pixels)
@@ -519,6 +533,9 @@ impl Recording {
                 }
                 return Ok(());
             }
+            if pending.as_ref().is_some_and(|p| p.segment != k) {
+                dangling(pending.take().expect("pending"))?;
+            }
             let Some(info) = info else { return Ok(()) };
             if let Some(p) = &pending {
                 return Err(missing_png(p));
@@ -533,6 +550,7 @@ impl Recording {
                 if missing != [false, false] {
                     pending = Some(PendingFrame {
                         index: i,
+                        segment: k,
                         info,
                         bytes: data.to_vec(),
                         missing,
@@ -546,8 +564,8 @@ impl Recording {
                 bytes: data.to_vec(),
             })
         })?;
-        match &pending {
-            Some(p) => Err(missing_png(p)),
+        match pending {
+            Some(p) => dangling(p),
             None => Ok(()),
         }
     }

@@ -118,9 +118,16 @@ pub struct RecordingStats {
 /// Key of an NF-SLAM channel: a topic at one schema version.
 type ChannelKey = (&'static str, u32, u64);
 
+/// Bytes of an MCAP message record besides its payload (opcode, length, channel, sequence,
+/// two times).
+const MESSAGE_RECORD_OVERHEAD: u64 = 1 + 8 + 2 + 4 + 8 + 8;
+
 /// One MCAP file being written.
 ///
-/// Crash safety: chunks are written whole (buffered, then one write), closed by size, by age
+/// Crash safety: chunks are written whole (buffered, then one write), closed by size (after
+/// the whole group of one NF-SLAM message: a StereoFrame, its PNG images and its derived
+/// Foxglove messages are always in one chunk, so a cut never separates a frame from its
+/// pixels and a live recording read while it grows ends on a whole frame), by age
 /// ([`WriterOptions::max_chunk_age`]) or on [`RecordingWriter::flush_chunk`], and synced when
 /// [`WriterOptions::sync`] is set; [`RecordingWriter::durable_len`] is the length of the file up
 /// to its last closed chunk, which a reader recovers after a crash. After a write error (a
@@ -132,6 +139,8 @@ pub struct RecordingWriter {
     opts: WriterOptions,
     /// When the first message of the open chunk was written.
     chunk_opened: Option<Instant>,
+    /// Uncompressed message bytes in the open chunk (closed by size at a group's end).
+    chunk_bytes: u64,
     /// File length up to the end of the last closed chunk (and its indexes).
     durable_len: u64,
     /// NF-SLAM messages in closed chunks.
@@ -206,7 +215,9 @@ impl RecordingWriter {
             .compression(opts.compress.then_some(mcap::Compression::Zstd))
             .compression_level(opts.zstd_level)
             .compression_threads(0)
-            .chunk_size(Some(opts.chunk_size))
+            // Closed by size here, at the end of a message's group (`write`), never by the mcap
+            // writer between a frame and its images.
+            .chunk_size(None)
             // Chunks are built in memory and written whole: a crash never leaves half a chunk
             // with placeholder lengths, only a whole chunk or a cut one.
             .disable_seeking(true);
@@ -224,6 +235,7 @@ impl RecordingWriter {
             writer,
             opts: opts.clone(),
             chunk_opened: None,
+            chunk_bytes: 0,
             durable_len: 0,
             durable_messages: 0,
             reserve,
@@ -293,6 +305,7 @@ impl RecordingWriter {
         self.durable_len = self.pos.load(Ordering::Relaxed);
         self.durable_messages = self.messages;
         self.chunk_opened = None;
+        self.chunk_bytes = 0;
         Ok(())
     }
 
@@ -471,7 +484,9 @@ impl RecordingWriter {
         self.writer
             .write_to_known_channel(&mh, &stored)
             .map_err(|e| RecordError::mcap(&self.path, format!("write /{}", info.name), e))?;
+        self.chunk_bytes += MESSAGE_RECORD_OVERHEAD + stored.len() as u64;
         for d in images {
+            self.chunk_bytes += MESSAGE_RECORD_OVERHEAD + d.data.len() as u64;
             let channel_id = self.foxglove_channel(&d)?;
             self.writer
                 .write_to_known_channel(&MessageHeader { channel_id, ..mh }, &d.data)
@@ -492,6 +507,7 @@ impl RecordingWriter {
                     detail,
                 })?;
             for d in scratch.drain(..) {
+                self.chunk_bytes += MESSAGE_RECORD_OVERHEAD + d.data.len() as u64;
                 let channel_id = self.foxglove_channel(&d)?;
                 let mh = MessageHeader {
                     channel_id,
@@ -507,7 +523,11 @@ impl RecordingWriter {
             self.scratch = scratch;
         }
         self.chunk_opened.get_or_insert_with(Instant::now);
-        self.flush_if_due()?;
+        if self.chunk_bytes >= self.opts.chunk_size {
+            self.flush_chunk()?;
+        } else {
+            self.flush_if_due()?;
+        }
         Ok(())
     }
 

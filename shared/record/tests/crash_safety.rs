@@ -314,3 +314,145 @@ fn crafted_sizes_are_refused_not_allocated() {
     assert!(frames_of(&rec).is_empty());
     let _ = <StereoFrameTopic as Topic>::INFO;
 }
+
+/// Where each chunk record of `data` ends.
+fn chunk_ends(data: &[u8]) -> Vec<usize> {
+    let mut ends = Vec::new();
+    let mut i = 8usize;
+    while i + 9 <= data.len() {
+        let len = u64::from_le_bytes(data[i + 1..i + 9].try_into().unwrap()) as usize;
+        if data[i] == 0x06 {
+            ends.push(i + 9 + len);
+        }
+        i += 9 + len;
+    }
+    ends
+}
+
+/// Reads `data[..at]` as a recording: the stereo frames with their pixels, in order.
+fn frames_cut_at(data: &[u8], at: usize, name: &str) -> Vec<Vec<u8>> {
+    let p = tmp(name);
+    std::fs::write(&p, &data[..at]).unwrap();
+    let rec = Recording::open(&p).unwrap_or_else(|e| panic!("cut at {at}: {e}"));
+    rec.messages()
+        .unwrap_or_else(|e| panic!("cut at {at}: {e}"))
+        .into_iter()
+        .filter(|m| m.topic.id == StereoFrameTopic::INFO.id)
+        .map(|m| m.bytes)
+        .collect()
+}
+
+/// The recorder's own chunking (by size, no explicit flush, images on their Foxglove
+/// channels): a frame and its two PNG images are always in one chunk, so a file cut at any
+/// chunk end (a crash, or a live file read while the recorder writes it: a restarted mapper
+/// rebuilding its map) reads every frame up to the cut with its pixels, and no error.
+#[test]
+fn a_frame_and_its_images_are_never_split_across_chunks() {
+    let path = tmp("grouped.mcap");
+    let msgs = messages(8);
+    let opts = WriterOptions {
+        // Smaller than one frame's blanked message: mcap's own size rule would close the chunk
+        // between the frame and its left image.
+        chunk_size: 1000,
+        ..WriterOptions::default()
+    };
+    let mut w = RecordingWriter::create_with(&path, &RunInfo::default(), &opts).unwrap();
+    for (info, bytes) in &msgs {
+        w.write(info, bytes).unwrap();
+    }
+    std::mem::forget(w);
+    let data = std::fs::read(&path).unwrap();
+    let ends = chunk_ends(&data);
+    assert!(ends.len() >= 8, "{} chunks", ends.len());
+    let originals: Vec<&Vec<u8>> = msgs.iter().step_by(2).map(|(_, b)| b).collect();
+    let mut last = 0;
+    for &at in &ends {
+        let frames = frames_cut_at(&data, at, "grouped-cut.mcap");
+        assert!(frames.len() >= last, "cut at {at}");
+        last = frames.len();
+        for (k, f) in frames.iter().enumerate() {
+            assert_eq!(f, originals[k], "cut at {at}: frame {k}'s pixels");
+        }
+    }
+    assert_eq!(last, 8);
+}
+
+/// A file of an older build, whose chunks could end between a frame and its images, cut
+/// there (the recorder crashed, or was still writing): the reader ends at the last whole
+/// frame, as at any other cut, instead of refusing the file as corrupt. In a finished file
+/// the same gap is corruption.
+#[test]
+fn an_unfinished_file_cut_between_a_frame_and_its_images_reads_up_to_that_frame() {
+    let path = tmp("whole.mcap");
+    let msgs = messages(4);
+    let mut w = RecordingWriter::create(&path, &RunInfo::default()).unwrap();
+    for (info, bytes) in &msgs {
+        w.write(info, bytes).unwrap();
+    }
+    w.finish().unwrap();
+    // The same messages, one per chunk (each chunk closed before the next message).
+    let whole = std::fs::read(&path).unwrap();
+    let split = tmp("split.mcap");
+    {
+        let mut out = mcap::WriteOptions::new()
+            .profile("nfslam")
+            .chunk_size(Some(1))
+            .create(std::io::BufWriter::new(
+                std::fs::File::create(&split).unwrap(),
+            ))
+            .unwrap();
+        for m in mcap::MessageStream::new(&whole).unwrap() {
+            out.write(&m.unwrap()).unwrap();
+        }
+        out.finish().unwrap();
+    }
+    let data = std::fs::read(&split).unwrap();
+    let originals: Vec<&Vec<u8>> = msgs.iter().step_by(2).map(|(_, b)| b).collect();
+    let finished = frames_cut_at(&data, data.len(), "split-finished.mcap");
+    assert_eq!(finished.len(), 4);
+    // The first chunk holds the schemas and channels, chunk c > 0 message c - 1; frames whose
+    // right image is in the first c messages are whole.
+    let topics: Vec<String> = mcap::MessageStream::new(&data)
+        .unwrap()
+        .map(|m| m.unwrap().channel.topic.clone())
+        .collect();
+    let ends = chunk_ends(&data);
+    assert_eq!(ends.len(), topics.len() + 1);
+    let mut cut_inside_a_frame = 0;
+    for (c, &at) in ends.iter().enumerate() {
+        let frames = frames_cut_at(&data, at, "split-cut.mcap");
+        for (k, f) in frames.iter().enumerate() {
+            assert_eq!(f, originals[k], "cut at {at}: frame {k}'s pixels");
+        }
+        let whole = topics[..c]
+            .iter()
+            .filter(|t| *t == "/camera/right/image")
+            .count();
+        assert_eq!(frames.len(), whole, "cut after chunk {c}");
+        if c > 0 && (topics[c - 1] == "/stereo_frame" || topics[c - 1] == "/camera/left/image") {
+            cut_inside_a_frame += 1;
+        }
+    }
+    assert_eq!(cut_inside_a_frame, 8);
+    // Finished, the frame without its images is corrupt: the file up to the last frame's
+    // left image.
+    let last = topics
+        .iter()
+        .rposition(|t| t == "/camera/left/image")
+        .unwrap();
+    let p = tmp("split-finished-bad.mcap");
+    let mut w = mcap::WriteOptions::new()
+        .profile("nfslam")
+        .chunk_size(Some(1))
+        .create(std::io::BufWriter::new(std::fs::File::create(&p).unwrap()))
+        .unwrap();
+    for m in mcap::MessageStream::new(&data).unwrap().take(last + 1) {
+        w.write(&m.unwrap()).unwrap();
+    }
+    w.finish().unwrap();
+    drop(w);
+    let err = Recording::open(&p)
+        .and_then(|r| r.messages())
+        .expect_err("a finished file with a frame whose images are missing");
+    assert!(err.to_string().contains("does not follow"), "{err}");
+}
