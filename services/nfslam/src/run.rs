@@ -349,13 +349,9 @@ pub fn run(args: RunArgs) -> Result<()> {
             "shape-worker" => {
                 a.extend(["--index".into(), index.unwrap_or(0).to_string()]);
                 if let Some(dir) = &config.objects.lidar {
-                    let calib = dir.parent().map(|p| p.join("calib.txt"));
-                    if !dir.is_dir() || !calib.is_some_and(|c| c.is_file()) {
-                        bail!(
-                            "[objects] lidar {}: not a velodyne/ directory with calib.txt beside it",
-                            dir.display()
-                        );
-                    }
+                    // The worker's own check (directory, calib.txt with Tr), before anything runs.
+                    nfslam_objects::lidar::LidarScans::open(dir)
+                        .map_err(|e| anyhow::anyhow!("[objects] lidar: {e}"))?;
                     a.extend(["--lidar".into(), dir.display().to_string()]);
                 }
             }

@@ -20,7 +20,8 @@
 //! with lidar) reads the scans of `--lidar DIR` (a KITTI-layout `velodyne/` with `calib.txt`
 //! beside it): each view's scan inside the job's box (`nfslam_objects::lidar`). Without
 //! `--lidar` a `dsp` job answers `InvalidInput`, as does one whose scan is missing or
-//! unreadable (the reason names the file) or whose box holds no scan point (out of range). A replay takes the same argument after `--`.
+//! unreadable (the reason names the file) or whose box holds no scan point (out of range).
+//! A replay takes the same argument after `--`.
 
 mod wire;
 
