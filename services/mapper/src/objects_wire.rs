@@ -58,6 +58,7 @@ pub fn shape_job<'a, A: Allocator + 'a>(
         .iter()
         .map(|v| {
             let mask = v.mask.as_ref().map(|m| fbb.create_vector(m.runs()));
+            let occluders = v.occluders.as_ref().map(|m| fbb.create_vector(m.runs()));
             let depths: Vec<msgs::PixelDepth> = v
                 .depths
                 .iter()
@@ -76,6 +77,7 @@ pub fn shape_job<'a, A: Allocator + 'a>(
                     box_: Some(&b),
                     mask_rle: mask,
                     depths: Some(depths),
+                    occluder_rle: occluders,
                 },
             )
         })

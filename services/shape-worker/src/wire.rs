@@ -1,5 +1,5 @@
-//! ShapeJob v2 (the message) to `nfslam_objects::messages::ShapeJob` and
-//! `nfslam_objects::messages::ShapeResult` back to ShapeResult v2, field by field (names are
+//! ShapeJob v3 (the message) to `nfslam_objects::messages::ShapeJob` and
+//! `nfslam_objects::messages::ShapeResult` back to ShapeResult v3, field by field (names are
 //! the schema's on both sides).
 //!
 //! Decoding fails only on what the message itself gets wrong (a missing required field, an
@@ -81,12 +81,20 @@ pub fn job_of(m: &nfslam_msgs::ShapeJob<'_>) -> Result<om::ShapeJob, String> {
             ),
             _ => None,
         };
+        let occluders = match v.occluder_rle() {
+            Some(runs) if !runs.is_empty() => Some(
+                RleMask::from_runs(camera.width, camera.height, runs.iter().collect())
+                    .map_err(|e| what(&format!("occluders: {e}")))?,
+            ),
+            _ => None,
+        };
         views.push(om::ShapeView {
             frame_id: frame,
             pose_wc: nfslam_msgs::se3_from_pose(pose),
             camera,
             bbox: [b.x_min(), b.y_min(), b.x_max(), b.y_max()],
             mask,
+            occluders,
             depths: v
                 .depths()
                 .iter()

@@ -591,6 +591,7 @@ fn diagnose_follows_each_car_from_its_initial_box_to_its_fit() {
                 camera: StereoCamera::kitti_00(),
                 bbox: [400.0, 150.0, 600.0, 250.0],
                 mask: None,
+                occluders: None,
                 depths: Vec::new(),
             }],
             max_iterations: 20,

@@ -156,8 +156,8 @@ pub mod markers {
         CameraPoseTopic => CameraPose, CameraPose, "camera_pose", "camera_pose", v 1, 0xb6d0e8ea8df83678;
         KeyframeUpdateTopic => KeyframeUpdate, KeyframeUpdate, "keyframe_update", "keyframe_update", v 1, 0x3806c8b47bfa42dd;
         MapUpdateTopic => MapUpdate, MapUpdate, "map_update", "map_update", v 2, 0xe0ebf54b325d58b8;
-        ShapeJobTopic => ShapeJob, ShapeJob, "shape_job", "shape_job", v 2, 0x5dbc713613a18fd8;
-        ShapeResultTopic => ShapeResult, ShapeResult, "shape_result", "shape_result", v 2, 0x554770d2698d0e6c;
+        ShapeJobTopic => ShapeJob, ShapeJob, "shape_job", "shape_job", v 3, 0x5bbb24667dfbf08c;
+        ShapeResultTopic => ShapeResult, ShapeResult, "shape_result", "shape_result", v 3, 0x2691627b3994e3a8;
         ObjectUpdateTopic => ObjectUpdate, ObjectUpdate, "object_update", "object_update", v 2, 0xa931ebba369b9ffc;
         HealthTopic => Health, Health, "health", "health", v 2, 0x476772aa9dff5681;
     }

@@ -157,6 +157,7 @@ mod tests {
                 camera: StereoCamera::kitti_00(),
                 bbox: [0.0; 4],
                 mask: None,
+                occluders: None,
                 depths: Vec::new(),
             }],
             max_iterations: 10,

@@ -95,12 +95,17 @@ pub struct ShapeView {
     pub bbox: [f32; 4],
     /// The instance mask over the whole left image (`None` for box-only detectors).
     pub mask: Option<RleMask>,
+    /// Pixels of the box hidden by nearer instances of the keyframe (their masks; median
+    /// depth of their points at least 0.5 m nearer), over the whole left image: unknown to
+    /// the mask term, not background (`None`: nothing nearer overlaps; always `None`
+    /// without a mask).
+    pub occluders: Option<RleMask>,
     /// `(u, v, depth)` of the object's keypoints with stereo depth in this keyframe (left
     /// pixels, metres), depth-consistent with the object's box.
     pub depths: Vec<[f32; 3]>,
 }
 
-/// Everything a shape worker needs to fit one object (ShapeJob v2).
+/// Everything a shape worker needs to fit one object (ShapeJob v3).
 #[derive(Clone, Debug, PartialEq)]
 pub struct ShapeJob {
     /// The object.
@@ -162,7 +167,7 @@ impl FitStatus {
     }
 }
 
-/// A shape worker's answer to one job (ShapeResult v2).
+/// A shape worker's answer to one job (ShapeResult v3).
 #[derive(Clone, Debug, PartialEq)]
 pub struct ShapeResult {
     /// The object.

@@ -26,6 +26,7 @@ use nfslam_geometry::{Se3, Sim3, StereoCamera};
 use nfslam_slam::map::{KfId, Map, PointId};
 use nfslam_slam::object_nodes::{ObjectMeasurement, ObjectNode};
 use nfslam_vision::detection::Detection;
+use nfslam_vision::rle::RleMask;
 
 use crate::association::{
     AssociationParams, Candidate, Projected, Reference, associate, associate_by_projection,
@@ -209,6 +210,64 @@ struct KeyframeRecord {
     instances: Vec<Detection>,
     /// Median depth of each instance's consistent points.
     depths: Vec<Option<f64>>,
+}
+
+impl KeyframeRecord {
+    /// Whether instance `j` is nearer than an instance at median depth `mine`: both depths
+    /// known and `j`'s at least 0.5 m in front.
+    fn nearer(&self, j: usize, mine: Option<f64>) -> bool {
+        match (self.depths.get(j).copied().flatten(), mine) {
+            (Some(dj), Some(dm)) => dj < dm - 0.5,
+            _ => false,
+        }
+    }
+
+    /// The pixels of instance `index`'s box covered by nearer instances (their masks, their
+    /// boxes when they have none), over the whole `width x height` image; None when no
+    /// nearer instance reaches into the box.
+    fn occluders(&self, index: usize, width: u32, height: u32) -> Option<RleMask> {
+        let me = self.instances.get(index)?;
+        let b = me.bbox;
+        if !valid_box(&b) || width == 0 || height == 0 {
+            return None;
+        }
+        let x0 = b[0].max(0.0).floor() as u32;
+        let y0 = b[1].max(0.0).floor() as u32;
+        let x1 = (b[2].ceil() as u32).min(width - 1);
+        let y1 = (b[3].ceil() as u32).min(height - 1);
+        if x1 < x0 || y1 < y0 {
+            return None;
+        }
+        let mine = self.depths.get(index).copied().flatten();
+        let mut bitmap: Vec<u8> = Vec::new();
+        for (j, other) in self.instances.iter().enumerate() {
+            let ob = other.bbox;
+            if j == index
+                || !valid_box(&ob)
+                || !self.nearer(j, mine)
+                || ob[2] < x0 as f32 - 0.5
+                || ob[0] > x1 as f32 + 0.5
+                || ob[3] < y0 as f32 - 0.5
+                || ob[1] > y1 as f32 + 0.5
+            {
+                continue;
+            }
+            if bitmap.is_empty() {
+                bitmap = vec![0; width as usize * height as usize];
+            }
+            for y in y0..=y1 {
+                for x in x0..=x1 {
+                    if other.covers(x as f32, y as f32) {
+                        bitmap[y as usize * width as usize + x as usize] = 1;
+                    }
+                }
+            }
+        }
+        if !bitmap.contains(&1) {
+            return None;
+        }
+        RleMask::encode(width, height, &bitmap).ok()
+    }
 }
 
 /// Counters of the object map.
@@ -938,11 +997,7 @@ impl ObjectMap {
                         continue;
                     }
                     let ob = other.bbox.map(|v| v as f64);
-                    let nearer = match (rec.depths.get(j).copied().flatten(), mine) {
-                        (Some(dj), Some(dm)) => dj < dm - 0.5,
-                        _ => false,
-                    };
-                    if !nearer {
+                    if !rec.nearer(j, mine) {
                         continue;
                     }
                     let tol = 3.0;
@@ -1118,6 +1173,10 @@ impl ObjectMap {
                 camera: *camera,
                 bbox: det.bbox,
                 mask: det.mask.clone(),
+                occluders: det
+                    .mask
+                    .as_ref()
+                    .and_then(|_| rec.occluders(o.index, camera.width, camera.height)),
                 depths,
             });
             pending_views.push((*kf, k.t_cw));

@@ -21,6 +21,7 @@ use nfslam_shape::object::{
 use nfslam_shape::pose::Similarity;
 
 use crate::messages::{FitConfig, FitStatus, ShapeJob, ShapeResult};
+use nfslam_vision::rle::RleMask;
 
 /// Marching-cubes cells per axis of the published meshes (over the decoder's `[-1, 1]^3`:
 /// about 7 cm per cell for a 4.5 m car).
@@ -56,8 +57,8 @@ fn config_of(c: FitConfig) -> Config {
     }
 }
 
-/// The fit problem of a job (masks cut to their box window, which the shape library samples
-/// rays in).
+/// The fit problem of a job (masks and occluders cut to their box window, which the shape
+/// library samples rays in).
 pub fn problem_of(job: &ShapeJob) -> ObjectProblem {
     let views = job
         .views
@@ -65,7 +66,7 @@ pub fn problem_of(job: &ShapeJob) -> ObjectProblem {
         .map(|v| {
             let c = &v.camera;
             let b = v.bbox;
-            let mask = v.mask.as_ref().and_then(|m| {
+            let window = |m: &RleMask| {
                 if !b.iter().all(|x| x.is_finite()) || b[2] < b[0] || b[3] < b[1] {
                     return None;
                 }
@@ -78,7 +79,9 @@ pub fn problem_of(job: &ShapeJob) -> ObjectProblem {
                         m.contains(x as i64, y as i64)
                     })
                 })
-            });
+            };
+            let mask = v.mask.as_ref().and_then(window);
+            let occluded = v.occluders.as_ref().and_then(window);
             View {
                 frame_id: v.frame_id,
                 t_world_camera: similarity(&Sim3::from_isometry(v.pose_wc, 1.0)),
@@ -97,6 +100,7 @@ pub fn problem_of(job: &ShapeJob) -> ObjectProblem {
                     y_max: b[3] as f64,
                 },
                 mask,
+                occluded,
                 depths: v
                     .depths
                     .iter()
@@ -380,6 +384,7 @@ mod tests {
                 camera: StereoCamera::kitti_00(),
                 bbox: [700.0, 150.0, 1000.0, 280.0],
                 mask: None,
+                occluders: None,
                 depths: Vec::new(),
             }],
             max_iterations: 30,

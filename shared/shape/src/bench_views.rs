@@ -331,6 +331,7 @@ pub fn scene(seed: u64, n_views: usize, cfg: &ViewsBenchConfig) -> Scene {
             camera: cam,
             bbox,
             mask,
+            occluded: None,
             depths,
         });
         points.push(pts);

@@ -144,6 +144,9 @@ pub struct View {
     pub bbox: Box2,
     /// The instance mask (None: no mask; the mask term then skips this view).
     pub mask: Option<Mask>,
+    /// Pixels hidden by other, nearer instances (non-zero = hidden; None = none): unknown
+    /// rather than outside, so no box ray there outside the mask (see [`crate::rays`]).
+    pub occluded: Option<Mask>,
     /// Measured depths of the object's keypoints in this view.
     pub depths: Vec<DepthSample>,
 }
@@ -587,6 +590,16 @@ pub fn view_skip_reason(view: &View, t_world_object: &Similarity) -> Option<Stri
         }
         if m.area() == 0 {
             return Some("empty mask".into());
+        }
+    }
+    if let Some(m) = &view.occluded {
+        if m.data.len() != m.width as usize * m.height as usize {
+            return Some(format!(
+                "occlusion mask has {} pixels for a {}x{} window",
+                m.data.len(),
+                m.width,
+                m.height
+            ));
         }
     }
     None

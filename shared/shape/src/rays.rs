@@ -5,7 +5,11 @@
 //!   it), one per cell of a stratified grid over the box, jittered by the seeded RNG; each is
 //!   labelled by the mask: inside (`m_r = 0`, must hit the surface) or outside (`m_r = 1`, must
 //!   miss). With `background_only` (the DSP-SLAM rendering term) only pixels outside the mask
-//!   of the box widened by `box_expand` pixels are kept (DSP-SLAM's background rays).
+//!   of the box widened by `box_expand` pixels are kept (DSP-SLAM's background rays). A pixel
+//!   outside the mask that the view's `occluded` mask marks (hidden by a nearer instance) is
+//!   unknown, not background: no box ray there (neither the must-miss mask ray nor the
+//!   escape depth it implies); the grid and its jitter are drawn as without occluders, so the
+//!   remaining rays are the same pixels.
 //! * **Depth rays**: one per measured depth `(u, v, d)` inside the image and the box (at most
 //!   `max_depth_rays`, evenly subsampled), with `d` as target.
 //! * Samples: `samples_per_ray` camera depths `d_i = d_min + i (d_max - d_min) / (N - 1)` with
@@ -148,6 +152,9 @@ pub fn view_rays(
                     px.push((u.min(x1), v.min(y1)));
                 }
             }
+            if let Some(occ) = &view.occluded {
+                px.retain(|&(u, v)| mask_contains(mask, u, v) || !mask_contains(occ, u, v));
+            }
             if opts.background_only {
                 px.retain(|&(u, v)| !mask_contains(mask, u, v));
                 if px.len() > want {
@@ -212,4 +219,98 @@ pub fn view_rays(
 
 fn mask_contains(mask: &Mask, u: f64, v: f64) -> bool {
     mask.contains(u.round() as i64, v.round() as i64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::object::{Box2, Camera};
+
+    /// A 1241x376 view with box [100, 199] x [50, 129]; the instance covers the columns
+    /// below 150 of the box, a nearer car the columns from 140 on and the rows below 100
+    /// (overlapping the mask on columns 140-149, where the mask wins).
+    fn view(occluded: bool) -> View {
+        let inside = |x: u32, _y: u32| x < 150;
+        let hidden = |x: u32, y: u32| x >= 140 && y < 100;
+        View {
+            frame_id: 3,
+            t_world_camera: Similarity::identity(),
+            camera: Camera {
+                fx: 718.0,
+                fy: 718.0,
+                cx: 607.0,
+                cy: 185.0,
+                width: 1241,
+                height: 376,
+            },
+            bbox: Box2 {
+                x_min: 100.0,
+                y_min: 50.0,
+                x_max: 199.0,
+                y_max: 129.0,
+            },
+            mask: Some(Mask::from_fn(100, 50, 100, 80, inside)),
+            occluded: occluded.then(|| Mask::from_fn(90, 40, 120, 100, hidden)),
+            depths: Vec::new(),
+        }
+    }
+
+    fn rays(view: &View, opts: &RayOptions) -> Vec<Ray> {
+        let t_wo = Similarity::from_quaternion([0.0, 0.0, 0.0, 1.0], [-5.0, -1.5, 12.0], 2.0);
+        let mut out = Vec::new();
+        view_rays(view, 0, &t_wo, opts, 11, &mut out).unwrap();
+        out
+    }
+
+    fn on_occluder(r: &Ray) -> bool {
+        let (u, v) = (r.pixel[0].round(), r.pixel[1].round());
+        u >= 140.0 && v < 100.0
+    }
+
+    #[test]
+    fn no_box_ray_lands_on_occluder_pixels_outside_the_mask() {
+        let opts = RayOptions::default();
+        let free = rays(&view(false), &opts);
+        let hidden = rays(&view(true), &opts);
+        // Without the occluder, must-miss rays fall on its pixels (the case being removed).
+        let free_on = free
+            .iter()
+            .filter(|r| r.outside_mask == Some(true) && on_occluder(r))
+            .count();
+        assert!(free_on > 20, "{free_on} outside rays on the occluder");
+        // With it: none, and the mask's own rays (also those under the occluder) unchanged.
+        assert!(hidden
+            .iter()
+            .all(|r| r.outside_mask == Some(false) || !on_occluder(r)));
+        assert!(hidden
+            .iter()
+            .any(|r| r.outside_mask == Some(false) && on_occluder(r)));
+        let kept: Vec<Ray> = free
+            .iter()
+            .copied()
+            .filter(|r| r.outside_mask == Some(false) || !on_occluder(r))
+            .collect();
+        assert_eq!(hidden, kept);
+        assert_eq!(hidden.len(), free.len() - free_on);
+        // Outside rays remain off the occluder (true background of the box).
+        assert!(hidden.iter().any(|r| r.outside_mask == Some(true)));
+        // Deterministic.
+        assert_eq!(hidden, rays(&view(true), &opts));
+    }
+
+    #[test]
+    fn background_rays_skip_occluder_pixels() {
+        let opts = RayOptions {
+            background_only: true,
+            box_expand: 5.0,
+            ..RayOptions::default()
+        };
+        let free = rays(&view(false), &opts);
+        let hidden = rays(&view(true), &opts);
+        assert!(free.iter().any(on_occluder));
+        assert!(hidden.iter().all(|r| r.outside_mask == Some(true)));
+        assert!(!hidden.iter().any(on_occluder));
+        assert!(hidden.len() > opts.rays_per_view / 2, "{}", hidden.len());
+        assert_eq!(hidden, rays(&view(true), &opts));
+    }
 }

@@ -104,6 +104,7 @@ fn object_fits_do_not_allocate() {
             y_max: (y0 + h - 1) as f64,
         },
         mask: Some(mask),
+        occluded: None,
         depths,
     };
     let problem = ObjectProblem {

@@ -65,6 +65,7 @@ fn view(frame_id: u64, bbox: Box2, mask: Option<Mask>) -> View {
         camera: camera(),
         bbox,
         mask,
+        occluded: None,
         depths: Vec::new(),
     }
 }

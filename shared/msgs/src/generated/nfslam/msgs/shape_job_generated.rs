@@ -7,7 +7,7 @@ pub enum ShapeJobOffset {}
 
 /// Everything a shape worker needs to fit one object. v2: the job names its worker
 /// (`object_id mod n_workers`) and revision; views carry masks and depths, and the shape
-/// library samples the rays.
+/// library samples the rays. v3: views carry the pixels nearer instances hide.
 pub struct ShapeJob<'a> {
   pub _tab: ::flatbuffers::Table<'a>,
 }

@@ -25,6 +25,7 @@ impl<'a> ShapeView<'a> {
   pub const VT_BOX_: ::flatbuffers::VOffsetT = 10;
   pub const VT_MASK_RLE: ::flatbuffers::VOffsetT = 12;
   pub const VT_DEPTHS: ::flatbuffers::VOffsetT = 14;
+  pub const VT_OCCLUDER_RLE: ::flatbuffers::VOffsetT = 16;
 
   #[inline]
   pub unsafe fn init_from_table(table: ::flatbuffers::Table<'a>) -> Self {
@@ -37,6 +38,7 @@ impl<'a> ShapeView<'a> {
   ) -> ::flatbuffers::WIPOffset<ShapeView<'bldr>> {
     let mut builder = ShapeViewBuilder::new(_fbb);
     builder.add_frame_id(args.frame_id);
+    if let Some(x) = args.occluder_rle { builder.add_occluder_rle(x); }
     if let Some(x) = args.depths { builder.add_depths(x); }
     if let Some(x) = args.mask_rle { builder.add_mask_rle(x); }
     if let Some(x) = args.box_ { builder.add_box_(x); }
@@ -91,6 +93,16 @@ impl<'a> ShapeView<'a> {
     // which contains a valid value in this slot
     unsafe { self._tab.get::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'a, PixelDepth>>>(ShapeView::VT_DEPTHS, None)}
   }
+  /// v3: the pixels of the box hidden by nearer instances of the keyframe (the union of their
+  /// masks), over the whole left image, RLE as mask_rle (empty: nothing hidden). Unknown to
+  /// the mask term, not background.
+  #[inline]
+  pub fn occluder_rle(&self) -> Option<::flatbuffers::Vector<'a, u32>> {
+    // Safety:
+    // Created from valid Table for this object
+    // which contains a valid value in this slot
+    unsafe { self._tab.get::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'a, u32>>>(ShapeView::VT_OCCLUDER_RLE, None)}
+  }
 }
 
 impl ::flatbuffers::Verifiable for ShapeView<'_> {
@@ -105,6 +117,7 @@ impl ::flatbuffers::Verifiable for ShapeView<'_> {
      .visit_field::<Box2>("box_", Self::VT_BOX_, false)?
      .visit_field::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'_, u32>>>("mask_rle", Self::VT_MASK_RLE, false)?
      .visit_field::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'_, PixelDepth>>>("depths", Self::VT_DEPTHS, false)?
+     .visit_field::<::flatbuffers::ForwardsUOffset<::flatbuffers::Vector<'_, u32>>>("occluder_rle", Self::VT_OCCLUDER_RLE, false)?
      .finish();
     Ok(())
   }
@@ -116,6 +129,7 @@ pub struct ShapeViewArgs<'a> {
     pub box_: Option<&'a Box2>,
     pub mask_rle: Option<::flatbuffers::WIPOffset<::flatbuffers::Vector<'a, u32>>>,
     pub depths: Option<::flatbuffers::WIPOffset<::flatbuffers::Vector<'a, PixelDepth>>>,
+    pub occluder_rle: Option<::flatbuffers::WIPOffset<::flatbuffers::Vector<'a, u32>>>,
 }
 impl<'a> Default for ShapeViewArgs<'a> {
   #[inline]
@@ -127,6 +141,7 @@ impl<'a> Default for ShapeViewArgs<'a> {
       box_: None,
       mask_rle: None,
       depths: None,
+      occluder_rle: None,
     }
   }
 }
@@ -161,6 +176,10 @@ impl<'a: 'b, 'b, A: ::flatbuffers::Allocator + 'a> ShapeViewBuilder<'a, 'b, A> {
     self.fbb_.push_slot_always::<::flatbuffers::WIPOffset<_>>(ShapeView::VT_DEPTHS, depths);
   }
   #[inline]
+  pub fn add_occluder_rle(&mut self, occluder_rle: ::flatbuffers::WIPOffset<::flatbuffers::Vector<'b , u32>>) {
+    self.fbb_.push_slot_always::<::flatbuffers::WIPOffset<_>>(ShapeView::VT_OCCLUDER_RLE, occluder_rle);
+  }
+  #[inline]
   pub fn new(_fbb: &'b mut ::flatbuffers::FlatBufferBuilder<'a, A>) -> ShapeViewBuilder<'a, 'b, A> {
     let start = _fbb.start_table();
     ShapeViewBuilder {
@@ -184,6 +203,7 @@ impl ::core::fmt::Debug for ShapeView<'_> {
       ds.field("box_", &self.box_());
       ds.field("mask_rle", &self.mask_rle());
       ds.field("depths", &self.depths());
+      ds.field("occluder_rle", &self.occluder_rle());
       ds.finish()
   }
 }
