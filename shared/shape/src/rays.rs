@@ -279,12 +279,16 @@ mod tests {
             .count();
         assert!(free_on > 20, "{free_on} outside rays on the occluder");
         // With it: none, and the mask's own rays (also those under the occluder) unchanged.
-        assert!(hidden
-            .iter()
-            .all(|r| r.outside_mask == Some(false) || !on_occluder(r)));
-        assert!(hidden
-            .iter()
-            .any(|r| r.outside_mask == Some(false) && on_occluder(r)));
+        assert!(
+            hidden
+                .iter()
+                .all(|r| r.outside_mask == Some(false) || !on_occluder(r))
+        );
+        assert!(
+            hidden
+                .iter()
+                .any(|r| r.outside_mask == Some(false) && on_occluder(r))
+        );
         let kept: Vec<Ray> = free
             .iter()
             .copied()
