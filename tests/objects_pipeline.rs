@@ -282,6 +282,7 @@ fn build_job(
             box_: Some(&b),
             mask_rle: None,
             depths: Some(depths),
+            occluder_rle: None,
         },
     );
     let views = fbb.create_vector(&[view]);

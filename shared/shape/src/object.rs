@@ -592,15 +592,15 @@ pub fn view_skip_reason(view: &View, t_world_object: &Similarity) -> Option<Stri
             return Some("empty mask".into());
         }
     }
-    if let Some(m) = &view.occluded {
-        if m.data.len() != m.width as usize * m.height as usize {
-            return Some(format!(
-                "occlusion mask has {} pixels for a {}x{} window",
-                m.data.len(),
-                m.width,
-                m.height
-            ));
-        }
+    if let Some(m) = &view.occluded
+        && m.data.len() != m.width as usize * m.height as usize
+    {
+        return Some(format!(
+            "occlusion mask has {} pixels for a {}x{} window",
+            m.data.len(),
+            m.width,
+            m.height
+        ));
     }
     None
 }
