@@ -78,6 +78,15 @@ pub struct ObjectParams {
     /// deviations in any axis is rejected (implausible for the class: the fit's scale ran
     /// off; the object keeps its previous box).
     pub max_dimension_sigmas: f64,
+    /// A view whose box has more than this fraction of its pixels hidden by nearer instances
+    /// (their masks; their boxes without one) is left out of the shape job, as DSP-SLAM skips
+    /// occluded detections: the hidden pixels are unknown to the mask term, so in a mostly
+    /// hidden view nothing bounds the volume behind the occluder and the fit's scale can run
+    /// into it. The job takes the Q most recent views within the bound (none: no job). 1.0
+    /// keeps every view. 0.2: the box of a car partly behind a nearer one is its visible
+    /// extent, so a car mostly hidden shows as a box only 20-30 % covered (kitti_like seed 1,
+    /// car 19: 0.24 of its box, growing to 6.3-6.9 m with that view in).
+    pub max_occluded_fraction: f64,
     /// Segmentation.
     pub segment: SegmentParams,
     /// Association.
@@ -108,6 +117,7 @@ impl Default for ObjectParams {
             merge_iou: 0.25,
             point_margin: 0.4,
             max_dimension_sigmas: 4.0,
+            max_occluded_fraction: 0.2,
             segment: SegmentParams::default(),
             association: AssociationParams::default(),
             ground: GroundParams::default(),
@@ -223,20 +233,23 @@ impl KeyframeRecord {
     }
 
     /// The pixels of instance `index`'s box covered by nearer instances (their masks, their
-    /// boxes when they have none), over the whole `width x height` image; None when no
-    /// nearer instance reaches into the box.
-    fn occluders(&self, index: usize, width: u32, height: u32) -> Option<RleMask> {
-        let me = self.instances.get(index)?;
+    /// boxes when they have none), over the whole `width x height` image (None when no
+    /// nearer instance reaches into the box), and the fraction of the box's pixels they
+    /// cover (0 for an unusable box).
+    fn occlusion(&self, index: usize, width: u32, height: u32) -> (Option<RleMask>, f64) {
+        let Some(me) = self.instances.get(index) else {
+            return (None, 0.0);
+        };
         let b = me.bbox;
         if !valid_box(&b) || width == 0 || height == 0 {
-            return None;
+            return (None, 0.0);
         }
         let x0 = b[0].max(0.0).floor() as u32;
         let y0 = b[1].max(0.0).floor() as u32;
         let x1 = (b[2].ceil() as u32).min(width - 1);
         let y1 = (b[3].ceil() as u32).min(height - 1);
         if x1 < x0 || y1 < y0 {
-            return None;
+            return (None, 0.0);
         }
         let mine = self.depths.get(index).copied().flatten();
         let mut bitmap: Vec<u8> = Vec::new();
@@ -263,10 +276,15 @@ impl KeyframeRecord {
                 }
             }
         }
-        if !bitmap.contains(&1) {
-            return None;
+        let hidden = bitmap.iter().filter(|&&p| p != 0).count();
+        if hidden == 0 {
+            return (None, 0.0);
         }
-        RleMask::encode(width, height, &bitmap).ok()
+        let area = (x1 - x0 + 1) as f64 * (y1 - y0 + 1) as f64;
+        (
+            RleMask::encode(width, height, &bitmap).ok(),
+            hidden as f64 / area,
+        )
     }
 }
 
@@ -1138,22 +1156,28 @@ impl ObjectMap {
         let bbox = self.current_box(id, map)?;
         let init_pose = self.current_pose(id, map)?;
         let obj = &self.objects[&id];
-        let mut chosen: Vec<(&KfId, &Observation)> = obj
+        // The Q most recent views not mostly hidden by nearer instances, with their
+        // occluders.
+        let max_hidden = self.params.max_occluded_fraction;
+        let mut chosen: Vec<(&KfId, &Observation, &Detection, Option<RleMask>)> = obj
             .observations
             .iter()
             .rev()
-            .filter(|(k, _)| map.keyframes.contains_key(k) && self.records.contains_key(k))
+            .filter(|(k, _)| map.keyframes.contains_key(k))
+            .filter_map(|(k, o)| {
+                let rec = self.records.get(k)?;
+                let det = rec.instances.get(o.index)?;
+                let (occluders, hidden) = rec.occlusion(o.index, camera.width, camera.height);
+                (hidden <= max_hidden).then_some((k, o, det, occluders))
+            })
             .take(q)
             .collect();
         chosen.reverse();
         let mut views = Vec::new();
         let mut pending_views = Vec::new();
-        for (kf, o) in chosen {
+        for (kf, o, det, occluders) in chosen {
             let k = &map.keyframes[kf];
             let rec = &self.records[kf];
-            let Some(det) = rec.instances.get(o.index) else {
-                continue;
-            };
             let t_wc = k.pose_wc();
             let mut depths = Vec::new();
             for &i in &o.keypoints {
@@ -1173,10 +1197,7 @@ impl ObjectMap {
                 camera: *camera,
                 bbox: det.bbox,
                 mask: det.mask.clone(),
-                occluders: det
-                    .mask
-                    .as_ref()
-                    .and_then(|_| rec.occluders(o.index, camera.width, camera.height)),
+                occluders: det.mask.as_ref().and(occluders),
                 depths,
             });
             pending_views.push((*kf, k.t_cw));
@@ -1856,5 +1877,65 @@ mod tests {
         assert_eq!(r.dropped, vec![0]);
         assert!(om.objects().is_empty());
         assert!(om.take_updates(&w.map).is_empty(), "never published");
+    }
+
+    /// Keyframe record of a 1241x376 image with a far car (box x 100-199, y 100-149, 5000
+    /// pixels, depth 20 m) and, at `near_depth`, a car whose mask covers the columns
+    /// `100..100 + hidden_cols` of its box; also a car behind it (30 m) over the whole box.
+    fn occluded_record(hidden_cols: u32, near_depth: f64) -> KeyframeRecord {
+        let (w, h) = (1241u32, 376u32);
+        let mask_of = |f: &dyn Fn(u32, u32) -> bool| {
+            let bitmap: Vec<u8> = (0..w * h).map(|i| f(i % w, i / w) as u8).collect();
+            RleMask::encode(w, h, &bitmap).unwrap()
+        };
+        let det = |bbox: [f32; 4], mask: RleMask| Detection {
+            class_id: 1,
+            score: 1.0,
+            bbox,
+            mask: Some(mask),
+            track_id: 1,
+        };
+        let inside =
+            |x: u32, y: u32, x0: u32, x1: u32| (x0..=x1).contains(&x) && (100..150).contains(&y);
+        KeyframeRecord {
+            frame_id: 7,
+            instances: vec![
+                det(
+                    [100.0, 100.0, 199.0, 149.0],
+                    mask_of(&|x, y| inside(x, y, 110, 190)),
+                ),
+                det(
+                    [40.0, 90.0, 99.0 + hidden_cols as f32, 160.0],
+                    mask_of(&|x, y| {
+                        (40..100 + hidden_cols).contains(&x) && (90..=160).contains(&y)
+                    }),
+                ),
+                det(
+                    [90.0, 90.0, 210.0, 160.0],
+                    mask_of(&|x, y| inside(x, y, 90, 210)),
+                ),
+            ],
+            depths: vec![Some(20.0), Some(near_depth), Some(30.0)],
+        }
+    }
+
+    #[test]
+    fn occluded_fraction_counts_only_nearer_instances_over_the_box() {
+        // 60 of 100 columns hidden by a car 10 m nearer: 3000 of 5000 pixels, over the bound.
+        let (mask, f) = occluded_record(60, 10.0).occlusion(0, 1241, 376);
+        assert!((f - 0.6).abs() < 1e-12, "{f}");
+        assert!(f > ObjectParams::default().max_occluded_fraction);
+        let mask = mask.unwrap();
+        assert!(mask.contains(159, 120) && !mask.contains(160, 120) && !mask.contains(50, 120));
+        // 15 columns: 0.15, kept.
+        let (_, f) = occluded_record(15, 10.0).occlusion(0, 1241, 376);
+        assert!((f - 0.15).abs() < 1e-12, "{f}");
+        assert!(f <= ObjectParams::default().max_occluded_fraction);
+        // The same car only 0.3 m nearer does not occlude (nor does the one behind).
+        let (mask, f) = occluded_record(60, 19.7).occlusion(0, 1241, 376);
+        assert!(mask.is_none() && f == 0.0);
+        // The far car hides nothing of the nearer one: it is behind.
+        let (_, f) = occluded_record(60, 10.0).occlusion(1, 1241, 376);
+        assert_eq!(f, 0.0);
     }
 }

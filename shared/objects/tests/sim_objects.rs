@@ -556,6 +556,14 @@ fn trace_fit(
         let b = v.bbox;
         let area = ((b[2] - b[0] + 1.0) * (b[3] - b[1] + 1.0)) as f64;
         let fill = v.mask.as_ref().map_or(0.0, |m| m.area() as f64 / area);
+        let hidden = v.occluders.as_ref().map_or(0.0, |m| {
+            let (x0, y0) = (b[0].max(0.0) as i64, b[1].max(0.0) as i64);
+            let n = (y0..=b[3] as i64)
+                .flat_map(|y| (x0..=b[2] as i64).map(move |x| (x, y)))
+                .filter(|&(x, y)| m.contains(x, y))
+                .count();
+            n as f64 / area
+        });
         let dets = &s.dets[f];
         let cam = s.gt[f].translation.vector;
         let me = dets.iter().find(|d| d.bbox == b).map(gt_car);
@@ -575,7 +583,7 @@ fn trace_fit(
             .map(|c| (c, dist(c) as f32))
             .collect();
         eprintln!(
-            "    view frame {f}: car {me:?} at {mine:.1} m, box {b:?}, mask fill {fill:.2}, {} depths, nearer overlapping {nearer:?}",
+            "    view frame {f}: car {me:?} at {mine:.1} m, box {b:?}, mask fill {fill:.2}, hidden {hidden:.2}, {} depths, nearer overlapping {nearer:?}",
             v.depths.len()
         );
     }
