@@ -164,6 +164,17 @@ mod tests {
         fbb.finished_data().to_vec()
     }
 
+    /// A start instant and the timeouts of a test run: heartbeat 3 s, start-up 60 s, stall
+    /// 120 s.
+    fn clocks() -> (Instant, Duration, Duration, Duration) {
+        (
+            Instant::now(),
+            Duration::from_secs(3),
+            Duration::from_secs(60),
+            Duration::from_secs(120),
+        )
+    }
+
     fn beat(l: &mut Liveness, a: Activity, p: u64, ms: u64, at: Instant) {
         let b = health(a, p, ms);
         l.beat(&flatbuffers::root::<Health>(&b).unwrap(), at);
@@ -212,13 +223,8 @@ mod tests {
     /// it on, on the heartbeat timeout (also while it rebuilds, busy with progress).
     #[test]
     fn a_restarted_service_has_the_startup_allowance_for_its_first_beat_only() {
-        let t0 = Instant::now();
+        let (t0, hb, up, stall) = clocks();
         let ms = |x| t0 + Duration::from_millis(x);
-        let (hb, up, stall) = (
-            Duration::from_secs(3),
-            Duration::from_secs(60),
-            Duration::from_secs(120),
-        );
         let mut l = Liveness::new(t0);
         l.reset(ms(1000)); // restarted at 1 s
         // Loading, joining the bus, opening topics: no beat yet, well past the heartbeat
@@ -254,13 +260,8 @@ mod tests {
     /// never killed. A service that reported ready is judged on the heartbeat timeout.
     #[test]
     fn a_ready_service_frozen_before_its_next_beat_is_killed_on_the_heartbeat_timeout() {
-        let t0 = Instant::now();
+        let (t0, hb, up, stall) = clocks();
         let ms = |x| t0 + Duration::from_millis(x);
-        let (hb, up, stall) = (
-            Duration::from_secs(3),
-            Duration::from_secs(60),
-            Duration::from_secs(120),
-        );
         let mut l = Liveness::new(t0);
         beat(&mut l, Activity::Waiting, 0, 0, ms(500)); // ready
         l.running_since(ms(2_000)); // supervision starts; frozen from here on

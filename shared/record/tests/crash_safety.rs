@@ -124,15 +124,7 @@ fn a_file_cut_anywhere_reads_up_to_its_last_complete_chunk() {
     let data = std::fs::read(&path).unwrap();
     assert_eq!(*durable.last().unwrap(), data.len() as u64);
     // Where each chunk record ends (one per frame; the first also holds the channels).
-    let mut chunk_ends = Vec::new();
-    let mut i = 8usize;
-    while i + 9 <= data.len() {
-        let len = u64::from_le_bytes(data[i + 1..i + 9].try_into().unwrap()) as usize;
-        if data[i] == 0x06 {
-            chunk_ends.push(i + 9 + len);
-        }
-        i += 9 + len;
-    }
+    let chunk_ends = chunk_ends(&data);
     assert_eq!(chunk_ends.len(), 6);
     let cut_path = tmp("cut.mcap");
     let fixed = tmp("recovered.mcap");
