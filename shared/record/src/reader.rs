@@ -72,7 +72,7 @@ pub(crate) struct OpenSegment {
     nfslam: BTreeMap<u16, &'static TopicInfo>,
     /// When StereoFrame pixels are stored as PNG ([`crate::images`]): the stereo_frame
     /// channel and the left and right image channels.
-    pixels: Option<(u16, [Option<u16>; 2])>,
+    pub(crate) pixels: Option<(u16, [Option<u16>; 2])>,
 }
 
 /// A StereoFrame whose pixels are still to be put back from the PNGs that follow it.

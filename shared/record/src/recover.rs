@@ -2,7 +2,9 @@
 //!
 //! Reads every complete chunk of `IN` (a file cut by a crash, a power loss or a full disk) and
 //! writes its schemas, channels (same ids), run metadata and messages (same bytes, sequence
-//! numbers and times) into `OUT` with a full summary, so that any MCAP tool opens it fast. An
+//! numbers and times) into `OUT` with a full summary, so that any MCAP tool opens it fast. A
+//! stereo frame at the cut whose PNG images are not in the readable part (files of builds that
+//! could close a chunk between them) is left out, with a warning, like the rest of the lost tail. An
 //! input whose channels or run metadata the reader refuses is refused with the reader's error.
 
 use crate::error::RecordError;
@@ -49,7 +51,9 @@ pub fn recover(input: &Path, output: &Path) -> Result<RecoverReport, RecordError
     // an input the reader refuses is refused here with the same error, instead of becoming a
     // finished file that nothing reads (a cargo-fuzz finding: a channel whose schema name
     // was garbled was copied as it was).
-    let seg = crate::reader::check_segment(Segment::open(input)?)?.segment;
+    let checked = crate::reader::check_segment(Segment::open(input)?)?;
+    let pixels = checked.pixels;
+    let seg = checked.segment;
     let file = std::fs::File::create(output).map_err(|source| RecordError::Io {
         path: output.to_path_buf(),
         op: "create recording",
@@ -79,6 +83,14 @@ pub fn recover(input: &Path, output: &Path) -> Result<RecoverReport, RecordError
             .map_err(|e| mcap_err("add channel", e))?;
     }
     let mut messages = 0u64;
+    // A StereoFrame stored without its pixels is held with the PNG images that follow it and
+    // written once both came: an unfinished file of an older build can end between them, and a
+    // finished copy with the frame but not its images would be refused as corrupt.
+    let mut held: Option<HeldFrame> = None;
+    let write = |w: &mut mcap::Writer<_>, header: &MessageHeader, data: &[u8]| {
+        w.write_to_known_channel(header, data)
+            .map_err(|e| RecordError::mcap(output, "write message".to_string(), e))
+    };
     seg.for_each_record(|opcode, data| {
         if opcode != op::MESSAGE && opcode != op::METADATA {
             return Ok(());
@@ -89,8 +101,39 @@ pub fn recover(input: &Path, output: &Path) -> Result<RecoverReport, RecordError
         })? {
             Record::Message { header, data } => {
                 let h = MessageHeader { ..header };
-                w.write_to_known_channel(&h, &data)
-                    .map_err(|e| mcap_err("write message", e))?;
+                if let (Some(f), Some((_, sides))) = (held.as_mut(), pixels)
+                    && let Some(side) =
+                        (0..2).find(|&s| sides[s] == Some(h.channel_id) && f.missing[s])
+                {
+                    f.missing[side] = false;
+                    f.messages.push((h, data.into_owned()));
+                    if f.missing == [false, false] {
+                        for (h, d) in held.take().expect("held").messages {
+                            write(&mut w, &h, &d)?;
+                            messages += 1;
+                        }
+                    }
+                    return Ok(());
+                }
+                // Anything else after a held frame: its images are not coming (the reader
+                // decides whether that is corruption); written as they are.
+                if let Some(f) = held.take() {
+                    for (h, d) in f.messages {
+                        write(&mut w, &h, &d)?;
+                        messages += 1;
+                    }
+                }
+                if pixels.is_some_and(|(c, _)| c == h.channel_id)
+                    && let Ok(ranges) = crate::images::pixel_ranges(&data)
+                    && (ranges[0].is_some() || ranges[1].is_some())
+                {
+                    held = Some(HeldFrame {
+                        missing: [ranges[0].is_some(), ranges[1].is_some()],
+                        messages: vec![(h, data.into_owned())],
+                    });
+                    return Ok(());
+                }
+                write(&mut w, &h, &data)?;
                 messages += 1;
             }
             Record::Metadata(m) => w
@@ -100,6 +143,24 @@ pub fn recover(input: &Path, output: &Path) -> Result<RecoverReport, RecordError
         }
         Ok(())
     })?;
+    // A frame whose images the input does not hold: part of its lost tail in an unfinished
+    // file (dropped, and said so); kept in a finished one (whose reader reports it).
+    let mut warning = seg.warning.clone();
+    if let Some(f) = held.take() {
+        if seg.finished {
+            for (h, d) in f.messages {
+                write(&mut w, &h, &d)?;
+                messages += 1;
+            }
+        } else {
+            let note =
+                "its last stereo frame, whose images the readable part does not hold, was left out";
+            warning = Some(match warning {
+                Some(w) => format!("{w}; {note}"),
+                None => note.to_string(),
+            });
+        }
+    }
     w.finish().map_err(|e| mcap_err("finish MCAP file", e))?;
     let mut buf = w.into_inner();
     buf.flush().map_err(|source| RecordError::Io {
@@ -122,6 +183,12 @@ pub fn recover(input: &Path, output: &Path) -> Result<RecoverReport, RecordError
             seg.len.saturating_sub(bytes_read)
         },
         messages,
-        warning: seg.warning.clone(),
+        warning,
     })
+}
+
+/// A StereoFrame without its pixels and the image messages of it seen so far.
+struct HeldFrame {
+    missing: [bool; 2],
+    messages: Vec<(MessageHeader, Vec<u8>)>,
 }

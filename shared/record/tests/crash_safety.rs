@@ -421,6 +421,31 @@ fn an_unfinished_file_cut_between_a_frame_and_its_images_reads_up_to_that_frame(
             .filter(|t| *t == "/camera/right/image")
             .count();
         assert_eq!(frames.len(), whole, "cut after chunk {c}");
+        // `recover` makes a finished file of it that reads the same frames (a finished copy
+        // with the frame but not its images would be refused).
+        let fixed = tmp("split-recovered.mcap");
+        let report = nfslam_record::recover::recover(&tmp("split-cut.mcap"), &fixed)
+            .unwrap_or_else(|e| panic!("recover cut after chunk {c}: {e}"));
+        let again = Recording::open(&fixed).unwrap();
+        let recovered: Vec<Vec<u8>> = again
+            .messages()
+            .unwrap_or_else(|e| panic!("recovered cut after chunk {c}: {e}"))
+            .into_iter()
+            .filter(|m| m.topic.id == StereoFrameTopic::INFO.id)
+            .map(|m| m.bytes)
+            .collect();
+        assert_eq!(recovered, frames, "recovered cut after chunk {c}");
+        let dangling =
+            c > 0 && (topics[c - 1] == "/stereo_frame" || topics[c - 1] == "/camera/left/image");
+        assert_eq!(
+            report
+                .warning
+                .as_deref()
+                .is_some_and(|w| w.contains("last stereo frame")),
+            dangling,
+            "cut after chunk {c}: {:?}",
+            report.warning
+        );
         if c > 0 && (topics[c - 1] == "/stereo_frame" || topics[c - 1] == "/camera/left/image") {
             cut_inside_a_frame += 1;
         }
