@@ -41,6 +41,17 @@ pub fn compressed_image_data(encoded: &[u8]) -> Result<foxglove::bytes::Bytes, S
     Ok(m.data)
 }
 
+/// Which of a frame's still `missing` sides (left, right) a message on `channel` fills, given
+/// the image channels `sides` (left, right): the one rule by which the reader and `recover`
+/// pair a StereoFrame stored without pixels with the PNG images that follow it.
+pub(crate) fn side_filled(
+    sides: [Option<u16>; 2],
+    channel: u16,
+    missing: [bool; 2],
+) -> Option<usize> {
+    (0..2).find(|&s| sides[s] == Some(channel) && missing[s])
+}
+
 /// Byte ranges of the left and right pixel data inside a StereoFrame buffer (`None` for an
 /// empty image).
 pub fn pixel_ranges(bytes: &[u8]) -> Result<[Option<Range<usize>>; 2], String> {

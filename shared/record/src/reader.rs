@@ -504,7 +504,7 @@ impl Recording {
         self.for_each(|i, info, (k, channel), data| {
             let pixels = self.segments[k].pixels;
             if let (Some(p), Some((_, sides))) = (pending.as_mut(), pixels)
-                && let Some(side) = (0..2).find(|&s| sides[s] == Some(channel) && p.missing[s])
+                && let Some(side) = crate::images::side_filled(sides, channel, p.missing)
             {
                 let png_bytes = crate::images::compressed_image_data(data).map_err(|detail| {
                     RecordError::Corrupt {

@@ -89,7 +89,7 @@ pub fn recover(input: &Path, output: &Path) -> Result<RecoverReport, RecordError
     let mut held: Option<HeldFrame> = None;
     let write = |w: &mut mcap::Writer<_>, header: &MessageHeader, data: &[u8]| {
         w.write_to_known_channel(header, data)
-            .map_err(|e| RecordError::mcap(output, "write message".to_string(), e))
+            .map_err(|e| mcap_err("write message", e))
     };
     seg.for_each_record(|opcode, data| {
         if opcode != op::MESSAGE && opcode != op::METADATA {
@@ -102,8 +102,7 @@ pub fn recover(input: &Path, output: &Path) -> Result<RecoverReport, RecordError
             Record::Message { header, data } => {
                 let h = MessageHeader { ..header };
                 if let (Some(f), Some((_, sides))) = (held.as_mut(), pixels)
-                    && let Some(side) =
-                        (0..2).find(|&s| sides[s] == Some(h.channel_id) && f.missing[s])
+                    && let Some(side) = crate::images::side_filled(sides, h.channel_id, f.missing)
                 {
                     f.missing[side] = false;
                     f.messages.push((h, data.into_owned()));
