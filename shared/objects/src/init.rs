@@ -7,6 +7,8 @@
 //!    `yaw_step` bins. A partial view (only the rear, or one side) makes the principal axis
 //!    ambiguous, so the candidates are the bins around the principal axis *and* around its
 //!    perpendicular.
+//!    The hint's direction (the road's, for a camera driving along it) and its perpendicular
+//!    are candidates too: with a handful of points the principal axis is noise.
 //! 3. Per candidate, the box is refined by the best fit of its projection to the 2D boxes of the
 //!    sub-graph's keyframes (Li et al.'s edge constraints: each image edge of the detection is
 //!    the extreme projection of a box corner), with the points on the box's visible faces and
@@ -19,6 +21,12 @@
 //!    box to the depth noise's envelope); along the other axes a point only has to be inside.
 //!    The faces are assigned from the candidate's first guess, then again from its fit, which
 //!    is refined once more.
+//!    A weak yaw prior pulls the box's axis towards the hint's direction, either heading:
+//!    parked and passing cars mostly line up with the road. Its residual
+//!    `sin(yaw - yaw_hint) / sin(yaw_prior)` costs at most `1 / sin^2(yaw_prior)` (8.5 at
+//!    20 degrees), a few points' worth: it decides between a box and the same box turned by
+//!    90 degrees when the points and edges cannot (an occluded car seen from one side), and
+//!    is outweighed by the data of a well-observed car parked at an angle.
 //!    Detection edges at the image border (truncated) or next to a nearer instance (occluded)
 //!    constrain nothing and are left out by the caller ([`BoxView::edges`]).
 //! 4. The lowest cost wins; the heading sign (a box is symmetric) points along `heading_hint`.
@@ -111,6 +119,9 @@ pub struct InitParams {
     pub face_reach: f64,
     /// Levenberg-Marquardt iterations per candidate.
     pub iterations: usize,
+    /// Scale of the yaw prior towards the heading hint's axis (either heading), degrees; 0
+    /// turns it off.
+    pub yaw_prior_deg: f64,
 }
 
 impl Default for InitParams {
@@ -125,6 +136,7 @@ impl Default for InitParams {
             sigma_surface: 0.2,
             face_reach: 0.8,
             iterations: 25,
+            yaw_prior_deg: 20.0,
         }
     }
 }
@@ -297,6 +309,10 @@ fn residuals(
     }
     for (i, d) in [x[3], x[5], x[4]].into_iter().enumerate() {
         out.push((d - prior.mean[i]) / prior.sigma[i]);
+    }
+    if p.yaw_prior_deg > 0.0 {
+        // Yaw 0 is the hint's direction in the ground basis; sin makes it either heading.
+        out.push(x[2].sin() / p.yaw_prior_deg.to_radians().sin());
     }
     out.iter().all(|r| r.is_finite())
 }
@@ -556,15 +572,17 @@ pub fn init_box(
     let step = params.yaw_step_deg.to_radians();
     let base = (pca_yaw / step).round() * step;
     let mut cands: Vec<f64> = Vec::new();
-    for axis in [0.0, std::f64::consts::FRAC_PI_2] {
-        for k in -params.yaw_bins..=params.yaw_bins {
-            let a = base + axis + k as f64 * step;
-            // Modulo pi (a box is symmetric), in [-pi/2, pi/2).
-            let a = (a + std::f64::consts::FRAC_PI_2).rem_euclid(std::f64::consts::PI)
-                - std::f64::consts::FRAC_PI_2;
-            if !cands.iter().any(|c| (c - a).abs() < 1e-9) {
-                cands.push(a);
-            }
+    let around_pca = [0.0, std::f64::consts::FRAC_PI_2]
+        .into_iter()
+        .flat_map(|axis| (-params.yaw_bins..=params.yaw_bins).map(move |k| (axis, k)))
+        .map(|(axis, k)| base + axis + k as f64 * step);
+    // The hint's axis (yaw 0 in the basis) and its perpendicular.
+    for a in around_pca.chain([0.0, std::f64::consts::FRAC_PI_2]) {
+        // Modulo pi (a box is symmetric), in [-pi/2, pi/2).
+        let a = (a + std::f64::consts::FRAC_PI_2).rem_euclid(std::f64::consts::PI)
+            - std::f64::consts::FRAC_PI_2;
+        if !cands.iter().any(|c| (c - a).abs() < 1e-6) {
+            cands.push(a);
         }
     }
     let mut best: Option<([f64; 6], f64)> = None;
@@ -688,6 +706,95 @@ mod tests {
             let c = t * Point3::origin();
             assert!((c.coords - r.bbox.center).norm() < 1e-12);
         }
+    }
+
+    /// Yaw error modulo 180 degrees of a box against a true yaw (object x = (sin, 0, cos)).
+    fn yaw_error_deg(b: &Box3, yaw: f64) -> f64 {
+        let f = b.rotation * Vector3::x();
+        let e = (f.z.atan2(f.x) - yaw.cos().atan2(yaw.sin())).rem_euclid(std::f64::consts::PI);
+        e.min(std::f64::consts::PI - e).to_degrees()
+    }
+
+    /// An occluded car ahead, seen from behind by one camera: a few points on its rear face,
+    /// its left and right image edges hidden by nearer cars. The same box turned by 90 degrees
+    /// explains this as well (the points on a long side, the hidden edges free), so only the
+    /// yaw prior towards the direction of travel picks the car's axis; a car parked across
+    /// the road and seen whole keeps its own axis against the prior.
+    #[test]
+    fn an_ambiguous_occluded_car_lines_up_with_the_road() {
+        let cam = StereoCamera::kitti_00();
+        let ground = Plane {
+            down: Vector3::y(),
+            offset: 1.65,
+        };
+        let dims = Vector3::new(4.4, 1.5, 1.8);
+        let eye = Se3::translation(0.0, 0.0, 0.0);
+        let mut worst_without: f64 = 0.0;
+        for (k, yaw) in [0.04f64, -0.05, std::f64::consts::PI + 0.03]
+            .into_iter()
+            .enumerate()
+        {
+            let truth = Box3::from_axes(
+                Vector3::new(2.5 + 0.5 * k as f64, 1.65 - 0.75, 12.0 + 2.0 * k as f64),
+                Vector3::new(yaw.sin(), 0.0, yaw.cos()),
+                Vector3::y(),
+                dims,
+            )
+            .unwrap();
+            // Every fifth point of the rear face (the face towards the camera along z).
+            let rear: Vec<Vector3<f64>> = visible_surface(&truth, &eye.translation.vector)
+                .into_iter()
+                .filter(|q| (truth.to_object(q).x.abs() - 0.5 * dims.x).abs() < 1e-9)
+                .step_by(5)
+                .collect();
+            assert!(rear.len() >= 6 && rear.len() <= 12, "{} points", rear.len());
+            let mut view = view_of(&truth, &eye, &cam);
+            view.edges = [false, true, false, true];
+            let r = init_car(&rear, std::slice::from_ref(&view), &ground);
+            let e = yaw_error_deg(&r.bbox, yaw);
+            assert!(
+                e < 10.0,
+                "yaw {yaw}: yaw error {e:.1} deg, box {:?}",
+                r.bbox
+            );
+            let without = init_box(
+                &rear,
+                std::slice::from_ref(&view),
+                &ground,
+                &ClassPrior::car(),
+                &Vector3::z(),
+                &InitParams {
+                    yaw_prior_deg: 0.0,
+                    ..InitParams::default()
+                },
+            )
+            .unwrap();
+            worst_without = worst_without.max(yaw_error_deg(&without.bbox, yaw));
+        }
+        eprintln!("worst yaw error without the prior: {worst_without:.1} deg");
+        // Across the road, 8 m ahead, its long side seen whole from three cameras.
+        let yaw = std::f64::consts::FRAC_PI_2 - 0.1;
+        let truth = Box3::from_axes(
+            Vector3::new(1.0, 1.65 - 0.75, 14.0),
+            Vector3::new(yaw.sin(), 0.0, yaw.cos()),
+            Vector3::y(),
+            dims,
+        )
+        .unwrap();
+        let mut pts = Vec::new();
+        let mut views = Vec::new();
+        for z in [0.0, 2.0, 4.0] {
+            let p = Se3::translation(0.0, 0.0, z);
+            pts.extend(visible_surface(&truth, &p.translation.vector));
+            views.push(view_of(&truth, &p, &cam));
+        }
+        let r = init_car(&pts, &views, &ground);
+        let e = yaw_error_deg(&r.bbox, yaw);
+        let (_, iou) = overlap(&r.bbox, &truth, &Vector3::y());
+        assert!(
+            e < 5.0 && iou > 0.8,
+            "across the road: yaw error {e:.1} deg, IoU {iou:.3}"
+        );
     }
 
     /// [`init_box`] of a car with the default settings, the heading hint along z.

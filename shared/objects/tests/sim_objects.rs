@@ -989,6 +989,7 @@ fn kitti_like_seed1_box_initialisation_offline() {
                 "sigma_surface" => p.sigma_surface = x,
                 "face_reach" => p.face_reach = x,
                 "sigma_px" => p.sigma_px = x,
+                "yaw_prior_deg" => p.yaw_prior_deg = x,
                 other => panic!("unknown parameter {other}"),
             }
         }
@@ -1079,7 +1080,7 @@ fn offline_report(s: &Sequence, cases: &[InitCase], params: &nfslam_objects::ini
         let ious = f(&|r| r.iou);
         let mean = ious.iter().sum::<f64>() / ious.len().max(1) as f64;
         eprintln!(
-            "{label} initial boxes ({}): IoU median {:.3} mean {:.3}; centre error along the ray median {:+.2} m (|.| {:.2}), across {:.2} m, vertical median {:+.2} m; yaw error (mod 180) median {:.1} deg; facing right {} of {}; length median {:.2} width {:.2}",
+            "{label} initial boxes ({}): IoU median {:.3} mean {:.3}; centre error along the ray median {:+.2} m (|.| {:.2}), across {:.2} m, vertical median {:+.2} m; yaw error (mod 180) median {:.1} deg, over 45 deg {}; facing right {} of {}; length median {:.2} width {:.2}",
             sel.len(),
             median(&ious),
             mean,
@@ -1088,6 +1089,7 @@ fn offline_report(s: &Sequence, cases: &[InitCase], params: &nfslam_objects::ini
             median(&f(&|r| r.across)),
             median(&f(&|r| r.vertical)),
             median(&f(&|r| r.yaw_deg)),
+            sel.iter().filter(|r| r.yaw_deg > 45.0).count(),
             sel.iter().filter(|r| r.facing).count(),
             sel.len(),
             median(&f(&|r| r.dims.x)),
