@@ -21,12 +21,13 @@
 //!    box to the depth noise's envelope); along the other axes a point only has to be inside.
 //!    The faces are assigned from the candidate's first guess, then again from its fit, which
 //!    is refined once more.
-//!    A weak yaw prior pulls the box's axis towards the hint's direction, either heading:
-//!    parked and passing cars mostly line up with the road. Its residual
-//!    `sin(yaw - yaw_hint) / sin(yaw_prior)` costs at most `1 / sin^2(yaw_prior)` (8.5 at
-//!    20 degrees), a few points' worth: it decides between a box and the same box turned by
-//!    90 degrees when the points and edges cannot (an occluded car seen from one side), and
-//!    is outweighed by the data of a well-observed car parked at an angle.
+//!    The refined candidates are ranked by their cost plus a weak yaw prior towards the
+//!    hint's direction, either heading (parked and passing cars mostly line up with the
+//!    road): `(sin(yaw - yaw_hint) / sin(yaw_prior))^2`, at most 8.5 at 20 degrees, a few
+//!    points' worth. It decides between a box and the same box turned by 90 degrees when the
+//!    points and edges cannot (an occluded car seen from one side), is outweighed by the data
+//!    of a well-observed car parked at an angle, and moves no candidate (it is not part of
+//!    the refinement).
 //!    Detection edges at the image border (truncated) or next to a nearer instance (occluded)
 //!    constrain nothing and are left out by the caller ([`BoxView::edges`]).
 //! 4. The lowest cost wins; the heading sign (a box is symmetric) points along `heading_hint`.
@@ -160,7 +161,7 @@ pub enum InitError {
 pub struct InitResult {
     /// The box.
     pub bbox: Box3,
-    /// Final robust cost of the winning candidate.
+    /// Final robust cost of the winning candidate (without the yaw prior).
     pub cost: f64,
     /// Yaw of the principal axis (radians, in the ground basis), before discretisation.
     pub pca_yaw: f64,
@@ -309,10 +310,6 @@ fn residuals(
     }
     for (i, d) in [x[3], x[5], x[4]].into_iter().enumerate() {
         out.push((d - prior.mean[i]) / prior.sigma[i]);
-    }
-    if p.yaw_prior_deg > 0.0 {
-        // Yaw 0 is the hint's direction in the ground basis; sin makes it either heading.
-        out.push(x[2].sin() / p.yaw_prior_deg.to_radians().sin());
     }
     out.iter().all(|r| r.is_finite())
 }
@@ -585,16 +582,27 @@ pub fn init_box(
             cands.push(a);
         }
     }
-    let mut best: Option<([f64; 6], f64)> = None;
+    // The candidates are ranked by their cost plus the yaw prior's (which takes no part in
+    // their refinement, so a box the data determine is the same with or without it).
+    let yaw_prior = |x: &[f64; 6]| {
+        if params.yaw_prior_deg > 0.0 {
+            // Yaw 0 is the hint's direction in the ground basis; sin makes it either heading.
+            (x[2].sin() / params.yaw_prior_deg.to_radians().sin()).powi(2)
+        } else {
+            0.0
+        }
+    };
+    let mut best: Option<([f64; 6], f64, f64)> = None;
     for &a in &cands {
         let x0 = initial_guess(&basis, &uv, &cam_uv, a, prior);
-        if let Some((x, c)) = refine(&basis, x0, &pts, &views, prior, params)
-            && best.as_ref().is_none_or(|b| c < b.1)
-        {
-            best = Some((x, c));
+        if let Some((x, c)) = refine(&basis, x0, &pts, &views, prior, params) {
+            let ranked = c + yaw_prior(&x);
+            if best.as_ref().is_none_or(|b| ranked < b.2) {
+                best = Some((x, c, ranked));
+            }
         }
     }
-    let (x, cost) = best.ok_or(InitError::NoFiniteBox)?;
+    let (x, cost, _) = best.ok_or(InitError::NoFiniteBox)?;
     let mut b = basis.make(&x).ok_or(InitError::NoFiniteBox)?;
     // Heading sign along the hint.
     let r = b.rotation.to_rotation_matrix();
