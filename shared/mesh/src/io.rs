@@ -386,6 +386,24 @@ fn read_ply_bytes(bytes: &[u8]) -> Result<Mesh, String> {
         }
     };
     for el in &elements {
+        // Every item of an element reads at least one byte of the body (a token in ASCII), so
+        // a count beyond the body's length cannot be true; an element without properties
+        // would loop over its count reading nothing (cargo-fuzz: a 269-byte header claiming
+        // 8.2e18 items of an element with none hung the reader).
+        if el.count > 0 && el.props.is_empty() {
+            return Err(format!(
+                "element {}: {} items but no properties",
+                el.name, el.count
+            ));
+        }
+        if el.count > data.len() {
+            return Err(format!(
+                "element {}: {} items, but the body has only {} bytes",
+                el.name,
+                el.count,
+                data.len()
+            ));
+        }
         let pos = |n: &str| {
             el.props
                 .iter()

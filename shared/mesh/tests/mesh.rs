@@ -263,3 +263,26 @@ fn sphere_points(r: f64, n: usize) -> Vec<[f64; 3]> {
         })
         .collect()
 }
+
+/// PLY headers whose element counts cannot be true are refused at once: an element without
+/// properties claiming 8.2e18 items hung the reader (the cargo-fuzz input, kept in
+/// `fuzz/regressions/mesh/`; its first byte picks the PLY reader), and a count beyond the
+/// body's length cannot be read either.
+#[test]
+fn impossible_ply_element_counts_are_errors_not_hangs() {
+    let path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../fuzz/regressions/mesh/ply-element-without-properties-hang");
+    let bytes = std::fs::read(&path).unwrap();
+    let e = nfslam_mesh::io::read_ply_from(&bytes[1..]).unwrap_err();
+    assert!(
+        e.contains("8198552921648689606 items but no properties"),
+        "{e}"
+    );
+    let lying = b"ply\nformat ascii 1.0\nelement vertex 1000000000\nproperty float x\n\
+property float y\nproperty float z\nend_header\n1 2 3\n";
+    let e = nfslam_mesh::io::read_ply_from(&lying[..]).unwrap_err();
+    assert!(
+        e.contains("vertex: 1000000000 items, but the body has only 6 bytes"),
+        "{e}"
+    );
+}
