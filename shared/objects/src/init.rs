@@ -685,24 +685,8 @@ mod tests {
             .enumerate()
         {
             let dims = Vector3::new(4.6, 1.5, 1.8);
-            let f = Vector3::new(yaw.sin(), 0.0, yaw.cos());
-            let truth = Box3::from_axes(
-                Vector3::new(4.0, 1.65 - 0.75, 15.0 + k as f64),
-                f,
-                Vector3::y(),
-                dims,
-            )
-            .unwrap();
-            let poses: Vec<Se3> = [0.0, 3.0, 6.0]
-                .iter()
-                .map(|z| Se3::translation(0.0, 0.0, *z))
-                .collect();
-            let mut pts = Vec::new();
-            let mut views = Vec::new();
-            for p in &poses {
-                pts.extend(visible_surface(&truth, &p.translation.vector));
-                views.push(view_of(&truth, p, &cam));
-            }
+            let truth = car_at(4.0, 15.0 + k as f64, yaw, dims);
+            let (pts, views) = seen_from(&truth, &[0.0, 3.0, 6.0], &cam);
             let r = init_car(&pts, &views, &ground);
             let (_, iou) = overlap(&r.bbox, &truth, &Vector3::y());
             assert!(iou > 0.8, "yaw {yaw}: IoU {iou}, box {:?}", r.bbox);
@@ -714,6 +698,35 @@ mod tests {
             let c = t * Point3::origin();
             assert!((c.coords - r.bbox.center).norm() < 1e-12);
         }
+    }
+
+    /// A car standing on the test ground (1.65 m below the camera), object x = (sin, 0, cos)
+    /// of `yaw`.
+    fn car_at(x: f64, z: f64, yaw: f64, dims: Vector3<f64>) -> Box3 {
+        Box3::from_axes(
+            Vector3::new(x, 1.65 - 0.5 * dims.y, z),
+            Vector3::new(yaw.sin(), 0.0, yaw.cos()),
+            Vector3::y(),
+            dims,
+        )
+        .unwrap()
+    }
+
+    /// The visible surface points and the views of `truth` from cameras on the road at the
+    /// given distances along z.
+    fn seen_from(
+        truth: &Box3,
+        zs: &[f64],
+        cam: &StereoCamera,
+    ) -> (Vec<Vector3<f64>>, Vec<BoxView>) {
+        let mut pts = Vec::new();
+        let mut views = Vec::new();
+        for &z in zs {
+            let p = Se3::translation(0.0, 0.0, z);
+            pts.extend(visible_surface(truth, &p.translation.vector));
+            views.push(view_of(truth, &p, cam));
+        }
+        (pts, views)
     }
 
     /// Yaw error modulo 180 degrees of a box against a true yaw (object x = (sin, 0, cos)).
@@ -742,13 +755,7 @@ mod tests {
             .into_iter()
             .enumerate()
         {
-            let truth = Box3::from_axes(
-                Vector3::new(2.5 + 0.5 * k as f64, 1.65 - 0.75, 12.0 + 2.0 * k as f64),
-                Vector3::new(yaw.sin(), 0.0, yaw.cos()),
-                Vector3::y(),
-                dims,
-            )
-            .unwrap();
+            let truth = car_at(2.5 + 0.5 * k as f64, 12.0 + 2.0 * k as f64, yaw, dims);
             // Every fifth point of the rear face (the face towards the camera along z).
             let rear: Vec<Vector3<f64>> = visible_surface(&truth, &eye.translation.vector)
                 .into_iter()
@@ -782,20 +789,8 @@ mod tests {
         eprintln!("worst yaw error without the prior: {worst_without:.1} deg");
         // Across the road, 8 m ahead, its long side seen whole from three cameras.
         let yaw = std::f64::consts::FRAC_PI_2 - 0.1;
-        let truth = Box3::from_axes(
-            Vector3::new(1.0, 1.65 - 0.75, 14.0),
-            Vector3::new(yaw.sin(), 0.0, yaw.cos()),
-            Vector3::y(),
-            dims,
-        )
-        .unwrap();
-        let mut pts = Vec::new();
-        let mut views = Vec::new();
-        for z in [0.0, 2.0, 4.0] {
-            let p = Se3::translation(0.0, 0.0, z);
-            pts.extend(visible_surface(&truth, &p.translation.vector));
-            views.push(view_of(&truth, &p, &cam));
-        }
+        let truth = car_at(1.0, 14.0, yaw, dims);
+        let (pts, views) = seen_from(&truth, &[0.0, 2.0, 4.0], &cam);
         let r = init_car(&pts, &views, &ground);
         let e = yaw_error_deg(&r.bbox, yaw);
         let (_, iou) = overlap(&r.bbox, &truth, &Vector3::y());
@@ -854,13 +849,7 @@ mod tests {
             .enumerate()
         {
             let dims = Vector3::new(4.4, 1.5, 1.8);
-            let truth = Box3::from_axes(
-                Vector3::new(4.0, 1.65 - 0.75, 14.0 + 2.5 * k as f64),
-                Vector3::new(yaw.sin(), 0.0, yaw.cos()),
-                Vector3::y(),
-                dims,
-            )
-            .unwrap();
+            let truth = car_at(4.0, 14.0 + 2.5 * k as f64, yaw, dims);
             let mut pts = Vec::new();
             let mut views = Vec::new();
             for z in [0.0, 2.0, 4.0] {
@@ -881,9 +870,7 @@ mod tests {
                 "yaw {yaw}: dimensions {:?} (true 4.4 x 1.8)",
                 r.bbox.dimensions
             );
-            let f = r.bbox.rotation * Vector3::x();
-            let ye = (f.z.atan2(f.x) - yaw.cos().atan2(yaw.sin())).rem_euclid(std::f64::consts::PI);
-            let ye = ye.min(std::f64::consts::PI - ye).to_degrees();
+            let ye = yaw_error_deg(&r.bbox, yaw);
             eprintln!(
                 "yaw {yaw}: centre error {e:.3} m, IoU {iou:.3}, yaw error {ye:.1} deg, dims {:.2?}",
                 r.bbox.dimensions.as_slice()
