@@ -30,7 +30,7 @@
 //!    the refinement).
 //!    Detection edges at the image border (truncated) or next to a nearer instance (occluded)
 //!    constrain nothing and are left out by the caller ([`BoxView::edges`]).
-//! 4. The lowest cost wins; the heading sign (a box is symmetric) points along `heading_hint`.
+//! 4. The lowest ranked cost wins; the heading sign (a box is symmetric) points along `heading_hint`.
 //!
 //! The result is `T_world_object` in the normalised-frame convention ([`Box3::t_world_object`]).
 
