@@ -129,6 +129,13 @@ pub struct ObjectDiagnosis {
     pub yaw_error_deg: f64,
     /// Fitted box volume over the true one.
     pub volume_ratio: f64,
+    /// First initial box (length, height, width) over the true one's.
+    pub init_size_ratio: [f64; 3],
+    /// Last fit's box (length, height, width) over the true one's.
+    pub size_ratio: [f64; 3],
+    /// Share of the last job's points more than 0.1 m outside the true box, by the axis they
+    /// leave it along (length, height, width).
+    pub points_outside: [f64; 3],
 }
 
 /// The first job of an object fitted from its initial heading and from the opposite one.
@@ -208,6 +215,11 @@ fn result_box(c: &Se3, r: &ShapeResult) -> OrientedBox {
         off,
         [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]],
     )
+}
+
+/// Each dimension of `b` over the same dimension of `truth`.
+fn size_ratio(b: &OrientedBox, truth: &OrientedBox) -> [f64; 3] {
+    std::array::from_fn(|k| b.dimensions[k] / truth.dimensions[k])
 }
 
 fn init_box(c: &Se3, j: &ShapeJob) -> OrientedBox {
@@ -464,6 +476,22 @@ pub fn diagnose_trace(
             center_error_m: last_fit.center_distance(&g.bbox),
             yaw_error_deg: last_fit.yaw_error(&g.bbox).to_degrees(),
             volume_ratio: last_fit.volume() / g.bbox.volume(),
+            init_size_ratio: size_ratio(&init0, &g.bbox),
+            size_ratio: size_ratio(&last_fit, &g.bbox),
+            points_outside: {
+                let mut n = [0usize; 3];
+                for p in &j.points {
+                    let q = c_last * Point3::from(*p);
+                    let l = g.bbox.to_local([q.x, q.y, q.z]);
+                    let e: [f64; 3] =
+                        std::array::from_fn(|k| l[k].abs() - 0.5 * g.bbox.dimensions[k]);
+                    let k = (0..3).max_by(|&a, &b| e[a].total_cmp(&e[b])).unwrap_or(0);
+                    if e[k] > 0.1 {
+                        n[k] += 1;
+                    }
+                }
+                n.map(|c| c as f64 / j.points.len().max(1) as f64)
+            },
         });
     }
     let centres: Vec<[f64; 3]> = report

@@ -307,7 +307,8 @@ impl ObjectFitOptions {
     /// The defaults of a configuration.
     ///
     /// NF configurations (`nf`, `nf-mask`, `surface`): Levenberg-Marquardt, at most 20
-    /// evaluations, tolerance 3e-3; surface weight 1 with Huber 0.02; mask weight 0.01, depth
+    /// evaluations, tolerance 3e-3; surface weight 1 with Cauchy 0.02 (Huber 0.02 for
+    /// `surface`, see [`NF_SURFACE_CAUCHY`]); mask weight 0.01, depth
     /// weight 1e-3 (Huber 0.2 m) and prior 3e-5 for `nf`, mask weight 1 and prior 1e-3 for
     /// `nf-mask`, chosen on the Val split with `examples/tune_views.rs` (README of
     /// `shared/shape`); sigma 0.03; coarse pass of stride 2; `nf` with the warm-up on every
@@ -317,7 +318,7 @@ impl ObjectFitOptions {
         let nf_obj = ObjectiveOptions {
             surface: Term {
                 weight: 1.0,
-                kernel: Kernel::Huber(0.02),
+                kernel: Kernel::Cauchy(NF_SURFACE_CAUCHY),
             },
             mask: Term {
                 weight: NF_MASK_WEIGHT,
@@ -373,6 +374,12 @@ impl ObjectFitOptions {
                 config,
                 rays: nf_rays,
                 objective: ObjectiveOptions {
+                    // Huber as before the Cauchy kernel of `nf` (measured on the graph's map
+                    // points only; `fit shape` and the bench's surface row unchanged).
+                    surface: Term {
+                        weight: 1.0,
+                        kernel: Kernel::Huber(0.02),
+                    },
                     mask: Term::OFF,
                     depth: Term::OFF,
                     ..nf_obj
@@ -422,6 +429,17 @@ impl ObjectFitOptions {
     }
 }
 
+/// NF: scale of the surface term's Cauchy kernel (normalised SDF units, about 5 cm on a
+/// car). Map points of the service graph include outliers (background at the silhouette,
+/// a neighbour's points: objects with 5 % or more of their points 0.1 m outside the true box
+/// were fitted 21 % too long, median, against 3.5 %); Huber 0.02 let each pull with a
+/// constant force. Refitting the last job of every object of the ten `eval tables`
+/// sequences from the same start (paired): mean IoU procedural +0.027 (142 cars, 25 up and
+/// 5 down by more than 0.05), real CAD meshes +0.000 (78); scale 0.01 +0.033 / -0.012,
+/// 0.03 +0.014 / +0.003. On the clean points of `bench shapes --views` it costs a little
+/// (Test, 20 shapes, median IoU Q = 1 / 3 / 5 0.820 / 0.857 / 0.880 -> 0.819 / 0.832 /
+/// 0.876) and steadies Val (mean chamfer Q = 1 14.96 -> 6.91).
+const NF_SURFACE_CAUCHY: f64 = 0.02;
 /// NF: weight of the mask term relative to the surface term (tuned, see `for_config`).
 const NF_MASK_WEIGHT: f64 = 0.01;
 /// NF: weight of the depth term (metres^2).

@@ -8,8 +8,8 @@
 //! paper sums the per-frame terms; its text averages them, as here (`Q_m`, `Q_d`: the views
 //! with mask / depth rays; the sum is the same objective with l2, l3 scaled by Q).
 //!
-//! **Gauss-Newton residuals** (every residual `r` enters as `rho(r)`, `rho(r) = r^2` or Huber;
-//! IRLS weights for Huber):
+//! **Gauss-Newton residuals** (every residual `r` enters as `rho(r)`, `rho(r) = r^2`, Huber or
+//! Cauchy ([`Kernel`]); IRLS weights for the robust kernels):
 //! * surface, per point k: `r_k = sqrt(l1 / N) F_theta(T p_k, z)`; `sum r_k^2 = l1 L_surf`.
 //! * mask, per box ray r of view v: `r_r = sqrt(l2 / (Q_m |Omega_MB(v)|)) sqrt(c_r)` with
 //!   `c_r = sum_i p(t_r = i) psi_r(i)` the paper's per-ray cost (the escape probability inside
@@ -62,6 +62,9 @@ pub enum Kernel {
     Squared,
     /// Huber with threshold `d`: `r^2` for `|r| <= d`, `2 d |r| - d^2` beyond.
     Huber(f64),
+    /// Cauchy with scale `c`: `c^2 ln(1 + r^2 / c^2)` (`r^2` near 0; the influence of a
+    /// residual falls beyond `c`, so far outliers pull less than with Huber).
+    Cauchy(f64),
 }
 
 impl Kernel {
@@ -70,6 +73,10 @@ impl Kernel {
     pub fn eval(self, r: f64) -> (f64, f64) {
         match self {
             Kernel::Huber(d) if r.abs() > d => (2.0 * d * r.abs() - d * d, d / r.abs()),
+            Kernel::Cauchy(c) => {
+                let u = 1.0 + (r * r) / (c * c);
+                (c * c * u.ln(), 1.0 / u)
+            }
             _ => (r * r, 1.0),
         }
     }
@@ -1027,6 +1034,29 @@ fn accumulate(g: &mut [f64], h: &mut [f64], j: &[f64], np: usize, w: f64, r: f64
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Each kernel's IRLS weight is `rho'(r) / (2 r)` (central differences of `rho`), so a
+    /// Gauss-Newton step with it minimises `sum rho(r)`; Cauchy's influence `rho'` falls
+    /// beyond its scale and Huber's stays at `2 d`.
+    #[test]
+    fn kernel_weights_are_the_derivative_of_rho() {
+        for k in [Kernel::Squared, Kernel::Huber(0.02), Kernel::Cauchy(0.02)] {
+            for r in [-0.3f64, -0.05, -0.021, -0.004, 0.001, 0.019, 0.03, 0.2, 1.5] {
+                let h = 1e-6 * (1.0 + r.abs());
+                let d = (k.eval(r + h).0 - k.eval(r - h).0) / (2.0 * h);
+                let (rho, w) = k.eval(r);
+                assert!(rho >= 0.0 && w > 0.0 && w <= 1.0, "{k:?} at {r}");
+                assert!(
+                    (d - 2.0 * w * r).abs() <= 1e-6 * d.abs().max(1e-3),
+                    "{k:?} at {r}: rho' {d} against 2 w r {}",
+                    2.0 * w * r
+                );
+            }
+        }
+        let influence = |k: Kernel, r: f64| 2.0 * k.eval(r).1 * r;
+        assert!(influence(Kernel::Cauchy(0.02), 0.2) < 0.2 * influence(Kernel::Cauchy(0.02), 0.02));
+        assert!((influence(Kernel::Huber(0.02), 0.2) - 0.04).abs() < 1e-12);
+    }
 
     /// The front-to-back march of the coarse pass (rays stop at their first occupied coarse
     /// sample) gives bit for bit the rendering, the cost and the linearisation of evaluating

@@ -97,6 +97,14 @@ fn opts(mask: f64, depth: f64, surface: f64, sampling: Sampling) -> ObjectiveOpt
     }
 }
 
+/// Robust kernels (Cauchy on the surface as `nf`, Huber on the depths) with scales the
+/// test's residuals exceed.
+fn robust(mut o: ObjectiveOptions) -> ObjectiveOptions {
+    o.surface.kernel = Kernel::Cauchy(0.005);
+    o.depth.kernel = Kernel::Huber(0.05);
+    o
+}
+
 /// A latent near a training shape (w for NF, z for DeepSDF).
 fn latent(model: &ShapeModel) -> Vec<f64> {
     let c = &model.codes[3];
@@ -118,14 +126,31 @@ fn mask_and_depth_gradients_match_finite_differences_for_code_and_pose() {
         let l0 = latent(&model);
         let d = l0.len();
         let (rays, vs, pts) = setup(&model, &l0);
+        // Every third point 0.1 m off the surface: outliers for the robust kernels.
+        let off: Vec<[f64; 3]> = pts
+            .iter()
+            .enumerate()
+            .map(|(k, p)| {
+                if k % 3 == 0 {
+                    [p[0], p[1] - 0.1, p[2] + 0.05]
+                } else {
+                    *p
+                }
+            })
+            .collect();
         let p0 = pose();
-        for (name, o) in [
-            ("mask", opts(1.0, 0.0, 0.0, Sampling::All)),
-            ("depth", opts(0.0, 1.0, 0.0, Sampling::All)),
-            ("all terms", opts(0.5, 0.3, 1.0, Sampling::All)),
+        for (name, o, pts) in [
+            ("mask", opts(1.0, 0.0, 0.0, Sampling::All), &pts),
+            ("depth", opts(0.0, 1.0, 0.0, Sampling::All), &pts),
+            ("all terms", opts(0.5, 0.3, 1.0, Sampling::All), &pts),
+            (
+                "all terms, robust kernels, outliers",
+                robust(opts(0.5, 0.3, 1.0, Sampling::All)),
+                &off,
+            ),
         ] {
             let mut obj = Objective::new(&model, o);
-            obj.set_data(&pts, &rays, &[vs], 50, [0.0, 1.0, 0.0]);
+            obj.set_data(pts, &rays, &[vs], 50, [0.0, 1.0, 0.0]);
             let np = obj.n_params();
             assert_eq!(np, d + 7);
             obj.evaluate(&model, &l0, &p0);
