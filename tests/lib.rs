@@ -44,9 +44,15 @@ pub fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
-/// A fresh temporary directory for one test.
+/// A fresh temporary directory for one test, under `target/tmp` (next to the binaries): the
+/// runs' recordings take tens of MB each, and `/tmp` may be a small tmpfs while the build's
+/// disk is known to hold the build.
 pub fn temp_dir(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("nfslam-it-{tag}-{}", std::process::id()));
+    let base = bin_dir()
+        .parent()
+        .map(|t| t.join("tmp"))
+        .unwrap_or_else(std::env::temp_dir);
+    let d = base.join(format!("nfslam-it-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).expect("create temp dir");
     d

@@ -80,7 +80,7 @@ fn a_shape_worker_killed_mid_fit_is_restarted_and_every_job_is_answered_and_appl
     assert!(out.status.success(), "reference run:\n{}", text(&out));
     let reference_mcap = dir.join("reference/default/run.mcap");
     let prefix = format!("nfslam-it-objkill-{}", std::process::id());
-    let child = Command::new(bin("nfslam"))
+    let mut child = Command::new(bin("nfslam"))
         .args(["run", "--config"])
         .arg(&config)
         .arg("--out-dir")
@@ -97,6 +97,14 @@ fn a_shape_worker_killed_mid_fit_is_restarted_and_every_job_is_answered_and_appl
     let pid = loop {
         if let Some(pid) = find_worker(&prefix, "0") {
             break pid;
+        }
+        // A run that ended before its worker started (e.g. a full disk) says why.
+        if child.try_wait().expect("poll nfslam run").is_some() {
+            let out = child.wait_with_output().expect("wait for nfslam run");
+            panic!(
+                "the run ended before shape-worker-0 started:\n{}",
+                text(&out)
+            );
         }
         assert!(
             start.elapsed() < Duration::from_secs(300),
