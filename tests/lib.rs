@@ -52,10 +52,35 @@ pub fn temp_dir(tag: &str) -> PathBuf {
         .parent()
         .map(|t| t.join("tmp"))
         .unwrap_or_else(std::env::temp_dir);
+    remove_dead_runs_dirs(&base);
     let d = base.join(format!("nfslam-it-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).expect("create temp dir");
     d
+}
+
+/// Removes the `nfslam-it-*-<pid>` directories of test processes that have ended (the cached
+/// references and the dirs of failed tests), so repeated test runs do not fill the disk.
+fn remove_dead_runs_dirs(base: &Path) {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        let Ok(entries) = std::fs::read_dir(base) else {
+            return;
+        };
+        for e in entries.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            let Some(pid) = name
+                .strip_prefix("nfslam-it-")
+                .and_then(|n| n.rsplit('-').next())
+                .and_then(|p| p.parse::<u32>().ok())
+            else {
+                continue;
+            };
+            if pid != std::process::id() && !Path::new(&format!("/proc/{pid}")).exists() {
+                let _ = std::fs::remove_dir_all(e.path());
+            }
+        }
+    });
 }
 
 /// The real KITTI stereo pair.
