@@ -48,10 +48,7 @@ pub fn repo() -> PathBuf {
 /// runs' recordings take tens of MB each, and `/tmp` may be a small tmpfs while the build's
 /// disk is known to hold the build.
 pub fn temp_dir(tag: &str) -> PathBuf {
-    let base = bin_dir()
-        .parent()
-        .map(|t| t.join("tmp"))
-        .unwrap_or_else(std::env::temp_dir);
+    let base = bin_dir().with_file_name("tmp");
     remove_dead_runs_dirs(&base);
     let d = base.join(format!("nfslam-it-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);

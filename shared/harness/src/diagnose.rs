@@ -222,6 +222,21 @@ fn size_ratio(b: &OrientedBox, truth: &OrientedBox) -> [f64; 3] {
     std::array::from_fn(|k| b.dimensions[k] / truth.dimensions[k])
 }
 
+/// Share of `points` more than 0.1 m outside `b`, by the axis they leave it along (length,
+/// height, width).
+fn points_outside(points: &[[f64; 3]], b: &OrientedBox) -> [f64; 3] {
+    let mut n = [0usize; 3];
+    for p in points {
+        let l = b.to_local(*p);
+        let e: [f64; 3] = std::array::from_fn(|k| l[k].abs() - 0.5 * b.dimensions[k]);
+        let k = (0..3).max_by(|&a, &b| e[a].total_cmp(&e[b])).unwrap_or(0);
+        if e[k] > 0.1 {
+            n[k] += 1;
+        }
+    }
+    n.map(|c| c as f64 / points.len().max(1) as f64)
+}
+
 fn init_box(c: &Se3, j: &ShapeJob) -> OrientedBox {
     let d = j.dimensions;
     placed_box(c, &j.init_pose.isometry, Vector3::zeros(), [d.x, d.y, d.z])
@@ -423,16 +438,18 @@ pub fn diagnose_trace(
             .map(|t| t.translation.vector)
             .unwrap_or_default();
         let centre = Vector3::new(g.bbox.center[0], g.bbox.center[1], g.bbox.center[2]);
+        // The last job's points in the world frame of the ground truth.
+        let points: Vec<[f64; 3]> = j
+            .points
+            .iter()
+            .map(|p| {
+                let q = c_last * Point3::from(*p);
+                [q.x, q.y, q.z]
+            })
+            .collect();
         let on_surface = surfaces.get(&g.id).map_or(f64::NAN, |s| {
-            let near = j
-                .points
-                .iter()
-                .filter(|p| {
-                    let q = c_last * Point3::from(**p);
-                    s.sq_distance([q.x, q.y, q.z]) < 0.09
-                })
-                .count();
-            near as f64 / j.points.len().max(1) as f64
+            let near = points.iter().filter(|q| s.sq_distance(**q) < 0.09).count();
+            near as f64 / points.len().max(1) as f64
         });
         let mut px: Vec<f64> = j
             .views
@@ -478,20 +495,7 @@ pub fn diagnose_trace(
             volume_ratio: last_fit.volume() / g.bbox.volume(),
             init_size_ratio: size_ratio(&init0, &g.bbox),
             size_ratio: size_ratio(&last_fit, &g.bbox),
-            points_outside: {
-                let mut n = [0usize; 3];
-                for p in &j.points {
-                    let q = c_last * Point3::from(*p);
-                    let l = g.bbox.to_local([q.x, q.y, q.z]);
-                    let e: [f64; 3] =
-                        std::array::from_fn(|k| l[k].abs() - 0.5 * g.bbox.dimensions[k]);
-                    let k = (0..3).max_by(|&a, &b| e[a].total_cmp(&e[b])).unwrap_or(0);
-                    if e[k] > 0.1 {
-                        n[k] += 1;
-                    }
-                }
-                n.map(|c| c as f64 / j.points.len().max(1) as f64)
-            },
+            points_outside: points_outside(&points, &g.bbox),
         });
     }
     let centres: Vec<[f64; 3]> = report
